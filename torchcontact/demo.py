@@ -1,0 +1,86 @@
+"""The main job until the MuJoCo runner lands: batched MPPI pushes a box to several goals in the torch model."""
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+from tqdm import tqdm
+
+from .dynamics import LimitSurface, PlanarPushing, Pusher
+from .geometry import wrap_angle
+from .planners import MPPI, MPPIConfig, PushingCostConfig, PushingObjective
+from .sdf import Box2D
+
+# The embedded default task (the seed's push box), in the task-file schema of configs/tasks.
+DEFAULT_TASK = {
+    "name": "push_box",
+    "object": {"shape": "box", "size": [0.1, 0.1], "mass": 1.0, "friction": 0.5},
+    "robot": {"kind": "pusher", "radius": 0.01, "friction": 0.3, "max_speed": 0.3},
+    "start": {"object": [0.0, 0.0, 0.0], "robot": [-0.12, 0.0]},
+    "goals": [[0.25, 0.0, 0.0], [0.2, 0.1, 0.3], [0.2, -0.1, -0.3], [0.3, 0.05, 0.0]],
+    "tolerance": {"position": 0.02, "orientation": 0.1},
+    "time_limit": 12.0,
+}
+
+
+def build(task: dict = DEFAULT_TASK, num_samples: int = 512, seed: int = 0, device: str = "cpu"):
+    o, r = task["object"], task["robot"]
+    sdf = Box2D(o["size"])
+    ls = LimitSurface(o["mass"], o["friction"], radius=math.hypot(*o["size"]) / 2)
+    model = PlanarPushing(sdf, ls, Pusher.disk(r["radius"]), pusher_friction=r["friction"], dt=0.05,
+                          max_speed=r["max_speed"])
+    cfg = MPPIConfig(num_samples=num_samples, horizon=30, dt=0.05, temperature=0.1, noise_sigma=0.15,
+                     u_min=-r["max_speed"], u_max=r["max_speed"], spline="linear", num_knots=6, iterations=2,
+                     seed=seed, device=device)
+    return model, MPPI(model, PushingObjective(model, PushingCostConfig()), cfg)
+
+
+def run(task: dict = DEFAULT_TASK, num_samples: int = 512, seed: int = 0, device: str = "cpu", progress=True):
+    """Closed loop in the torch model, all goals batched in one planner. Returns per-goal result dicts."""
+    model, mppi = build(task, num_samples, seed, device)
+    goals = torch.tensor(task["goals"], dtype=torch.float32, device=device)
+    B = goals.shape[0]
+    x = torch.tensor(task["start"]["object"] + task["start"]["robot"], dtype=torch.float32, device=device)
+    x = x.expand(B, 5).clone()
+    tol_p, tol_o = task["tolerance"]["position"], task["tolerance"]["orientation"]
+    steps = int(round(task["time_limit"] / model.dt))
+    done_at = torch.full((B,), -1)
+    latencies = []
+    for k in tqdm(range(steps), desc="closed loop", disable=not progress):
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            res = mppi.command(x, {"goal": goals})
+        latencies.append(time.perf_counter() - t0)
+        x = model.step(x, res.action)
+        pos = (x[:, :2] - goals[:, :2]).norm(dim=-1)
+        ang = wrap_angle(x[:, 2] - goals[:, 2]).abs()
+        reached = ((pos < tol_p) & (ang < tol_o)).cpu()
+        done_at = torch.where((done_at < 0) & reached, torch.tensor(k + 1), done_at)
+        if bool((done_at >= 0).all()):
+            break
+    lat = torch.tensor(latencies) * 1e3
+    results = []
+    for b in range(B):
+        results.append({
+            "goal": [round(v, 3) for v in goals[b].tolist()],
+            "success": bool(done_at[b] >= 0),
+            "time_to_goal": float(done_at[b]) * model.dt if done_at[b] >= 0 else float("nan"),
+            "final_position_error": float(pos[b]),
+            "final_orientation_error": float(ang[b]),
+        })
+    return results, {"latency_ms_mean": float(lat.mean()), "latency_ms_p95": float(lat.quantile(0.95)),
+                     "steps": len(latencies), "problems": B, "samples": num_samples}
+
+
+def main(num_samples: int = 512, seed: int = 0, device: str = "cpu") -> int:
+    results, stats = run(num_samples=num_samples, seed=seed, device=device)
+    print(f"\npush_box, MPPI in the torch model: {stats['problems']} goals batched, K={stats['samples']}, "
+          f"{stats['steps']} control steps of 50 ms")
+    print(f"{'goal (x, y, theta)':>24} {'success':>8} {'t_goal s':>9} {'pos err m':>10} {'ang err rad':>12}")
+    for r in results:
+        print(f"{str(r['goal']):>24} {str(r['success']):>8} {r['time_to_goal']:>9.2f} "
+              f"{r['final_position_error']:>10.4f} {r['final_orientation_error']:>12.4f}")
+    print(f"planner latency per step (all goals): mean {stats['latency_ms_mean']:.1f} ms, "
+          f"p95 {stats['latency_ms_p95']:.1f} ms")
+    return 0 if all(r["success"] for r in results) else 1

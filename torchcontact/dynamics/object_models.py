@@ -1,0 +1,52 @@
+"""Force-controlled object models of the seed (and CRISP), for contact-implicit trajectory optimisation.
+
+The object moves by explicit Euler: p' = p + dt R(theta) F_b / (mu m g), theta' = theta + dt tau / (mu m g c r),
+F_b and tau from the contact point c (body frame) and the contact force.
+"""
+from __future__ import annotations
+
+import torch
+
+from .._checks import check_last_dim
+from ..geometry import rotate2d
+from ..sdf.base import SDF
+from .limit_surface import LimitSurface
+
+
+def _euler(state: torch.Tensor, force_b: torch.Tensor, torque: torch.Tensor, ls: LimitSurface, dt: float):
+    theta = state[..., 2]
+    v = rotate2d(force_b, torch.cos(theta), torch.sin(theta)) / ls.f_max
+    w = torque / (ls.f_max * ls.rho)
+    return state + dt * torch.cat((v, w[..., None]), dim=-1)
+
+
+def face_model_step(state: torch.Tensor, control: torch.Tensor, ls: LimitSurface, dt: float) -> torch.Tensor:
+    """The analytic face model of a box: CRISP's push-box formulation.
+
+    ``state: (..., 3) (x m, y m, theta rad)``, ``control: (..., 6) [c_x, c_y (body m), lambda_1..4 (N)]``
+    where lambda_1, lambda_3 act along body y and lambda_2, lambda_4 along body x:
+    F_b = (lambda_2 + lambda_4, lambda_1 + lambda_3), tau = c_x F_y - c_y F_x. Returns ``(..., 3)``.
+    """
+    check_last_dim("state", state, 3, " (x, y, theta)")
+    check_last_dim("control", control, 6, " (c_x, c_y, lambda_1..4)")
+    lam = control[..., 2:]
+    fb = torch.stack((lam[..., 1] + lam[..., 3], lam[..., 0] + lam[..., 2]), dim=-1)
+    torque = control[..., 0] * fb[..., 1] - control[..., 1] * fb[..., 0]
+    return _euler(state, fb, torque, ls, dt)
+
+
+def sdf_normal_model_step(
+    state: torch.Tensor, control: torch.Tensor, sdf: SDF, ls: LimitSurface, dt: float
+) -> torch.Tensor:
+    """The SDF-normal model for any shape: force lambda along the inward normal n = -grad(phi)/|grad(phi)| at c.
+
+    ``state: (..., 3)``, ``control: (..., 3) [c_x, c_y (body m), lambda (N)] -> (..., 3)``.
+    Differentiable in the control (the normal comes from autograd and keeps its graph).
+    """
+    check_last_dim("state", state, 3, " (x, y, theta)")
+    check_last_dim("control", control, 3, " (c_x, c_y, lambda)")
+    c = control[..., :2]
+    _, n_out = sdf.distance_and_normal(c)
+    fb = -n_out * control[..., 2:3]
+    torque = c[..., 0] * fb[..., 1] - c[..., 1] * fb[..., 0]
+    return _euler(state, fb, torque, ls, dt)

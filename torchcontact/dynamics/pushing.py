@@ -1,0 +1,268 @@
+"""Forward model for sampling MPC: a velocity-controlled pusher and a quasi-statically sliding object.
+
+State ``(..., 5)``: object pose (x m, y m, theta rad) then pusher position (x m, y m), world frame.
+Control ``(..., 2)``: pusher velocity (m/s), world frame.
+
+Each step the pusher moves by its command. If it ends inside the object, the part of its motion
+made in contact drives the object through the motion cone of the contact (Lynch & Mason 1996) on
+the ellipsoidal limit surface: inside the friction cone the contact sticks and the contact point
+moves with the pusher; outside it slides and the force lies on the cone edge. The normal comes
+from the object's SDF, so any shape works. The motion cone is first order, so a projection then
+translates the object out of the remaining overlap (``project=True``): penetration stays below
+1e-6 m for a disk pusher (tested). Sub-steps keep each pusher move below ``max_substep``
+(default: the pusher radius) so the pusher cannot tunnel through the object.
+
+The hot loop works on separate coordinate tensors (structure of arrays): per-op overhead, not
+arithmetic, bounds a CPU rollout, so every avoided stack/cat/select counts.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .._checks import check_finite, check_last_dim, check_positive
+from ..sdf.base import SDF
+from .limit_surface import LimitSurface
+
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class Pusher:
+    """Pusher geometry: a union of disks of ``radius`` centred at ``offsets`` (world frame, m; it does not rotate).
+
+    Use :meth:`disk` or :meth:`cube`.
+    """
+
+    radius: float
+    offsets: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
+    kind: str = "disk"
+    half_side: float = 0.0
+
+    @staticmethod
+    def disk(radius: float) -> "Pusher":
+        return Pusher(check_positive("radius", radius))
+
+    @staticmethod
+    def cube(half_side: float, points_per_side: int = 4) -> "Pusher":
+        """A square of ``half_side`` (m) as disks of radius h / points_per_side along its edges.
+
+        Neighbouring disks are one radius apart, so the edges are scalloped by at most
+        (1 - sqrt(3)/2) * radius = 0.134 * h / points_per_side.
+        """
+        h = check_positive("half_side", half_side)
+        n = int(points_per_side)
+        if n < 1:
+            raise ValueError(f"points_per_side must be >= 1, got {points_per_side!r}")
+        rho = h / n
+        inner = h - rho
+        m = max(1, math.ceil(2 * inner / rho)) if inner > 0 else 0
+        s = [-inner + 2 * inner * i / m for i in range(m + 1)] if m else [0.0]
+        pts = set()
+        for a in s:
+            for p in ((a, -inner), (a, inner), (-inner, a), (inner, a)):
+                pts.add((round(p[0], 12), round(p[1], 12)))
+        return Pusher(rho, tuple(sorted(pts)), "cube", h)
+
+    @property
+    def extent(self) -> float:
+        """Distance from the pusher's centre to its farthest point, m."""
+        return max(math.hypot(*o) for o in self.offsets) + self.radius
+
+
+class PlanarPushing:
+    """Quasi-static pusher-slider dynamics; see the module docstring for state and control."""
+
+    nx = 5
+    nu = 2
+
+    def __init__(
+        self,
+        sdf: SDF,
+        limit_surface: LimitSurface,
+        pusher: Pusher,
+        pusher_friction: float = 0.3,
+        dt: float = 0.05,
+        max_speed: float = 0.3,
+        max_substep: float | None = None,
+        project: bool = True,
+    ):
+        if sdf.dim != 2:
+            raise ValueError(f"PlanarPushing needs a 2D SDF, got a {sdf.dim}D {type(sdf).__name__}")
+        self.sdf = sdf
+        self.ls = limit_surface
+        self.pusher = pusher
+        self.mu_p = check_positive("pusher_friction", pusher_friction, allow_zero=True)
+        self.dt = check_positive("dt", dt)
+        self.max_speed = check_positive("max_speed", max_speed)
+        self.max_substep = check_positive("max_substep", max_substep if max_substep is not None else pusher.radius)
+        self.substeps = max(1, math.ceil(self.max_speed * self.dt / self.max_substep - 1e-9))
+        self.project = bool(project)
+        self._k = 1.0 / self.ls.rho**2
+        self._offsets: dict = {}
+        self._consts: dict = {}
+        self._substep_compiled = None
+
+    def _c(self, ref):
+        """Constants as 0-dim tensors: an op with a Python scalar costs about 2.5x one with a tensor on CPU."""
+        key = (ref.device, ref.dtype)
+        if key not in self._consts:
+            t = lambda v: torch.tensor(v, dtype=ref.dtype, device=ref.device)  # noqa: E731
+            self._consts[key] = dict(r=t(self.pusher.radius), k=t(self._k), mu=t(self.mu_p), inv_k=t(1.0 / self._k),
+                                     eps=t(_EPS), zero=t(0.0), one=t(1.0))
+        return self._consts[key]
+
+    def _offsets_like(self, ref):
+        key = (ref.device, ref.dtype)
+        if key not in self._offsets:
+            o = torch.tensor(self.pusher.offsets, dtype=ref.dtype, device=ref.device)
+            self._offsets[key] = (o[:, 0], o[:, 1])
+        return self._offsets[key]
+
+    # --- contact geometry -----------------------------------------------------------------------
+    def _contact(self, bx, by, c, s):
+        """Gap and outward gradient at the pusher's body-frame centre ``(bx, by)``; for a multi-disk pusher,
+        of its deepest disk, whose centre is returned. All ``(...)``."""
+        r = self._c(bx)["r"]
+        if len(self.pusher.offsets) == 1:
+            phi, gx, gy = self.sdf.distance_and_gradient_xy(bx, by)
+            return phi - r, gx, gy, bx, by
+        ox, oy = self._offsets_like(bx)
+        c, s = c[..., None], s[..., None]
+        px = bx[..., None] + (c * ox + s * oy)
+        py = by[..., None] + (c * oy - s * ox)
+        phi, gx, gy = self.sdf.distance_and_gradient_xy(px, py)
+        phi, i = phi.min(dim=-1, keepdim=True)
+        pick = lambda v: v.gather(-1, i).squeeze(-1)  # noqa: E731
+        return phi.squeeze(-1) - r, pick(gx), pick(gy), pick(px), pick(py)
+
+    def contact(self, state: torch.Tensor):
+        """Gap between pusher and object and the contact frame in the object's body frame.
+
+        ``state: (..., 5) -> gap (...) m, contact point (..., 2) m, unit inward normal (..., 2)``.
+        """
+        ox, oy, th, px, py = state.unbind(-1)
+        c, s = torch.cos(th), torch.sin(th)
+        rx, ry = px - ox, py - oy
+        gap, gx, gy, bx, by = self._contact(c * rx + s * ry, c * ry - s * rx, c, s)
+        phi = gap + self.pusher.radius
+        point = torch.stack((bx - phi * gx, by - phi * gy), dim=-1)
+        return gap, point, -torch.stack((gx, gy), dim=-1)
+
+    # --- one sub-step on coordinates --------------------------------------------------------------
+    def _substep(self, ox, oy, th, px, py, dx, dy):
+        """Advance the object given the pusher's end position ``(px, py)`` and move ``(dx, dy)``; all ``(...)``."""
+        c, s = torch.cos(th), torch.sin(th)
+        rx, ry = px - ox, py - oy
+        bx, by = c * rx + s * ry, c * ry - s * rx
+        vx, vy = c * dx + s * dy, c * dy - s * dx
+        C = self._c(ox)
+        gap, gx, gy, bx, by = self._contact(bx, by, c, s)
+        phi = gap + C["r"]
+        cx, cy = bx - phi * gx, by - phi * gy  # contact point on the surface
+        # Inward normal n = -g. Fraction of the move made in contact, -gap / (v.n), written so that
+        # it is 0 when outside (gap >= 0) or moving out (v.g >= 0): no adhesion.
+        vg = vx * gx + vy * gy
+        frac = (gap.clamp_max(C["zero"]) * vg / (vg * vg + C["eps"] ** 2)).clamp(C["zero"], C["one"])
+        vx, vy = vx * frac, vy * frac
+        fx, fy, dth = self._motion_cone_xy(cx, cy, gx, gy, vx, vy, -vg * frac)
+        ox = ox + (c * fx - s * fy)
+        oy = oy + (s * fx + c * fy)
+        th = th + dth
+        if self.project:
+            # Rotation leaves a second-order overlap; translate the object out along the normal.
+            c, s = torch.cos(th), torch.sin(th)
+            rx, ry = px - ox, py - oy
+            gap, gx, gy, _, _ = self._contact(c * rx + s * ry, c * ry - s * rx, c, s)
+            depth = (-gap).clamp_min(C["zero"])
+            ox = ox - depth * (c * gx - s * gy)  # along the world inward normal -R g
+            oy = oy - depth * (s * gx + c * gy)
+        return ox, oy, th
+
+    def _motion_cone_xy(self, cx, cy, gx, gy, vx, vy, vn):
+        """Object displacement for a contact point (cx, cy) with outward normal g moved by v (body frame).
+
+        Returns body-frame translation (fx, fy) m and rotation rad. With k = 1/rho^2 the contact point
+        moves by M f = f + k c_perp (c_perp . f) for a force direction f: sticking solves M f = v
+        (Sherman-Morrison); sliding puts f on the friction-cone edge and matches the normal motion vn.
+        """
+        C = self._c(cx)
+        k, mu = C["k"], C["mu"]
+        coef = (cx * vy - cy * vx) / (cx * cx + cy * cy + C["inv_k"])
+        fsx, fsy = vx + coef * cy, vy - coef * cx
+        fn = -(fsx * gx + fsy * gy)
+        ft = fsx * gy - fsy * gx  # along t = (-n_y, n_x) = (g_y, -g_x)
+        stick = ft.abs() <= mu * fn
+        ms = mu * torch.sign(ft)
+        fex, fey = ms * gy - gx, -(gy + ms * gx)  # n + ms t
+        cpn = cy * gx - cx * gy
+        cpe = cx * fey - cy * fex
+        alpha = vn / (k * cpn * cpe + C["one"]).clamp_min(C["eps"])
+        fx = torch.where(stick, fsx, alpha * fex)
+        fy = torch.where(stick, fsy, alpha * fey)
+        return fx, fy, k * (cx * fy - cy * fx)
+
+    def motion_cone(self, c: torch.Tensor, n: torch.Tensor, vc: torch.Tensor):
+        """Object displacement caused by moving the contact point ``c`` by ``vc`` against inward normal ``n``.
+
+        ``c, n, vc: (..., 2)`` body frame (m, unit, m) ``-> (translation (..., 2) m, rotation (...) rad)``.
+        """
+        vn = (vc * n).sum(-1)
+        fx, fy, dth = self._motion_cone_xy(c[..., 0], c[..., 1], -n[..., 0], -n[..., 1], vc[..., 0], vc[..., 1],
+                                           vn.clamp_min(0.0))
+        return torch.stack((fx, fy), dim=-1), dth
+
+    # --- public stepping ------------------------------------------------------------------------
+    def step(self, state: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        """One control period ``dt``. ``state: (..., 5), control: (..., 2) m/s -> (..., 5)``."""
+        check_last_dim("state", state, 5, " (object x, y, theta, pusher x, y)")
+        check_last_dim("control", control, 2, " (pusher vx, vy)")
+        batch = torch.broadcast_shapes(state.shape[:-1], control.shape[:-1])
+        state, control = state.expand(batch + (5,)), control.expand(batch + (2,))
+        ox, oy, th, px, py = state.unbind(-1)
+        h = self.dt / self.substeps
+        dx, dy = control[..., 0] * h, control[..., 1] * h
+        for _ in range(self.substeps):
+            px, py = px + dx, py + dy
+            ox, oy, th = self._substep(ox, oy, th, px, py, dx, dy)
+        return torch.stack((ox, oy, th, px, py), dim=-1)
+
+    def rollout(self, state: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """Roll out a control sequence. ``state: (..., 5), controls: (..., T, 2) m/s -> states (..., T+1, 5)``."""
+        check_last_dim("state", state, 5, " (object x, y, theta, pusher x, y)")
+        check_last_dim("controls", controls, 2, " (pusher vx, vy)")
+        if controls.ndim < 2:
+            raise ValueError(f"controls must have shape (..., T, 2), got {tuple(controls.shape)}")
+        check_finite("state", state)
+        batch = torch.broadcast_shapes(state.shape[:-1], controls.shape[:-2])
+        T, S = controls.shape[-2], self.substeps
+        x0 = state.to(controls.dtype).expand(batch + (5,))
+        ox, oy, th = x0[..., 0], x0[..., 1], x0[..., 2]
+        h = self.dt / S
+        # The pusher is open loop: its whole path is one cumulative sum, outside the loop.
+        disp = (controls * h).expand(batch + (T, 2))
+        path = x0[..., None, 3:5] + torch.cumsum(disp.repeat_interleave(S, dim=-2), dim=-2)
+        pxs, pys = path[..., 0].unbind(-1), path[..., 1].unbind(-1)
+        dxs, dys = disp[..., 0].unbind(-1), disp[..., 1].unbind(-1)
+        step = self._substep_compiled if self._substep_compiled is not None else self._substep
+        xs, ys, ths = [ox], [oy], [th]
+        for t in range(T):
+            for j in range(S):
+                ox, oy, th = step(ox, oy, th, pxs[t * S + j], pys[t * S + j], dxs[t], dys[t])
+            xs.append(ox)
+            ys.append(oy)
+            ths.append(th)
+        pusher = torch.cat((x0[..., None, 3:5], path[..., S - 1::S, :]), dim=-2)
+        return torch.cat((torch.stack(xs, -1)[..., None], torch.stack(ys, -1)[..., None],
+                          torch.stack(ths, -1)[..., None], pusher), dim=-1)
+
+    def compile(self, **kwargs) -> "PlanarPushing":
+        """Compile the sub-step with ``torch.compile`` (one fused kernel per sub-step); returns self.
+
+        The first rollout after this pays the compilation (tens of seconds on a 2-core CPU).
+        """
+        kwargs.setdefault("dynamic", False)
+        self._substep_compiled = torch.compile(self._substep, **kwargs)
+        return self

@@ -1,0 +1,203 @@
+"""The seed's MPPI cost terms as pure functions, and the weighted objective for planar pushing.
+
+Every term maps trajectory tensors with leading dims ``(...)`` (e.g. B, K) and time ``T`` to a
+per-step cost ``(..., T)``; the objective sums over time and applies the weights.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import torch
+
+from .._checks import check_positive
+from ..geometry import rotate2d, wrap_angle, world_to_body2d
+from ..sdf.base import SDF
+
+
+def goal_tracking(pose: torch.Tensor, goal: torch.Tensor, orientation_scale: float = 0.1) -> torch.Tensor:
+    """The seed's J_goal = ||T_goal - T_obj||: sqrt(|dp|^2 + (l * wrap(dtheta))^2), ``l`` in m/rad.
+
+    ``pose: (..., T, 3), goal: (..., 3) or (..., T, 3) -> (..., T)`` m. Not squared, so it keeps
+    pulling near the goal.
+    """
+    if goal.ndim == pose.ndim - 1:
+        goal = goal[..., None, :]
+    dp = pose[..., :2] - goal[..., :2]
+    dth = wrap_angle(pose[..., 2] - goal[..., 2]) * orientation_scale
+    return ((dp * dp).sum(-1) + dth * dth + 1e-12).sqrt()
+
+
+def effort(u: torch.Tensor) -> torch.Tensor:
+    """``||u||^2``. ``u: (..., T, nu) -> (..., T)``."""
+    return (u * u).sum(-1)
+
+
+def smoothness(u: torch.Tensor, u_prev: torch.Tensor | None = None) -> torch.Tensor:
+    """``||u_t - u_{t-1}||^2``, the first step against ``u_prev (..., nu)`` if given. ``(..., T, nu) -> (..., T)``."""
+    first = u[..., :1, :] if u_prev is None else u_prev[..., None, :].expand_as(u[..., :1, :])
+    du = u - torch.cat((first, u[..., :-1, :]), dim=-2)
+    return (du * du).sum(-1)
+
+
+def speed_cap(speed: torch.Tensor, distance: torch.Tensor, v_near: float, v_far: float, d_near: float,
+              tau: float) -> torch.Tensor:
+    """Distance-adaptive speed cap: ``max(0, |v| - v_cap(d))^2``,
+    v_cap(d) = v_near + (v_far - v_near) * (1 + tanh((d - d_near) / tau)) / 2, d = max(0, phi).
+
+    ``speed: (..., T) m/s, distance: (..., T) m -> (..., T)``.
+    """
+    d = distance.clamp_min(0.0)
+    cap = v_near + (v_far - v_near) * 0.5 * (1.0 + torch.tanh((d - d_near) / tau))
+    return (speed - cap).clamp_min(0.0) ** 2
+
+
+def support_distance(sdf: SDF, directions: torch.Tensor, radius: float, iterations: int = 8) -> torch.Tensor:
+    """Distance from the body origin to the surface along unit ``directions``, by sphere tracing from
+    ``radius`` (>= the shape's bounding radius) inward. ``directions: (..., 2) body frame -> (...) m``.
+
+    Exact for star-shaped outlines seen from the origin; elsewhere the first surface hit from outside.
+    """
+    t = torch.full_like(directions[..., 0], radius)
+    for _ in range(iterations):
+        t = t - sdf(directions * t[..., None])
+    return t
+
+
+def clearance(phi: torch.Tensor, d_safe: float) -> torch.Tensor:
+    """``max(0, d_safe - phi)``. ``phi: (...) m -> (...) m``."""
+    return (d_safe - phi).clamp_min(0.0)
+
+
+def penetration(phi: torch.Tensor) -> torch.Tensor:
+    """``max(0, -phi)^2``. ``phi: (...) m -> (...) m^2``."""
+    return (-phi).clamp_min(0.0) ** 2
+
+
+def contact_alignment(velocity: torch.Tensor, inward_normal: torch.Tensor, distance: torch.Tensor,
+                      d_near: float, tau: float, eps: float = 1e-6) -> torch.Tensor:
+    """Pushes aligned with the surface normal: ``s(d) * (1 - cos(v, n))``, s(d) = (1 - tanh((d - d_near)/tau)) / 2.
+
+    ``velocity, inward_normal: (..., T, 2), distance: (..., T) m -> (..., T)`` in [0, 2]; zero when not moving.
+    """
+    speed = velocity.norm(dim=-1)
+    cos = (velocity * inward_normal).sum(-1) / speed.clamp_min(eps)
+    near = 0.5 * (1.0 - torch.tanh((distance - d_near) / tau))
+    return near * (1.0 - cos) * (speed > eps)
+
+
+@dataclass
+class PushingCostConfig:
+    """Weights and shape parameters of the pushing objective (lengths m, speeds m/s)."""
+
+    goal: float = 1.0
+    goal_terminal: float = 20.0
+    orientation_scale: float = 0.1  # m per rad of orientation error
+    effort: float = 0.01
+    smoothness: float = 0.1
+    speed: float = 10.0
+    v_near: float = 0.1
+    v_far: float = 0.3
+    d_near: float = 0.03
+    tau: float = 0.01
+    reach: float = 1.0  # pusher-object gap, draws the pusher to the object
+    approach: float = 5.0  # pusher to the point behind the object, opposite the goal direction
+    approach_fade: float = 0.05  # m: the approach term fades out within this distance of the goal
+    alignment: float = 0.01
+    clearance: float = 100.0
+    d_safe: float = 0.02
+    penetration: float = 1000.0
+
+    def __post_init__(self):
+        for k, v in self.__dict__.items():
+            check_positive(k, v, allow_zero=k not in ("tau", "v_far"))
+
+
+@dataclass
+class Obstacle:
+    """A static obstacle: a 2D SDF at a world pose (x, y, theta)."""
+
+    sdf: SDF
+    pose: Sequence[float] = (0.0, 0.0, 0.0)
+
+
+class PushingObjective:
+    """The seed's weighted sum for :class:`~torchcontact.dynamics.PlanarPushing`.
+
+    Context: ``goal (B, 1, 3)`` (MPPI adds ``u_prev``). Returns name -> ``(B, K)`` weighted costs.
+    """
+
+    def __init__(self, model, config: PushingCostConfig | None = None, obstacles: Sequence[Obstacle] = (),
+                 object_samples: int = 32):
+        self.model = model
+        self.cfg = config if config is not None else PushingCostConfig()
+        self.obstacles = list(obstacles)
+        self._boundary = model.sdf.boundary_points(object_samples) if self.obstacles else None
+        self._cache: dict = {}
+        lo, hi = model.sdf.bounds()
+        self._bound_radius = max(abs(v) for v in lo + hi) * 1.5
+
+    def _obstacle_tensors(self, ref):
+        key = (ref.device, ref.dtype)
+        if key not in self._cache:
+            self._cache[key] = (
+                [torch.as_tensor(o.pose, dtype=ref.dtype, device=ref.device) for o in self.obstacles],
+                None if self._boundary is None else self._boundary.to(ref),
+            )
+        return self._cache[key]
+
+    def __call__(self, states: torch.Tensor, controls: torch.Tensor, ctx: Mapping[str, torch.Tensor]):
+        c = self.cfg
+        obj = states[..., 1:, :3]  # poses after each step (..., T, 3)
+        pusher = states[..., :-1, 3:5]
+        terms: dict[str, torch.Tensor] = {}
+        goal = ctx["goal"]
+        g = goal_tracking(obj, goal, c.orientation_scale)
+        terms["goal"] = c.goal * g.mean(-1) + c.goal_terminal * g[..., -1]
+        terms["effort"] = c.effort * effort(controls).sum(-1)
+        terms["smoothness"] = c.smoothness * smoothness(controls, ctx.get("u_prev")).sum(-1)
+        if c.speed or c.reach or c.alignment or c.penetration:
+            gap, _, n_b = self.model.contact(states[..., :-1, :])
+            th = states[..., :-1, 2]
+            n_w = rotate2d(n_b, torch.cos(th), torch.sin(th))
+            if c.speed:
+                terms["speed"] = c.speed * speed_cap(controls.norm(dim=-1), gap, c.v_near, c.v_far, c.d_near,
+                                                     c.tau).sum(-1)
+            if c.reach:
+                terms["reach"] = c.reach * gap.clamp_min(0.0).mean(-1)
+            if c.alignment:
+                terms["alignment"] = c.alignment * contact_alignment(controls, n_w, gap, c.d_near, c.tau).sum(-1)
+            if c.penetration:
+                terms["penetration"] = c.penetration * penetration(gap).sum(-1)
+        if c.approach:
+            terms["approach"] = c.approach * self._approach(states, goal)
+        if self.obstacles:
+            poses, boundary = self._obstacle_tensors(states)
+            r = self.model.pusher.radius
+            th = obj[..., 2:3]
+            pts = rotate2d(boundary, torch.cos(th), torch.sin(th)) + obj[..., None, :2]  # (..., T, P, 2)
+            clear = 0.0
+            pen = 0.0
+            for o, pose in zip(self.obstacles, poses):
+                phi_p = o.sdf(world_to_body2d(pusher, pose)) - r
+                phi_o = o.sdf(world_to_body2d(pts, pose)).amin(-1)
+                clear = clear + clearance(phi_p, c.d_safe) + clearance(phi_o, c.d_safe)
+                pen = pen + penetration(phi_p) + penetration(phi_o)
+            terms["clearance"] = c.clearance * clear.sum(-1)
+            terms["obstacle_penetration"] = c.penetration * pen.sum(-1)
+        return terms
+
+    def _approach(self, states, goal):
+        """Mean distance of the pusher from the pushing point: behind the object, seen from the goal,
+        at the start of the horizon; the point then rides along with the object."""
+        o0 = states[..., 0, :3]
+        e = goal[..., :2] - o0[..., :2]
+        dist = e.norm(dim=-1, keepdim=True)
+        e = e / dist.clamp_min(1e-9)
+        th = o0[..., 2]
+        eb = rotate2d(-e, torch.cos(th), -torch.sin(th))
+        reach = support_distance(self.model.sdf, eb, self._bound_radius) + self.model.pusher.radius
+        target = states[..., 1:, :2] - (e * reach[..., None])[..., None, :]
+        d = (states[..., 1:, 3:5] - target).norm(dim=-1).mean(-1)
+        fade = torch.tanh(dist.squeeze(-1) / self.cfg.approach_fade)
+        return d * fade

@@ -1,0 +1,242 @@
+"""Batched Model Predictive Path Integral control (Williams et al.), B problems x K samples x T steps.
+
+A model has ``nx``, ``nu`` and ``rollout(state (..., nx), controls (..., T, nu)) -> states (..., T+1, nx)``;
+an objective maps ``(states, controls, context)`` to a dict of named, weighted per-sample costs ``(B, K)``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import torch
+
+from .._checks import check_finite, check_last_dim, check_positive
+from .noise import gaussian
+from .splines import KINDS, ControlSpline
+
+Objective = Callable[[torch.Tensor, torch.Tensor, Mapping[str, torch.Tensor]], Mapping[str, torch.Tensor]]
+
+
+@dataclass
+class MPPIConfig:
+    """MPPI settings. Units follow the model's controls; ``dt`` in s."""
+
+    num_samples: int = 256
+    horizon: int = 30
+    dt: float = 0.05
+    temperature: float = 0.1
+    normalize_costs: bool = True  # divide costs by their mean excess over the best sample before weighting
+    noise_sigma: Sequence[float] | float = 0.1
+    u_min: Sequence[float] | float | None = None
+    u_max: Sequence[float] | float | None = None
+    iterations: int = 1
+    spline: str = "none"  # none | zero | linear | cubic
+    num_knots: int | None = None
+    anneal: bool = False  # DIAL-MPC style noise schedule over iterations and horizon
+    anneal_beta1: float = 0.6
+    anneal_beta2: float = 0.6
+    include_nominal: bool = True  # sample 0 is the current mean, noise-free
+    seed: int = 0
+    dtype: str = "float32"
+    device: str = "cpu"
+
+    def __post_init__(self):
+        for name in ("num_samples", "horizon", "iterations"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        check_positive("temperature", self.temperature)
+        check_positive("dt", self.dt)
+        check_positive("anneal_beta1", self.anneal_beta1)
+        check_positive("anneal_beta2", self.anneal_beta2)
+        if self.spline not in KINDS:
+            raise ValueError(f"spline must be one of {KINDS}, got {self.spline!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+
+
+@dataclass
+class MPPIResult:
+    """One ``command`` call. ``action (B, nu)``; ``plan (B, T, nu)``; ``states (B, T+1, nx)`` of the plan;
+    ``terms``: name -> ``(B,)`` weighted cost of the plan's rollout; ``ess``, ``cost_min``, ``cost_mean``: ``(B,)``
+    over the last iteration's samples."""
+
+    action: torch.Tensor
+    plan: torch.Tensor
+    states: torch.Tensor
+    terms: dict[str, torch.Tensor]
+    ess: torch.Tensor
+    cost_min: torch.Tensor
+    cost_mean: torch.Tensor
+    cost: torch.Tensor = field(default=None)
+
+
+def _per_dim(name: str, value, nu: int, dtype, device, positive: bool = False) -> torch.Tensor | None:
+    if value is None:
+        return None
+    t = torch.as_tensor(value, dtype=torch.float64).flatten()
+    if t.numel() == 1:
+        t = t.expand(nu)
+    if t.numel() != nu:
+        raise ValueError(f"{name} must be a scalar or have {nu} entries (one per control), got {t.numel()}")
+    if not torch.isfinite(t).all() or (positive and (t <= 0).any()):
+        what = "finite and > 0" if positive else "finite"
+        raise ValueError(f"every entry of {name} must be {what}, got {t.tolist()}")
+    return t.to(dtype=dtype, device=device)
+
+
+class MPPI:
+    """Sampling MPC over B independent problems in one batch.
+
+    ``command(state (B, nx), context)`` runs ``iterations`` MPPI updates and returns an :class:`MPPIResult`;
+    the mean plan is kept and shifted one step for the next call (warm start). ``context`` holds
+    per-problem tensors with leading dim B (e.g. ``goal``), handed to the objective as ``(B, 1, ...)``.
+    """
+
+    def __init__(self, model, objective: Objective, config: MPPIConfig | None = None, **overrides):
+        cfg = config if config is not None else MPPIConfig()
+        if overrides:
+            cfg = MPPIConfig(**{**cfg.__dict__, **overrides})
+        self.cfg = cfg
+        self.model, self.objective = model, objective
+        self.nu = int(model.nu)
+        self.dtype = getattr(torch, cfg.dtype)
+        self.device = torch.device(cfg.device)
+        self.spline = ControlSpline(cfg.spline, cfg.horizon, cfg.num_knots, cfg.dt)
+        kw = dict(dtype=self.dtype, device=self.device)
+        self.sigma = _per_dim("noise_sigma", cfg.noise_sigma, self.nu, positive=True, **kw)
+        self.u_min = _per_dim("u_min", cfg.u_min, self.nu, **kw)
+        self.u_max = _per_dim("u_max", cfg.u_max, self.nu, **kw)
+        if self.u_min is not None and self.u_max is not None and (self.u_min > self.u_max).any():
+            raise ValueError(f"u_min must be <= u_max, got u_min={self.u_min.tolist()} u_max={self.u_max.tolist()}")
+        H, n = self.spline.H, cfg.iterations
+        # DIAL schedule: less noise in later iterations, more at the far end of the horizon.
+        it = torch.arange(n, dtype=torch.float64)[:, None]
+        h = torch.arange(H, dtype=torch.float64)[None, :]
+        if cfg.anneal:
+            scale = torch.exp(-it / (cfg.anneal_beta1 * n) - (H - 1 - h) / (cfg.anneal_beta2 * H))
+        else:
+            scale = torch.ones(n, H, dtype=torch.float64)
+        self._sigma_sched = (scale[..., None] * self.sigma.double().cpu()).to(**kw)  # (iters, H, nu)
+        self.mean: torch.Tensor | None = None
+        self.seeds: torch.Tensor | None = None
+        self.u_prev: torch.Tensor | None = None
+        self._counter = 0
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self, batch_size: int, seeds: Sequence[int] | torch.Tensor | None = None, mean: torch.Tensor | None = None):
+        """Start B fresh problems. ``seeds (B,)`` int: one noise stream per problem (default ``seed + b``)."""
+        B = int(batch_size)
+        if B < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size!r}")
+        if seeds is None:
+            seeds = torch.arange(B, dtype=torch.int64) + int(self.cfg.seed)
+        seeds = torch.as_tensor(seeds, dtype=torch.int64).flatten()
+        if seeds.numel() != B:
+            raise ValueError(f"seeds must have {B} entries (one per problem), got {seeds.numel()}")
+        self.seeds = seeds.to(self.device)
+        if mean is None:
+            mean = torch.zeros(B, self.spline.H, self.nu, dtype=self.dtype, device=self.device)
+            mean = self._clamp(mean)
+        else:
+            check_last_dim("mean", mean, self.nu)
+            if tuple(mean.shape) != (B, self.spline.H, self.nu):
+                raise ValueError(f"mean must have shape {(B, self.spline.H, self.nu)}, got {tuple(mean.shape)}")
+            mean = mean.to(dtype=self.dtype, device=self.device)
+        self.mean = mean
+        self.u_prev = torch.zeros(B, self.nu, dtype=self.dtype, device=self.device)
+        self._counter = 0
+        self._started = False
+
+    def _clamp(self, u):
+        if self.u_min is not None or self.u_max is not None:
+            u = torch.clamp(u, self.u_min, self.u_max)
+        return u
+
+    def _prepare(self, state, context):
+        check_last_dim("state", state, int(self.model.nx), " (model state)")
+        if state.ndim != 2:
+            raise ValueError(f"state must have shape (B, nx), got {tuple(state.shape)}")
+        check_finite("state", state)
+        B = state.shape[0]
+        if self.mean is None or self.mean.shape[0] != B:
+            self.reset(B)
+        ctx = {"u_prev": self.u_prev[:, None]}
+        for k, v in (context or {}).items():
+            v = torch.as_tensor(v, dtype=self.dtype, device=self.device)
+            if v.ndim == 0 or v.shape[0] != B:
+                raise ValueError(f"context[{k!r}] must have leading dim B={B}, got shape {tuple(v.shape)}")
+            ctx[k] = v[:, None]
+        return state.to(dtype=self.dtype, device=self.device), ctx
+
+    def _evaluate(self, state, knots, ctx):
+        controls = self._clamp(self.spline.controls(knots))
+        states = self.model.rollout(state[:, None], controls)
+        terms = self.objective(states, controls, ctx)
+        total = sum(terms.values())
+        return controls, states, terms, total
+
+    def iterate(self, state: torch.Tensor, ctx: Mapping[str, torch.Tensor], iteration: int = 0) -> torch.Tensor:
+        """One MPPI update of the mean knots. ``state (B, nx)``; returns the sample costs ``(B, K)``."""
+        B, K = state.shape[0], self.cfg.num_samples
+        H, nu = self.spline.H, self.nu
+        eps = gaussian(self.seeds, self._counter, (K, H, nu), self.dtype) * self._sigma_sched[iteration]
+        self._counter += 1
+        if self.cfg.include_nominal:
+            eps[:, 0] = 0
+        knots = self._clamp(self.mean[:, None] + eps)  # bounds applied, so the update sees the clamped noise
+        _, _, _, cost = self._evaluate(state, knots, ctx)
+        cost = torch.nan_to_num(cost, nan=float("inf"), posinf=float("inf"))
+        shifted = cost - cost.amin(-1, keepdim=True)
+        if self.cfg.normalize_costs:
+            # The mean excess over the best, of the finite costs: robust to a few huge outliers
+            # (the range is not), and it makes the temperature scale-free.
+            finite = torch.isfinite(shifted)
+            excess = torch.where(finite, shifted, 0.0).sum(-1, keepdim=True) / finite.sum(-1, keepdim=True)
+            shifted = shifted / excess.clamp_min(1e-12)
+        w = torch.softmax(-shifted / self.cfg.temperature, dim=-1)
+        self.mean = torch.einsum("bk,bkhu->bhu", w, knots)
+        self._last = (w, cost)
+        return cost
+
+    def command(self, state: torch.Tensor, context: Mapping[str, torch.Tensor] | None = None,
+                shift: bool = True) -> MPPIResult:
+        """Plan from ``state (B, nx)`` and return the first control ``(B, nu)`` with the plan and diagnostics."""
+        state, ctx = self._prepare(state, context)
+        if shift and self._started:
+            self.mean = self.spline.shift(self.mean)
+        self._started = True
+        for i in range(self.cfg.iterations):
+            self.iterate(state, ctx, i)
+        w, cost = self._last
+        controls, states, terms, total = self._evaluate(state, self.mean[:, None], ctx)
+        action = controls[:, 0, 0]
+        self.u_prev = action
+        return MPPIResult(
+            action=action,
+            plan=controls[:, 0],
+            states=states[:, 0],
+            terms={k: v[:, 0] for k, v in terms.items()},
+            ess=1.0 / (w * w).sum(-1),
+            cost_min=cost.amin(-1),
+            cost_mean=cost.mean(-1),
+            cost=total[:, 0],
+        )
+
+
+class StepModel:
+    """Wraps a one-step function ``f(state (..., nx), control (..., nu)) -> (..., nx)`` as a rollout model."""
+
+    def __init__(self, step: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], nx: int, nu: int):
+        self.step, self.nx, self.nu = step, int(nx), int(nu)
+
+    def rollout(self, state: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """``state (..., nx), controls (..., T, nu) -> (..., T+1, nx)``."""
+        batch = torch.broadcast_shapes(state.shape[:-1], controls.shape[:-2])
+        x = state.expand(batch + (self.nx,))
+        out = [x]
+        for t in range(controls.shape[-2]):
+            x = self.step(x, controls[..., t, :])
+            out.append(x)
+        return torch.stack(out, dim=-2)

@@ -1,0 +1,9 @@
+"""Signed distance functions: phi > 0 outside, = 0 on the surface, < 0 inside (m)."""
+from .base import SDF, Transformed, Union
+from .shapes2d import Box2D, Circle, Ellipse, Polygon, Tee, tee_vertices
+from .shapes3d import Box, Capsule, Cylinder, Sphere, capsule_distance
+
+__all__ = [
+    "SDF", "Transformed", "Union", "Box2D", "Circle", "Ellipse", "Polygon", "Tee", "tee_vertices",
+    "Box", "Sphere", "Cylinder", "Capsule", "capsule_distance",
+]
