@@ -7,9 +7,10 @@ Each step the pusher moves by its command. If it ends inside the object, the par
 made in contact drives the object through the motion cone of the contact (Lynch & Mason 1996) on
 the ellipsoidal limit surface: inside the friction cone the contact sticks and the contact point
 moves with the pusher; outside it slides and the force lies on the cone edge. The normal comes
-from the object's SDF, so any shape works. The motion cone is first order, so a projection then
-translates the object out of the remaining overlap (``project=True``): penetration stays below
-1e-6 m for a disk pusher (tested). Sub-steps keep each pusher move below ``max_substep``
+from the object's SDF, so any shape works. The motion cone is first order, so projection passes
+then translate the object out of the remaining overlap (one for convex shapes, two otherwise, for
+a pusher wedged in a concave corner): penetration stays below 1e-6 m for a disk pusher (tested on
+box, circle, ellipse, Tee and an L at 0.3 m/s). Sub-steps keep each pusher move below ``max_substep``
 (default: the pusher radius) so the pusher cannot tunnel through the object.
 
 The hot loop works on separate coordinate tensors (structure of arrays): per-op overhead, not
@@ -27,6 +28,7 @@ from ..sdf.base import SDF
 from .limit_surface import LimitSurface
 
 _EPS = 1e-9
+_PATCH = 0.05  # softmin width of a multi-disk pusher's contact patch, in disk radii
 
 
 @dataclass(frozen=True)
@@ -87,7 +89,7 @@ class PlanarPushing:
         dt: float = 0.05,
         max_speed: float = 0.3,
         max_substep: float | None = None,
-        project: bool = True,
+        project: int | None = None,
     ):
         if sdf.dim != 2:
             raise ValueError(f"PlanarPushing needs a 2D SDF, got a {sdf.dim}D {type(sdf).__name__}")
@@ -99,7 +101,10 @@ class PlanarPushing:
         self.max_speed = check_positive("max_speed", max_speed)
         self.max_substep = check_positive("max_substep", max_substep if max_substep is not None else pusher.radius)
         self.substeps = max(1, math.ceil(self.max_speed * self.dt / self.max_substep - 1e-9))
-        self.project = bool(project)
+        # A pusher wedged in a concave corner touches two faces; a second pass resolves the other one.
+        self.project = int(project) if project is not None else (1 if sdf.convex else 2)
+        if self.project < 0:
+            raise ValueError(f"project must be the number of projection passes (>= 0), got {project!r}")
         self._k = 1.0 / self.ls.rho**2
         self._offsets: dict = {}
         self._consts: dict = {}
@@ -134,9 +139,14 @@ class PlanarPushing:
         px = bx[..., None] + (c * ox + s * oy)
         py = by[..., None] + (c * oy - s * ox)
         phi, gx, gy = self.sdf.distance_and_gradient_xy(px, py)
-        phi, i = phi.min(dim=-1, keepdim=True)
-        pick = lambda v: v.gather(-1, i).squeeze(-1)  # noqa: E731
-        return phi.squeeze(-1) - r, pick(gx), pick(gy), pick(px), pick(py)
+        # A flat face pressed on a flat face touches along a line: average the disks within about
+        # ``_PATCH`` of the deepest (softmin weights), so the contact sits at the patch's centre
+        # instead of flipping between its ends.
+        w = torch.softmax(-phi / (_PATCH * self.pusher.radius), dim=-1)
+        avg = lambda v: (w * v).sum(-1)  # noqa: E731
+        gxm, gym = avg(gx), avg(gy)
+        norm = torch.hypot(gxm, gym).clamp_min(_EPS)
+        return avg(phi) - r, gxm / norm, gym / norm, avg(px), avg(py)
 
     def contact(self, state: torch.Tensor):
         """Gap between pusher and object and the contact frame in the object's body frame.
@@ -171,7 +181,7 @@ class PlanarPushing:
         ox = ox + (c * fx - s * fy)
         oy = oy + (s * fx + c * fy)
         th = th + dth
-        if self.project:
+        for _ in range(self.project):
             # Rotation leaves a second-order overlap; translate the object out along the normal.
             c, s = torch.cos(th), torch.sin(th)
             rx, ry = px - ox, py - oy

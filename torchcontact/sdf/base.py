@@ -21,6 +21,7 @@ class SDF:
     """
 
     dim: int = 2
+    convex: bool = False  # known convex: planners may take shortcuts (one projection pass, say)
 
     # --- to implement -------------------------------------------------------------------------
     def _distance(self, points: torch.Tensor) -> torch.Tensor:
@@ -107,6 +108,7 @@ class Transformed(SDF):
     def __init__(self, sdf: SDF, pose: Sequence[float] | torch.Tensor):
         self.sdf = sdf
         self.dim = sdf.dim
+        self.convex = sdf.convex
         self.pose = torch.as_tensor(pose, dtype=torch.float64)
         want = (3,) if self.dim == 2 else (4, 4)
         if tuple(self.pose.shape) != want:

@@ -26,6 +26,7 @@ class Box2D(SDF):
     """Axis-aligned rectangle centred at the origin. ``size``: full side lengths (sx, sy), m."""
 
     dim = 2
+    convex = True
 
     def __init__(self, size: Sequence[float]):
         self.size = check_vector("size", size, 2, positive=True)
@@ -79,6 +80,7 @@ class Circle(SDF):
     """Disk of ``radius`` (m) centred at the origin."""
 
     dim = 2
+    convex = True
 
     def __init__(self, radius: float):
         self.radius = check_positive("radius", radius)
@@ -118,6 +120,7 @@ class Ellipse(SDF):
     """
 
     dim = 2
+    convex = True
 
     def __init__(self, radii: Sequence[float], iterations: int = 6):
         self.radii = check_vector("radii", radii, 2, positive=True)
@@ -224,6 +227,8 @@ class Polygon(SDF):
             )
         self.vertices = torch.from_numpy(v)
         self.area = area
+        turn = (nxt - v)[:, 0] * (np.roll(nxt, -1, 0) - nxt)[:, 1] - (nxt - v)[:, 1] * (np.roll(nxt, -1, 0) - nxt)[:, 0]
+        self.convex = bool((turn >= -1e-15).all())
         self._cache: dict = {}
 
     def _tensors(self, ref: torch.Tensor):
