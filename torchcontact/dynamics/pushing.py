@@ -7,10 +7,10 @@ Each step the pusher moves by its command. If it ends inside the object, the par
 made in contact drives the object through the motion cone of the contact (Lynch & Mason 1996) on
 the ellipsoidal limit surface: inside the friction cone the contact sticks and the contact point
 moves with the pusher; outside it slides and the force lies on the cone edge. The normal comes
-from the object's SDF, so any shape works. The motion cone is first order, so projection passes
-then translate the object out of the remaining overlap (one for convex shapes, two otherwise, for
-a pusher wedged in a concave corner): penetration stays below 1e-6 m for a disk pusher (tested on
-box, circle, ellipse, Tee and an L at 0.3 m/s). Sub-steps keep each pusher move below ``max_substep``
+from the object's SDF, so any shape works. Any overlap is resolved in full along the normal, and
+the second-order part of the rotation is cancelled, so penetration stays below 0.5 mm for a 1 cm
+disk at 0.3 m/s (tested on box, circle, ellipse, Tee and an L); ``project=2`` adds passes that
+translate the object out of the remaining overlap, below 1e-6 m (tested), at about 1.5x the cost. Sub-steps keep each pusher move below ``max_substep``
 (default: the pusher radius) so the pusher cannot tunnel through the object.
 
 The hot loop works on separate coordinate tensors (structure of arrays): per-op overhead, not
@@ -101,8 +101,9 @@ class PlanarPushing:
         self.max_speed = check_positive("max_speed", max_speed)
         self.max_substep = check_positive("max_substep", max_substep if max_substep is not None else pusher.radius)
         self.substeps = max(1, math.ceil(self.max_speed * self.dt / self.max_substep - 1e-9))
-        # A pusher wedged in a concave corner touches two faces; a second pass resolves the other one.
-        self.project = int(project) if project is not None else (1 if sdf.convex else 2)
+        # Without passes the overlap left by one sub-step (corners, the turning normal) is resolved at
+        # the next; one pass helps where a pusher wedges into a concave corner and touches two faces.
+        self.project = int(project) if project is not None else (0 if sdf.convex else 1)
         if self.project < 0:
             raise ValueError(f"project must be the number of projection passes (>= 0), got {project!r}")
         self._k = 1.0 / self.ls.rho**2
@@ -116,7 +117,7 @@ class PlanarPushing:
         if key not in self._consts:
             t = lambda v: torch.tensor(v, dtype=ref.dtype, device=ref.device)  # noqa: E731
             self._consts[key] = dict(r=t(self.pusher.radius), k=t(self._k), mu=t(self.mu_p), inv_k=t(1.0 / self._k),
-                                     eps=t(_EPS), zero=t(0.0), one=t(1.0))
+                                     eps=t(_EPS), zero=t(0.0), one=t(1.0), half=t(0.5))
         return self._consts[key]
 
     def _offsets_like(self, ref):
@@ -153,13 +154,22 @@ class PlanarPushing:
 
         ``state: (..., 5) -> gap (...) m, contact point (..., 2) m, unit inward normal (..., 2)``.
         """
-        ox, oy, th, px, py = state.unbind(-1)
-        c, s = torch.cos(th), torch.sin(th)
-        rx, ry = px - ox, py - oy
-        gap, gx, gy, bx, by = self._contact(c * rx + s * ry, c * ry - s * rx, c, s)
+        gap, gx, gy, bx, by, _, _ = self.contact_fields(state)
         phi = gap + self.pusher.radius
         point = torch.stack((bx - phi * gx, by - phi * gy), dim=-1)
         return gap, point, -torch.stack((gx, gy), dim=-1)
+
+    def contact_fields(self, state: torch.Tensor):
+        """:meth:`contact` as separate contiguous fields, for costs over whole trajectories.
+
+        ``state: (..., 5) -> gap, grad_x, grad_y (outward, body frame), centre_x, centre_y (body), cos, sin``
+        of the object's angle, each ``(...)``.
+        """
+        # one copy to contiguous fields: strided element-wise ops are several times slower on CPU
+        ox, oy, th, px, py = state.movedim(-1, 0).contiguous().unbind(0)
+        c, s = torch.cos(th), torch.sin(th)
+        rx, ry = px - ox, py - oy
+        return self._contact(c * rx + s * ry, c * ry - s * rx, c, s) + (c, s)
 
     # --- one sub-step on coordinates --------------------------------------------------------------
     def _substep(self, ox, oy, th, px, py, dx, dy):
@@ -172,12 +182,20 @@ class PlanarPushing:
         gap, gx, gy, bx, by = self._contact(bx, by, c, s)
         phi = gap + C["r"]
         cx, cy = bx - phi * gx, by - phi * gy  # contact point on the surface
-        # Inward normal n = -g. Fraction of the move made in contact, -gap / (v.n), written so that
-        # it is 0 when outside (gap >= 0) or moving out (v.g >= 0): no adhesion.
+        # Inward normal n = -g. The contact point must move out of the overlap by depth = max(0, -gap)
+        # along n, and along the surface by the part of the move made in contact: the fraction
+        # -gap / (v.n), 0 when outside (gap >= 0) or moving out (v.g >= 0): no adhesion. The normal
+        # turns along the path, so the depth can exceed v.n: it is resolved in full anyway.
         vg = vx * gx + vy * gy
         frac = (gap.clamp_max(C["zero"]) * vg / (vg * vg + C["eps"] ** 2)).clamp(C["zero"], C["one"])
-        vx, vy = vx * frac, vy * frac
-        fx, fy, dth = self._motion_cone_xy(cx, cy, gx, gy, vx, vy, -vg * frac)
+        depth = (-gap).clamp_min(C["zero"])
+        extra = depth + frac * vg
+        vx, vy = vx * frac - extra * gx, vy * frac - extra * gy
+        fx, fy, dth = self._motion_cone_xy(cx, cy, gx, gy, vx, vy, depth)
+        # Second-order term of the rotation: the contact point moves by (R(dth) - I) c, not dth c_perp;
+        # the difference, -dth^2 c / 2, would open an overlap along the normal. Cancel its normal part.
+        corr = (dth * dth * C["half"]) * (cx * gx + cy * gy)
+        fx, fy = fx - corr * gx, fy - corr * gy
         ox = ox + (c * fx - s * fy)
         oy = oy + (s * fx + c * fy)
         th = th + dth
@@ -239,13 +257,18 @@ class PlanarPushing:
             ox, oy, th = self._substep(ox, oy, th, px, py, dx, dy)
         return torch.stack((ox, oy, th, px, py), dim=-1)
 
-    def rollout(self, state: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
-        """Roll out a control sequence. ``state: (..., 5), controls: (..., T, 2) m/s -> states (..., T+1, 5)``."""
+    def rollout(self, state: torch.Tensor, controls: torch.Tensor, validate: bool = True) -> torch.Tensor:
+        """Roll out a control sequence. ``state: (..., 5), controls: (..., T, 2) m/s -> states (..., T+1, 5)``.
+
+        ``validate=False`` skips the finite-state check, the one host synchronisation (planners
+        check the state once per command instead).
+        """
         check_last_dim("state", state, 5, " (object x, y, theta, pusher x, y)")
         check_last_dim("controls", controls, 2, " (pusher vx, vy)")
         if controls.ndim < 2:
             raise ValueError(f"controls must have shape (..., T, 2), got {tuple(controls.shape)}")
-        check_finite("state", state)
+        if validate:
+            check_finite("state", state)
         batch = torch.broadcast_shapes(state.shape[:-1], controls.shape[:-2])
         T, S = controls.shape[-2], self.substeps
         x0 = state.to(controls.dtype).expand(batch + (5,))

@@ -15,29 +15,33 @@ from ..geometry import rotate2d, wrap_angle, world_to_body2d
 from ..sdf.base import SDF
 
 
-def goal_tracking(pose: torch.Tensor, goal: torch.Tensor, orientation_scale: float = 0.1) -> torch.Tensor:
+def goal_tracking(pose: torch.Tensor, goal: torch.Tensor, orientation_scale: float = 0.1, dim: int = -1) -> torch.Tensor:
     """The seed's J_goal = ||T_goal - T_obj||: sqrt(|dp|^2 + (l * wrap(dtheta))^2), ``l`` in m/rad.
 
-    ``pose: (..., T, 3), goal: (..., 3) or (..., T, 3) -> (..., T)`` m. Not squared, so it keeps
-    pulling near the goal.
+    ``pose: (..., T, 3), goal: (..., 3) broadcastable -> (..., T)`` m. ``dim`` names the component
+    axis (0 for a fields-first layout ``(3, ..., T)``). Not squared, so it keeps pulling near the goal.
     """
-    if goal.ndim == pose.ndim - 1:
-        goal = goal[..., None, :]
-    dp = pose[..., :2] - goal[..., :2]
-    dth = wrap_angle(pose[..., 2] - goal[..., 2]) * orientation_scale
-    return ((dp * dp).sum(-1) + dth * dth + 1e-12).sqrt()
+    dx = pose.select(dim, 0) - goal.select(dim, 0)
+    dy = pose.select(dim, 1) - goal.select(dim, 1)
+    dth = wrap_angle(pose.select(dim, 2) - goal.select(dim, 2)) * orientation_scale
+    return (dx * dx + dy * dy + dth * dth + 1e-12).sqrt()
 
 
-def effort(u: torch.Tensor) -> torch.Tensor:
-    """``||u||^2``. ``u: (..., T, nu) -> (..., T)``."""
-    return (u * u).sum(-1)
+def effort(u: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """``||u||^2``. ``u: (..., T, nu) -> (..., T)``; ``dim``: the control axis."""
+    return (u * u).sum(dim)
 
 
-def smoothness(u: torch.Tensor, u_prev: torch.Tensor | None = None) -> torch.Tensor:
-    """``||u_t - u_{t-1}||^2``, the first step against ``u_prev (..., nu)`` if given. ``(..., T, nu) -> (..., T)``."""
-    first = u[..., :1, :] if u_prev is None else u_prev[..., None, :].expand_as(u[..., :1, :])
-    du = u - torch.cat((first, u[..., :-1, :]), dim=-2)
-    return (du * du).sum(-1)
+def smoothness(u: torch.Tensor, u_prev: torch.Tensor | None = None, dim: int = -1) -> torch.Tensor:
+    """``||u_t - u_{t-1}||^2``, the first step against ``u_prev`` if given. ``u: (..., T, nu) -> (..., T)``.
+
+    ``u_prev`` has ``u``'s shape without the time axis; ``dim`` is the control axis (time is next to last
+    for ``dim=-1`` and last for ``dim=0``).
+    """
+    t_axis = -2 if dim == -1 else -1
+    first = u.narrow(t_axis, 0, 1) if u_prev is None else u_prev.unsqueeze(t_axis).expand_as(u.narrow(t_axis, 0, 1))
+    du = u - torch.cat((first, u.narrow(t_axis, 0, u.shape[t_axis] - 1)), dim=t_axis)
+    return (du * du).sum(dim)
 
 
 def speed_cap(speed: torch.Tensor, distance: torch.Tensor, v_near: float, v_far: float, d_near: float,
@@ -52,18 +56,6 @@ def speed_cap(speed: torch.Tensor, distance: torch.Tensor, v_near: float, v_far:
     return (speed - cap).clamp_min(0.0) ** 2
 
 
-def support_distance(sdf: SDF, directions: torch.Tensor, radius: float, iterations: int = 8) -> torch.Tensor:
-    """Distance from the body origin to the surface along unit ``directions``, by sphere tracing from
-    ``radius`` (>= the shape's bounding radius) inward. ``directions: (..., 2) body frame -> (...) m``.
-
-    Exact for star-shaped outlines seen from the origin; elsewhere the first surface hit from outside.
-    """
-    t = torch.full_like(directions[..., 0], radius)
-    for _ in range(iterations):
-        t = t - sdf(directions * t[..., None])
-    return t
-
-
 def clearance(phi: torch.Tensor, d_safe: float) -> torch.Tensor:
     """``max(0, d_safe - phi)``. ``phi: (...) m -> (...) m``."""
     return (d_safe - phi).clamp_min(0.0)
@@ -75,15 +67,28 @@ def penetration(phi: torch.Tensor) -> torch.Tensor:
 
 
 def contact_alignment(velocity: torch.Tensor, inward_normal: torch.Tensor, distance: torch.Tensor,
-                      d_near: float, tau: float, eps: float = 1e-6) -> torch.Tensor:
+                      d_near: float, tau: float, eps: float = 1e-6, dim: int = -1) -> torch.Tensor:
     """Pushes aligned with the surface normal: ``s(d) * (1 - cos(v, n))``, s(d) = (1 - tanh((d - d_near)/tau)) / 2.
 
     ``velocity, inward_normal: (..., T, 2), distance: (..., T) m -> (..., T)`` in [0, 2]; zero when not moving.
     """
-    speed = velocity.norm(dim=-1)
-    cos = (velocity * inward_normal).sum(-1) / speed.clamp_min(eps)
+    speed = (velocity * velocity).sum(dim).sqrt()
+    cos = (velocity * inward_normal).sum(dim) / speed.clamp_min(eps)
     near = 0.5 * (1.0 - torch.tanh((distance - d_near) / tau))
     return near * (1.0 - cos) * (speed > eps)
+
+
+def support_distance(sdf: SDF, directions: torch.Tensor, radius: float, iterations: int = 8) -> torch.Tensor:
+    """Distance from the body origin to the surface along unit ``directions``, by sphere tracing from
+    ``radius`` (>= the shape's bounding radius) inward. ``directions: (..., 2) body frame -> (...) m``.
+
+    Exact for star-shaped outlines seen from the origin; elsewhere the first surface hit from outside.
+    """
+    t = torch.full_like(directions[..., 0], radius)
+    for _ in range(iterations):
+        t = t - sdf(directions * t[..., None])
+    return t
+
 
 
 @dataclass
@@ -148,30 +153,35 @@ class PushingObjective:
 
     def __call__(self, states: torch.Tensor, controls: torch.Tensor, ctx: Mapping[str, torch.Tensor]):
         c = self.cfg
-        obj = states[..., 1:, :3]  # poses after each step (..., T, 3)
-        pusher = states[..., :-1, 3:5]
+        # fields-first, contiguous: (5, ..., T+1) and (2, ..., T); element-wise work on strided
+        # (..., 2) vectors is several times slower on CPU
+        S = states.movedim(-1, 0).contiguous()
+        U = controls.movedim(-1, 0).contiguous()
+        goal = ctx["goal"].movedim(-1, 0)[..., None]  # (3, B, 1, 1)
         terms: dict[str, torch.Tensor] = {}
-        goal = ctx["goal"]
-        g = goal_tracking(obj, goal, c.orientation_scale)
+        g = goal_tracking(S[:3, ..., 1:], goal, c.orientation_scale, dim=0)
         terms["goal"] = c.goal * g.mean(-1) + c.goal_terminal * g[..., -1]
-        terms["effort"] = c.effort * effort(controls).sum(-1)
-        terms["smoothness"] = c.smoothness * smoothness(controls, ctx.get("u_prev")).sum(-1)
+        terms["effort"] = c.effort * effort(U, dim=0).sum(-1)
+        u_prev = ctx.get("u_prev")
+        u_prev = None if u_prev is None else u_prev.movedim(-1, 0).expand(U.shape[:-1])
+        terms["smoothness"] = c.smoothness * smoothness(U, u_prev, dim=0).sum(-1)
         if c.speed or c.reach or c.alignment or c.penetration:
-            gap, _, n_b = self.model.contact(states[..., :-1, :])
-            th = states[..., :-1, 2]
-            n_w = rotate2d(n_b, torch.cos(th), torch.sin(th))
+            gap, gx, gy, _, _, cos, sin = self.model.contact_fields(states[..., :-1, :])
             if c.speed:
-                terms["speed"] = c.speed * speed_cap(controls.norm(dim=-1), gap, c.v_near, c.v_far, c.d_near,
-                                                     c.tau).sum(-1)
+                speed = effort(U, dim=0).sqrt()
+                terms["speed"] = c.speed * speed_cap(speed, gap, c.v_near, c.v_far, c.d_near, c.tau).sum(-1)
             if c.reach:
                 terms["reach"] = c.reach * gap.clamp_min(0.0).mean(-1)
             if c.alignment:
-                terms["alignment"] = c.alignment * contact_alignment(controls, n_w, gap, c.d_near, c.tau).sum(-1)
+                n_w = -torch.stack((cos * gx - sin * gy, sin * gx + cos * gy))  # inward, world frame
+                terms["alignment"] = c.alignment * contact_alignment(U, n_w, gap, c.d_near, c.tau, dim=0).sum(-1)
             if c.penetration:
                 terms["penetration"] = c.penetration * penetration(gap).sum(-1)
         if c.approach:
-            terms["approach"] = c.approach * self._approach(states, goal)
+            terms["approach"] = c.approach * self._approach(S, ctx["goal"])
         if self.obstacles:
+            obj = states[..., 1:, :3]
+            pusher = states[..., :-1, 3:5]
             poses, boundary = self._obstacle_tensors(states)
             r = self.model.pusher.radius
             th = obj[..., 2:3]
@@ -187,17 +197,21 @@ class PushingObjective:
             terms["obstacle_penetration"] = c.penetration * pen.sum(-1)
         return terms
 
-    def _approach(self, states, goal):
+    def _approach(self, S, goal):
         """Mean distance of the pusher from the pushing point: behind the object, seen from the goal,
-        at the start of the horizon; the point then rides along with the object."""
-        o0 = states[..., 0, :3]
+        at the start of the horizon; the point then rides along with the object.
+
+        ``S: (5, B, K, T+1)`` fields-first states, ``goal: (B, 1, 3) -> (B, K)``."""
+        o0 = S[:3, :, :1, 0].movedim(0, -1)  # the same for every sample: (B, 1, 3)
         e = goal[..., :2] - o0[..., :2]
         dist = e.norm(dim=-1, keepdim=True)
         e = e / dist.clamp_min(1e-9)
         th = o0[..., 2]
         eb = rotate2d(-e, torch.cos(th), -torch.sin(th))
         reach = support_distance(self.model.sdf, eb, self._bound_radius) + self.model.pusher.radius
-        target = states[..., 1:, :2] - (e * reach[..., None])[..., None, :]
-        d = (states[..., 1:, 3:5] - target).norm(dim=-1).mean(-1)
-        fade = torch.tanh(dist.squeeze(-1) / self.cfg.approach_fade)
+        off = (e * reach[..., None])[..., None, :]  # (B, 1, 1, 2)
+        dx = S[3, ..., 1:] - S[0, ..., 1:] + off[..., 0]
+        dy = S[4, ..., 1:] - S[1, ..., 1:] + off[..., 1]
+        d = (dx * dx + dy * dy).sqrt().mean(-1)
+        fade = torch.tanh(dist[..., 0] / self.cfg.approach_fade)
         return d * fade

@@ -5,7 +5,7 @@ an objective maps ``(states, controls, context)`` to a dict of named, weighted p
 """
 from __future__ import annotations
 
-import math
+import inspect
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
 
@@ -40,6 +40,7 @@ class MPPIConfig:
     seed: int = 0
     dtype: str = "float32"
     device: str = "cpu"
+    compile: bool = False  # torch.compile the sample-rollout-score-update step (slow first call)
 
     def __post_init__(self):
         for name in ("num_samples", "horizon", "iterations"):
@@ -119,6 +120,8 @@ class MPPI:
         else:
             scale = torch.ones(n, H, dtype=torch.float64)
         self._sigma_sched = (scale[..., None] * self.sigma.double().cpu()).to(**kw)  # (iters, H, nu)
+        self._rollout_kw = {"validate": False} if "validate" in inspect.signature(model.rollout).parameters else {}
+        self._update_fn = torch.compile(self._update, dynamic=False) if cfg.compile else self._update
         self.mean: torch.Tensor | None = None
         self.seeds: torch.Tensor | None = None
         self.u_prev: torch.Tensor | None = None
@@ -172,20 +175,26 @@ class MPPI:
 
     def _evaluate(self, state, knots, ctx):
         controls = self._clamp(self.spline.controls(knots))
-        states = self.model.rollout(state[:, None], controls)
+        states = self.model.rollout(state[:, None], controls, **self._rollout_kw)
         terms = self.objective(states, controls, ctx)
         total = sum(terms.values())
         return controls, states, terms, total
 
     def iterate(self, state: torch.Tensor, ctx: Mapping[str, torch.Tensor], iteration: int = 0) -> torch.Tensor:
         """One MPPI update of the mean knots. ``state (B, nx)``; returns the sample costs ``(B, K)``."""
-        B, K = state.shape[0], self.cfg.num_samples
-        H, nu = self.spline.H, self.nu
-        eps = gaussian(self.seeds, self._counter, (K, H, nu), self.dtype) * self._sigma_sched[iteration]
+        counter = torch.tensor(self._counter, dtype=torch.int64, device=self.device)
         self._counter += 1
+        self.mean, w, cost = self._update_fn(state, self.mean, ctx, self.seeds, counter, self._sigma_sched[iteration])
+        self._last = (w, cost)
+        return cost
+
+    def _update(self, state, mean, ctx, seeds, counter, sigma):
+        """Sample, roll out, score, reweight: ``-> (new mean (B, H, nu), weights (B, K), costs (B, K))``."""
+        K, H, nu = self.cfg.num_samples, self.spline.H, self.nu
+        eps = gaussian(seeds, counter, (K, H, nu), self.dtype) * sigma
         if self.cfg.include_nominal:
-            eps[:, 0] = 0
-        knots = self._clamp(self.mean[:, None] + eps)  # bounds applied, so the update sees the clamped noise
+            eps = torch.cat((torch.zeros_like(eps[:, :1]), eps[:, 1:]), dim=1)
+        knots = self._clamp(mean[:, None] + eps)  # bounds applied, so the update sees the clamped noise
         _, _, _, cost = self._evaluate(state, knots, ctx)
         cost = torch.nan_to_num(cost, nan=float("inf"), posinf=float("inf"))
         shifted = cost - cost.amin(-1, keepdim=True)
@@ -196,9 +205,7 @@ class MPPI:
             excess = torch.where(finite, shifted, 0.0).sum(-1, keepdim=True) / finite.sum(-1, keepdim=True)
             shifted = shifted / excess.clamp_min(1e-12)
         w = torch.softmax(-shifted / self.cfg.temperature, dim=-1)
-        self.mean = torch.einsum("bk,bkhu->bhu", w, knots)
-        self._last = (w, cost)
-        return cost
+        return torch.einsum("bk,bkhu->bhu", w, knots), w, cost
 
     def command(self, state: torch.Tensor, context: Mapping[str, torch.Tensor] | None = None,
                 shift: bool = True) -> MPPIResult:

@@ -28,11 +28,13 @@ def splitmix64(x: torch.Tensor) -> torch.Tensor:
     return x ^ _srl(x, 31)
 
 
-def gaussian(seeds: torch.Tensor, counter: int, shape: tuple[int, ...], dtype=torch.float32) -> torch.Tensor:
-    """Standard normal noise ``(B, *shape)`` for int64 ``seeds (B,)`` at draw number ``counter``."""
+def gaussian(seeds: torch.Tensor, counter, shape: tuple[int, ...], dtype=torch.float32) -> torch.Tensor:
+    """Standard normal noise ``(B, *shape)`` for int64 ``seeds (B,)`` at draw number ``counter``
+    (an int or a 0-dim int64 tensor; a tensor keeps compiled callers from recompiling per draw)."""
     n = math.prod(shape)
     half = (n + 1) // 2
-    key = splitmix64(splitmix64(seeds.to(torch.int64)) ^ splitmix64(torch.tensor(counter, device=seeds.device)))
+    counter = torch.as_tensor(counter, dtype=torch.int64, device=seeds.device)
+    key = splitmix64(splitmix64(seeds.to(torch.int64)) ^ splitmix64(counter))
     idx = torch.arange(half, device=seeds.device, dtype=torch.int64)
     bits = splitmix64(key[:, None] + idx * _GAMMA)
     # two 24-bit uniforms per 64-bit word, then Box-Muller

@@ -1,0 +1,66 @@
+"""Shared set-up for the benchmarks: the planar push problem, machine description, timing."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import statistics
+import tempfile
+import time
+
+import torch
+
+from torchcontact.dynamics import LimitSurface, PlanarPushing, Pusher
+from torchcontact.planners import PushingCostConfig, PushingObjective
+from torchcontact.sdf import Box2D
+
+
+def push_problem(device="cpu"):
+    """The seed's push box: a 0.1 m box, a 1.5 cm disk pusher at up to 0.3 m/s, dt = 0.05 s (1 sub-step)."""
+    box = Box2D([0.1, 0.1])
+    model = PlanarPushing(box, LimitSurface(1.0, 0.5, math.hypot(0.05, 0.05)), Pusher.disk(0.015),
+                          pusher_friction=0.3, dt=0.05, max_speed=0.3)
+    return model, PushingObjective(model, PushingCostConfig())
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
+
+
+def median_ms(fns: dict, repeats: int, warmup: int = 2, sync=None) -> dict:
+    """Median wall time (ms) of each callable. Runs are interleaved round-robin, so a slow spell
+    of a shared machine hits every contender alike instead of biasing one of them."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            if sync:
+                sync()
+            t = time.perf_counter()
+            fn()
+            if sync:
+                sync()
+            times[k].append((time.perf_counter() - t) * 1e3)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def write_json(path: str, records) -> None:
+    """Write atomically: a temporary file in the same folder, then rename."""
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=d, delete=False, suffix=".tmp") as f:
+        json.dump(records, f, indent=1)
+        tmp = f.name
+    os.replace(tmp, path)
