@@ -161,3 +161,11 @@ def test_nan_state_raises():
         make(num_samples=8).command(torch.tensor([[float("nan"), 0.0]]))
     with pytest.raises(ValueError, match=r"state must have shape \(\.\.\., 2\)"):
         make(num_samples=8).command(torch.zeros(1, 3))
+
+
+def test_command_without_diagnostics_gives_the_same_plan():
+    x = torch.tensor([[1.0, 0.0]])
+    a = make(num_samples=64, seed=1).command(x)
+    b = make(num_samples=64, seed=1).command(x, diagnostics=False)
+    assert torch.equal(a.plan, b.plan) and torch.equal(a.action, b.action)
+    assert b.states is None and b.terms is None

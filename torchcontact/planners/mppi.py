@@ -6,7 +6,7 @@ an objective maps ``(states, controls, context)`` to a dict of named, weighted p
 from __future__ import annotations
 
 import inspect
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
 
 import torch
@@ -60,8 +60,8 @@ class MPPIConfig:
 @dataclass
 class MPPIResult:
     """One ``command`` call. ``action (B, nu)``; ``plan (B, T, nu)``; ``states (B, T+1, nx)`` of the plan;
-    ``terms``: name -> ``(B,)`` weighted cost of the plan's rollout; ``ess``, ``cost_min``, ``cost_mean``: ``(B,)``
-    over the last iteration's samples."""
+    ``terms``: name -> ``(B,)`` weighted cost of the plan's rollout, ``cost (B,)`` their sum; ``ess``,
+    ``cost_min``, ``cost_mean``: ``(B,)`` over the last iteration's samples."""
 
     action: torch.Tensor
     plan: torch.Tensor
@@ -70,7 +70,7 @@ class MPPIResult:
     ess: torch.Tensor
     cost_min: torch.Tensor
     cost_mean: torch.Tensor
-    cost: torch.Tensor = field(default=None)
+    cost: torch.Tensor | None = None
 
 
 def _per_dim(name: str, value, nu: int, dtype, device, positive: bool = False) -> torch.Tensor | None:
@@ -122,6 +122,7 @@ class MPPI:
         self._sigma_sched = (scale[..., None] * self.sigma.double().cpu()).to(**kw)  # (iters, H, nu)
         self._rollout_kw = {"validate": False} if "validate" in inspect.signature(model.rollout).parameters else {}
         self._update_fn = torch.compile(self._update, dynamic=False) if cfg.compile else self._update
+        self._evaluate_fn = torch.compile(self._evaluate, dynamic=False) if cfg.compile else self._evaluate
         self.mean: torch.Tensor | None = None
         self.seeds: torch.Tensor | None = None
         self.u_prev: torch.Tensor | None = None
@@ -208,8 +209,13 @@ class MPPI:
         return torch.einsum("bk,bkhu->bhu", w, knots), w, cost
 
     def command(self, state: torch.Tensor, context: Mapping[str, torch.Tensor] | None = None,
-                shift: bool = True) -> MPPIResult:
-        """Plan from ``state (B, nx)`` and return the first control ``(B, nu)`` with the plan and diagnostics."""
+                shift: bool = True, diagnostics: bool = True) -> MPPIResult:
+        """Plan from ``state (B, nx)`` and return the first control ``(B, nu)`` with the plan and diagnostics.
+
+        ``diagnostics=False`` skips the rollout of the final plan (``states``, ``terms`` and ``cost``
+        are then None): on a CPU that rollout of B x 1 costs about as much as one of B x K, since
+        per-op overhead, not arithmetic, bounds it.
+        """
         state, ctx = self._prepare(state, context)
         if shift and self._started:
             self.mean = self.spline.shift(self.mean)
@@ -217,19 +223,15 @@ class MPPI:
         for i in range(self.cfg.iterations):
             self.iterate(state, ctx, i)
         w, cost = self._last
-        controls, states, terms, total = self._evaluate(state, self.mean[:, None], ctx)
-        action = controls[:, 0, 0]
+        if diagnostics:
+            controls, states, terms, total = self._evaluate_fn(state, self.mean[:, None], ctx)
+            controls, states, terms, total = controls[:, 0], states[:, 0], {k: v[:, 0] for k, v in terms.items()}, total[:, 0]
+        else:
+            controls, states, terms, total = self._clamp(self.spline.controls(self.mean)), None, None, None
+        action = controls[:, 0]
         self.u_prev = action
-        return MPPIResult(
-            action=action,
-            plan=controls[:, 0],
-            states=states[:, 0],
-            terms={k: v[:, 0] for k, v in terms.items()},
-            ess=1.0 / (w * w).sum(-1),
-            cost_min=cost.amin(-1),
-            cost_mean=cost.mean(-1),
-            cost=total[:, 0],
-        )
+        return MPPIResult(action=action, plan=controls, states=states, terms=terms, ess=1.0 / (w * w).sum(-1),
+                          cost_min=cost.amin(-1), cost_mean=cost.mean(-1), cost=total)
 
 
 class StepModel:

@@ -56,16 +56,16 @@ class Box2D(SDF):
         return d, g
 
     def distance_and_gradient_xy(self, x, y):
-        hx, hy, zero, eps = _consts(self, x, (self.half[0], self.half[1], 0.0, _EPS))
+        hx, hy, zero, one, eps = _consts(self, x, (self.half[0], self.half[1], 0.0, 1.0, _EPS))
         qx, qy = x.abs() - hx, y.abs() - hy
         ox, oy = qx.clamp_min(zero), qy.clamp_min(zero)
         no = torch.hypot(ox, oy)
         d = no + torch.maximum(qx, qy).clamp_max(zero)
         inv = no.clamp_min(eps).reciprocal()
-        outside = no > 0
-        xface = qx >= qy
-        gx = torch.where(outside, ox * inv, xface.to(x.dtype))
-        gy = torch.where(outside, oy * inv, (~xface).to(x.dtype))
+        outside = no > zero
+        xface = torch.heaviside(qx - qy, one)  # inside: the nearer face's axis
+        gx = torch.where(outside, ox * inv, xface)
+        gy = torch.where(outside, oy * inv, one - xface)
         return d, torch.copysign(gx, x), torch.copysign(gy, y)
 
     def bounds(self):
