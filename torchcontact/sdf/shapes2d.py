@@ -63,7 +63,7 @@ class Box2D(SDF):
         d = no + torch.maximum(qx, qy).clamp_max(zero)
         inv = no.clamp_min(eps).reciprocal()
         outside = no > zero
-        xface = torch.heaviside(qx - qy, one)  # inside: the nearer face's axis
+        xface = torch.where(qx >= qy, one, zero)  # inside: the nearer face's axis
         gx = torch.where(outside, ox * inv, xface)
         gy = torch.where(outside, oy * inv, one - xface)
         return d, torch.copysign(gx, x), torch.copysign(gy, y)
