@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
+import time
 
 import torch
 from tqdm import tqdm
@@ -87,13 +88,20 @@ def main(argv=None):
     p.add_argument("--B", type=int, nargs="*", default=[1, 16])
     p.add_argument("--K", type=int, nargs="*", default=[256, 1024, 4096])
     p.add_argument("--T", type=int, nargs="*", default=[20, 30])
+    p.add_argument("--compile-sizes", nargs="*", default=["1,1024,30", "16,1024,30", "1,4096,20"],
+                   help="B,K,T triplets also timed compiled (inductor takes minutes per shape on 2 cores)")
     args = p.parse_args(argv)
     sync = torch.cuda.synchronize if args.device.startswith("cuda") else None
     records = []
 
+    warmup_s = {}
+
     def rec(backend, B, K, T, compiled, ms):
-        records.append(dict(backend=backend, B=B, K=K, T=T, compiled=compiled, ms_per_iter=round(ms, 3),
-                            sample_steps_per_s=round(B * K * T / ms * 1e3)))
+        r = dict(backend=backend, B=B, K=K, T=T, compiled=compiled, ms_per_iter=round(ms, 3),
+                 sample_steps_per_s=round(B * K * T / ms * 1e3))
+        if compiled:
+            r["compile_s"] = round(warmup_s[(B, K, T)], 1)
+        records.append(r)
 
     sizes = list(itertools.product(args.B, args.K, args.T))
     with torch.no_grad():
@@ -101,8 +109,12 @@ def main(argv=None):
             it, cmd = ours(B, K, T, False, args.device)
             fns = {("torchcontact", False): it, ("torchcontact-command", False): cmd,
                    ("pytorch_mppi", False): peer(B, K, T, args.device)}
-            if not args.no_compile:
-                fns[("torchcontact", True)] = ours(B, K, T, True, args.device)[0]
+            if not args.no_compile and f"{B},{K},{T}" in args.compile_sizes:
+                fn = ours(B, K, T, True, args.device)[0]
+                t0 = time.perf_counter()
+                fn()
+                warmup_s[(B, K, T)] = time.perf_counter() - t0
+                fns[("torchcontact", True)] = fn
             for (name, compiled), ms in median_ms(fns, args.repeats, warmup=3, sync=sync).items():
                 rec(name, B, K, T, compiled, ms)
     print(f"\nmachine: {machine()}, device {args.device}, median of {args.repeats}")

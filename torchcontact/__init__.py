@@ -1,1 +1,17 @@
-"""torchcontact."""
+"""torchcontact: batched, differentiable planning for contact-rich nonprehensile manipulation.
+
+The public API (see the README):
+
+- ``torchcontact.sdf``: signed distance functions (``Box2D``, ``Circle``, ``Ellipse``, ``Polygon``,
+  ``Tee``, ``Union``, ``Box``, ``Sphere``, ``Cylinder``, ``Capsule``), phi > 0 outside.
+- ``PlanarPushing``, ``Pusher``, ``LimitSurface``: the quasi-static pusher-slider model.
+- ``MPPI``, ``MPPIConfig``: batched sampling MPC; ``PushingObjective``, ``PushingCostConfig``,
+  ``Obstacle``: the seed's SDF-based pushing costs.
+"""
+from . import sdf
+from .dynamics import LimitSurface, PlanarPushing, Pusher
+from .planners import MPPI, MPPIConfig, Obstacle, PushingCostConfig, PushingObjective
+
+__version__ = "0.1.0"
+__all__ = ["sdf", "LimitSurface", "PlanarPushing", "Pusher", "MPPI", "MPPIConfig", "Obstacle",
+           "PushingCostConfig", "PushingObjective"]

@@ -1,0 +1,12 @@
+# SDF-guided MPPI over pusher velocities (the seed's robot-level planner).
+name: mppi
+mppi:
+  num_samples: 512
+  horizon: 30           # steps of the task's dt (0.05 s): 1.5 s
+  temperature: 0.1      # scale-free: costs are normalised by their mean excess over the best sample
+  noise_sigma: 0.15     # m/s per axis
+  spline: linear
+  num_knots: 6
+  iterations: 2
+  seed: 0
+costs: {}               # PushingCostConfig defaults; e.g. costs: {approach: 5.0, goal_terminal: 20.0}

@@ -1,0 +1,70 @@
+"""Planner configs (``configs/planners/*.yaml``) and the closed-loop planner interface.
+
+A closed-loop planner has ``reset(B, seeds)`` and ``act(state (B, 5), goal (B, 3)) -> (B, 2)`` m/s.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from ..config import ConfigError, apply_overrides, from_dict, load_yaml
+from .costs import PushingCostConfig, PushingObjective
+from .mppi import MPPI, MPPIConfig
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "planners"
+
+
+@dataclass
+class PlannerConfig:
+    name: str = "mppi"
+    mppi: dict = field(default_factory=dict)
+    costs: dict = field(default_factory=dict)
+
+
+class MPPIPlanner:
+    """MPPI on the task's torch model with the pushing objective."""
+
+    def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
+        self.model = task.model()
+        mcfg = dict(cfg.mppi)
+        mcfg.setdefault("dt", self.model.dt)
+        mcfg.setdefault("u_min", -task.robot.max_speed)
+        mcfg.setdefault("u_max", task.robot.max_speed)
+        mcfg["device"] = device
+        self.mppi_cfg = from_dict(MPPIConfig, mcfg, "planner", "mppi")
+        self.cost_cfg = from_dict(PushingCostConfig, cfg.costs, "planner", "costs")
+        self.objective = PushingObjective(self.model, self.cost_cfg, task.obstacle_list())
+        self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
+        self.last = None
+
+    def reset(self, batch_size: int, seeds=None):
+        self.mppi.reset(batch_size, seeds)
+
+    def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            self.last = self.mppi.command(state, {"goal": goal}, diagnostics=False)
+        return self.last.action
+
+
+PLANNERS = {"mppi": MPPIPlanner}
+
+
+def load_planner_config(name_or_path: str = "mppi", overrides=()) -> PlannerConfig:
+    """A planner config by name (``configs/planners/NAME.yaml``) or path, with ``--set`` overrides
+    written ``planner.FIELD=VALUE`` or ``FIELD=VALUE`` (``mppi.num_samples=512``)."""
+    p = Path(name_or_path)
+    if not p.suffix:
+        p = CONFIG_DIR / f"{name_or_path}.yaml"
+    data = load_yaml(p)
+    ov = [o.split("planner.", 1)[1] if o.startswith("planner.") else o for o in overrides]
+    data = apply_overrides(data, ov, "--set")
+    cfg = from_dict(PlannerConfig, data, str(p))
+    if cfg.name not in PLANNERS:
+        raise ConfigError(f"{p}: unknown planner name '{cfg.name}'; expected one of {sorted(PLANNERS)}")
+    return cfg
+
+
+def make_planner(task, cfg: PlannerConfig, device: str = "cpu"):
+    return PLANNERS[cfg.name](task, cfg, device)

@@ -1,0 +1,131 @@
+"""Closed loop in MuJoCo: read the state, plan, apply the first control, step; metrics from MuJoCo.
+
+Trials run in lockstep, one ``MjData`` each, so one batched planner call serves every trial of a
+control step.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..tasks import Task
+from .scene import TIMESTEP, SimState, build_scene
+
+HOLD_S = 0.5  # success: within tolerance for this long
+
+
+def perturbed_starts(task: Task, trials: int, seed: int, pos_sigma=0.01, ang_sigma=0.1, min_gap=0.005):
+    """Seeded random start perturbations ``(trials, 5)``: object pose and pusher position; the first
+    trial is the task's own start. Draws that put the pusher within ``min_gap`` of the object are redrawn."""
+    rng = np.random.default_rng(seed)
+    model = task.model()
+    base = np.asarray(task.start_state(), dtype=np.float64)
+    out = [base]
+    while len(out) < trials:
+        s = base + np.concatenate((rng.normal(0, pos_sigma, 2), rng.normal(0, ang_sigma, 1), rng.normal(0, pos_sigma, 2)))
+        if float(model.contact(torch.tensor(s))[0]) >= min_gap:
+            out.append(s)
+    return np.stack(out[:trials])
+
+
+def _wrap(a):
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int = 20, seed: int = 0,
+                    render: bool = False, progress: bool = True, device: str = "cpu"):
+    """Run ``trials`` closed-loop trials. Returns ``(records, frames)``: one metrics dict per trial and,
+    with ``render``, RGB frames of trial 0 (``(H, W, 3)`` uint8, every other control step)."""
+    import mujoco
+
+    scene = build_scene(task)
+    m = scene.model()
+    datas = [mujoco.MjData(m) for _ in range(trials)]
+    io = SimState(m, task)
+    starts = perturbed_starts(task, trials, seed)
+    for d, s in zip(datas, starts):
+        io.set_planar(d, s)
+        mujoco.mj_forward(m, d)
+    planner.reset(trials, seeds=[seed * 1000 + i for i in range(trials)])
+    goal_np = np.asarray(task.goal, dtype=np.float64)
+    goal = torch.tensor(goal_np, dtype=torch.float32, device=device).expand(trials, 3)
+    n_sub = max(1, round(task.dt / TIMESTEP))
+    steps = int(round(task.time_limit / task.dt))
+    hold = int(math.ceil(HOLD_S / task.dt))
+    vmax = task.robot.max_speed
+
+    inside = np.zeros(trials, dtype=int)
+    done = np.full(trials, -1)
+    obj_path = np.zeros(trials)
+    rob_path = np.zeros(trials)
+    pen = np.zeros(trials)
+    viol = np.zeros(trials)
+    switches = np.zeros(trials)
+    force_tv = np.zeros(trials)
+    force_sum = np.zeros(trials)
+    prev_force = np.zeros(trials)
+    prev_touch = np.zeros(trials, dtype=bool)
+    lat = []
+    frames = []
+    renderer = mujoco.Renderer(m, 240, 320) if render else None
+    state = np.stack([io.planar(d) for d in datas])
+    t_start = time.perf_counter()
+    for k in tqdm(range(steps), desc=f"{task.name} / {planner_name}", disable=not progress, leave=False):
+        active = done < 0
+        if not active.any():
+            break
+        t0 = time.perf_counter()
+        u = planner.act(torch.tensor(state, dtype=torch.float32, device=device), goal)
+        u = u.detach().cpu().numpy().astype(np.float64)
+        lat.append((time.perf_counter() - t0) * 1e3)
+        for i, d in enumerate(datas):
+            if not active[i]:
+                d.ctrl[:] = 0
+                continue
+            d.ctrl[:] = u[i]
+            for _ in range(n_sub):
+                mujoco.mj_step(m, d)
+            pp, po, f = io.contacts(d)
+            pen[i] = max(pen[i], pp, po)
+            touch = f > 1e-3
+            switches[i] += touch != prev_touch[i]
+            force_tv[i] += abs(f - prev_force[i])
+            force_sum[i] += f
+            prev_touch[i], prev_force[i] = touch, f
+            v = d.qvel[io.pusher_dofs]
+            viol[i] = max(viol[i], float(np.abs(v).max() - vmax), float(np.abs(u[i]).max() - vmax), 0.0)
+        new = np.stack([io.planar(d) for d in datas])
+        obj_path += np.where(active, np.linalg.norm(new[:, :2] - state[:, :2], axis=1), 0)
+        rob_path += np.where(active, np.linalg.norm(new[:, 3:] - state[:, 3:], axis=1), 0)
+        state = new
+        pos_err = np.linalg.norm(state[:, :2] - goal_np[:2], axis=1)
+        ang_err = np.abs(_wrap(state[:, 2] - goal_np[2]))
+        ok = (pos_err < task.tolerance.position) & (ang_err < task.tolerance.orientation)
+        inside = np.where(ok & active, inside + 1, 0)
+        done = np.where(active & (inside >= hold), k + 1, done)
+        if renderer is not None and k % 2 == 0:
+            renderer.update_scene(datas[0], camera="top")
+            frames.append(renderer.render().copy())
+    wall = time.perf_counter() - t_start
+    lat = np.asarray(lat) if lat else np.zeros(1)
+    records = []
+    for i in range(trials):
+        n = max(1, done[i] if done[i] > 0 else steps)
+        records.append(dict(
+            task=task.name, planner=planner_name, seed=seed, trial=i,
+            success=bool(done[i] > 0),
+            # the goal was first entered hold steps before success was declared
+            time_to_goal=float((done[i] - hold + 1) * task.dt) if done[i] > 0 else None,
+            final_position_error=float(pos_err[i]), final_orientation_error=float(ang_err[i]),
+            object_path_length=float(obj_path[i]), robot_path_length=float(rob_path[i]),
+            peak_penetration=float(pen[i]), constraint_violation=float(viol[i]),
+            contact_smoothness=dict(switches=int(switches[i]),
+                                    force_variation=float(force_tv[i] / max(force_sum[i], 1e-9))),
+            latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
+            wall_time=float(wall), steps=int(n),
+        ))
+    return records, frames

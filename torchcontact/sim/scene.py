@@ -1,0 +1,197 @@
+"""The MuJoCo scene of a task, generated from the same task file as the torch model.
+
+The object is a free body resting on the table (mass and inertia from the file, uniform density);
+convex footprints become one geom, non-convex ones are split into convex prisms. The pusher moves
+on two slide joints driven by velocity actuators at mid-height of the object. All contacts are
+explicit pairs, so each pair gets exactly the friction the task file gives.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..tasks import ShapeSpec, Task
+from .decompose import convex_pieces
+
+TIMESTEP = 0.002
+KV = 2000.0  # N s/m: the pusher follows its velocity command to about 3 mm/s under 5 N
+
+
+def _fmt(a) -> str:
+    return " ".join(f"{float(x):.9g}" for x in np.ravel(a))
+
+
+def _prism_vertices(poly: np.ndarray, height: float) -> np.ndarray:
+    lo = np.column_stack((poly, np.full(len(poly), -height / 2)))
+    hi = np.column_stack((poly, np.full(len(poly), height / 2)))
+    return np.vstack((lo, hi))
+
+
+def shape_geoms(spec: ShapeSpec, prefix: str, assets: list[str], rgba: str, extra: str = "") -> list[str]:
+    """MJCF geoms (centred at the body origin, body frame) for a footprint of ``spec.height``."""
+    h = spec.height
+    if spec.shape == "box":
+        return [f'<geom name="{prefix}0" type="box" size="{_fmt([spec.size[0] / 2, spec.size[1] / 2, h / 2])}" '
+                f'rgba="{rgba}" {extra}/>']
+    if spec.shape == "circle":
+        return [f'<geom name="{prefix}0" type="cylinder" size="{_fmt([spec.radius, h / 2])}" rgba="{rgba}" {extra}/>']
+    pieces = convex_pieces(spec.outline(64))
+    geoms = []
+    for i, piece in enumerate(pieces):
+        mesh = f"{prefix}mesh{i}"
+        assets.append(f'<mesh name="{mesh}" vertex="{_fmt(_prism_vertices(piece, h))}"/>')
+        geoms.append(f'<geom name="{prefix}{i}" type="mesh" mesh="{mesh}" rgba="{rgba}" {extra}/>')
+    return geoms
+
+
+def _inertia(task: Task) -> np.ndarray:
+    """Principal inertia of a uniform prism with the task's footprint, about its centroid (kg m^2)."""
+    o = task.object
+    m, h = o.mass, o.height
+    pts = o.outline(256)
+    x, y = pts[:, 0], pts[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cr = x * yn - xn * y
+    area = cr.sum() / 2
+    ixx_a = ((y * y + y * yn + yn * yn) * cr).sum() / 12  # second moments of area
+    iyy_a = ((x * x + x * xn + xn * xn) * cr).sum() / 12
+    ixx = m * (ixx_a / area + h * h / 12)
+    iyy = m * (iyy_a / area + h * h / 12)
+    return np.array([ixx, iyy, m * (ixx_a + iyy_a) / area])
+
+
+@dataclass
+class Scene:
+    """A compiled scene: the model, the XML and the names the runner reads."""
+
+    xml: str
+    task: Task
+
+    def model(self):
+        import mujoco
+
+        return mujoco.MjModel.from_xml_string(self.xml)
+
+
+def build_scene(task: Task) -> Scene:
+    o, r = task.object, task.robot
+    assets: list[str] = []
+    obj_geoms = shape_geoms(o, "object_", assets, "0.85 0.45 0.2 1")
+    x, y, th = task.start.object
+    inertia = _inertia(task)
+    ph = o.height * 0.45  # pusher half height: it never touches the table
+    if r.kind == "pusher":
+        pusher_geom = f'<geom name="pusher" type="cylinder" size="{_fmt([r.radius, ph])}" rgba="0.2 0.4 0.9 1" mass="1"/>'
+    else:
+        pusher_geom = f'<geom name="pusher" type="box" size="{_fmt([r.radius, r.radius, ph])}" rgba="0.2 0.4 0.9 1" mass="1"/>'
+    obstacles = []
+    obstacle_geoms = []
+    for i, ob in enumerate(task.obstacles):
+        gs = shape_geoms(ob, f"obstacle{i}_", assets, "0.5 0.5 0.5 1")
+        obstacle_geoms += [g.split('name="', 1)[1].split('"', 1)[0] for g in gs]
+        ox, oy, oth = ob.pose
+        obstacles.append(f'<body name="obstacle{i}" pos="{_fmt([ox, oy, ob.height / 2])}" euler="0 0 {oth:.9g}">'
+                         + "".join(gs) + "</body>")
+    names = [g.split('name="', 1)[1].split('"', 1)[0] for g in obj_geoms]
+    mu, mup = o.friction, r.friction
+    pairs = []
+    for g in names:
+        pairs.append(f'<pair geom1="{g}" geom2="table" condim="3" friction="{mu} {mu} 0.001 0.0001 0.0001"/>')
+        pairs.append(f'<pair geom1="{g}" geom2="pusher" condim="3" friction="{mup} {mup} 0.001 0.0001 0.0001"/>')
+        for og in obstacle_geoms:
+            pairs.append(f'<pair geom1="{g}" geom2="{og}" condim="3" friction="{mu} {mu} 0.001 0.0001 0.0001"/>')
+    for og in obstacle_geoms:
+        pairs.append(f'<pair geom1="pusher" geom2="{og}" condim="3" friction="0.1 0.1 0.001 0.0001 0.0001"/>')
+    hx, hy = task.table.size[0] / 2, task.table.size[1] / 2
+    force = 20.0 * max(1.0, o.mass * o.friction * 9.81)
+    xml = f"""<mujoco model="{task.name}">
+  <compiler angle="radian"/>
+  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <default><geom contype="0" conaffinity="0" solref="0.004 1" solimp="0.95 0.99 0.001"/></default>
+  <visual><global offwidth="640" offheight="480"/></visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.92 0.92 0.92" rgb2="0.85 0.85 0.85" width="256" height="256"/>
+    <material name="grid" texture="grid" texrepeat="8 8"/>
+    {"".join(assets)}
+  </asset>
+  <worldbody>
+    <light pos="0 0 2" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
+    <camera name="top" pos="0 0 1.3" xyaxes="1 0 0 0 1 0"/>
+    <geom name="table" type="box" size="{hx:.9g} {hy:.9g} 0.01" pos="0 0 -0.01" material="grid"/>
+    <body name="object" pos="{_fmt([x, y, o.height / 2])}" euler="0 0 {th:.9g}">
+      <freejoint name="object"/>
+      <inertial pos="0 0 0" mass="{o.mass:.9g}" diaginertia="{_fmt(inertia)}"/>
+      {"".join(obj_geoms)}
+    </body>
+    <body name="pusher" pos="{_fmt([task.start.robot[0], task.start.robot[1], o.height / 2])}">
+      <joint name="pusher_x" type="slide" axis="1 0 0"/>
+      <joint name="pusher_y" type="slide" axis="0 1 0"/>
+      {pusher_geom}
+    </body>
+    {"".join(obstacles)}
+  </worldbody>
+  <actuator>
+    <velocity name="vx" joint="pusher_x" kv="{KV}" forcelimited="true" forcerange="-{force:.6g} {force:.6g}"/>
+    <velocity name="vy" joint="pusher_y" kv="{KV}" forcelimited="true" forcerange="-{force:.6g} {force:.6g}"/>
+  </actuator>
+  <contact>{"".join(pairs)}</contact>
+</mujoco>"""
+    return Scene(xml=xml, task=task)
+
+
+def yaw_from_quat(q: np.ndarray) -> np.ndarray:
+    """Yaw of (w, x, y, z) quaternions ``(..., 4) -> (...)`` rad."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+class SimState:
+    """Reads and writes one trial's planar state in a MuJoCo ``MjData``."""
+
+    def __init__(self, model, task: Task):
+        import mujoco
+
+        self.m = model
+        self.obj_q = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "object")]
+        self.px = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "pusher_x")]
+        self.py = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "pusher_y")]
+        self.pusher0 = np.asarray(task.start.robot, dtype=np.float64)
+        self.pusher_dofs = [model.jnt_dofadr[model.joint(n).id] for n in ("pusher_x", "pusher_y")]
+        gid = lambda n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
+        self.object_geoms = {i for i in range(model.ngeom) if model.geom_bodyid[i] == model.body("object").id}
+        self.pusher_geom = gid("pusher")
+        self.table_geom = gid("table")
+
+    def planar(self, d) -> np.ndarray:
+        """``(5,)``: object x, y, yaw and pusher x, y (world)."""
+        q = d.qpos[self.obj_q:self.obj_q + 7]
+        return np.array([q[0], q[1], yaw_from_quat(q[3:7]), self.pusher0[0] + d.qpos[self.px],
+                         self.pusher0[1] + d.qpos[self.py]])
+
+    def set_planar(self, d, state) -> None:
+        x, y, th, px, py = state
+        q = d.qpos
+        q[self.obj_q:self.obj_q + 3] = (x, y, q[self.obj_q + 2])
+        q[self.obj_q + 3:self.obj_q + 7] = (math.cos(th / 2), 0.0, 0.0, math.sin(th / 2))
+        q[self.px], q[self.py] = px - self.pusher0[0], py - self.pusher0[1]
+        d.qvel[:] = 0
+
+    def contacts(self, d):
+        """Deepest penetrations (m, >= 0) of pusher-object and of object-anything-but-table contacts,
+        and the total pusher-object normal force (N)."""
+        import mujoco
+
+        pen_p, pen_o, force = 0.0, 0.0, 0.0
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g = {c.geom1, c.geom2}
+            if self.pusher_geom in g and g & self.object_geoms:
+                pen_p = max(pen_p, -c.dist)
+                mujoco.mj_contactForce(self.m, d, i, f6)
+                force += abs(f6[0])
+            elif g & self.object_geoms and self.table_geom not in g:
+                pen_o = max(pen_o, -c.dist)
+        return pen_p, pen_o, force

@@ -1,0 +1,238 @@
+"""Task files: one source of truth for geometry, mass, friction, start and goal.
+
+Both the torch model (:meth:`Task.model`) and the MuJoCo scene (``torchcontact.sim.scene``) are
+built from a :class:`Task`. Object poses are those of the centre of mass: polygon vertices are
+re-centred at their centroid when loaded.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .config import ConfigError, from_dict, load_yaml
+from .dynamics import LimitSurface, PlanarPushing, Pusher
+from .sdf import SDF, Box2D, Circle, Ellipse, Polygon, Tee, tee_vertices
+
+SHAPES = ("box", "circle", "ellipse", "polygon", "tee", "mesh")
+ROBOTS = ("pusher", "cube_pusher", "xarm6")
+
+
+@dataclass
+class ShapeSpec:
+    """A planar footprint. ``box``: ``size`` (full sides, m); ``circle``: ``radius``; ``ellipse``:
+    ``radii`` (semi-axes); ``polygon``: ``vertices`` (counter-clockwise, m, may be non-convex);
+    ``tee``: ``scale`` (m per Push-T pixel, default 0.001); ``mesh``: ``path`` (a later issue)."""
+
+    shape: str
+    size: Optional[list[float]] = None
+    radius: Optional[float] = None
+    radii: Optional[list[float]] = None
+    vertices: Optional[list[list[float]]] = None
+    scale: Optional[float] = None
+    path: Optional[str] = None
+    height: float = 0.05
+
+    def __post_init__(self):
+        if self.shape not in SHAPES:
+            raise ValueError(f"shape must be one of {SHAPES}, got {self.shape!r}")
+        need = {"box": "size", "circle": "radius", "ellipse": "radii", "polygon": "vertices", "mesh": "path"}
+        key = need.get(self.shape)
+        if key and getattr(self, key) is None:
+            raise ValueError(f"shape '{self.shape}' needs the field '{key}'")
+        if self.shape == "mesh":
+            raise ValueError("shape 'mesh' is not supported yet: mesh SDFs arrive with the neural SDF issue")
+        if not self.height > 0:
+            raise ValueError(f"height must be > 0 m, got {self.height}")
+        self.sdf()  # validates sizes, radii and vertices with the shape's own messages
+
+    def polygon(self) -> Optional[np.ndarray]:
+        """Vertices ``(V, 2)`` about the centroid for polygonal shapes, else None."""
+        if self.shape == "box":
+            a, b = self.size[0] / 2, self.size[1] / 2
+            return np.array([[-a, -b], [a, -b], [a, b], [-a, b]])
+        if self.shape == "tee":
+            return tee_vertices(*(tuple(s * (self.scale or 0.001) / 0.001 for s in v) for v in ((0.12, 0.03), (0.03, 0.09))))
+        if self.shape == "polygon":
+            v = np.asarray(self.vertices, dtype=np.float64)
+            return v - polygon_centroid(v)
+        return None
+
+    def sdf(self) -> SDF:
+        if self.shape == "box":
+            return Box2D(self.size)
+        if self.shape == "circle":
+            return Circle(self.radius)
+        if self.shape == "ellipse":
+            return Ellipse(self.radii)
+        if self.shape == "tee":
+            return Tee(scale=(self.scale or 0.001) / 0.001)
+        if self.shape == "polygon":
+            try:
+                np.asarray(self.vertices, dtype=np.float64)
+            except ValueError:
+                raise ValueError(f"vertices must be a list of [x, y] pairs, got {self.vertices!r}") from None
+            return Polygon(self.polygon())
+        raise ValueError(f"no SDF for shape {self.shape!r}")
+
+    def outline(self, n: int = 64) -> np.ndarray:
+        """Closed outline ``(n', 2)`` in the body frame, for drawing and meshing."""
+        poly = self.polygon()
+        if poly is not None:
+            return poly
+        t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        a, b = (self.radius, self.radius) if self.shape == "circle" else self.radii
+        return np.stack((a * np.cos(t), b * np.sin(t)), 1)
+
+
+def polygon_centroid(v: np.ndarray) -> np.ndarray:
+    x, y = v[:, 0], v[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = cross.sum() / 2
+    return np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6 * area)
+
+
+@dataclass
+class ObjectSpec(ShapeSpec):
+    """The manipulated object: a footprint plus ``mass`` (kg) and object-table ``friction``."""
+
+    mass: float = 1.0
+    friction: float = 0.5
+
+    def __post_init__(self):
+        if not self.mass > 0:
+            raise ValueError(f"mass must be > 0 kg, got {self.mass}")
+        if not self.friction > 0:
+            raise ValueError(f"friction must be > 0, got {self.friction}")
+        super().__post_init__()
+
+    def pressure_radius(self) -> float:
+        """tau_max / f_max of the footprint under uniform pressure: the mean distance of its area from
+        the centroid, m (0.77 a for a square of half side a, 2R/3 for a disk)."""
+        lo, hi = self.sdf().bounds()
+        n = 200
+        xs = torch.linspace(lo[0], hi[0], n, dtype=torch.float64)
+        ys = torch.linspace(lo[1], hi[1], n, dtype=torch.float64)
+        pts = torch.cartesian_prod(xs, ys)
+        inside = self.sdf()(pts) < 0
+        return float(pts[inside].norm(dim=-1).mean())
+
+
+@dataclass
+class RobotSpec:
+    """``pusher``: a disk of ``radius``; ``cube_pusher``: a square of half side ``radius``.
+    ``friction``: pusher-object; ``max_speed`` m/s."""
+
+    kind: str = "pusher"
+    radius: float = 0.01
+    friction: float = 0.2
+    max_speed: float = 0.3
+
+    def __post_init__(self):
+        if self.kind not in ROBOTS:
+            raise ValueError(f"kind must be one of {ROBOTS}, got {self.kind!r}")
+        if self.kind == "xarm6":
+            raise ValueError("robot kind 'xarm6' is not supported yet: it arrives with the xArm6 issue")
+        for k in ("radius", "max_speed"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"{k} must be > 0, got {getattr(self, k)}")
+        if not self.friction >= 0:
+            raise ValueError(f"friction must be >= 0, got {self.friction}")
+
+    def pusher(self) -> Pusher:
+        return Pusher.disk(self.radius) if self.kind == "pusher" else Pusher.cube(self.radius)
+
+
+@dataclass
+class StartSpec:
+    object: tuple[float, float, float]
+    robot: tuple[float, float]
+
+
+@dataclass
+class Tolerance:
+    position: float = 0.02
+    orientation: float = 0.1
+
+    def __post_init__(self):
+        if not (self.position > 0 and self.orientation > 0):
+            raise ValueError(f"position and orientation tolerances must be > 0, got {self}")
+
+
+@dataclass
+class ObstacleSpec(ShapeSpec):
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass
+class TableSpec:
+    size: tuple[float, float] = (1.2, 1.2)  # full sides, centred at the origin, m
+
+    def __post_init__(self):
+        if not (self.size[0] > 0 and self.size[1] > 0):
+            raise ValueError(f"size must be positive, got {self.size}")
+
+
+@dataclass
+class Task:
+    name: str
+    object: ObjectSpec
+    robot: RobotSpec
+    start: StartSpec
+    goal: tuple[float, float, float]
+    tolerance: Tolerance = field(default_factory=Tolerance)
+    time_limit: float = 30.0
+    obstacles: list[ObstacleSpec] = field(default_factory=list)
+    table: TableSpec = field(default_factory=TableSpec)
+    dt: float = 0.05  # control period, s (20 Hz)
+    source: str = "<task>"
+
+    def __post_init__(self):
+        if not self.time_limit > 0:
+            raise ValueError(f"time_limit must be > 0 s, got {self.time_limit}")
+        if not 0 < self.dt <= 0.5:
+            raise ValueError(f"dt must be in (0, 0.5] s, got {self.dt}")
+        hx, hy = self.table.size[0] / 2, self.table.size[1] / 2
+        for what, xy in (("goal", self.goal[:2]), ("start.object", self.start.object[:2]),
+                         ("start.robot", self.start.robot)):
+            if abs(xy[0]) > hx or abs(xy[1]) > hy:
+                raise ValueError(f"{what} {list(xy)} is outside the table (|x| <= {hx}, |y| <= {hy} m)")
+        gap = float(self.model().contact(torch.tensor(self.start_state(), dtype=torch.float64))[0])
+        if gap < 0:
+            raise ValueError(f"start.robot overlaps the object at start.object (gap {gap:.4f} m); "
+                             f"move the pusher at least {-gap:.4f} m away")
+
+    # --- the torch side ---------------------------------------------------------------------------
+    def limit_surface(self) -> LimitSurface:
+        return LimitSurface(self.object.mass, self.object.friction, radius=self.object.pressure_radius(), c=1.0)
+
+    def model(self, **kw) -> PlanarPushing:
+        kw.setdefault("dt", self.dt)
+        kw.setdefault("max_speed", self.robot.max_speed)
+        return PlanarPushing(self.object.sdf(), self.limit_surface(), self.robot.pusher(),
+                             pusher_friction=self.robot.friction, **kw)
+
+    def start_state(self) -> list[float]:
+        return list(self.start.object) + list(self.start.robot)
+
+    def obstacle_list(self):
+        from .planners import Obstacle
+
+        return [Obstacle(o.sdf(), o.pose) for o in self.obstacles]
+
+
+def load_task(path) -> Task:
+    """Load and validate a task YAML file."""
+    data = load_yaml(path)
+    data = dict(data)
+    data.setdefault("source", str(path))
+    return from_dict(Task, data, str(path))
+
+
+def task_from_dict(data: dict, src: str = "<dict>") -> Task:
+    return from_dict(Task, dict(data, source=data.get("source", src)), src)
