@@ -1,23 +1,147 @@
-"""Console script ``torchcontact``."""
+"""Console script ``torchcontact``: demo, plan, validate, bench, view."""
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
+
+from .config import ConfigError
+
+
+def _planner_args(p, multi=False):
+    if multi:
+        p.add_argument("--planner", nargs="+", default=["mppi"], help="planner names or config paths")
+    else:
+        p.add_argument("--planner", default="mppi", help="a name in configs/planners or a config path")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a planner field, e.g. --set planner.mppi.num_samples=1024")
+    p.add_argument("--device", default="cpu")
+
+
+def _print_records(records):
+    cols = ["trial", "success", "time_to_goal", "final_position_error", "final_orientation_error",
+            "peak_penetration", "latency_ms_p95"]
+    print(" ".join(f"{c:>14.14}" for c in cols))
+    for r in records:
+        print(" ".join(f"{(f'{r[c]:.4g}' if isinstance(r[c], float) else str(r[c])):>14}" for c in cols))
+    ok = sum(r["success"] for r in records)
+    print(f"success {ok}/{len(records)} ({100 * ok / len(records):.0f} %)")
+
+
+def cmd_demo(args) -> int:
+    from . import demo
+
+    return demo.main_mujoco(out=args.out, trials=args.trials, seed=args.seed, device=args.device)
+
+
+def cmd_plan(args) -> int:
+    from .evaluate import plan, write_json
+    from .planners.factory import load_planner_config
+    from .tasks import load_task
+    from .viz import plot_trajectory
+    import numpy as np
+
+    task = load_task(args.task)
+    cfg = load_planner_config(args.planner, args.set)
+    res = plan([task], cfg, iterations=args.iterations, device=args.device)[0]
+    out = Path(args.out)
+    write_json(out / "plan.json", res)
+    png = plot_trajectory(task, np.asarray(res["states"]), str(out / "plan.png"), f"{task.name}: open-loop plan")
+    print(f"plan of {task.name} ({cfg.name}): cost {res['cost']:.4f}, {res['iterations']} iterations in "
+          f"{res['solve_time']:.2f} s -> {out / 'plan.json'}, {png}")
+    return 0
+
+
+def cmd_validate(args) -> int:
+    from .evaluate import validate, write_json
+    from .planners.factory import load_planner_config
+    from .tasks import load_task
+    from .viz import plot_trajectory, write_gif
+
+    task = load_task(args.task)
+    cfg = load_planner_config(args.planner, args.set)
+    records, history, frames = validate(task, cfg, args.trials, args.seed, render=args.render, device=args.device)
+    _print_records(records)
+    out = Path(args.out)
+    write_json(out / "results.json", records)
+    plot_trajectory(task, history[:, 0], str(out / "trial0.png"), f"{task.name} / {cfg.name}: trial 0 in MuJoCo")
+    if frames:
+        write_gif(frames, str(out / "trial0.gif"))
+    print(f"-> {out / 'results.json'}, {out / 'trial0.png'}" + (f", {out / 'trial0.gif'}" if frames else ""))
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .evaluate import bench, summarize, summary_markdown
+    from .tasks import load_task
+
+    tasks = [load_task(t) for t in args.tasks]
+    records = bench(tasks, args.planner, args.trials, args.seed, args.out, args.set, device=args.device)
+    keys = ("task", "planner") + tuple(s.split("=", 1)[0] for s in args.set)
+    print(summary_markdown(summarize(records, keys), keys))
+    print(f"-> {Path(args.out) / 'results.json'}, {Path(args.out) / 'summary.md'}")
+    return 0
+
+
+def cmd_view(args) -> int:
+    import os
+
+    from .sim import build_scene
+    from .tasks import load_task
+
+    task = load_task(args.task)
+    if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        print("torchcontact view needs a display (DISPLAY is not set); use 'validate --render' for a GIF instead",
+              file=sys.stderr)
+        return 2
+    import mujoco
+    import mujoco.viewer
+
+    m = build_scene(task).model()
+    mujoco.viewer.launch(m, mujoco.MjData(m))
+    return 0
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="torchcontact", description="Contact-rich planning in PyTorch")
+    p = argparse.ArgumentParser(prog="torchcontact", description="Contact-rich planning in PyTorch, verified in MuJoCo")
     sub = p.add_subparsers(dest="cmd", required=True)
-    d = sub.add_parser("demo", help="batched MPPI pushes a box to several goals and prints the result")
-    d.add_argument("--samples", type=int, default=512)
+    d = sub.add_parser("demo", help="push_box end to end: MPPI in closed loop in MuJoCo, metrics, PNG and GIF")
+    d.add_argument("--out", default="out/demo")
+    d.add_argument("--trials", type=int, default=1)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--device", default="cpu")
+    d.set_defaults(fn=cmd_demo)
+    pl = sub.add_parser("plan", help="one open-loop plan in the torch model: plan.json and plan.png")
+    pl.add_argument("task")
+    pl.add_argument("--out", default="out/plan")
+    pl.add_argument("--iterations", type=int, default=20)
+    _planner_args(pl)
+    pl.set_defaults(fn=cmd_plan)
+    v = sub.add_parser("validate", help="closed loop in MuJoCo: metrics table and results.json")
+    v.add_argument("task")
+    v.add_argument("--trials", type=int, default=20)
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--out", default="out/validate")
+    v.add_argument("--render", action="store_true", help="also write a GIF of trial 0")
+    _planner_args(v)
+    v.set_defaults(fn=cmd_validate)
+    b = sub.add_parser("bench", help="tasks x planners x swept values: results.json, summary.md, plots")
+    b.add_argument("tasks", nargs="+")
+    b.add_argument("--trials", type=int, default=20)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--out", default="out/bench")
+    _planner_args(b, multi=True)
+    b.set_defaults(fn=cmd_bench)
+    w = sub.add_parser("view", help="the scene in MuJoCo's interactive viewer (needs a display)")
+    w.add_argument("task")
+    w.set_defaults(fn=cmd_view)
     args = p.parse_args(argv)
-    if args.cmd == "demo":
-        from .demo import main as demo
-
-        return demo(args.samples, args.seed, args.device)
-    return 2
+    try:
+        return args.fn(args)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""The main job until the MuJoCo runner lands: batched MPPI pushes a box to several goals in the torch model."""
+"""The main job: MPPI pushes a box to its goal in closed loop in MuJoCo (``main_mujoco``); and the
+batched API in the torch model alone (``run``: one planner, several goals at once)."""
 from __future__ import annotations
 
 import math
@@ -12,19 +13,22 @@ from .geometry import wrap_angle
 from .planners import MPPI, MPPIConfig, PushingCostConfig, PushingObjective
 from .sdf import Box2D
 
-# The embedded default task (the seed's push box), in the task-file schema of configs/tasks.
+# The embedded default task: configs/tasks/push_box.yaml, so an installed package runs the demo.
 DEFAULT_TASK = {
     "name": "push_box",
-    "object": {"shape": "box", "size": [0.1, 0.1], "mass": 1.0, "friction": 0.5},
+    "object": {"shape": "box", "size": [0.1, 0.1], "height": 0.05, "mass": 1.0, "friction": 0.5},
     "robot": {"kind": "pusher", "radius": 0.01, "friction": 0.3, "max_speed": 0.3},
     "start": {"object": [0.0, 0.0, 0.0], "robot": [-0.12, 0.0]},
-    "goals": [[0.25, 0.0, 0.0], [0.2, 0.1, 0.3], [0.2, -0.1, -0.3], [0.3, 0.05, 0.0]],
+    "goal": [0.3, 0.1, 0.5],
     "tolerance": {"position": 0.02, "orientation": 0.1},
-    "time_limit": 12.0,
+    "time_limit": 20.0,
 }
+# the torch-model demo of the batched API: one planner, these goals at once
+DEMO = dict(DEFAULT_TASK, goals=[[0.25, 0.0, 0.0], [0.2, 0.1, 0.3], [0.2, -0.1, -0.3], [0.3, 0.05, 0.0]],
+            time_limit=12.0)
 
 
-def build(task: dict = DEFAULT_TASK, num_samples: int = 512, seed: int = 0, device: str = "cpu"):
+def build(task: dict = DEMO, num_samples: int = 512, seed: int = 0, device: str = "cpu"):
     o, r = task["object"], task["robot"]
     sdf = Box2D(o["size"])
     ls = LimitSurface(o["mass"], o["friction"], radius=math.hypot(*o["size"]) / 2)
@@ -36,7 +40,7 @@ def build(task: dict = DEFAULT_TASK, num_samples: int = 512, seed: int = 0, devi
     return model, MPPI(model, PushingObjective(model, PushingCostConfig()), cfg)
 
 
-def run(task: dict = DEFAULT_TASK, num_samples: int = 512, seed: int = 0, device: str = "cpu", progress=True):
+def run(task: dict = DEMO, num_samples: int = 512, seed: int = 0, device: str = "cpu", progress=True):
     """Closed loop in the torch model, all goals batched in one planner. Returns per-goal result dicts."""
     model, mppi = build(task, num_samples, seed, device)
     goals = torch.tensor(task["goals"], dtype=torch.float32, device=device)
@@ -71,6 +75,30 @@ def run(task: dict = DEFAULT_TASK, num_samples: int = 512, seed: int = 0, device
         })
     return results, {"latency_ms_mean": float(lat.mean()), "latency_ms_p95": float(lat.quantile(0.95)),
                      "steps": len(latencies), "problems": B, "samples": num_samples}
+
+
+def main_mujoco(out: str = "out/demo", trials: int = 1, seed: int = 0, device: str = "cpu") -> int:
+    """push_box end to end: closed loop in MuJoCo, metrics printed, PNG and GIF written."""
+    from pathlib import Path
+
+    from .cli import _print_records
+    from .evaluate import validate, write_json
+    from .planners.factory import load_planner_config
+    from .tasks import task_from_dict
+    from .viz import plot_trajectory, write_gif
+
+    task = task_from_dict(DEFAULT_TASK, "torchcontact.demo.DEFAULT_TASK")
+    cfg = load_planner_config("mppi")
+    print(f"{task.name}: push a {task.object.size[0]} m box from {list(task.start.object)} to {list(task.goal)} "
+          f"with MPPI (K={cfg.mppi['num_samples']}), verified in MuJoCo")
+    records, history, frames = validate(task, cfg, trials, seed, render=True, device=device)
+    _print_records(records)
+    o = Path(out)
+    write_json(o / "results.json", records)
+    png = plot_trajectory(task, history[:, 0], str(o / "push_box.png"), "push_box / mppi in MuJoCo")
+    gif = write_gif(frames, str(o / "push_box.gif")) if frames else None
+    print(f"-> {o / 'results.json'}, {png}" + (f", {gif}" if gif else ""))
+    return 0 if all(r["success"] for r in records) else 1
 
 
 def main(num_samples: int = 512, seed: int = 0, device: str = "cpu") -> int:

@@ -4,6 +4,7 @@ A closed-loop planner has ``reset(B, seeds)`` and ``act(state (B, 5), goal (B, 3
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,6 +15,10 @@ from .costs import PushingCostConfig, PushingObjective
 from .mppi import MPPI, MPPIConfig
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "planners"
+# configs/planners/mppi.yaml, embedded so an installed package plans without the repository
+DEFAULT_CONFIGS = {"mppi": {"name": "mppi", "mppi": dict(num_samples=512, horizon=30, temperature=0.1,
+                                                        noise_sigma=0.15, spline="linear", num_knots=6,
+                                                        iterations=2, seed=0), "costs": {}}}
 
 
 @dataclass
@@ -34,7 +39,10 @@ class MPPIPlanner:
         mcfg.setdefault("u_max", task.robot.max_speed)
         mcfg["device"] = device
         self.mppi_cfg = from_dict(MPPIConfig, mcfg, "planner", "mppi")
-        self.cost_cfg = from_dict(PushingCostConfig, cfg.costs, "planner", "costs")
+        costs = dict(cfg.costs)
+        if task.tolerance.orientation >= math.pi:  # orientation is not part of the goal (a disk, say)
+            costs.setdefault("orientation_scale", 0.0)
+        self.cost_cfg = from_dict(PushingCostConfig, costs, "planner", "costs")
         self.objective = PushingObjective(self.model, self.cost_cfg, task.obstacle_list())
         self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
         self.last = None
@@ -57,7 +65,14 @@ def load_planner_config(name_or_path: str = "mppi", overrides=()) -> PlannerConf
     p = Path(name_or_path)
     if not p.suffix:
         p = CONFIG_DIR / f"{name_or_path}.yaml"
-    data = load_yaml(p)
+        if not p.is_file() and name_or_path in DEFAULT_CONFIGS:
+            data = DEFAULT_CONFIGS[name_or_path]
+        elif not p.is_file():
+            raise ConfigError(f"unknown planner '{name_or_path}': no {p}; expected one of {sorted(PLANNERS)} or a path")
+        else:
+            data = load_yaml(p)
+    else:
+        data = load_yaml(p)
     ov = [o.split("planner.", 1)[1] if o.startswith("planner.") else o for o in overrides]
     data = apply_overrides(data, ov, "--set")
     cfg = from_dict(PlannerConfig, data, str(p))

@@ -183,16 +183,19 @@ class MPPI:
 
     def iterate(self, state: torch.Tensor, ctx: Mapping[str, torch.Tensor], iteration: int = 0) -> torch.Tensor:
         """One MPPI update of the mean knots. ``state (B, nx)``; returns the sample costs ``(B, K)``."""
-        counter = torch.tensor(self._counter, dtype=torch.int64, device=self.device)
+        K, H, nu = self.cfg.num_samples, self.spline.H, self.nu
+        # the noise stays outside the compiled region: inductor spends minutes simplifying the
+        # 64-bit hash arithmetic, for no gain
+        z = gaussian(self.seeds, self._counter, (K, H, nu), self.dtype)
         self._counter += 1
-        self.mean, w, cost = self._update_fn(state, self.mean, ctx, self.seeds, counter, self._sigma_sched[iteration])
+        self.mean, w, cost = self._update_fn(state, self.mean, ctx, z, self._sigma_sched[iteration])
         self._last = (w, cost)
         return cost
 
-    def _update(self, state, mean, ctx, seeds, counter, sigma):
-        """Sample, roll out, score, reweight: ``-> (new mean (B, H, nu), weights (B, K), costs (B, K))``."""
-        K, H, nu = self.cfg.num_samples, self.spline.H, self.nu
-        eps = gaussian(seeds, counter, (K, H, nu), self.dtype) * sigma
+    def _update(self, state, mean, ctx, z, sigma):
+        """Perturb, roll out, score, reweight: ``z (B, K, H, nu)`` standard normal noise
+        ``-> (new mean (B, H, nu), weights (B, K), costs (B, K))``."""
+        eps = z * sigma
         if self.cfg.include_nominal:
             eps = torch.cat((torch.zeros_like(eps[:, :1]), eps[:, 1:]), dim=1)
         knots = self._clamp(mean[:, None] + eps)  # bounds applied, so the update sees the clamped noise

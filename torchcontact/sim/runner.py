@@ -38,8 +38,9 @@ def _wrap(a):
 
 def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int = 20, seed: int = 0,
                     render: bool = False, progress: bool = True, device: str = "cpu"):
-    """Run ``trials`` closed-loop trials. Returns ``(records, frames)``: one metrics dict per trial and,
-    with ``render``, RGB frames of trial 0 (``(H, W, 3)`` uint8, every other control step)."""
+    """Run ``trials`` closed-loop trials. Returns ``(records, history, frames)``: one metrics dict per
+    trial, the planar states ``(steps+1, trials, 5)`` read from MuJoCo, and with ``render`` RGB frames
+    of trial 0 (``(H, W, 3)`` uint8, every other control step)."""
     import mujoco
 
     scene = build_scene(task)
@@ -73,6 +74,7 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     frames = []
     renderer = mujoco.Renderer(m, 240, 320) if render else None
     state = np.stack([io.planar(d) for d in datas])
+    history = [state]
     t_start = time.perf_counter()
     for k in tqdm(range(steps), desc=f"{task.name} / {planner_name}", disable=not progress, leave=False):
         active = done < 0
@@ -102,6 +104,7 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
         obj_path += np.where(active, np.linalg.norm(new[:, :2] - state[:, :2], axis=1), 0)
         rob_path += np.where(active, np.linalg.norm(new[:, 3:] - state[:, 3:], axis=1), 0)
         state = new
+        history.append(state)
         pos_err = np.linalg.norm(state[:, :2] - goal_np[:2], axis=1)
         ang_err = np.abs(_wrap(state[:, 2] - goal_np[2]))
         ok = (pos_err < task.tolerance.position) & (ang_err < task.tolerance.orientation)
@@ -128,4 +131,4 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
             latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
             wall_time=float(wall), steps=int(n),
         ))
-    return records, frames
+    return records, np.stack(history), frames

@@ -1,0 +1,90 @@
+"""Pictures a person can read: trajectories as PNGs (matplotlib), MuJoCo frames as GIFs."""
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+
+
+def _atomic_path(path: str) -> str:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(path)[1])
+    os.close(fd)
+    return tmp
+
+
+def _footprint(outline: np.ndarray, pose) -> np.ndarray:
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    w = outline @ np.array([[c, s], [-s, c]]) + np.asarray(pose[:2])
+    return np.vstack((w, w[:1]))
+
+
+def plot_trajectory(task, states: np.ndarray, path: str, title: str | None = None, every: int | None = None) -> str:
+    """Object footprints over time, the pusher path, obstacles and the goal. ``states (T, 5)``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    outline = task.object.outline(64)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    n = len(states)
+    every = every or max(1, n // 12)
+    cmap = plt.get_cmap("viridis")
+    for i in list(range(0, n, every)) + [n - 1]:
+        f = _footprint(outline, states[i, :3])
+        ax.plot(f[:, 0], f[:, 1], color=cmap(i / max(n - 1, 1)), lw=1.0)
+    g = _footprint(outline, task.goal)
+    ax.fill(g[:, 0], g[:, 1], color="tab:green", alpha=0.25, label="goal")
+    for ob in task.obstacles:
+        f = _footprint(ob.outline(64), ob.pose)
+        ax.fill(f[:, 0], f[:, 1], color="0.5", alpha=0.6)
+    ax.plot(states[:, 3], states[:, 4], color="tab:red", lw=1.0, label="pusher")
+    ax.plot(states[:, 0], states[:, 1], color="tab:blue", lw=1.0, ls="--", label="object centre")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title or task.name)
+    tmp = _atomic_path(path)
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def write_gif(frames, path: str, fps: int = 10) -> str:
+    from PIL import Image
+
+    imgs = [Image.fromarray(np.asarray(f)) for f in frames]
+    tmp = _atomic_path(path)
+    imgs[0].save(tmp, format="GIF", save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
+    os.replace(tmp, path)
+    return path
+
+
+def plot_sweep(rows, param: str, path: str) -> str:
+    """Success rate against a swept parameter, one line per task x planner. ``rows``: dicts with
+    task, planner, value, success_rate."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    keys = sorted({(r["task"], r["planner"]) for r in rows})
+    for key in keys:
+        pts = sorted((r["value"], r["success_rate"]) for r in rows if (r["task"], r["planner"]) == key)
+        ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], marker="o", label=f"{key[0]} / {key[1]}")
+    ax.set_xlabel(param)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-5, 105)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    tmp = _atomic_path(path)
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
