@@ -7,6 +7,7 @@ mppi:
   noise_sigma: 0.15     # m/s per axis
   spline: linear
   num_knots: 6
-  iterations: 2
+  iterations: 3
+  anneal: true          # DIAL-MPC noise schedule: fine moves near the goal need it
   seed: 0
 costs: {}               # PushingCostConfig defaults; e.g. costs: {approach: 5.0, goal_terminal: 20.0}

@@ -18,7 +18,7 @@ CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "planners"
 # configs/planners/mppi.yaml, embedded so an installed package plans without the repository
 DEFAULT_CONFIGS = {"mppi": {"name": "mppi", "mppi": dict(num_samples=512, horizon=30, temperature=0.1,
                                                         noise_sigma=0.15, spline="linear", num_knots=6,
-                                                        iterations=2, seed=0), "costs": {}}}
+                                                        iterations=3, anneal=True, seed=0), "costs": {}}}
 
 
 @dataclass
