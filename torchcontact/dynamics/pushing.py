@@ -48,7 +48,7 @@ class Pusher:
         return Pusher(check_positive("radius", radius))
 
     @staticmethod
-    def cube(half_side: float, points_per_side: int = 4) -> "Pusher":
+    def cube(half_side: float, points_per_side: int = 2) -> "Pusher":
         """A square of ``half_side`` (m) as disks of radius h / points_per_side along its edges.
 
         Neighbouring disks are one radius apart, so the edges are scalloped by at most

@@ -133,7 +133,7 @@ class PushingObjective:
     """
 
     def __init__(self, model, config: PushingCostConfig | None = None, obstacles: Sequence[Obstacle] = (),
-                 object_samples: int = 32):
+                 object_samples: int = 16):
         self.model = model
         self.cfg = config if config is not None else PushingCostConfig()
         self.obstacles = list(obstacles)

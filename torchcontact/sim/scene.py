@@ -1,7 +1,8 @@
 """The MuJoCo scene of a task, generated from the same task file as the torch model.
 
-The object is a free body resting on the table (mass and inertia from the file, uniform density);
-convex footprints become one geom, non-convex ones are split into convex prisms. The pusher moves
+The object is a free body resting on the table (mass and inertia from the file, uniform density)
+on a grid of small support pads, so friction acts over the whole footprint; convex footprints
+become one geom, non-convex ones are split into convex prisms. The pusher moves
 on two slide joints driven by velocity actuators at mid-height of the object. All contacts are
 explicit pairs, so each pair gets exactly the friction the task file gives.
 """
@@ -44,6 +45,27 @@ def shape_geoms(spec: ShapeSpec, prefix: str, assets: list[str], rgba: str, extr
         assets.append(f'<mesh name="{mesh}" vertex="{_fmt(_prism_vertices(piece, h))}"/>')
         geoms.append(f'<geom name="{prefix}{i}" type="mesh" mesh="{mesh}" rgba="{rgba}" {extra}/>')
     return geoms
+
+
+PAD_R = 0.001  # m
+
+
+def support_pads(task: Task, n: int = 7) -> np.ndarray:
+    """Body-frame points of a grid inside the footprint where the object rests on the table.
+
+    The table carries the object through these small spheres, so MuJoCo's friction acts spread
+    over the footprint (uniform pressure, as the torch model's limit surface assumes), not at
+    whatever few corner contacts a box- or mesh-plane collision would produce.
+    """
+    import torch
+
+    sdf = task.object.sdf()
+    lo, hi = sdf.bounds()
+    xs = np.linspace(lo[0], hi[0], n + 2)[1:-1]
+    ys = np.linspace(lo[1], hi[1], n + 2)[1:-1]
+    grid = np.array([(x, y) for x in xs for y in ys])
+    inside = sdf(torch.tensor(grid)).numpy() < -PAD_R
+    return grid[inside]
 
 
 def _inertia(task: Task) -> np.ndarray:
@@ -95,10 +117,14 @@ def build_scene(task: Task) -> Scene:
         obstacles.append(f'<body name="obstacle{i}" pos="{_fmt([ox, oy, ob.height / 2])}" euler="0 0 {oth:.9g}">'
                          + "".join(gs) + "</body>")
     names = [g.split('name="', 1)[1].split('"', 1)[0] for g in obj_geoms]
+    pads = support_pads(task)
+    obj_geoms += [f'<geom name="pad{i}" type="sphere" size="{PAD_R}" pos="{_fmt([px, py, -o.height / 2 + PAD_R])}" '
+                  f'rgba="0 0 0 0" mass="0"/>' for i, (px, py) in enumerate(pads)]
     mu, mup = o.friction, r.friction
     pairs = []
+    for i in range(len(pads)):
+        pairs.append(f'<pair geom1="pad{i}" geom2="table" condim="3" friction="{mu} {mu} 0.001 0.0001 0.0001"/>')
     for g in names:
-        pairs.append(f'<pair geom1="{g}" geom2="table" condim="3" friction="{mu} {mu} 0.001 0.0001 0.0001"/>')
         pairs.append(f'<pair geom1="{g}" geom2="pusher" condim="3" friction="{mup} {mup} 0.001 0.0001 0.0001"/>')
         for og in obstacle_geoms:
             pairs.append(f'<pair geom1="{g}" geom2="{og}" condim="3" friction="{mu} {mu} 0.001 0.0001 0.0001"/>')

@@ -1,0 +1,72 @@
+"""MuJoCo scenes from task files: geometry, mass, friction and the planar state agree with the task,
+and MuJoCo's outcome of a push agrees with the torch model."""
+import re
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from torchcontact.sim import SimState, build_scene
+from torchcontact.sim.decompose import convex_pieces
+from torchcontact.sdf import tee_vertices
+from torchcontact.tasks import load_task
+
+TASKS = sorted((Path(__file__).resolve().parents[1] / "configs" / "tasks").glob("*.yaml"))
+
+
+def _area(p):
+    return 0.5 * np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1])
+
+
+def test_convex_decomposition_covers_the_polygon():
+    for v in (tee_vertices(), np.array([[0, 0], [0.1, 0], [0.1, 0.03], [0.03, 0.03], [0.03, 0.08], [0, 0.08]])):
+        pieces = convex_pieces(v)
+        assert len(pieces) >= 2
+        assert sum(_area(p) for p in pieces) == pytest.approx(_area(v), rel=1e-12)
+        for p in pieces:
+            n = len(p)
+            turns = [np.cross(p[(i + 1) % n] - p[i], p[(i + 2) % n] - p[(i + 1) % n]) for i in range(n)]
+            assert min(turns) >= -1e-12
+
+
+@pytest.mark.parametrize("path", TASKS, ids=[p.stem for p in TASKS])
+def test_scene_matches_task(path):
+    task = load_task(path)
+    m = build_scene(task).model()
+    d = mujoco.MjData(m)
+    io = SimState(m, task)
+    mujoco.mj_forward(m, d)
+    assert np.allclose(io.planar(d), task.start_state(), atol=1e-9)
+    assert m.body("object").mass[0] == pytest.approx(task.object.mass)
+    # object-table and pusher-object friction come from the task file
+    kind = lambda g: re.sub(r"\d+$", "", m.geom(g).name.split("_")[0])  # noqa: E731
+    fr = {frozenset((kind(g1), kind(g2))): m.pair_friction[i, 0] for i, (g1, g2) in enumerate(zip(m.pair_geom1, m.pair_geom2))}
+    assert fr[frozenset(("pad", "table"))] == pytest.approx(task.object.friction)  # the table carries it on pads
+    assert fr[frozenset(("object", "pusher"))] == pytest.approx(task.robot.friction)
+    # the object rests on the table and stays put without a push
+    for _ in range(250):
+        mujoco.mj_step(m, d)
+    assert np.allclose(io.planar(d)[:3], task.start.object, atol=2e-4)
+    s = np.array([0.05, -0.02, 0.4, *task.start.robot])
+    io.set_planar(d, s)
+    mujoco.mj_forward(m, d)
+    assert np.allclose(io.planar(d), s, atol=1e-9)
+
+
+def test_centre_push_in_mujoco_agrees_with_the_torch_model():
+    task = load_task(next(p for p in TASKS if p.stem == "push_box"))
+    m = build_scene(task).model()
+    d = mujoco.MjData(m)
+    io = SimState(m, task)
+    mujoco.mj_forward(m, d)
+    d.ctrl[:] = [0.15, 0.0]
+    for _ in range(int(1.0 / m.opt.timestep)):
+        mujoco.mj_step(m, d)
+    sim = io.planar(d)
+    model = task.model()
+    x = torch.tensor(task.start_state(), dtype=torch.float64)
+    pred = model.rollout(x, torch.tensor([[0.15, 0.0]], dtype=torch.float64).expand(20, 2))[-1].numpy()
+    assert abs(sim[0] - pred[0]) < 0.01 and abs(sim[1]) < 0.005 and abs(sim[2]) < 0.05
+    assert sim[0] > 0.07  # it was pushed (0.15 m of pusher travel, 0.06 m of it before contact)

@@ -1,0 +1,85 @@
+"""Task files: every shipped task loads; bad files fail early with the file, the field and the expectation."""
+from pathlib import Path
+
+import pytest
+import yaml
+
+from torchcontact.config import ConfigError, apply_overrides
+from torchcontact.planners.factory import load_planner_config
+from torchcontact.sdf import Box2D, Circle, Polygon, Tee
+from torchcontact.tasks import load_task, task_from_dict
+
+TASKS = sorted((Path(__file__).resolve().parents[1] / "configs" / "tasks").glob("*.yaml"))
+SEED_TASKS = {"push_box", "push_rectangle", "push_circle", "pull_circle", "push_tee", "push_cube_with_cube"}
+
+
+def test_seed_tasks_ship_and_load():
+    names = {load_task(p).name for p in TASKS}
+    assert SEED_TASKS <= names
+    kinds = {load_task(p).name: type(load_task(p).object.sdf()) for p in TASKS}
+    assert kinds["push_box"] is Box2D and kinds["push_circle"] is Circle and kinds["push_tee"] is Tee
+
+
+def test_pull_circle_goal_is_on_the_pushers_side():
+    t = load_task(next(p for p in TASKS if p.stem == "pull_circle"))
+    ox, px, gx = t.start.object[0], t.start.robot[0], t.goal[0]
+    assert (gx - ox) * (px - ox) > 0  # goal and pusher on the same side: the pusher must go around
+
+
+def test_polygon_is_recentred_at_its_centroid():
+    t = task_from_dict(dict(BASE, object={"shape": "polygon", "vertices": [[0, 0], [0.1, 0], [0.1, 0.03], [0.03, 0.03],
+                                                                           [0.03, 0.08], [0, 0.08]]},
+                            start={"object": [0, 0, 0], "robot": [-0.15, 0.0]}))
+    sdf = t.object.sdf()
+    assert isinstance(sdf, Polygon)
+    v = sdf.vertices.numpy()
+    from torchcontact.tasks import polygon_centroid
+
+    assert abs(polygon_centroid(v)).max() < 1e-12
+
+
+BASE = {"name": "t", "object": {"shape": "box", "size": [0.1, 0.1]}, "robot": {},
+        "start": {"object": [0.0, 0.0, 0.0], "robot": [-0.1, 0.0]}, "goal": [0.3, 0.1, 0.5]}
+
+
+@pytest.mark.parametrize("patch, match", [
+    ({"object": {"shape": "box", "size": [0.1, 0.1], "mas": 1.0}}, r"unknown field 'object.mas'; did you mean 'object.mass'"),
+    ({"object": {"shape": "box", "size": [0.1, 0.1], "mass": -1.0}}, r"object: mass must be > 0"),
+    ({"object": {"shape": "blob"}}, r"shape must be one of"),
+    ({"object": {"shape": "box"}}, r"needs the field 'size'"),
+    ({"object": {"shape": "box", "size": "big"}}, r"object.size must be a list"),
+    ({"object": {"shape": "box", "size": [0.1, -0.1]}}, r"size"),
+    ({"start": {"object": [0, 0, 0], "robot": [-0.03, 0.0]}}, r"start.robot overlaps the object"),
+    ({"goal": [3.0, 0.0, 0.0]}, r"goal \[3.0, 0.0\] is outside the table"),
+    ({"goal": [0.1, 0.1]}, r"goal must have 3 entries"),
+    ({"robot": {"kind": "arm"}}, r"kind must be one of"),
+    ({"time_limit": "long"}, r"time_limit must be a finite number"),
+])
+def test_bad_task_files_fail_with_file_and_field(tmp_path, patch, match):
+    f = tmp_path / "bad.yaml"
+    f.write_text(yaml.safe_dump({**BASE, **patch}))
+    with pytest.raises(ConfigError, match=match) as e:
+        load_task(f)
+    assert str(f) in str(e.value)
+
+
+def test_missing_field_and_unreadable_file(tmp_path):
+    f = tmp_path / "t.yaml"
+    f.write_text(yaml.safe_dump({k: v for k, v in BASE.items() if k != "goal"}))
+    with pytest.raises(ConfigError, match="missing required field 'goal'"):
+        load_task(f)
+    f.write_text("name: [unclosed")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_task(f)
+    with pytest.raises(ConfigError, match="no such file"):
+        load_task(tmp_path / "nope.yaml")
+
+
+def test_planner_overrides():
+    cfg = load_planner_config("mppi", ["planner.mppi.num_samples=64", "costs.approach=2.5"])
+    assert cfg.mppi["num_samples"] == 64 and cfg.costs["approach"] == 2.5
+    with pytest.raises(ConfigError, match="unknown field 'mppi.bogus'|unknown field"):
+        from torchcontact.planners.factory import make_planner
+
+        make_planner(load_task(TASKS[0]), load_planner_config("mppi", ["mppi.bogus=1"]))
+    assert apply_overrides({"a": {"b": 1}}, ["a.c=[1, 2]"]) == {"a": {"b": 1, "c": [1, 2]}}
