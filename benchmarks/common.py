@@ -1,18 +1,17 @@
 """Shared set-up for the benchmarks: the planar push problem, machine description, timing."""
 from __future__ import annotations
 
-import json
 import math
 import os
 import platform
 import statistics
-import tempfile
 import time
 
 import torch
 
 from torchcontact.dynamics import LimitSurface, PlanarPushing, Pusher
 from torchcontact.planners import PushingCostConfig, PushingObjective
+from torchcontact.evaluate import write_json  # noqa: F401  (atomic: temp file, then rename)
 from torchcontact.sdf import Box2D
 
 
@@ -54,13 +53,3 @@ def median_ms(fns: dict, repeats: int, warmup: int = 2, sync=None) -> dict:
                 sync()
             times[k].append((time.perf_counter() - t) * 1e3)
     return {k: statistics.median(v) for k, v in times.items()}
-
-
-def write_json(path: str, records) -> None:
-    """Write atomically: a temporary file in the same folder, then rename."""
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=d, delete=False, suffix=".tmp") as f:
-        json.dump(records, f, indent=1)
-        tmp = f.name
-    os.replace(tmp, path)

@@ -70,3 +70,24 @@ def test_centre_push_in_mujoco_agrees_with_the_torch_model():
     pred = model.rollout(x, torch.tensor([[0.15, 0.0]], dtype=torch.float64).expand(20, 2))[-1].numpy()
     assert abs(sim[0] - pred[0]) < 0.01 and abs(sim[1]) < 0.005 and abs(sim[2]) < 0.05
     assert sim[0] > 0.07  # it was pushed (0.15 m of pusher travel, 0.06 m of it before contact)
+
+
+def test_perturbed_starts_are_seeded_and_collision_free():
+    from torchcontact.sim.runner import perturbed_starts
+
+    task = load_task(next(p for p in TASKS if p.stem == "push_tee"))
+    a = perturbed_starts(task, 12, seed=3)
+    b = perturbed_starts(task, 12, seed=3)
+    c = perturbed_starts(task, 12, seed=4)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert np.allclose(a[0], task.start_state())
+    gaps = task.model().contact(torch.tensor(a))[0]
+    assert (gaps >= 0.005 - 1e-9).all()
+    assert a[:, :3].std(0).max() > 0.005  # actually perturbed
+
+
+def test_results_are_written_atomically(tmp_path):
+    from torchcontact.evaluate import write_json
+
+    write_json(tmp_path / "r" / "results.json", [{"a": 1}])
+    assert [p.name for p in (tmp_path / "r").iterdir()] == ["results.json"]
