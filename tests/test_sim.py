@@ -27,7 +27,10 @@ def test_convex_decomposition_covers_the_polygon():
         assert sum(_area(p) for p in pieces) == pytest.approx(_area(v), rel=1e-12)
         for p in pieces:
             n = len(p)
-            turns = [np.cross(p[(i + 1) % n] - p[i], p[(i + 2) % n] - p[(i + 1) % n]) for i in range(n)]
+            turns = []
+            for i in range(n):
+                a, b = p[(i + 1) % n] - p[i], p[(i + 2) % n] - p[(i + 1) % n]
+                turns.append(a[0] * b[1] - a[1] * b[0])
             assert min(turns) >= -1e-12
 
 
