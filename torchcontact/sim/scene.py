@@ -130,21 +130,27 @@ def build_scene(task: Task) -> Scene:
             pairs.append(f'<pair geom1="{g}" geom2="{og}" condim="3" friction="{mu} {mu} 0.001 0.0001 0.0001"/>')
     for og in obstacle_geoms:
         pairs.append(f'<pair geom1="pusher" geom2="{og}" condim="3" friction="0.1 0.1 0.001 0.0001 0.0001"/>')
+    gx, gy, gth = task.goal
+    ghost = shape_geoms(o, "goal_", assets, "0.2 0.8 0.3 0.35", 'mass="0"')
+    ghost = [g.replace('<geom name="goal_', '<geom group="1" name="goal_') for g in ghost]
     hx, hy = task.table.size[0] / 2, task.table.size[1] / 2
+    cx, cy = (x + gx) / 2, (y + gy) / 2  # the camera looks down on the middle of start and goal
+    span = max(math.hypot(gx - x, gy - y) + 0.3, 0.4)
     force = 20.0 * max(1.0, o.mass * o.friction * 9.81)
     xml = f"""<mujoco model="{task.name}">
   <compiler angle="radian"/>
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <default><geom contype="0" conaffinity="0" solref="0.004 1" solimp="0.95 0.99 0.001"/></default>
-  <visual><global offwidth="640" offheight="480"/></visual>
+  <visual><global offwidth="640" offheight="480"/><headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3"/></visual>
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.92 0.92 0.92" rgb2="0.85 0.85 0.85" width="256" height="256"/>
-    <material name="grid" texture="grid" texrepeat="8 8"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.75 0.75 0.75" rgb2="0.65 0.65 0.65" width="256" height="256"/>
+    <material name="grid" texture="grid" texrepeat="12 12"/>
     {"".join(assets)}
   </asset>
   <worldbody>
-    <light pos="0 0 2" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
-    <camera name="top" pos="0 0 1.3" xyaxes="1 0 0 0 1 0"/>
+    <light pos="0 0 2" dir="0 0 -1" diffuse="0.4 0.4 0.4"/>
+    <camera name="top" pos="{cx:.6g} {cy:.6g} {1.1 * span:.6g}" xyaxes="1 0 0 0 1 0" fovy="50"/>
+    <body name="goal" pos="{_fmt([gx, gy, o.height / 2])}" euler="0 0 {gth:.9g}">{"".join(ghost)}</body>
     <geom name="table" type="box" size="{hx:.9g} {hy:.9g} 0.01" pos="0 0 -0.01" material="grid"/>
     <body name="object" pos="{_fmt([x, y, o.height / 2])}" euler="0 0 {th:.9g}">
       <freejoint name="object"/>
