@@ -78,6 +78,8 @@ def test_missing_field_and_unreadable_file(tmp_path):
 def test_planner_overrides():
     cfg = load_planner_config("mppi", ["planner.mppi.num_samples=64", "costs.approach=2.5"])
     assert cfg.mppi["num_samples"] == 64 and cfg.costs["approach"] == 2.5
+    cfg = load_planner_config("mppi", ["planner.num_samples=128", "planner.reach=0.5"])  # bare fields find their section
+    assert cfg.mppi["num_samples"] == 128 and cfg.costs["reach"] == 0.5
     with pytest.raises(ConfigError, match="unknown field 'mppi.bogus'|unknown field"):
         from torchcontact.planners.factory import make_planner
 

@@ -73,12 +73,27 @@ def load_planner_config(name_or_path: str = "mppi", overrides=()) -> PlannerConf
             data = load_yaml(p)
     else:
         data = load_yaml(p)
-    ov = [o.split("planner.", 1)[1] if o.startswith("planner.") else o for o in overrides]
+    ov = [_route(o.split("planner.", 1)[1] if o.startswith("planner.") else o) for o in overrides]
     data = apply_overrides(data, ov, "--set")
     cfg = from_dict(PlannerConfig, data, str(p))
     if cfg.name not in PLANNERS:
         raise ConfigError(f"{p}: unknown planner name '{cfg.name}'; expected one of {sorted(PLANNERS)}")
     return cfg
+
+
+def _route(item: str) -> str:
+    """``num_samples=512`` -> ``mppi.num_samples=512``, ``approach=2`` -> ``costs.approach=2``: a bare
+    field goes to the section that has it."""
+    import dataclasses
+
+    key = item.split("=", 1)[0].strip()
+    if "." in key or key in {f.name for f in dataclasses.fields(PlannerConfig)}:
+        return item
+    if key in {f.name for f in dataclasses.fields(MPPIConfig)}:
+        return "mppi." + item
+    if key in {f.name for f in dataclasses.fields(PushingCostConfig)}:
+        return "costs." + item
+    return item
 
 
 def make_planner(task, cfg: PlannerConfig, device: str = "cpu"):
