@@ -1,0 +1,262 @@
+"""Ground-truth SDFs of triangle meshes, and a cached grid SDF for the fastest queries.
+
+MeshSDF uses libigl: exact distance to the triangles; the sign from pseudonormals on watertight
+meshes (exact) and from the fast generalised winding number on open ones, where it stays right
+away from the holes. Measured on this project's
+2-core machine: about 3.7 M points/s for a 1.5 k-face box, against tens of thousands for
+trimesh's signed_distance (which also needs rtree and signs inside positive).
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .._checks import check_points, check_positive
+from .base import SDF
+from .shapes2d import Polygon
+
+
+def load_mesh(mesh, repair: bool = True):
+    """A trimesh mesh from a path or a mesh, checked: empty, degenerate or unreadable meshes are
+    refused; a mesh that is not watertight is repaired (merged vertices, filled holes, fixed
+    winding) with a warning that says what was done, and kept if still open (winding-number signs)."""
+    import trimesh
+
+    src = str(mesh) if not isinstance(mesh, trimesh.Trimesh) else "<mesh>"
+    if not isinstance(mesh, trimesh.Trimesh):
+        p = Path(mesh)
+        if not p.is_file():
+            raise ValueError(f"mesh file {p} does not exist")
+        try:
+            mesh = trimesh.load(p, force="mesh")
+        except Exception as e:  # trimesh raises many kinds
+            raise ValueError(f"mesh file {p} could not be read: {e}") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"mesh {src} is empty: it has no triangles")
+    mesh = mesh.copy()
+    if float(mesh.area) <= 1e-12 or float(np.ptp(mesh.vertices, axis=0).min()) <= 1e-9:
+        raise ValueError(f"mesh {src} is degenerate: area {float(mesh.area):.3g} m^2, extents "
+                         f"{np.ptp(mesh.vertices, axis=0).tolist()} m")
+    if not mesh.is_watertight and repair:
+        done = []
+        n0 = len(mesh.vertices)
+        mesh.merge_vertices()
+        if len(mesh.vertices) != n0:
+            done.append(f"merged {n0 - len(mesh.vertices)} duplicate vertices")
+        if not mesh.is_watertight and trimesh.repair.fill_holes(mesh):
+            done.append("filled holes")
+        trimesh.repair.fix_normals(mesh)
+        done.append("made face winding consistent")
+        state = "now watertight" if mesh.is_watertight else "still open: signs come from the winding number"
+        warnings.warn(f"mesh {src} was not watertight; {', '.join(done)}; {state}", stacklevel=2)
+    return mesh
+
+
+def mesh_hash(mesh) -> str:
+    """SHA-256 of the vertex and face arrays (what a checkpoint records about its source mesh)."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    return h.hexdigest()
+
+
+class _MeshDistance(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, points, sdf):
+        d, g = sdf._query(points.detach())
+        ctx.save_for_backward(g)
+        return d
+
+    @staticmethod
+    def backward(ctx, grad):
+        (g,) = ctx.saved_tensors
+        return grad[..., None] * g, None
+
+
+class MeshSDF(SDF):
+    """Signed distance to a triangle mesh (3D), from a path or a ``trimesh.Trimesh``; m.
+
+    The gradient is the exact one of the distance, (p - closest) / |p - closest| times the sign
+    (the face normal on the surface); autograd sees it through a custom function.
+    """
+
+    dim = 3
+
+    def __init__(self, mesh, repair: bool = True):
+        import igl  # noqa: F401  (fail early if libigl is missing)
+
+        self.mesh = load_mesh(mesh, repair)
+        self.V = np.ascontiguousarray(self.mesh.vertices, dtype=np.float64)
+        self.F = np.ascontiguousarray(self.mesh.faces, dtype=np.int64)
+        self.hash = mesh_hash(self.mesh)
+        self.watertight = bool(self.mesh.is_watertight)
+        self.convex = bool(self.mesh.is_watertight and self.mesh.is_convex)
+
+    def _query(self, points: torch.Tensor):
+        import igl
+
+        flat = points.reshape(-1, 3).detach().cpu().double().numpy()
+        # watertight: pseudonormal signs (exact); open: the fast winding number (robust, approximate
+        # within about a triangle's size of the surface)
+        sign = (igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL if self.watertight
+                else igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)
+        S, I, C, _ = igl.signed_distance(flat, self.V, self.F, sign)
+        diff = flat - C
+        n = np.linalg.norm(diff, axis=1, keepdims=True)
+        fn = self.mesh.face_normals[I]
+        # off the surface the gradient points from the closest point (inside: towards it); on it, the face normal
+        g = np.where(n > 1e-12, diff / np.maximum(n, 1e-300) * np.where(S < 0, -1.0, 1.0)[:, None], fn)
+        shape = points.shape[:-1]
+        d = torch.from_numpy(S).to(points).reshape(shape)
+        return d, torch.from_numpy(g).to(points).reshape(shape + (3,))
+
+    def _distance(self, points):
+        if points.requires_grad:
+            return _MeshDistance.apply(points, self)
+        return self._query(points)[0]
+
+    def distance_and_gradient(self, points):
+        check_points("points", points, 3)
+        if points.requires_grad and torch.is_grad_enabled():
+            return self.autograd_distance_and_gradient(points)
+        return self._query(points)
+
+    def bounds(self):
+        lo, hi = self.mesh.bounds
+        return tuple(lo.tolist()), tuple(hi.tolist())
+
+    def footprint(self, z: float | None = None) -> Polygon:
+        """The mesh's cross-section at height ``z`` (default: 1 mm above its lowest point, the table
+        contact) as a planar :class:`Polygon` in the mesh's x-y frame. The largest region is kept."""
+        lo, hi = self.mesh.bounds
+        z = float(lo[2] + min(1e-3, 0.25 * (hi[2] - lo[2]))) if z is None else float(z)
+        section = self.mesh.section(plane_origin=[0, 0, z], plane_normal=[0, 0, 1])
+        if section is None:
+            raise ValueError(f"the mesh has no cross-section at z = {z} m (its z range is {lo[2]}..{hi[2]})")
+        planar, T = section.to_2D() if hasattr(section, "to_2D") else section.to_planar()
+        loops = [np.asarray(d) for d in planar.discrete if len(d) >= 4]
+        if not loops:
+            raise ValueError(f"the cross-section at z = {z} m is not a closed outline")
+        shoelace = lambda p: 0.5 * np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1])  # noqa: E731
+        xy = max(loops, key=lambda p: abs(shoelace(p)))
+        if np.allclose(xy[0], xy[-1]):
+            xy = xy[:-1]
+        # back to the mesh's x-y frame (to_2D may translate and rotate)
+        xyz = np.column_stack((xy, np.zeros(len(xy)), np.ones(len(xy)))) @ np.asarray(T).T
+        xy = xyz[:, :2]
+        area = 0.5 * np.sum(xy[:, 0] * np.roll(xy[:, 1], -1) - np.roll(xy[:, 0], -1) * xy[:, 1])
+        if area < 0:
+            xy = xy[::-1]
+        return Polygon(_simplify(xy))
+
+
+def _simplify(xy: np.ndarray, tol: float = 1e-7) -> np.ndarray:
+    """Drop collinear and repeated vertices of a closed outline."""
+    keep = []
+    n = len(xy)
+    for i in range(n):
+        a, b, c = xy[i - 1], xy[i], xy[(i + 1) % n]
+        if np.linalg.norm(b - a) < tol:
+            continue
+        cross = (b[0] - a[0]) * (c[1] - b[1]) - (b[1] - a[1]) * (c[0] - b[0])
+        if abs(cross) > tol * tol:
+            keep.append(b)
+    return np.asarray(keep)
+
+
+class GridSDF(SDF):
+    """Any SDF sampled on a regular grid, evaluated by bilinear (2D) or trilinear (3D) interpolation.
+
+    ``resolution`` cells per axis (int or tuple) over ``bounds`` (default: the SDF's bounds padded by
+    ``padding`` m). Outside the grid the value is the interpolant at the nearest grid point plus the
+    distance to the grid box, which keeps the sign and never underestimates by more than the grid
+    error. The gradient is the exact gradient of the interpolant (autograd, or the closed form in
+    ``distance_and_gradient``; the tests check both).
+    """
+
+    def __init__(self, sdf: SDF, resolution=128, bounds=None, padding: float = 0.02, chunk: int = 1 << 18):
+        self.dim = sdf.dim
+        res = (int(resolution),) * self.dim if np.isscalar(resolution) else tuple(int(r) for r in resolution)
+        if len(res) != self.dim or min(res) < 2:
+            raise ValueError(f"resolution must be an int >= 2 or {self.dim} of them, got {resolution!r}")
+        check_positive("padding", padding, allow_zero=True)
+        if bounds is None:
+            lo, hi = sdf.bounds()
+            lo = [v - padding for v in lo]
+            hi = [v + padding for v in hi]
+        else:
+            lo, hi = bounds
+        self.lo = torch.tensor(lo, dtype=torch.float64)
+        self.hi = torch.tensor(hi, dtype=torch.float64)
+        self.res = res
+        axes = [torch.linspace(float(a), float(b), r + 1, dtype=torch.float64) for a, b, r in zip(lo, hi, res)]
+        pts = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, self.dim)
+        vals = torch.cat([sdf(pts[i:i + chunk]).detach() for i in range(0, len(pts), chunk)])
+        self.values = vals.reshape(tuple(r + 1 for r in res))
+        self.cell = (self.hi - self.lo) / torch.tensor(res, dtype=torch.float64)
+        self.convex = sdf.convex
+        self._cache: dict = {}
+
+    def _t(self, ref):
+        key = (ref.device, ref.dtype)
+        if key not in self._cache:
+            self._cache[key] = tuple(x.to(ref) for x in (self.values, self.lo, self.hi, self.cell))
+        return self._cache[key]
+
+    def _locate(self, points):
+        values, lo, hi, cell = self._t(points)
+        q = torch.maximum(torch.minimum(points, hi), lo)
+        outside = (points - q).norm(dim=-1)
+        u = (q - lo) / cell
+        res = torch.tensor(self.res, device=points.device)
+        i = u.floor().long().clamp(min=torch.zeros_like(res), max=res - 1)
+        f = u - i.to(u.dtype)
+        return values, cell, i, f, outside, q, points - q
+
+    def _corner(self, values, i, offs):
+        idx = i + torch.tensor(offs, device=i.device)
+        if self.dim == 2:
+            return values[idx[..., 0], idx[..., 1]]
+        return values[idx[..., 0], idx[..., 1], idx[..., 2]]
+
+    def _distance(self, points):
+        values, cell, i, f, outside, _, _ = self._locate(points)
+        out = torch.zeros_like(outside)
+        for offs in np.ndindex(*(2,) * self.dim):
+            w = torch.ones_like(outside)
+            for a, o in enumerate(offs):
+                w = w * (f[..., a] if o else 1 - f[..., a])
+            out = out + w * self._corner(values, i, offs)
+        return out + outside
+
+    def distance_and_gradient(self, points):
+        check_points("points", points, self.dim)
+        values, cell, i, f, outside, q, d_out = self._locate(points)
+        out = torch.zeros_like(outside)
+        grad = torch.zeros_like(points)
+        for offs in np.ndindex(*(2,) * self.dim):
+            v = self._corner(values, i, offs)
+            ws = [f[..., a] if o else 1 - f[..., a] for a, o in enumerate(offs)]
+            w = ws[0]
+            for x in ws[1:]:
+                w = w * x
+            out = out + w * v
+            for a, o in enumerate(offs):
+                others = torch.ones_like(outside)
+                for b, x in enumerate(ws):
+                    if b != a:
+                        others = others * x
+                grad[..., a] = grad[..., a] + (1.0 if o else -1.0) * others * v / cell[a]
+        # outside the box the value is interp(clamp(p)) + |p - clamp(p)|: clamped axes lose the
+        # interpolant's slope and gain the distance's
+        clamped = d_out != 0
+        g_out = d_out / outside.clamp_min(1e-12)[..., None]
+        return out + outside, torch.where(clamped, 0.0, grad) + g_out
+
+    def bounds(self):
+        return tuple(self.lo.tolist()), tuple(self.hi.tolist())
