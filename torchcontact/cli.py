@@ -84,6 +84,45 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_train_sdf(args) -> int:
+    from training.train_sdf import ground_truth, train
+
+    from .sdf.report import accuracy
+
+    gt, surface, h = ground_truth(args.mesh, args.dim, seed=args.seed)
+    model = train(gt, surface, steps=args.steps, seed=args.seed)
+    model.meta.update(shape=Path(args.mesh).stem, mesh_hash=h, source=str(args.mesh),
+                      accuracy=accuracy(model, gt, surface))
+    model.save(args.out)
+    acc = model.meta["accuracy"]
+    print(f"trained a {args.dim}D SDF of {args.mesh} in {model.meta['training']['seconds']} s: MAE near "
+          f"{acc['mae_near_mm']:.3f} mm, sign accuracy {100 * acc['sign_accuracy']:.3f} %, median normal error "
+          f"{acc['normal_error_median_deg']:.2f} deg -> {args.out}")
+    return 0
+
+
+def cmd_sdf_report(args) -> int:
+    from training.train_sdf import ground_truth
+
+    from .evaluate import write_json
+    from .sdf.neural import NeuralSDF
+    from .sdf.report import accuracy, slice_figure
+
+    model = NeuralSDF.load(args.ckpt)
+    gt, surface, h = ground_truth(args.mesh, model.dim)
+    if model.meta.get("mesh_hash") not in (None, h):
+        print(f"warning: {args.ckpt} was trained on another mesh (hash {model.meta['mesh_hash'][:12]}... "
+              f"vs {h[:12]}...)", file=sys.stderr)
+    acc = accuracy(model, gt, surface)
+    out = Path(args.out)
+    write_json(out / "sdf_report.json", dict(checkpoint=str(args.ckpt), mesh=str(args.mesh), **acc))
+    png = slice_figure(model, gt, str(out / "sdf_slices.png"))
+    for k, v in acc.items():
+        print(f"{k:>26}: {v:.6g}" if isinstance(v, float) else f"{k:>26}: {v}")
+    print(f"-> {out / 'sdf_report.json'}, {png}")
+    return 0
+
+
 def cmd_view(args) -> int:
     import os
 
@@ -133,13 +172,25 @@ def main(argv=None) -> int:
     b.add_argument("--out", default="out/bench")
     _planner_args(b, multi=True)
     b.set_defaults(fn=cmd_bench)
+    ts = sub.add_parser("train-sdf", help="fit a neural SDF to a mesh (2D footprint or 3D)")
+    ts.add_argument("mesh")
+    ts.add_argument("--out", required=True)
+    ts.add_argument("--dim", type=int, default=2, choices=(2, 3))
+    ts.add_argument("--steps", type=int, default=800)
+    ts.add_argument("--seed", type=int, default=0)
+    ts.set_defaults(fn=cmd_train_sdf)
+    sr = sub.add_parser("sdf-report", help="accuracy of a neural SDF against its mesh: JSON and slice PNG")
+    sr.add_argument("ckpt")
+    sr.add_argument("mesh")
+    sr.add_argument("--out", default="out/sdf_report")
+    sr.set_defaults(fn=cmd_sdf_report)
     w = sub.add_parser("view", help="the scene in MuJoCo's interactive viewer (needs a display)")
     w.add_argument("task")
     w.set_defaults(fn=cmd_view)
     args = p.parse_args(argv)
     try:
         return args.fn(args)
-    except ConfigError as e:
+    except (ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

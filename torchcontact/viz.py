@@ -12,6 +12,7 @@ def _atomic_path(path: str) -> str:
     os.makedirs(d, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(path)[1])
     os.close(fd)
+    os.chmod(tmp, 0o644)  # mkstemp makes it private
     return tmp
 
 

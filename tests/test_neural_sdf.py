@@ -1,0 +1,75 @@
+"""Neural SDFs: training reaches the accuracy targets on a 2D shape, checkpoints round-trip with
+their metadata and are validated on load, the shipped checkpoints match their meshes."""
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchcontact.sdf import Circle, NeuralSDF
+from torchcontact.sdf.report import accuracy
+from training.train_sdf import ground_truth, train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_training_fits_a_disk_deterministically():
+    gt = Circle(0.05)
+    surface = gt.boundary_points(5000)
+    a = train(gt, surface, steps=300, seed=1, batch=2048, progress=False)
+    b = train(gt, surface, steps=300, seed=1, batch=2048, progress=False)
+    p = torch.rand(100, 2)
+    assert torch.equal(a(p), b(p))  # same seed, same weights
+    acc = accuracy(a, gt, surface, n=20000)
+    assert acc["mae_near_mm"] < 1.0 and acc["sign_accuracy"] > 0.995 and acc["normal_error_median_deg"] < 5
+
+
+def test_checkpoint_round_trip_and_validation(tmp_path):
+    m = NeuralSDF(dim=2, hidden=16, layers=2, frequencies=8, scale=0.2, seed=3, meta={"shape": "x", "mesh_hash": "ab"})
+    m.save(tmp_path / "m.pt")
+    assert [p.name for p in tmp_path.iterdir()] == ["m.pt"]
+    m2 = NeuralSDF.load(tmp_path / "m.pt")
+    p = torch.randn(50, 2) * 0.1
+    assert torch.equal(m(p), m2(p)) and m2.meta["shape"] == "x" and m2.arch == m.arch
+    with pytest.raises(ValueError, match="does not exist"):
+        NeuralSDF.load(tmp_path / "none.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="could not be read"):
+        NeuralSDF.load(tmp_path / "junk.pt")
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="is not a torchcontact.NeuralSDF"):
+        NeuralSDF.load(tmp_path / "other.pt")
+    blob = torch.load(tmp_path / "m.pt", weights_only=True)
+    blob["arch"]["hidden"] = 99
+    torch.save(blob, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="do not match the architecture"):
+        NeuralSDF.load(tmp_path / "bad.pt")
+
+
+def test_far_field_stays_positive():
+    m = NeuralSDF(dim=2, scale=0.1)
+    far = torch.tensor([[1.0, 0.0], [0.0, -3.0]])
+    assert (m(far) > 0.5).all()
+
+
+@pytest.mark.parametrize("name", ["tee", "star", "l_bracket"])
+def test_shipped_checkpoints_match_their_meshes(name):
+    ckpt = ROOT / "data" / "sdf" / f"{name}_2d.pt"
+    m = NeuralSDF.load(ckpt)
+    gt, surface, h = ground_truth(str(ROOT / "data" / "meshes" / f"{name}.obj"), 2)
+    assert m.meta["mesh_hash"] == h
+    assert ckpt.stat().st_size < 1_000_000
+    acc = accuracy(m, gt, surface, n=40000)
+    assert acc["mae_near_mm"] < 0.5 and acc["sign_accuracy"] > 0.999 and acc["normal_error_median_deg"] < 2.0
+
+
+def test_train_sdf_and_report_cli(tmp_path):
+    from torchcontact.cli import main
+
+    mesh = ROOT / "data" / "meshes" / "box.obj"
+    assert main(["train-sdf", str(mesh), "--out", str(tmp_path / "box.pt"), "--steps", "60"]) == 0
+    assert main(["sdf-report", str(tmp_path / "box.pt"), str(mesh), "--out", str(tmp_path / "rep")]) == 0
+    rep = json.loads((tmp_path / "rep" / "sdf_report.json").read_text())
+    assert {"mae_near_mm", "mae_far_mm", "sign_accuracy", "normal_error_median_deg", "normal_error_p95_deg",
+            "chamfer_mm"} <= set(rep)
+    assert (tmp_path / "rep" / "sdf_slices.png").stat().st_size > 10_000

@@ -1,0 +1,1 @@
+"""Training of neural SDFs (see train_sdf.py)."""

@@ -1,0 +1,109 @@
+"""Fit a NeuralSDF to a ground-truth SDF (a mesh, its footprint, or any analytic SDF).
+
+    python -m training.train_sdf MESH --out CKPT [--dim 2|3] [--steps N] [--seed S]
+
+Samples (ANCHORS section 6): half near the surface (surface points plus Gaussian noise of 1 mm and
+5 mm), a quarter on the surface, a quarter uniform in the padded bounds, redrawn every step.
+Loss: L1 on distances clamped to +-delta, plus an eikonal term (|grad| = 1) and normal alignment
+on surface points. Deterministic for a seed on one machine (single-threaded sampling).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from tqdm import tqdm
+
+from torchcontact.sdf.base import SDF
+from torchcontact.sdf.neural import NeuralSDF
+
+
+def _sampler(gt: SDF, surface: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, g: torch.Generator):
+    def draw(n):
+        k = n // 4
+        idx = torch.randint(0, len(surface), (3 * k,), generator=g)
+        s = surface[idx]
+        near = torch.cat((s[:k] + 0.001 * torch.randn(k, s.shape[1], generator=g, dtype=s.dtype),
+                          s[k:2 * k] + 0.005 * torch.randn(k, s.shape[1], generator=g, dtype=s.dtype)))
+        on = s[2 * k:]
+        uni = torch.rand(n - 3 * k, s.shape[1], generator=g, dtype=s.dtype) * (hi - lo) + lo
+        return near, on, uni
+    return draw
+
+
+def train(gt: SDF, surface: torch.Tensor, steps: int = 800, seed: int = 0, batch: int = 4096, lr: float = 3e-3,
+          delta: float = 0.05, eikonal: float = 0.05, normal: float = 0.05, progress: bool = True, **arch) -> NeuralSDF:
+    """``surface``: points on the ground truth's surface ``(N, dim)`` float64, m."""
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = (torch.tensor(b, dtype=torch.float64) for b in gt.bounds())
+    pad = 0.5 * (hi - lo).max()
+    lo, hi = lo - pad, hi + pad
+    centre = ((lo + hi) / 2).float()
+    scale = float((hi - lo).max() / 2)
+    lo, hi = centre.double() - scale, centre.double() + scale  # sample the whole box the network sees
+    model = NeuralSDF(dim=gt.dim, centre=centre, scale=scale, seed=seed, **arch)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=lr * 0.02)
+    draw = _sampler(gt, surface, lo, hi, g)
+    t0 = time.perf_counter()
+    for _ in tqdm(range(steps), desc="train-sdf", disable=not progress):
+        near, on, uni = draw(batch)
+        x = torch.cat((near, uni))
+        with torch.no_grad():
+            target = gt(x).clamp(-delta, delta).float()
+            _, n_on = gt.distance_and_normal(on)
+        xf = torch.cat((x, on)).float().requires_grad_(True)
+        pred = model(xf)
+        (grad,) = torch.autograd.grad(pred.sum(), xf, create_graph=True)
+        m = len(x)
+        loss = (pred[:m].clamp(-delta, delta) - target).abs().mean() / scale
+        loss = loss + pred[m:].abs().mean() / scale
+        loss = loss + eikonal * ((grad.norm(dim=-1) - 1) ** 2).mean()
+        loss = loss + normal * (1 - torch.nn.functional.cosine_similarity(grad[m:], n_on.float(), dim=-1)).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    model.meta.update(bounds=(lo.tolist(), hi.tolist()),
+                      training=dict(steps=steps, seed=seed, batch=batch, lr=lr, delta=delta, eikonal=eikonal,
+                                    normal=normal, seconds=round(time.perf_counter() - t0, 2)))
+    return model.eval()
+
+
+def ground_truth(mesh_path: str, dim: int, n_surface: int = 20000, seed: int = 0):
+    """(SDF, surface points, mesh hash) for a mesh file: the mesh itself (3D) or its footprint (2D)."""
+    import trimesh
+
+    from torchcontact.sdf.mesh import MeshSDF
+
+    m = MeshSDF(mesh_path)
+    if dim == 3:
+        pts, _ = trimesh.sample.sample_surface(m.mesh, n_surface, seed=seed)
+        return m, torch.tensor(pts, dtype=torch.float64), m.hash
+    fp = m.footprint()
+    return fp, fp.boundary_points(n_surface), m.hash
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("mesh")
+    p.add_argument("--out", required=True)
+    p.add_argument("--dim", type=int, default=2, choices=(2, 3))
+    p.add_argument("--steps", type=int, default=800)
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    gt, surface, h = ground_truth(a.mesh, a.dim, seed=a.seed)
+    model = train(gt, surface, steps=a.steps, seed=a.seed)
+    from pathlib import Path
+
+    model.meta.update(shape=Path(a.mesh).stem, mesh_hash=h, source=str(a.mesh))
+    model.save(a.out)
+    print(f"trained {a.dim}D SDF of {a.mesh} in {model.meta['training']['seconds']} s -> {a.out}")
+    return model
+
+
+if __name__ == "__main__":
+    main()
