@@ -1,0 +1,74 @@
+"""Value-and-gradient queries per second of the analytic, neural, grid and exact mesh SDFs.
+
+    python benchmarks/sdf_throughput.py [--repeats 5] [--json out.json]
+
+The Push-T block: analytic ``Tee`` (polygon), the trained ``data/sdf/tee_2d.pt``, a 256^2
+``GridSDF`` of it, and exact mesh distances of ``data/meshes/tee.obj`` (libigl, and trimesh's
+``signed_distance`` at 1e4 points when rtree is installed). Median of the repeats.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine, median_ms, write_json  # noqa: E402
+
+from torchcontact.sdf import GridSDF, MeshSDF, NeuralSDF, Tee  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--json")
+    a = ap.parse_args(argv)
+    tee = Tee()
+    neural = NeuralSDF.load(ROOT / "data" / "sdf" / "tee_2d.pt")
+    grid = GridSDF(tee, 256)
+    mesh = MeshSDF(ROOT / "data" / "meshes" / "tee.obj")
+    rows = []
+    for n in (10_000, 100_000, 1_000_000):
+        g = torch.Generator().manual_seed(0)
+        p2 = (torch.rand(n, 2, generator=g) * 2 - 1) * 0.1
+        p3 = torch.cat((p2.double(), torch.full((n, 1), 0.02, dtype=torch.float64)), -1)
+
+        def neural_vg():
+            x = p2.clone().requires_grad_(True)
+            d = neural(x)
+            torch.autograd.grad(d.sum(), x)
+
+        fns = {"analytic (Tee polygon)": lambda: tee.distance_and_gradient(p2),
+               "neural (autograd)": neural_vg,
+               "grid 256^2": lambda: grid.distance_and_gradient(p2),
+               "mesh (libigl, 3D)": lambda: mesh.distance_and_gradient(p3)}
+        reps = max(1, a.repeats if n < 1_000_000 else 3)
+        for name, ms in median_ms(fns, reps, warmup=1).items():
+            rows.append(dict(sdf=name, points=n, ms=round(ms, 3), points_per_s=round(n / ms * 1e3)))
+        if n == 10_000:
+            try:
+                import trimesh  # noqa: F401
+                import rtree  # noqa: F401
+
+                tm = mesh.mesh
+                pts = p3.numpy()
+                ms = median_ms({"t": lambda: trimesh.proximity.signed_distance(tm, pts)}, 1, warmup=0)["t"]
+                rows.append(dict(sdf="mesh (trimesh, 3D, value only)", points=n, ms=round(ms, 1),
+                                 points_per_s=round(n / ms * 1e3)))
+            except ImportError:
+                pass
+    print(f"machine: {machine()}")
+    print(f"{'sdf':<34} {'points':>9} {'ms':>10} {'M points/s':>11}")
+    for r in rows:
+        print(f"{r['sdf']:<34} {r['points']:>9} {r['ms']:>10.2f} {r['points_per_s'] / 1e6:>11.3f}")
+    if a.json:
+        write_json(a.json, rows)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
