@@ -261,3 +261,14 @@ def test_bad_points_raise():
 def test_base_class_is_abstract():
     with pytest.raises(NotImplementedError):
         SDF()(torch.zeros(1, 2))
+
+
+def test_winding_sign_with_vertices_on_the_query_ray():
+    # a star whose vertices lie exactly on y = 0: the half-open crossing rule must count them once
+    t = np.linspace(0, 2 * np.pi, 10, endpoint=False)
+    r = np.where(np.arange(10) % 2 == 0, 0.055, 0.025)
+    v = np.column_stack((r * np.cos(t), r * np.sin(t))) - np.array([0.003, 1e-18])
+    poly = Polygon(v)
+    p = torch.tensor([[-0.1, -1e-18], [0.1, -1e-18], [0.0, -1e-18]], dtype=D64)
+    d = poly(p)
+    assert d[0] > 0 and d[1] > 0 and d[2] < 0

@@ -85,3 +85,33 @@ def test_planner_overrides():
 
         make_planner(load_task(TASKS[0]), load_planner_config("mppi", ["mppi.bogus=1"]))
     assert apply_overrides({"a": {"b": 1}}, ["a.c=[1, 2]"]) == {"a": {"b": 1, "c": [1, 2]}}
+
+
+MESH_TASK = dict(BASE, object={"shape": "mesh", "path": "data/meshes/star.obj", "sdf": "exact", "height": 0.03},
+                 start={"object": [0, 0, 0], "robot": [-0.1, 0.0]})
+
+
+@pytest.mark.parametrize("kind", ["exact", "grid", "neural"])
+def test_mesh_task_sdfs_agree(kind, monkeypatch):
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    obj = dict(MESH_TASK["object"], sdf=kind)
+    if kind == "neural":
+        obj["checkpoint"] = "data/sdf/star_2d.pt"
+    t = task_from_dict(dict(MESH_TASK, object=obj))
+    exact = task_from_dict(MESH_TASK).object.sdf()
+    import torch
+
+    p = (torch.rand(4000, 2, dtype=torch.float64) * 2 - 1) * 0.07
+    d = t.object.sdf()(p).detach().double()
+    near = exact(p).abs() < 0.01
+    assert (d - exact(p)).abs()[near].mean() < 5e-4  # the body frame is the footprint's centroid in every case
+
+
+def test_mesh_task_errors(monkeypatch):
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    with pytest.raises(ConfigError, match="path 'nope.obj' does not exist"):
+        task_from_dict(dict(MESH_TASK, object=dict(MESH_TASK["object"], path="nope.obj")))
+    with pytest.raises(ConfigError, match="needs the field 'checkpoint'"):
+        task_from_dict(dict(MESH_TASK, object=dict(MESH_TASK["object"], sdf="neural")))
+    with pytest.raises(ConfigError, match="sdf must be one of"):
+        task_from_dict(dict(MESH_TASK, object=dict(MESH_TASK["object"], sdf="magic")))

@@ -26,7 +26,9 @@ ROBOTS = ("pusher", "cube_pusher", "xarm6")
 class ShapeSpec:
     """A planar footprint. ``box``: ``size`` (full sides, m); ``circle``: ``radius``; ``ellipse``:
     ``radii`` (semi-axes); ``polygon``: ``vertices`` (counter-clockwise, m, may be non-convex);
-    ``tee``: ``scale`` (m per Push-T pixel, default 0.001); ``mesh``: ``path`` (a later issue)."""
+    ``tee``: ``scale`` (m per Push-T pixel, default 0.001); ``mesh``: ``path`` to a mesh file whose
+    footprint at the table is the outline, with ``sdf``: ``exact`` (the footprint polygon), ``grid``
+    (a cached grid of it) or ``neural`` (a trained ``checkpoint``, see ``torchcontact train-sdf``)."""
 
     shape: str
     size: Optional[list[float]] = None
@@ -35,6 +37,8 @@ class ShapeSpec:
     vertices: Optional[list[list[float]]] = None
     scale: Optional[float] = None
     path: Optional[str] = None
+    sdf_kind: Optional[str] = None  # YAML key 'sdf' (see Task loading): exact | grid | neural
+    checkpoint: Optional[str] = None
     height: float = 0.05
 
     def __post_init__(self):
@@ -45,7 +49,12 @@ class ShapeSpec:
         if key and getattr(self, key) is None:
             raise ValueError(f"shape '{self.shape}' needs the field '{key}'")
         if self.shape == "mesh":
-            raise ValueError("shape 'mesh' is not supported yet: mesh SDFs arrive with the neural SDF issue")
+            if self.sdf_kind not in (None, "exact", "grid", "neural"):
+                raise ValueError(f"sdf must be one of exact, grid, neural, got {self.sdf_kind!r}")
+            if self.sdf_kind == "neural" and not self.checkpoint:
+                raise ValueError("sdf 'neural' needs the field 'checkpoint' (a file from torchcontact train-sdf)")
+            if not Path(self.path).is_file():
+                raise ValueError(f"path {self.path!r} does not exist")
         if not self.height > 0:
             raise ValueError(f"height must be > 0 m, got {self.height}")
         self.sdf()  # validates sizes, radii and vertices with the shape's own messages
@@ -60,7 +69,17 @@ class ShapeSpec:
         if self.shape == "polygon":
             v = np.asarray(self.vertices, dtype=np.float64)
             return v - polygon_centroid(v)
+        if self.shape == "mesh":
+            v = self._footprint().vertices.numpy()
+            return v - polygon_centroid(v)
         return None
+
+    def _footprint(self):
+        if getattr(self, "_fp", None) is None:
+            from .sdf.mesh import MeshSDF
+
+            self._fp = MeshSDF(self.path).footprint()
+        return self._fp
 
     def sdf(self) -> SDF:
         if self.shape == "box":
@@ -77,7 +96,29 @@ class ShapeSpec:
             except ValueError:
                 raise ValueError(f"vertices must be a list of [x, y] pairs, got {self.vertices!r}") from None
             return Polygon(self.polygon())
+        if self.shape == "mesh":
+            # the body frame sits at the footprint's centroid (the centre of mass)
+            c = polygon_centroid(self._footprint().vertices.numpy())
+            kind = self.sdf_kind or "exact"
+            if kind == "exact":
+                return Polygon(self.polygon())
+            if kind == "grid":
+                from .sdf.mesh import GridSDF
+
+                return GridSDF(Polygon(self.polygon()), 256)
+            from .sdf import Transformed
+            from .sdf.neural import NeuralSDF
+
+            model = NeuralSDF.load(self.checkpoint)
+            if model.dim != 2:
+                raise ValueError(f"checkpoint {self.checkpoint} is a {model.dim}D SDF; planar pushing needs a 2D one")
+            return Transformed(model, [-c[0], -c[1], 0.0])
         raise ValueError(f"no SDF for shape {self.shape!r}")
+
+    def exact_sdf(self) -> SDF:
+        """The footprint's exact SDF (a mesh's footprint polygon, whatever ``sdf`` the planner uses):
+        for the physics side, pressure and MuJoCo pads."""
+        return Polygon(self.polygon()) if self.shape == "mesh" else self.sdf()
 
     def outline(self, n: int = 64) -> np.ndarray:
         """Closed outline ``(n', 2)`` in the body frame, for drawing and meshing."""
@@ -114,12 +155,13 @@ class ObjectSpec(ShapeSpec):
     def pressure_radius(self) -> float:
         """tau_max / f_max of the footprint under uniform pressure: the mean distance of its area from
         the centroid, m (0.77 a for a square of half side a, 2R/3 for a disk)."""
-        lo, hi = self.sdf().bounds()
+        sdf = self.exact_sdf()
+        lo, hi = sdf.bounds()
         n = 200
         xs = torch.linspace(lo[0], hi[0], n, dtype=torch.float64)
         ys = torch.linspace(lo[1], hi[1], n, dtype=torch.float64)
         pts = torch.cartesian_prod(xs, ys)
-        inside = self.sdf()(pts) < 0
+        inside = sdf(pts) < 0
         return float(pts[inside].norm(dim=-1).mean())
 
 
@@ -226,13 +268,22 @@ class Task:
         return [Obstacle(o.sdf(), o.pose) for o in self.obstacles]
 
 
+def _rename_sdf_keys(data: dict) -> dict:
+    """The YAML key ``sdf`` (a field name the SDF method takes in Python) becomes ``sdf_kind``."""
+    for key in ("object",):
+        if isinstance(data.get(key), dict) and "sdf" in data[key]:
+            data[key] = dict(data[key])
+            data[key]["sdf_kind"] = data[key].pop("sdf")
+    return data
+
+
 def load_task(path) -> Task:
     """Load and validate a task YAML file."""
-    data = load_yaml(path)
-    data = dict(data)
+    data = _rename_sdf_keys(dict(load_yaml(path)))
     data.setdefault("source", str(path))
     return from_dict(Task, data, str(path))
 
 
 def task_from_dict(data: dict, src: str = "<dict>") -> Task:
+    data = _rename_sdf_keys(dict(data))
     return from_dict(Task, dict(data, source=data.get("source", src)), src)

@@ -99,4 +99,4 @@ class NeuralSDF(nn.Module, SDF):
             model.load_state_dict(sd)
         except RuntimeError as e:
             raise ValueError(f"checkpoint {path}: weights do not match the architecture {arch}: {e}") from None
-        return model
+        return model.eval().requires_grad_(False)  # for planning; call requires_grad_() to fine-tune

@@ -235,19 +235,21 @@ class Polygon(SDF):
         key = (ref.device, ref.dtype)
         if key not in self._cache:
             v = self.vertices.to(device=ref.device, dtype=ref.dtype)
-            e = torch.roll(v, -1, 0) - v
-            self._cache[key] = (v, e, (e * e).sum(-1))
+            vn = torch.roll(v, -1, 0)
+            e = vn - v
+            self._cache[key] = (v, e, (e * e).sum(-1), vn[:, 1])
         return self._cache[key]
 
     def _closest(self, points):
-        v, e, ee = self._tensors(points)
+        v, e, ee, wy = self._tensors(points)
         w = points[..., None, :] - v  # (..., V, 2)
         t = ((w * e).sum(-1) / ee).clamp(0, 1)
         b = w - e * t[..., None]
         dist2 = (b * b).sum(-1)
         # Winding number: +1 for upward crossings with p left of the edge, -1 for downward ones.
         py = points[..., None, 1]
-        vy, wy = v[:, 1], v[:, 1] + e[:, 1]
+        # the edge's end is the next vertex itself, not v + e: a vertex on the ray must count once
+        vy = v[:, 1]
         cross = e[:, 0] * w[..., 1] - e[:, 1] * w[..., 0]
         up = (vy <= py) & (wy > py) & (cross > 0)
         down = (vy > py) & (wy <= py) & (cross < 0)
@@ -267,7 +269,7 @@ class Polygon(SDF):
         bmin = torch.take_along_dim(b, idx[..., None], dim=-2).squeeze(-2)
         g = sign[..., None] * bmin / d.clamp_min(_EPS)
         # On the boundary itself (where the winding sign is arbitrary) use the edge's outward normal.
-        _, e, _ = self._tensors(points)
+        _, e, _, _ = self._tensors(points)
         en = torch.stack((e[:, 1], -e[:, 0]), -1)
         en = en / en.norm(dim=-1, keepdim=True)
         g = torch.where(d > 1e-12, g, en[idx.squeeze(-1)])

@@ -59,7 +59,7 @@ def support_pads(task: Task, n: int = 7) -> np.ndarray:
     """
     import torch
 
-    sdf = task.object.sdf()
+    sdf = task.object.exact_sdf()
     lo, hi = sdf.bounds()
     xs = np.linspace(lo[0], hi[0], n + 2)[1:-1]
     ys = np.linspace(lo[1], hi[1], n + 2)[1:-1]
