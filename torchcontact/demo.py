@@ -99,16 +99,3 @@ def main_mujoco(out: str = "out/demo", trials: int = 1, seed: int = 0, device: s
     gif = write_gif(frames, str(o / "push_box.gif")) if frames else None
     print(f"-> {o / 'results.json'}, {png}" + (f", {gif}" if gif else ""))
     return 0 if all(r["success"] for r in records) else 1
-
-
-def main(num_samples: int = 512, seed: int = 0, device: str = "cpu") -> int:
-    results, stats = run(num_samples=num_samples, seed=seed, device=device)
-    print(f"\npush_box, MPPI in the torch model: {stats['problems']} goals batched, K={stats['samples']}, "
-          f"{stats['steps']} control steps of 50 ms")
-    print(f"{'goal (x, y, theta)':>24} {'success':>8} {'t_goal s':>9} {'pos err m':>10} {'ang err rad':>12}")
-    for r in results:
-        print(f"{str(r['goal']):>24} {str(r['success']):>8} {r['time_to_goal']:>9.2f} "
-              f"{r['final_position_error']:>10.4f} {r['final_orientation_error']:>12.4f}")
-    print(f"planner latency per step (all goals): mean {stats['latency_ms_mean']:.1f} ms, "
-          f"p95 {stats['latency_ms_p95']:.1f} ms")
-    return 0 if all(r["success"] for r in results) else 1
