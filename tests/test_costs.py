@@ -71,8 +71,7 @@ def test_pushing_objective_terms_and_obstacles():
             "obstacle_penetration"} <= set(terms)
     for v in terms.values():
         assert v.shape == (2, 3) and torch.isfinite(v).all()
-    # the box ends 0.05 m from the obstacle's surface... within d_safe = 0.02 of it? No: only the
-    # pushing speed is fast, so the speed cap must be active while touching
+    # the pusher pushes at 0.3 m/s while touching, above v_near: the speed cap must be active
     assert (terms["speed"] > 0).all()
     # standing still beside an obstacle costs clearance; far away it does not
     near = torch.tensor([0.0, 0.0, 0.0, 0.2, 0.055]).expand(1, 1, 5)

@@ -1,6 +1,5 @@
 """Mesh ground truth (libigl) and the grid SDF: values against closed forms, signs on open meshes,
 gradients against autograd and finite differences, footprints, bad meshes."""
-import warnings
 
 import numpy as np
 import pytest

@@ -104,7 +104,6 @@ def test_warm_start_shifts_plan():
     mppi = make(num_samples=64)
     first = mppi.command(torch.tensor([[1.0, 0.0]])).plan.clone()
     mean_before = mppi.mean.clone()
-    mppi.cfg.iterations = 1
     shifted = mppi.spline.shift(mean_before)
     assert torch.allclose(shifted[:, :-1], mean_before[:, 1:]) and torch.allclose(shifted[:, -1], mean_before[:, -1])
     assert first.shape == (1, T, 1)

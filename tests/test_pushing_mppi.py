@@ -1,5 +1,4 @@
 """End to end in the torch model: batched MPPI pushes objects to goals."""
-import torch
 
 from torchcontact import demo
 

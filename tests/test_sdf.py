@@ -272,3 +272,12 @@ def test_winding_sign_with_vertices_on_the_query_ray():
     p = torch.tensor([[-0.1, -1e-18], [0.1, -1e-18], [0.0, -1e-18]], dtype=D64)
     d = poly(p)
     assert d[0] > 0 and d[1] > 0 and d[2] < 0
+
+
+def test_body_world_round_trip():
+    from torchcontact.geometry import body_to_world2d, world_to_body2d
+
+    p = random_points(50, 0.3)
+    pose = torch.tensor([0.2, -0.1, 2.5], dtype=D64)
+    assert torch.allclose(body_to_world2d(world_to_body2d(p, pose), pose), p)
+    assert torch.allclose(world_to_body2d(pose[:2], pose), torch.zeros(2, dtype=D64))

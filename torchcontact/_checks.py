@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-from typing import Sequence
 
 import torch
 
@@ -64,10 +63,3 @@ def check_last_dim(name: str, x: torch.Tensor, size: int, what: str = "") -> tor
     if x.ndim == 0 or x.shape[-1] != size:
         raise ValueError(f"{name} must have shape (..., {size}){what}, got {tuple(x.shape)}")
     return x
-
-
-def as_tuple_of(name: str, value, n: int) -> Sequence[float]:
-    """A scalar broadcast to ``n`` entries, or a length-``n`` sequence."""
-    if isinstance(value, (int, float)):
-        return (float(value),) * n
-    return check_vector(name, value, n)

@@ -32,17 +32,6 @@ def body_to_world2d(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
     return rotate2d(points, c, s) + pose[..., :2]
 
 
-def se3_inverse(T: torch.Tensor) -> torch.Tensor:
-    """Inverse of homogeneous transforms. ``T: (..., 4, 4) -> (..., 4, 4)``."""
-    R = T[..., :3, :3]
-    t = T[..., :3, 3:]
-    Rt = R.transpose(-1, -2)
-    top = torch.cat((Rt, -Rt @ t), dim=-1)
-    bottom = torch.zeros_like(T[..., 3:, :])
-    bottom[..., 3] = 1.0
-    return torch.cat((top, bottom), dim=-2)
-
-
 def world_to_body3d(points: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
     """World points into the frame of pose ``T`` (body-to-world). ``points: (..., 3), T: (..., 4, 4) -> (..., 3)``."""
     R = T[..., :3, :3]

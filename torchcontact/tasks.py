@@ -6,7 +6,6 @@ re-centred at their centroid when loaded.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -14,9 +13,9 @@ from typing import Optional
 import numpy as np
 import torch
 
-from .config import ConfigError, from_dict, load_yaml
+from .config import from_dict, load_yaml
 from .dynamics import LimitSurface, PlanarPushing, Pusher
-from .sdf import SDF, Box2D, Circle, Ellipse, Polygon, Tee, tee_vertices
+from .sdf import SDF, Box2D, Circle, Ellipse, Polygon, Tee
 
 SHAPES = ("box", "circle", "ellipse", "polygon", "tee", "mesh")
 ROBOTS = ("pusher", "cube_pusher", "xarm6")
@@ -65,7 +64,7 @@ class ShapeSpec:
             a, b = self.size[0] / 2, self.size[1] / 2
             return np.array([[-a, -b], [a, -b], [a, b], [-a, b]])
         if self.shape == "tee":
-            return tee_vertices(*(tuple(s * (self.scale or 0.001) / 0.001 for s in v) for v in ((0.12, 0.03), (0.03, 0.09))))
+            return self.sdf().vertices.numpy()  # the Tee's own outline, about its centroid
         if self.shape == "polygon":
             v = np.asarray(self.vertices, dtype=np.float64)
             return v - polygon_centroid(v)

@@ -68,11 +68,6 @@ class Pusher:
                 pts.add((round(p[0], 12), round(p[1], 12)))
         return Pusher(rho, tuple(sorted(pts)), "cube", h)
 
-    @property
-    def extent(self) -> float:
-        """Distance from the pusher's centre to its farthest point, m."""
-        return max(math.hypot(*o) for o in self.offsets) + self.radius
-
 
 class PlanarPushing:
     """Quasi-static pusher-slider dynamics; see the module docstring for state and control."""

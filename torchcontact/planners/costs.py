@@ -5,7 +5,7 @@ per-step cost ``(..., T)``; the objective sums over time and applies the weights
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import torch

@@ -9,7 +9,6 @@ trimesh's signed_distance (which also needs rtree and signs inside positive).
 from __future__ import annotations
 
 import hashlib
-import math
 import warnings
 from pathlib import Path
 

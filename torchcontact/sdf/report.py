@@ -2,7 +2,6 @@
 ``torchcontact sdf-report`` prints."""
 from __future__ import annotations
 
-import math
 
 import torch
 
