@@ -2,7 +2,7 @@
 
     python benchmarks/sdf_throughput.py [--repeats 5] [--json out.json]
 
-The Push-T block: analytic ``Tee`` (polygon), the trained ``data/sdf/tee_2d.pt``, a 256^2
+The Push-T block: analytic ``Tee`` (polygon), the trained ``data/sdf/tee_2d.pt`` and ``tee_3d.pt``, a 256^2
 ``GridSDF`` of it, and exact mesh distances of ``data/meshes/tee.obj`` (libigl, and trimesh's
 ``signed_distance`` at 1e4 points when rtree is installed). Median of the repeats.
 """
@@ -29,6 +29,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     tee = Tee()
     neural = NeuralSDF.load(ROOT / "data" / "sdf" / "tee_2d.pt")
+    neural3 = NeuralSDF.load(ROOT / "data" / "sdf" / "tee_3d.pt")
     grid = GridSDF(tee, 256)
     mesh = MeshSDF(ROOT / "data" / "meshes" / "tee.obj")
     rows = []
@@ -37,13 +38,10 @@ def main(argv=None):
         p2 = (torch.rand(n, 2, generator=g) * 2 - 1) * 0.1
         p3 = torch.cat((p2.double(), torch.full((n, 1), 0.02, dtype=torch.float64)), -1)
 
-        def neural_vg():
-            x = p2.clone().requires_grad_(True)
-            d = neural(x)
-            torch.autograd.grad(d.sum(), x)
-
+        p3f = p3.float()
         fns = {"analytic (Tee polygon)": lambda: tee.distance_and_gradient(p2),
-               "neural (autograd)": neural_vg,
+               "neural 2D (autograd)": lambda: neural.distance_and_gradient(p2),
+               "neural 3D (autograd)": lambda: neural3.distance_and_gradient(p3f),
                "grid 256^2": lambda: grid.distance_and_gradient(p2),
                "mesh (libigl, 3D)": lambda: mesh.distance_and_gradient(p3)}
         reps = max(1, a.repeats if n < 1_000_000 else 3)

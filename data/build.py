@@ -1,7 +1,8 @@
 """Regenerate data/meshes (every task shape plus shapes no primitive describes) and data/sdf
-(a trained 2D footprint checkpoint for each). One command, deterministic for the seed:
+(a trained 2D footprint checkpoint and a 3D checkpoint for each). One command, deterministic for
+the seed on one machine:
 
-    python data/build.py [--steps 800] [--seed 0] [--meshes-only]
+    python data/build.py [--dims 2,3] [--seed 0] [--meshes-only]
 """
 from __future__ import annotations
 
@@ -58,7 +59,8 @@ def shapes() -> dict[str, trimesh.Trimesh]:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--steps", type=int, default=800)
+    p.add_argument("--dims", default="2,3", help="which checkpoints to train: 2, 3 or 2,3")
+    p.add_argument("--steps", type=int, default=None, help="default: 800 in 2D, 1500 in 3D")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--meshes-only", action="store_true")
     a = p.parse_args(argv)
@@ -73,17 +75,21 @@ def main(argv=None):
         from torchcontact.sdf.report import accuracy
         from training.train_sdf import ground_truth, train
 
-        gt, surface, h = ground_truth(str(path), 2, seed=a.seed)
-        model = train(gt, surface, steps=a.steps, seed=a.seed, progress=False)
-        acc = accuracy(model, gt, surface)
-        model.meta.update(shape=name, mesh_hash=h, source=f"data/meshes/{name}.obj", accuracy=acc)
-        model.save(HERE / "sdf" / f"{name}_2d.pt")
-        summary[name] = dict(seconds=model.meta["training"]["seconds"], **acc)
-        print(f"{name:10s} {summary[name]['seconds']:6.1f} s  MAE near {acc['mae_near_mm']:.3f} mm  sign "
-              f"{100 * acc['sign_accuracy']:.3f} %  normal median {acc['normal_error_median_deg']:.2f} deg  "
-              f"chamfer {acc['chamfer_mm']:.3f} mm", flush=True)
+        for dim in (int(d) for d in a.dims.split(",")):
+            gt, surface, h = ground_truth(str(path), dim, seed=a.seed)
+            model = train(gt, surface, steps=a.steps, seed=a.seed, progress=False)
+            acc = accuracy(model, gt, surface)
+            model.meta.update(shape=name, mesh_hash=h, source=f"data/meshes/{name}.obj", accuracy=acc)
+            key = f"{name}_{dim}d"
+            model.save(HERE / "sdf" / f"{key}.pt")
+            summary[key] = dict(seconds=model.meta["training"]["seconds"], **acc)
+            print(f"{key:12s} {summary[key]['seconds']:6.1f} s  MAE near {acc['mae_near_mm']:.3f} mm  sign "
+                  f"{100 * acc['sign_accuracy']:.3f} %  normal median {acc['normal_error_median_deg']:.2f} deg  "
+                  f"chamfer {acc['chamfer_mm']:.3f} mm", flush=True)
     if summary:
-        (HERE / "sdf" / "summary.json").write_text(json.dumps(summary, indent=1))
+        old = json.loads((HERE / "sdf" / "summary.json").read_text()) if (HERE / "sdf" / "summary.json").exists() else {}
+        old = {k: v for k, v in old.items() if k.endswith(("_2d", "_3d"))}  # drop entries of the old layout
+        (HERE / "sdf" / "summary.json").write_text(json.dumps({**old, **summary}, indent=1))
 
 
 if __name__ == "__main__":

@@ -32,9 +32,26 @@ def _sampler(gt: SDF, surface: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
     return draw
 
 
-def train(gt: SDF, surface: torch.Tensor, steps: int = 800, seed: int = 0, batch: int = 4096, lr: float = 3e-3,
+def default_arch(dim: int) -> dict:
+    """The architecture ``train`` uses unless told otherwise: a multiresolution grid and a 2 x 32 MLP.
+
+    3D grids stop at 48 cells per axis so a checkpoint (grids stored as float16) stays under 1 MB.
+    """
+    if dim == 2:
+        return dict(encoding="grid", hidden=32, layers=2, levels=8, features=2, base_resolution=8, finest_resolution=128,
+                    activation="silu")
+    return dict(encoding="grid", hidden=32, layers=2, levels=7, features=2, base_resolution=6, finest_resolution=48,
+                activation="silu")
+
+
+DEFAULT_STEPS = {2: 800, 3: 1500}  # about 15 s and 55 s on 2 CPU cores for a 10 cm shape
+
+
+def train(gt: SDF, surface: torch.Tensor, steps: int | None = None, seed: int = 0, batch: int = 4096, lr: float = 1e-2,
           delta: float = 0.05, eikonal: float = 0.05, normal: float = 0.05, progress: bool = True, **arch) -> NeuralSDF:
-    """``surface``: points on the ground truth's surface ``(N, dim)`` float64, m."""
+    """``surface``: points on the ground truth's surface ``(N, dim)`` float64, m. ``steps`` defaults
+    to ``DEFAULT_STEPS[dim]``; ``arch`` overrides :func:`default_arch`."""
+    steps = DEFAULT_STEPS[gt.dim] if steps is None else int(steps)
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
     lo, hi = (torch.tensor(b, dtype=torch.float64) for b in gt.bounds())
@@ -43,7 +60,7 @@ def train(gt: SDF, surface: torch.Tensor, steps: int = 800, seed: int = 0, batch
     centre = ((lo + hi) / 2).float()
     scale = float((hi - lo).max() / 2)
     lo, hi = centre.double() - scale, centre.double() + scale  # sample the whole box the network sees
-    model = NeuralSDF(dim=gt.dim, centre=centre, scale=scale, seed=seed, **arch)
+    model = NeuralSDF(dim=gt.dim, centre=centre, scale=scale, seed=seed, **{**default_arch(gt.dim), **arch})
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=lr * 0.02)
     draw = _sampler(gt, surface, lo, hi, g)
@@ -91,7 +108,7 @@ def main(argv=None):
     p.add_argument("mesh")
     p.add_argument("--out", required=True)
     p.add_argument("--dim", type=int, default=2, choices=(2, 3))
-    p.add_argument("--steps", type=int, default=800)
+    p.add_argument("--steps", type=int, default=None, help="default: 800 in 2D, 1500 in 3D")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     torch.set_num_threads(max(1, torch.get_num_threads()))

@@ -168,6 +168,27 @@ def _simplify(xy: np.ndarray, tol: float = 1e-7) -> np.ndarray:
     return np.asarray(keep)
 
 
+def _cell_polynomials(values: torch.Tensor) -> torch.Tensor:
+    """Per-cell coefficients of the bilinear / trilinear interpolant in the cell's local coordinates.
+
+    ``values: (r0+1, ..., r_{d-1}+1)`` grid samples -> ``(r0 * ... * r_{d-1}, 2^d)``, so a query reads
+    one row instead of 2^d corners. 2D order: 1, fx, fy, fx fy; 3D: 1, fx, fy, fz, fx fy, fx fz, fy fz,
+    fx fy fz.
+    """
+    if values.dim() == 2:
+        v00, v10, v01, v11 = values[:-1, :-1], values[1:, :-1], values[:-1, 1:], values[1:, 1:]
+        c = (v00, v10 - v00, v01 - v00, v11 - v10 - v01 + v00)
+    else:
+        v = {(i, j, k): values[i:values.shape[0] - 1 + i, j:values.shape[1] - 1 + j, k:values.shape[2] - 1 + k]
+             for i in (0, 1) for j in (0, 1) for k in (0, 1)}
+        c = (v[0, 0, 0], v[1, 0, 0] - v[0, 0, 0], v[0, 1, 0] - v[0, 0, 0], v[0, 0, 1] - v[0, 0, 0],
+             v[1, 1, 0] - v[1, 0, 0] - v[0, 1, 0] + v[0, 0, 0],
+             v[1, 0, 1] - v[1, 0, 0] - v[0, 0, 1] + v[0, 0, 0],
+             v[0, 1, 1] - v[0, 1, 0] - v[0, 0, 1] + v[0, 0, 0],
+             v[1, 1, 1] - v[1, 1, 0] - v[1, 0, 1] - v[0, 1, 1] + v[1, 0, 0] + v[0, 1, 0] + v[0, 0, 1] - v[0, 0, 0])
+    return torch.stack(c, dim=-1).reshape(-1, len(c))
+
+
 class GridSDF(SDF):
     """Any SDF sampled on a regular grid, evaluated by bilinear (2D) or trilinear (3D) interpolation.
 
@@ -198,64 +219,66 @@ class GridSDF(SDF):
         vals = torch.cat([sdf(pts[i:i + chunk]).detach() for i in range(0, len(pts), chunk)])
         self.values = vals.reshape(tuple(r + 1 for r in res))
         self.cell = (self.hi - self.lo) / torch.tensor(res, dtype=torch.float64)
+        self.coef = _cell_polynomials(self.values)
         self.convex = sdf.convex
         self._cache: dict = {}
 
     def _t(self, ref):
         key = (ref.device, ref.dtype)
         if key not in self._cache:
-            self._cache[key] = tuple(x.to(ref) for x in (self.values, self.lo, self.hi, self.cell))
+            strides = torch.tensor([int(np.prod(self.res[a + 1:])) for a in range(self.dim)], device=ref.device)
+            self._cache[key] = (self.coef.to(ref), self.lo.to(ref), self.hi.to(ref), self.cell.to(ref),
+                                torch.tensor(self.res, device=ref.device) - 1, strides)
         return self._cache[key]
 
-    def _locate(self, points):
-        values, lo, hi, cell = self._t(points)
-        q = torch.maximum(torch.minimum(points, hi), lo)
-        outside = (points - q).norm(dim=-1)
-        u = (q - lo) / cell
-        res = torch.tensor(self.res, device=points.device)
-        i = u.floor().long().clamp(min=torch.zeros_like(res), max=res - 1)
-        f = u - i.to(u.dtype)
-        return values, cell, i, f, outside, q, points - q
-
-    def _corner(self, values, i, offs):
-        idx = i + torch.tensor(offs, device=i.device)
+    def _eval(self, cols, grad: bool):
+        """``cols``: dim coordinate tensors ``(...)`` -> value, [gradient components]."""
+        coef, lo, hi, cell, last, strides = self._t(cols[0])
+        f, flat, excess = [], 0, []
+        for a, x in enumerate(cols):
+            q = x.clamp(lo[a], hi[a])
+            excess.append(x - q)
+            u = (q - lo[a]) / cell[a]
+            i = u.floor().clamp(max=last[a])
+            f.append(u - i)
+            flat = flat + i.long() * strides[a]
+        c = coef[flat]  # one gather of the cell's polynomial coefficients, (..., 2^dim)
+        s2 = sum(e * e for e in excess)
+        outside = torch.where(s2 > 0, torch.sqrt(s2.clamp_min(1e-30)), 0.0)  # autograd-safe at 0
         if self.dim == 2:
-            return values[idx[..., 0], idx[..., 1]]
-        return values[idx[..., 0], idx[..., 1], idx[..., 2]]
+            fx, fy = f
+            b_y = c[..., 1] + c[..., 3] * fy  # d(phi)/d(fx)
+            value = c[..., 0] + c[..., 2] * fy + fx * b_y + outside
+            if not grad:
+                return (value,)
+            partial = (b_y, c[..., 2] + c[..., 3] * fx)
+        else:
+            fx, fy, fz = f
+            # phi = c0 + c1 fx + c2 fy + c3 fz + c4 fx fy + c5 fx fz + c6 fy fz + c7 fx fy fz
+            px = c[..., 1] + c[..., 4] * fy + c[..., 5] * fz + c[..., 7] * fy * fz
+            value = c[..., 0] + c[..., 2] * fy + c[..., 3] * fz + c[..., 6] * fy * fz + fx * px + outside
+            if not grad:
+                return (value,)
+            partial = (px, c[..., 2] + c[..., 4] * fx + c[..., 6] * fz + c[..., 7] * fx * fz,
+                       c[..., 3] + c[..., 5] * fx + c[..., 6] * fy + c[..., 7] * fx * fy)
+        # outside the box the value is interp(clamp(p)) + |p - clamp(p)|: clamped axes lose the
+        # interpolant's slope and gain the distance's
+        inv = 1.0 / outside.clamp_min(1e-12)
+        grads = tuple(torch.where(e != 0, e * inv, g / cell[a]) for a, (g, e) in enumerate(zip(partial, excess)))
+        return (value, *grads)
 
     def _distance(self, points):
-        values, cell, i, f, outside, _, _ = self._locate(points)
-        out = torch.zeros_like(outside)
-        for offs in np.ndindex(*(2,) * self.dim):
-            w = torch.ones_like(outside)
-            for a, o in enumerate(offs):
-                w = w * (f[..., a] if o else 1 - f[..., a])
-            out = out + w * self._corner(values, i, offs)
-        return out + outside
+        return self._eval(points.unbind(-1), grad=False)[0]
 
     def distance_and_gradient(self, points):
         check_points("points", points, self.dim)
-        values, cell, i, f, outside, q, d_out = self._locate(points)
-        out = torch.zeros_like(outside)
-        grad = torch.zeros_like(points)
-        for offs in np.ndindex(*(2,) * self.dim):
-            v = self._corner(values, i, offs)
-            ws = [f[..., a] if o else 1 - f[..., a] for a, o in enumerate(offs)]
-            w = ws[0]
-            for x in ws[1:]:
-                w = w * x
-            out = out + w * v
-            for a, o in enumerate(offs):
-                others = torch.ones_like(outside)
-                for b, x in enumerate(ws):
-                    if b != a:
-                        others = others * x
-                grad[..., a] = grad[..., a] + (1.0 if o else -1.0) * others * v / cell[a]
-        # outside the box the value is interp(clamp(p)) + |p - clamp(p)|: clamped axes lose the
-        # interpolant's slope and gain the distance's
-        clamped = d_out != 0
-        g_out = d_out / outside.clamp_min(1e-12)[..., None]
-        return out + outside, torch.where(clamped, 0.0, grad) + g_out
+        value, *grads = self._eval(points.unbind(-1), grad=True)
+        return value, torch.stack(grads, dim=-1)
+
+    def distance_and_gradient_xy(self, x, y):
+        if self.dim != 2:
+            raise ValueError(f"distance_and_gradient_xy needs a 2D SDF, this GridSDF is {self.dim}D")
+        return self._eval((x, y), grad=True)
 
     def bounds(self):
         return tuple(self.lo.tolist()), tuple(self.hi.tolist())

@@ -1,4 +1,5 @@
-"""A learned SDF: Fourier features and a small MLP, trained by ``training/`` to fit a ground truth.
+"""A learned SDF: a small MLP on a multiresolution grid encoding (or on Fourier features), trained
+by ``training/`` to fit a ground truth.
 
 Checkpoints carry their metadata (shape, bounds and scale, source-mesh hash, architecture,
 training settings, accuracy) and loading validates it.
@@ -13,53 +14,117 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from .._checks import check_points
 from .base import SDF
 
 FORMAT = "torchcontact.NeuralSDF/1"
 _ARCH_KEYS = ("dim", "hidden", "layers", "frequencies", "sigma", "seed")
+ENCODINGS = ("grid", "fourier")
+# SiLU is about 5x cheaper than softplus on a CPU (forward and backward) and fits as well here
+ACTIVATIONS = {"softplus": lambda: nn.Softplus(beta=100), "silu": nn.SiLU}
+# Value-and-gradient queries run in blocks of this many points: the activations of a block stay in
+# cache, which on a CPU is 2-3x faster at 1e6 points than one pass through main memory.
+QUERY_BLOCK = 1 << 16
+
+
+def grid_resolutions(levels: int, base: int, finest: int) -> list[int]:
+    """Cells per axis of each level, geometric from ``base`` to ``finest``."""
+    if levels == 1:
+        return [int(base)]
+    g = (finest / base) ** (1.0 / (levels - 1))
+    return [int(round(base * g ** i)) for i in range(levels)]
 
 
 class NeuralSDF(nn.Module, SDF):
-    """phi(x) = scale * MLP([x_n, sin(2 pi B x_n), cos(2 pi B x_n)]) with x_n = (x - centre) / scale.
+    """phi(x) = scale * MLP([x_n, encoding(x_n)]) with x_n = (x - centre) / scale in [-1, 1]^dim.
 
-    ``B`` is a fixed Gaussian matrix (``frequencies`` rows, std ``sigma``) drawn from ``seed``; the
-    network sees the box ``centre +- scale``, and outside it the value grows with the distance to it.
+    ``encoding="grid"`` (the default): ``levels`` dense grids of learned ``features``-vectors, from
+    ``base_resolution`` to ``finest_resolution`` cells per axis, each read by bilinear / trilinear
+    interpolation (Instant-NGP's multiresolution encoding without the hash: the grids are small in
+    2D and moderate in 3D). The coarse levels carry the far field, the fine ones sharp corners, so the
+    MLP after them can be small and fast. ``encoding="fourier"``: ``[sin, cos](2 pi B x_n)`` with a
+    fixed Gaussian ``B`` (``frequencies`` rows, std ``sigma``) drawn from ``seed``.
+    The network sees the box ``centre +- scale``; outside it the value grows with the distance to it.
     ``points: (..., dim) m -> (...) m``; gradients and normals by autograd.
     """
 
     def __init__(self, dim: int = 2, hidden: int = 64, layers: int = 3, frequencies: int = 32, sigma: float = 2.0,
-                 centre=None, scale: float = 0.1, seed: int = 0, meta: dict | None = None):
+                 centre=None, scale: float = 0.1, seed: int = 0, meta: dict | None = None, encoding: str = "fourier",
+                 levels: int = 8, features: int = 2, base_resolution: int = 8, finest_resolution: int = 128,
+                 activation: str = "softplus"):
         nn.Module.__init__(self)
         if dim not in (2, 3):
             raise ValueError(f"dim must be 2 or 3, got {dim!r}")
+        if encoding not in ENCODINGS:
+            raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, got {activation!r}")
         self.dim = dim
+        self.encoding = encoding
         self.arch = dict(dim=dim, hidden=int(hidden), layers=int(layers), frequencies=int(frequencies),
-                         sigma=float(sigma), seed=int(seed))
+                         sigma=float(sigma), seed=int(seed), encoding=encoding, activation=activation)
         g = torch.Generator().manual_seed(int(seed))
-        self.register_buffer("B", torch.randn(frequencies, dim, generator=g) * sigma)
         self.register_buffer("centre", torch.zeros(dim) if centre is None else torch.as_tensor(centre, dtype=torch.float32))
         self.register_buffer("scale", torch.tensor(float(scale)))
-        width = dim + 2 * frequencies
+        if encoding == "fourier":
+            self.register_buffer("B", torch.randn(frequencies, dim, generator=g) * sigma)
+            width = dim + 2 * frequencies
+        else:
+            if min(levels, features, base_resolution) < 1 or finest_resolution < base_resolution:
+                raise ValueError(f"grid encoding needs levels, features, base_resolution >= 1 and finest_resolution "
+                                 f">= base_resolution, got {levels}, {features}, {base_resolution}, {finest_resolution}")
+            self.arch.update(levels=int(levels), features=int(features), base_resolution=int(base_resolution),
+                             finest_resolution=int(finest_resolution))
+            # small uniform init, as Instant-NGP: the MLP starts from a nearly constant encoding
+            self.grids = nn.ParameterList(
+                nn.Parameter((torch.rand(1, features, *(r + 1,) * dim, generator=g) * 2 - 1) * 1e-4)
+                for r in grid_resolutions(levels, base_resolution, finest_resolution))
+            width = dim + levels * features
         mods: list[nn.Module] = []
         for _ in range(layers):
-            mods += [nn.Linear(width, hidden), nn.Softplus(beta=100)]
+            mods += [nn.Linear(width, hidden), ACTIVATIONS[activation]()]
             width = hidden
         mods.append(nn.Linear(width, 1))
         self.net = nn.Sequential(*mods)
         self.meta = dict(meta or {})
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        x = (points.to(self.B.dtype) - self.centre) / self.scale
+        x = (points.to(self.centre.dtype) - self.centre) / self.scale
         # Beyond the trained box [-1, 1]^d the network would extrapolate its Fourier features; use
         # phi(clamp(x)) + |x - clamp(x)| instead: positive, growing, never an underestimate.
         xc = x.clamp(-1.0, 1.0)
-        z = 2 * math.pi * xc @ self.B.T
-        h = torch.cat((xc, torch.sin(z), torch.cos(z)), dim=-1)
-        out = self.net(h).squeeze(-1) + (x - xc).norm(dim=-1)
+        out = self.net(torch.cat((xc, self._encode(xc)), dim=-1)).squeeze(-1) + (x - xc).norm(dim=-1)
         return (out * self.scale).to(points.dtype)
+
+    def _encode(self, xc: torch.Tensor) -> torch.Tensor:
+        """``xc: (..., dim)`` in [-1, 1] -> ``(..., width - dim)``."""
+        if self.encoding == "fourier":
+            z = 2 * math.pi * xc @ self.B.T
+            return torch.cat((torch.sin(z), torch.cos(z)), dim=-1)
+        lead = xc.shape[:-1]
+        n = xc[..., 0].numel()
+        # grid_sample reads (x, y[, z]) as (last, second-last[, third-last]) grid axis; the grids are
+        # learned, so any fixed axis order is fine
+        g = xc.reshape((1, 1, n, self.dim) if self.dim == 2 else (1, 1, 1, n, self.dim))
+        feats = [torch.nn.functional.grid_sample(G, g, mode="bilinear", padding_mode="border", align_corners=True)
+                 .reshape(G.shape[1], n) for G in self.grids]
+        return torch.cat(feats, dim=0).T.reshape(*lead, -1)
 
     def _distance(self, points):
         return self.forward(points)
+
+    def distance_and_gradient(self, points):
+        """``points: (..., dim) m -> (distance (...) m, gradient (..., dim))``, by autograd.
+
+        Without a graph to keep, large queries run in blocks of ``QUERY_BLOCK`` points (cache reuse).
+        """
+        check_points("points", points, self.dim)
+        n = points[..., 0].numel()
+        if (points.requires_grad and torch.is_grad_enabled()) or n <= QUERY_BLOCK:
+            return self.autograd_distance_and_gradient(points)
+        flat = points.reshape(n, self.dim)
+        d, g = zip(*(self.autograd_distance_and_gradient(flat[i:i + QUERY_BLOCK]) for i in range(0, n, QUERY_BLOCK)))
+        return torch.cat(d).reshape(points.shape[:-1]), torch.cat(g).reshape(points.shape)
 
     def bounds(self):
         lo, hi = self.meta.get("bounds", ([-1.0] * self.dim, [1.0] * self.dim))
@@ -67,11 +132,14 @@ class NeuralSDF(nn.Module, SDF):
 
     # --- checkpoints ----------------------------------------------------------------------------
     def save(self, path) -> None:
-        """Write atomically: a temporary file beside ``path``, then rename."""
+        """Write atomically: a temporary file beside ``path``, then rename. Grid features as float16."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        blob = {"format": FORMAT, "arch": self.arch, "meta": self.meta,
-                "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()}}
+        # grid features are stored as float16 (a 3D grid would not fit in 1 MB otherwise; the
+        # rounding changes distances by well under a micrometre on the shipped shapes)
+        sd = {k: (v.detach().cpu().half() if k.startswith("grids.") else v.detach().cpu())
+              for k, v in self.state_dict().items()}
+        blob = {"format": FORMAT, "arch": self.arch, "meta": self.meta, "state_dict": sd}
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
         os.close(fd)
         torch.save(blob, tmp)
@@ -94,7 +162,10 @@ class NeuralSDF(nn.Module, SDF):
         if missing:
             raise ValueError(f"checkpoint {path}: architecture lacks {missing}")
         sd = blob["state_dict"]
-        model = cls(**arch, centre=sd["centre"], scale=float(sd["scale"]), meta=blob.get("meta", {}))
+        try:
+            model = cls(**arch, centre=sd["centre"], scale=float(sd["scale"]), meta=blob.get("meta", {}))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"checkpoint {path}: unsupported architecture {arch} (from another version?): {e}") from None
         try:
             model.load_state_dict(sd)
         except RuntimeError as e:
