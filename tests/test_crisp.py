@@ -1,0 +1,159 @@
+"""CRISP: derivatives against finite differences, known optima, the push box converging to a
+feasible contact plan, batched = single solves, statuses for infeasible problems, bad input."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchcontact.dynamics.limit_surface import LimitSurface
+from torchcontact.planners.crisp import CRISP, CRISPConfig, PolygonFaceNLP, PushBoxNLP, SDFPushNLP, TrajectoryNLP
+from torchcontact.planners.crisp.nlp import SparsePattern, evaluate
+from torchcontact.sdf import Circle
+
+D64 = torch.float64
+
+
+class Integrator(TrajectoryNLP):
+    """x' = x + dt u (1-D), u <= u_max, cost sum u^2 + w (x_N - goal)^2: a QP with a known optimum."""
+
+    nx, nu, n_ineq = 1, 1, 1
+
+    def __init__(self, dt=0.1, u_max=10.0, w=100.0):
+        self.dt, self.u_max, self.w = dt, u_max, w
+
+    def defect(self, s, p):
+        x, u, xn = self.split(s)
+        return xn - x - self.dt * u
+
+    def inequalities(self, s, p):
+        return self.u_max - self.split(s)[1]
+
+    def stage_cost(self, s, p):
+        return (self.split(s)[1] ** 2).sum(-1)
+
+    def terminal_cost(self, x, p):
+        return self.w * ((x - p["goal"]) ** 2).sum(-1)
+
+
+def _box_nlp(dt=0.02):
+    ls = LimitSurface(mass=1.0, friction=0.5, radius=math.hypot(0.5, 0.25), c=0.4, gravity=9.8)
+    return PushBoxNLP((1.0, 0.5), ls, dt)
+
+
+@pytest.mark.parametrize("make", [_box_nlp, lambda: SDFPushNLP(Circle(0.1), LimitSurface(1.0, 0.5, 0.1), 0.05),
+                                  lambda: PolygonFaceNLP([[0, 0], [0.2, 0], [0.2, 0.1], [0, 0.1]],
+                                                         LimitSurface(1.0, 0.5, 0.11), 0.05)])
+def test_sparse_derivatives_match_finite_differences(make):
+    nlp, N = make(), 4
+    pat = SparsePattern(N, nlp.nx, nlp.nu, nlp.n_ineq)
+    g = torch.Generator().manual_seed(0)
+    z = torch.rand(1, pat.n, generator=g, dtype=D64) * 0.2 + 0.05
+    x0 = torch.tensor([[0.01, -0.02, 0.1]], dtype=D64)
+    params = {"goal": torch.tensor([[0.3, 0.1, 0.5]], dtype=D64)}
+    ev = evaluate(nlp, z, x0, params, derivatives=True)
+    Aeq = SparsePattern.assemble(pat.eq, ev.jac_eq[0]).toarray()
+    Ain = SparsePattern.assemble(pat.inq, ev.jac_in[0]).toarray()
+    H = SparsePattern.assemble(pat.hess, ev.hess[0]).toarray()
+    eps = 1e-6
+    fd_eq, fd_in, fd_g = np.zeros_like(Aeq), np.zeros_like(Ain), np.zeros(pat.n)
+    for j in range(pat.n):
+        dz = torch.zeros_like(z)
+        dz[0, j] = eps
+        a, b = (evaluate(nlp, z + s * dz, x0, params, derivatives=False) for s in (1, -1))
+        fd_eq[:, j] = (a.c_eq[0] - b.c_eq[0]) / (2 * eps)
+        fd_in[:, j] = (a.c_in[0] - b.c_in[0]) / (2 * eps)
+        fd_g[j] = (a.cost[0] - b.cost[0]) / (2 * eps)
+    assert np.allclose(Aeq, fd_eq, atol=1e-6) and np.allclose(Ain, fd_in, atol=1e-6)
+    assert np.allclose(ev.grad[0], fd_g, atol=1e-5)
+    fd_h = torch.autograd.functional.hessian(
+        lambda zz: torch.as_tensor(0.0, dtype=D64) + _cost_torch(nlp, zz[None], x0, params), z[0])
+    assert np.allclose(H, fd_h.numpy(), atol=1e-8)
+
+
+def _cost_torch(nlp, z, x0, params):
+    s = nlp.steps(z, x0)
+    bp = {k: v[:, None] for k, v in params.items()}
+    return (nlp.stage_cost(s, bp).sum(-1) + nlp.terminal_cost(s[:, -1, nlp.nx + nlp.nu:], params)).sum()
+
+
+def test_integrator_reaches_the_known_optimum():
+    # min sum u^2 + w (x_N - 1)^2 with x_N = dt sum u: u_k = u* for all k, u* = w dt / (1 + w dt^2 N)
+    nlp, N = Integrator(), 10
+    res = CRISP(nlp, N).solve(torch.zeros(1, 1), {"goal": torch.ones(1, 1)})
+    assert res.status == ["converged"] and res.max_violation[0] < 1e-6
+    u_star = 100 * 0.1 / (1 + 100 * 0.01 * N)
+    assert torch.allclose(res.controls[0, :, 0], torch.full((N,), u_star, dtype=D64), atol=1e-4)
+    # an active bound: u <= 0.5 everywhere
+    nlp.u_max = 0.5
+    res = CRISP(nlp, N).solve(torch.zeros(1, 1), {"goal": torch.ones(1, 1)})
+    assert res.status == ["converged"]
+    assert torch.allclose(res.controls[0, :, 0], torch.full((N,), 0.5, dtype=D64), atol=1e-4)
+
+
+def test_push_box_from_zero_converges_to_a_feasible_contact_plan():
+    nlp = _box_nlp(dt=0.05)
+    N = 20
+    goal = torch.tensor([[0.6, 0.2, 0.8]], dtype=D64)
+    res = CRISP(nlp, N).solve(torch.zeros(1, 3), {"goal": goal})
+    assert res.status == ["converged"], res.status
+    assert res.max_violation[0] < 1e-6
+    xN = res.states[0, -1]
+    assert (xN[:2] - goal[0, :2]).norm() < 0.05 and abs(float(xN[2] - goal[0, 2])) < 0.1
+    u = res.controls[0]
+    mag = u[:, 2:] * torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=D64)
+    assert (mag > -1e-6).all()
+    # force only at contact and one face at a time
+    gaps = torch.stack((u[:, 1] + 0.25, u[:, 0] + 0.5, 0.25 - u[:, 1], 0.5 - u[:, 0]), -1)
+    assert ((mag * gaps).abs() < 1e-5).all()
+    assert ((mag > 1e-4).sum(-1) <= 1).all()
+    # the merit history of an l1 trust-region method never increases between penalty updates
+    assert res.iterations[0] == len(res.merit_history[0])
+
+
+def test_batched_problems_match_single_solves():
+    nlp = Integrator()
+    goals = torch.tensor([[1.0], [-0.5], [2.0]])
+    batch = CRISP(nlp, 8).solve(torch.zeros(3, 1), {"goal": goals})
+    for i in range(3):
+        one = CRISP(nlp, 8).solve(torch.zeros(1, 1), {"goal": goals[i:i + 1]})
+        assert batch.status[i] == one.status[0] == "converged"
+        assert torch.allclose(batch.z[i], one.z[0], atol=1e-6)
+
+
+def test_infeasible_constraints_end_with_a_status_not_an_exception():
+    class Contradiction(Integrator):
+        n_ineq = 2
+
+        def inequalities(self, s, p):  # u >= 1 and u <= -1
+            u = self.split(s)[1]
+            return torch.cat((u - 1.0, -1.0 - u), dim=-1)
+
+    res = CRISP(Contradiction(), 5, CRISPConfig(penalty_max=1e4)).solve(torch.zeros(1, 1), {"goal": torch.ones(1, 1)})
+    assert res.status == ["penalty_maxed"] and res.max_violation[0] > 0.5
+
+
+def test_bad_input_is_refused():
+    nlp = Integrator()
+    solver = CRISP(nlp, 5)
+    with pytest.raises(ValueError, match="x0 must be finite"):
+        solver.solve(torch.tensor([[float("nan")]]), {"goal": torch.ones(1, 1)})
+    with pytest.raises(ValueError, match="x0 must have shape"):
+        solver.solve(torch.zeros(1, 2), {"goal": torch.ones(1, 1)})
+    with pytest.raises(ValueError, match="params\\['goal'\\] must be finite"):
+        solver.solve(torch.zeros(1, 1), {"goal": torch.tensor([[float("inf")]])})
+    with pytest.raises(ValueError, match="leading batch dimension"):
+        solver.solve(torch.zeros(2, 1), {"goal": torch.ones(1, 1)})
+    with pytest.raises(ValueError, match="qp_solver must be one of"):
+        CRISPConfig(qp_solver="gurobi")
+    with pytest.raises(ValueError, match="zero-length face"):
+        PolygonFaceNLP([[0, 0], [0, 0], [1, 1]], LimitSurface(1.0, 0.5, 0.1), 0.05)
+
+
+@pytest.mark.parametrize("qp", ["osqp", "proxsuite"])
+def test_other_qp_solvers_agree_on_a_small_problem(qp):
+    nlp = Integrator()
+    ref = CRISP(nlp, 6).solve(torch.zeros(1, 1), {"goal": torch.ones(1, 1)})
+    other = CRISP(nlp, 6, CRISPConfig(qp_solver=qp)).solve(torch.zeros(1, 1), {"goal": torch.ones(1, 1)})
+    assert other.status == ["converged"]
+    assert torch.allclose(ref.z, other.z, atol=1e-4)

@@ -1,0 +1,158 @@
+"""Contact-implicit planar pushing problems for CRISP: the object moves quasi-statically under
+contact forces (ellipsoidal limit surface, explicit Euler), complementarity written as CRISP does
+(lambda >= 0, gap >= 0, -lambda gap >= 0; no smoothing).
+
+- :class:`PushBoxNLP`: CRISP's push box exactly: u = [c_x, c_y, lambda_1..4], one force per face.
+- :class:`PolygonFaceNLP`: any polygon (the Tee: 8 faces), one inward force per face.
+- :class:`SDFPushNLP`: any SDF shape, one force along the inward SDF normal at c.
+
+Every problem has x = (p_x m, p_y m, theta rad), cost w_goal |x_N - x*|^2 + w_force sum lambda^2
+(the paper's 100 and 1e-3) and params ``{"goal": (B, 3)}``.
+"""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import torch
+
+from ...dynamics.limit_surface import LimitSurface
+from ...sdf.base import SDF
+from .nlp import TrajectoryNLP
+
+
+def _euler(x, fb, torque, ls: LimitSurface, dt: float):
+    c, s = torch.cos(x[..., 2]), torch.sin(x[..., 2])
+    vx = (c * fb[..., 0] - s * fb[..., 1]) / ls.f_max
+    vy = (s * fb[..., 0] + c * fb[..., 1]) / ls.f_max
+    w = torque / (ls.f_max * ls.rho)
+    return x + dt * torch.stack((vx, vy, w), dim=-1)
+
+
+class _PlanarPushNLP(TrajectoryNLP):
+    nx = 3
+
+    def __init__(self, ls: LimitSurface, dt: float, w_goal: float = 100.0, w_force: float = 1e-3,
+                 w_goal_theta: float | None = None):
+        self.ls, self.dt = ls, float(dt)
+        self.w_goal, self.w_force = float(w_goal), float(w_force)
+        self.w_theta = float(w_goal if w_goal_theta is None else w_goal_theta)
+
+    def forces(self, u):
+        """``u: (..., nu) -> body force (..., 2) N, torque (...) N m, force magnitudes (..., k)``."""
+        raise NotImplementedError
+
+    def defect(self, s, params):
+        x, u, xn = self.split(s)
+        fb, tau, _ = self.forces(u)
+        return xn - _euler(x, fb, tau, self.ls, self.dt)
+
+    def stage_cost(self, s, params):
+        _, u, _ = self.split(s)
+        return self.w_force * (self.forces(u)[2] ** 2).sum(-1)
+
+    def terminal_cost(self, x, params):
+        e = x - params["goal"]
+        return self.w_goal * (e[..., :2] ** 2).sum(-1) + self.w_theta * e[..., 2] ** 2
+
+
+class PushBoxNLP(_PlanarPushNLP):
+    """CRISP's push box: a box of full size ``(2a, 2b)``; faces 1..4 = bottom (y = -b, pushes +y),
+    left (x = -a, +x), top (y = b, -y), right (x = a, -x), so F_b = (lambda_2 + lambda_4,
+    lambda_1 + lambda_3) with lambda_3, lambda_4 <= 0, tau = c_x F_y - c_y F_x. Per step 18
+    inequalities: 4 signs, 4 gaps (c inside the box), 4 complementarities, 6 exclusivities."""
+
+    nu = 6
+
+    def __init__(self, size, ls: LimitSurface, dt: float, **kw):
+        super().__init__(ls, dt, **kw)
+        self.a, self.b = 0.5 * float(size[0]), 0.5 * float(size[1])
+        self.sign = torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=torch.float64)
+        self.pairs = list(itertools.combinations(range(4), 2))
+        self.n_ineq = 18
+        self.names_ineq = tuple([f"sign_{i + 1}" for i in range(4)] + [f"gap_{i + 1}" for i in range(4)]
+                                + [f"complementarity_{i + 1}" for i in range(4)]
+                                + [f"exclusive_{i + 1}{j + 1}" for i, j in self.pairs])
+
+    def forces(self, u):
+        lam = u[..., 2:]
+        fb = torch.stack((lam[..., 1] + lam[..., 3], lam[..., 0] + lam[..., 2]), dim=-1)
+        return fb, u[..., 0] * fb[..., 1] - u[..., 1] * fb[..., 0], lam
+
+    def inequalities(self, s, params):
+        _, u, _ = self.split(s)
+        cx, cy = u[..., 0], u[..., 1]
+        mag = u[..., 2:] * self.sign.to(u)  # >= 0 when pushing
+        gap = torch.stack((cy + self.b, cx + self.a, self.b - cy, self.a - cx), dim=-1)
+        excl = torch.stack([-mag[..., i] * mag[..., j] for i, j in self.pairs], dim=-1)
+        return torch.cat((mag, gap, -mag * gap, excl), dim=-1)
+
+
+class PolygonFaceNLP(_PlanarPushNLP):
+    """Any polygon (counter-clockwise ``vertices (F, 2)`` m, convex or not: the Tee has 8 faces),
+    u = [c_x, c_y, lambda_1..F], lambda_i >= 0 pushing along face i's inward normal.
+
+    A force needs its contact point on its face: lambda_i d_i = 0 (d_i: signed distance of c to the
+    face's line; both signs as inequalities), lambda_i s_i >= 0 and lambda_i (L_i - s_i) >= 0 (s_i: the
+    position along the face of length L_i), and one face at a time (-lambda_i lambda_j >= 0)."""
+
+    def __init__(self, vertices, ls: LimitSurface, dt: float, **kw):
+        super().__init__(ls, dt, **kw)
+        v = torch.as_tensor(np.asarray(vertices, dtype=np.float64))
+        if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3:
+            raise ValueError(f"vertices must have shape (F >= 3, 2), got {tuple(v.shape)}")
+        e = torch.roll(v, -1, 0) - v
+        L = e.norm(dim=-1)
+        if (L < 1e-9).any():
+            raise ValueError("vertices has a zero-length face (repeated vertex)")
+        self.a0, self.t, self.L = v, e / L[:, None], L
+        self.n_out = torch.stack((self.t[:, 1], -self.t[:, 0]), dim=-1)  # outward for counter-clockwise
+        F = len(v)
+        self.nu = 2 + F
+        self.pairs = list(itertools.combinations(range(F), 2))
+        self.n_ineq = 5 * F + len(self.pairs)
+
+    def forces(self, u):
+        c, lam = u[..., :2], u[..., 2:]
+        fb = -(lam[..., :, None] * self.n_out.to(u)).sum(-2)
+        return fb, c[..., 0] * fb[..., 1] - c[..., 1] * fb[..., 0], lam
+
+    def inequalities(self, s, params):
+        _, u, _ = self.split(s)
+        c, lam = u[..., None, :2], u[..., 2:]
+        rel = c - self.a0.to(u)
+        d = (rel * self.n_out.to(u)).sum(-1)
+        along = (rel * self.t.to(u)).sum(-1)
+        excl = torch.stack([-lam[..., i] * lam[..., j] for i, j in self.pairs], dim=-1)
+        return torch.cat((lam, lam * d, -lam * d, lam * along, lam * (self.L.to(u) - along), excl), dim=-1)
+
+
+class SDFPushNLP(_PlanarPushNLP):
+    """The seed's SDF-normal model for any 2D SDF: u = [c_x, c_y, lambda], force lambda along
+    n = -grad(phi)/|grad(phi)| at c, tau = c x F; phi(c) >= 0, lambda >= 0, -lambda phi(c) >= 0."""
+
+    nu = 3
+    n_ineq = 3
+    names_ineq = ("gap", "sign", "complementarity")
+
+    def __init__(self, sdf: SDF, ls: LimitSurface, dt: float, **kw):
+        super().__init__(ls, dt, **kw)
+        if sdf.dim != 2:
+            raise ValueError(f"SDFPushNLP needs a 2D SDF, got a {sdf.dim}D one")
+        self.sdf = sdf
+
+    def _phi(self, c):
+        d, g = self.sdf.distance_and_gradient(c)
+        return d, g / g.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+
+    def forces(self, u):
+        c, lam = u[..., :2], u[..., 2:]
+        _, n = self._phi(c)
+        fb = -n * lam
+        return fb, c[..., 0] * fb[..., 1] - c[..., 1] * fb[..., 0], lam
+
+    def inequalities(self, s, params):
+        _, u, _ = self.split(s)
+        d, _ = self._phi(u[..., :2])
+        lam = u[..., 2]
+        return torch.stack((d, lam, -lam * d), dim=-1)

@@ -1,0 +1,405 @@
+"""CRISP: trust-region sequential quadratic programming with an exact l1 merit (Li et al., RSS 2025).
+
+For B problems at once. Each iteration linearises the constraints at z, solves the slack QP
+
+    min_{p, v, w, t}  1/2 p'Hp + grad J'p + sum mu_eq (v + w) + sum mu_in t
+    s.t.  A_eq p - v + w = -c_eq,  A_in p + t >= -c_in,  v, w, t >= 0,  |p|_inf <= Delta
+
+with ProxSuite (sparse backend, warm-started, B QPs in parallel), with H the objective's Hessian only,
+and accepts or rejects the step on the ratio of actual to predicted decrease of the merit
+phi = J + sum mu_eq |c_eq| + sum mu_in max(0, -c_in), one penalty per constraint. A rejected step
+first gets a second-order correction (the QP again with the constraint values at z + p). When the
+trust region or the step gets small the problem has converged if it is feasible; otherwise the
+penalties of the violated constraints grow tenfold, up to ``penalty_max``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import proxsuite
+import scipy.sparse as sp
+import torch
+
+from ..._checks import check_finite, check_positive
+from .nlp import SparsePattern, TrajectoryNLP, evaluate
+
+INF = 1e20
+QP_SOLVERS = ("clarabel", "osqp", "proxsuite")
+
+CONVERGED = "converged"
+INFEASIBLE = "penalty_maxed"        # penalties at their cap and constraints still violated
+ITERATION_LIMIT = "iteration_limit"
+QP_FAILURE = "qp_failure"
+TIME_LIMIT = "time_limit"
+RUNNING = "running"
+
+
+@dataclass
+class CRISPConfig:
+    """The paper's constants by default (ANCHORS section 1)."""
+
+    max_iterations: int = 1000
+    trust_radius: float = 1.0           # Delta_0
+    trust_radius_max: float = 10.0
+    penalty: float = 10.0               # mu_0
+    penalty_max: float = 1e6
+    tolerance: float = 1e-6             # max constraint violation at convergence
+    min_trust_radius: float = 1e-3
+    min_relative_step: float = 1e-3
+    min_actual_reduction: float = 1e-9
+    second_order_correction: bool = True
+    # "kind": a violated constraint raises the penalty of its kind at every step (all dynamics rows x,
+    # say), so a violation cannot just move to a neighbouring step with a lower penalty (from the
+    # all-zero start the state jump otherwise hops step by step, one penalty round each);
+    # "constraint": only the violated constraint's own penalty, the paper's literal rule
+    penalty_update: str = "kind"
+    # "clarabel" (interior point: about 10 iterations whatever the penalties), "osqp" (ADMM: fast
+    # while the penalties are small, stalls once they grow), "proxsuite" (its sparse backend took
+    # 4-100 s per push-box QP here); BENCHMARKS.md has the measurements
+    qp_solver: str = "clarabel"
+    qp_eps_abs: float = 1e-6
+    qp_max_iter: int = 4000
+    threads: int | None = None          # ProxSuite's parallel solve; None: its default
+    time_limit: float | None = None     # s, for the whole batch
+
+    def __post_init__(self):
+        for k in ("trust_radius", "trust_radius_max", "penalty", "penalty_max", "tolerance", "min_trust_radius",
+                  "min_relative_step", "qp_eps_abs"):
+            check_positive(k, getattr(self, k))
+        if self.penalty_update not in ("kind", "constraint"):
+            raise ValueError(f"penalty_update must be 'kind' or 'constraint', got {self.penalty_update!r}")
+        if self.qp_solver not in QP_SOLVERS:
+            raise ValueError(f"qp_solver must be one of {QP_SOLVERS}, got {self.qp_solver!r}")
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
+
+
+@dataclass
+class CRISPResult:
+    """``z (B, n)``, ``states (B, N + 1, nx)``, ``controls (B, N, nu)`` and per problem: status,
+    iterations, merit history, max violation, solve time (s), and why QPs failed if they did."""
+
+    z: torch.Tensor
+    states: torch.Tensor
+    controls: torch.Tensor
+    status: list[str]
+    iterations: list[int]
+    merit_history: list[list[float]]
+    max_violation: list[float]
+    cost: list[float]
+    time: list[float]
+    qp_failures: list[list[str]] = field(default_factory=list)
+
+    @property
+    def success(self) -> list[bool]:
+        return [s == CONVERGED for s in self.status]
+
+
+def _violation(c_eq: np.ndarray, c_in: np.ndarray) -> np.ndarray:
+    """Largest violation per problem, ``(B,)``."""
+    v = np.zeros(c_eq.shape[0])
+    if c_eq.shape[1]:
+        v = np.maximum(v, np.abs(c_eq).max(1))
+    if c_in.shape[1]:
+        v = np.maximum(v, np.maximum(0.0, -c_in).max(1))
+    return v
+
+
+def _merit(cost, c_eq, c_in, mu_eq, mu_in):
+    return cost + (mu_eq * np.abs(c_eq)).sum(-1) + (mu_in * np.maximum(0.0, -c_in)).sum(-1)
+
+
+class CRISP:
+    """Solve a :class:`TrajectoryNLP` for B problems (``x0 (B, nx)``, ``params`` with leading B)."""
+
+    def __init__(self, nlp: TrajectoryNLP, horizon: int, config: CRISPConfig | None = None):
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        self.nlp, self.N = nlp, int(horizon)
+        self.cfg = config or CRISPConfig()
+        self.pattern = SparsePattern(self.N, nlp.nx, nlp.nu, nlp.n_ineq)
+        n, me, mi = self.pattern.n, self.N * nlp.nx, self.N * nlp.n_ineq
+        self.dims = (n, me, mi)
+        ny = n + 2 * me + mi
+        # constant parts of the slack QP
+        I_me = sp.identity(me, format="csc")
+        self._slack_eq = sp.hstack((-I_me, I_me, sp.csc_matrix((me, mi)))).tocsc()
+        self._slack_in = sp.hstack((sp.csc_matrix((mi, 2 * me)), sp.identity(mi, format="csc"))).tocsc()
+        self._eye = sp.identity(ny, format="csc")
+        self._hpad = sp.csc_matrix((ny - n, ny - n))
+
+    # --- QP -------------------------------------------------------------------------------------
+    def _qp_matrices(self, ev, i):
+        pat = self.pattern
+        H = SparsePattern.assemble(pat.hess, ev.hess[i])
+        Aeq = SparsePattern.assemble(pat.eq, ev.jac_eq[i])
+        Ain = SparsePattern.assemble(pat.inq, ev.jac_in[i])
+        Hq = sp.block_diag((sp.triu(H), self._hpad), format="csc")
+        A = sp.hstack((Aeq, self._slack_eq), format="csc")
+        C = sp.vstack((sp.hstack((Ain, self._slack_in)), self._eye), format="csc")
+        return H, Aeq, Ain, Hq, A, C
+
+    # --- main loop ------------------------------------------------------------------------------
+    def solve(self, x0: torch.Tensor, params: dict | None = None, z0: torch.Tensor | None = None,
+              progress: bool = False) -> CRISPResult:
+        """``x0: (B, nx)``; ``z0: (B, n)`` initial guess (default all zeros, as in the paper)."""
+        from tqdm import tqdm
+
+        cfg, nlp = self.cfg, self.nlp
+        n, me, mi = self.dims
+        x0 = torch.as_tensor(x0, dtype=torch.float64)
+        if x0.dim() != 2 or x0.shape[1] != nlp.nx:
+            raise ValueError(f"x0 must have shape (B, {nlp.nx}), got {tuple(x0.shape)}")
+        check_finite("x0", x0)
+        B = x0.shape[0]
+        params = {k: (torch.as_tensor(v, dtype=torch.float64) if not isinstance(v, (str, type(None))) else v)
+                  for k, v in (params or {}).items()}
+        for k, v in params.items():
+            if torch.is_tensor(v):
+                check_finite(f"params[{k!r}]", v)
+                if v.dim() == 0 or v.shape[0] != B:
+                    raise ValueError(f"params[{k!r}] must have a leading batch dimension {B}, got {tuple(v.shape)}")
+        z = torch.zeros(B, n, dtype=torch.float64) if z0 is None else torch.as_tensor(z0, dtype=torch.float64).clone()
+        if z.shape != (B, n):
+            raise ValueError(f"z0 must have shape ({B}, {n}), got {tuple(z.shape)}")
+        check_finite("z0", z)
+
+        delta = np.full(B, cfg.trust_radius)
+        mu_eq = np.full((B, me), cfg.penalty)
+        mu_in = np.full((B, mi), cfg.penalty)
+        status = [RUNNING] * B
+        iters = [0] * B
+        hist: list[list[float]] = [[] for _ in range(B)]
+        failures: list[list[str]] = [[] for _ in range(B)]
+        t_start = time.perf_counter()
+        t_done = [0.0] * B
+        qps: list = [None] * B
+
+        def sub(i_list):
+            return {k: (v[i_list] if torch.is_tensor(v) else v) for k, v in params.items()}
+
+        idx = np.arange(B)
+        ev = evaluate(nlp, z, x0, params, derivatives=True)
+        cur = dict(cost=ev.cost.copy(), c_eq=ev.c_eq.copy(), c_in=ev.c_in.copy(), grad=ev.grad.copy(),
+                   jac_eq=ev.jac_eq.copy(), jac_in=ev.jac_in.copy(), hess=ev.hess.copy())
+        bar = tqdm(total=cfg.max_iterations, desc="crisp", disable=not progress)
+        for it in range(cfg.max_iterations):
+            act = [i for i in range(B) if status[i] == RUNNING]
+            if not act:
+                break
+            if cfg.time_limit is not None and time.perf_counter() - t_start > cfg.time_limit:
+                for i in act:
+                    status[i], t_done[i] = TIME_LIMIT, time.perf_counter() - t_start
+                break
+            bar.update(1)
+            # build and solve the QPs of the active problems
+            mats, steps, ok = {}, {}, {}
+            for i in act:
+                H, Aeq, Ain, Hq, A, C = self._qp_matrices(_View(cur, i), 0)
+                g = np.concatenate((cur["grad"][i], mu_eq[i], mu_eq[i], mu_in[i]))
+                b = -cur["c_eq"][i]
+                lo = np.concatenate((-cur["c_in"][i], np.full(n, -delta[i]), np.zeros(2 * me + mi)))
+                hi = np.concatenate((np.full(mi, INF), np.full(n, delta[i]), np.full(2 * me + mi, INF)))
+                mats[i] = (H, Aeq, Ain, Hq, g, A, b, C, lo, hi)
+            self._solve_qps(qps, mats, act, steps, ok, failures)
+            # trial points
+            good = [i for i in act if ok[i]]
+            for i in act:
+                iters[i] += 1
+                if not ok[i]:
+                    delta[i] /= 4
+            if good:
+                P = torch.from_numpy(np.stack([steps[i] for i in good]))
+                zt = z[good] + P
+                evt = evaluate(nlp, zt, x0[good], sub(good), derivatives=True)
+                for j, i in enumerate(good):
+                    p = steps[i]
+                    H, Aeq, Ain = mats[i][:3]
+                    phi0 = _merit(cur["cost"][i], cur["c_eq"][i], cur["c_in"][i], mu_eq[i], mu_in[i])
+                    model = (cur["cost"][i] + cur["grad"][i] @ p + 0.5 * p @ (H @ p)
+                             + mu_eq[i] @ np.abs(cur["c_eq"][i] + Aeq @ p)
+                             + mu_in[i] @ np.maximum(0.0, -(cur["c_in"][i] + Ain @ p)))
+                    pred = phi0 - model
+                    phit = _merit(evt.cost[j], evt.c_eq[j], evt.c_in[j], mu_eq[i], mu_in[i])
+                    ared = phi0 - phit
+                    take = (zt[j], evt, j)
+                    if ared < 0 and cfg.second_order_correction:
+                        soc = self._second_order_correction(qps, i, mats[i], p, evt.c_eq[j], evt.c_in[j], failures)
+                        if soc is not None:
+                            zs = z[i:i + 1] + torch.from_numpy(soc)[None]
+                            evs = evaluate(nlp, zs, x0[i:i + 1], sub([i]), derivatives=True)
+                            phis = _merit(evs.cost[0], evs.c_eq[0], evs.c_in[0], mu_eq[i], mu_in[i])
+                            if phis < phit:
+                                ared, p, take = phi0 - phis, soc, (zs[0], evs, 0)
+                    rho = ared / pred if pred > 0 else -1.0
+                    accept = True
+                    if rho < 0 or ared < cfg.min_actual_reduction:
+                        delta[i] /= 4
+                        accept = False
+                    elif rho < 0.25:
+                        delta[i] /= 4
+                    elif rho > 0.75 and np.abs(p).max() > 0.95 * delta[i]:
+                        delta[i] = min(2 * delta[i], cfg.trust_radius_max)
+                    if accept:
+                        zi, e, k = take
+                        z[i] = zi
+                        for key in cur:
+                            cur[key][i] = getattr(e, key)[k]
+                    hist[i].append(float(_merit(cur["cost"][i], cur["c_eq"][i], cur["c_in"][i], mu_eq[i], mu_in[i])))
+                    steps[i] = p
+            # stopping rules and penalty updates
+            for i in act:
+                small = delta[i] < cfg.min_trust_radius
+                if ok[i]:
+                    small = small or np.abs(steps[i]).max() < cfg.min_relative_step * max(1.0, float(z[i].abs().max()))
+                if not small:
+                    if iters[i] >= cfg.max_iterations:
+                        status[i], t_done[i] = ITERATION_LIMIT, time.perf_counter() - t_start
+                    continue
+                viol = _violation(cur["c_eq"][i:i + 1], cur["c_in"][i:i + 1])[0]
+                if viol < cfg.tolerance:
+                    status[i], t_done[i] = CONVERGED, time.perf_counter() - t_start
+                    continue
+                if not ok[i] and len(failures[i]) >= 10:
+                    status[i], t_done[i] = QP_FAILURE, time.perf_counter() - t_start
+                    continue
+                # the paper raises the penalties of constraints violated by more than 10 tol; when the
+                # worst violation is between tol and 10 tol, those above tol are raised instead
+                thr = 10 * cfg.tolerance if viol > 10 * cfg.tolerance else cfg.tolerance
+                bad_eq = np.abs(cur["c_eq"][i]) > thr
+                bad_in = -cur["c_in"][i] > thr
+                if cfg.penalty_update == "kind":
+                    bad_eq = np.tile(bad_eq.reshape(self.N, -1).any(0), self.N)
+                    bad_in = np.tile(bad_in.reshape(self.N, -1).any(0), self.N)
+                room = np.any(mu_eq[i][bad_eq] < cfg.penalty_max) or np.any(mu_in[i][bad_in] < cfg.penalty_max)
+                if not room:
+                    status[i], t_done[i] = INFEASIBLE, time.perf_counter() - t_start
+                    continue
+                mu_eq[i][bad_eq] = np.minimum(mu_eq[i][bad_eq] * 10, cfg.penalty_max)
+                mu_in[i][bad_in] = np.minimum(mu_in[i][bad_in] * 10, cfg.penalty_max)
+                delta[i] = cfg.trust_radius
+        bar.close()
+        for i in range(B):
+            if status[i] == RUNNING:
+                status[i], t_done[i] = ITERATION_LIMIT, time.perf_counter() - t_start
+        states, controls = nlp.unpack(z, x0)
+        return CRISPResult(z=z, states=states, controls=controls, status=status, iterations=iters,
+                           merit_history=hist, max_violation=_violation(cur["c_eq"], cur["c_in"]).tolist(),
+                           cost=cur["cost"].tolist(), time=t_done, qp_failures=failures)
+
+    def _solve_qps(self, qps, mats, act, steps, ok, failures):
+        n = self.dims[0]
+        if self.cfg.qp_solver == "clarabel":
+            results = {i: self._clarabel(*mats[i][3:]) for i in act}
+        elif self.cfg.qp_solver == "osqp":
+            results = {i: self._osqp(qps, i, *mats[i][3:]) for i in act}
+        else:
+            results = self._proxsuite(qps, mats, act)
+        for i in act:
+            x, msg = results[i]
+            if x is not None:
+                steps[i], ok[i] = x[:n].copy(), True
+            else:
+                ok[i] = False
+                failures[i].append(msg)
+
+    def _clarabel(self, Hq, g, A, b, C, lo, hi):
+        """Clarabel on A x = b, lo <= C x <= hi (finite sides only), upper triangle of H."""
+        import clarabel
+
+        flo, fhi = lo > -INF / 2, hi < INF / 2
+        M = sp.vstack((A, -C[flo], C[fhi]), format="csc")
+        rhs = np.concatenate((b, -lo[flo], hi[fhi]))
+        cones = [clarabel.ZeroConeT(A.shape[0]), clarabel.NonnegativeConeT(int(flo.sum() + fhi.sum()))]
+        st = clarabel.DefaultSettings()
+        st.verbose = False
+        st.tol_gap_abs = st.tol_gap_rel = self.cfg.qp_eps_abs
+        st.tol_feas = self.cfg.qp_eps_abs
+        st.max_iter = 200
+        r = clarabel.DefaultSolver(sp.triu(Hq, format="csc"), g, M, rhs, cones, st).solve()
+        x = np.asarray(r.x)
+        if str(r.status) not in ("Solved", "AlmostSolved") or not np.all(np.isfinite(x)):
+            return None, f"Clarabel status {r.status} after {r.iterations} iterations"
+        return x, ""
+
+    def _osqp(self, qps, i, Hq, g, A, b, C, lo, hi):
+        """OSQP on [A; C] with l = [b; lo], u = [b; hi]; warm-started from the last solution."""
+        import osqp
+
+        M = sp.vstack((A, C), format="csc")
+        l = np.concatenate((b, lo))
+        u = np.concatenate((b, np.where(hi >= INF, np.inf, hi)))
+        s = osqp.OSQP()
+        s.setup(Hq, g, M, l, u, verbose=False, eps_abs=self.cfg.qp_eps_abs, eps_rel=0.0, polishing=True,
+                max_iter=self.cfg.qp_max_iter)
+        if qps[i] is not None and len(qps[i][0]) == Hq.shape[0]:
+            s.warm_start(x=qps[i][0], y=qps[i][1])
+        r = s.solve(raise_error=False)
+        if r.info.status_val not in (1, 2) or r.x is None or not np.all(np.isfinite(r.x)):  # solved (inaccurate)
+            return None, f"OSQP status {r.info.status} after {r.info.iter} iterations"
+        qps[i] = (r.x, r.y)
+        return r.x, ""
+
+    def _proxsuite(self, qps, mats, act):
+        results = {}
+        if len(act) > 1 and (self.cfg.threads is None or self.cfg.threads > 1):
+            batch = proxsuite.proxqp.sparse.BatchQP()
+            for i in act:
+                Hq, g, A, b, C, lo, hi = mats[i][3:]
+                q = batch.init_qp_in_place(Hq.shape[0], A.shape[0], C.shape[0])
+                self._settings(q)
+                q.init(Hq, g, A, b, C, lo, hi)
+            if self.cfg.threads:
+                proxsuite.proxqp.sparse.solve_in_parallel(batch, self.cfg.threads)
+            else:
+                proxsuite.proxqp.sparse.solve_in_parallel(batch)
+            res = {i: batch.get(j).results for j, i in enumerate(act)}
+        else:
+            res = {}
+            for i in act:
+                Hq, g, A, b, C, lo, hi = mats[i][3:]
+                if qps[i] is None:
+                    qps[i] = proxsuite.proxqp.sparse.QP(Hq.shape[0], A.shape[0], C.shape[0])
+                    self._settings(qps[i])
+                    qps[i].init(Hq, g, A, b, C, lo, hi)
+                else:
+                    qps[i].update(Hq, g, A, b, C, lo, hi)
+                qps[i].solve()
+                res[i] = qps[i].results
+        for i, r in res.items():
+            st = r.info.status
+            if st in (proxsuite.proxqp.PROXQP_SOLVED, proxsuite.proxqp.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE) \
+                    and np.all(np.isfinite(r.x)):
+                results[i] = (np.array(r.x), "")
+            else:
+                results[i] = (None, f"ProxSuite status {st} after {r.info.iter} iterations")
+        return results
+
+    def _settings(self, q):
+        q.settings.eps_abs, q.settings.eps_rel = self.cfg.qp_eps_abs, 0.0
+        q.settings.max_iter, q.settings.verbose = self.cfg.qp_max_iter, False
+        q.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+
+    def _second_order_correction(self, qps, i, mat, p, c_eq_t, c_in_t, failures):
+        """The QP again with the constraint values at z + p, linearised back to z: rhs -(c(z + p) - J p)."""
+        H, Aeq, Ain, Hq, g, A, b, C, lo, hi = mat
+        n, me, mi = self.dims
+        b2 = -(c_eq_t - Aeq @ p)
+        lo2 = lo.copy()
+        lo2[:mi] = -(c_in_t - Ain @ p)
+        mats = {i: (H, Aeq, Ain, Hq, g, A, b2, C, lo2, hi)}
+        steps, ok, fail = {}, {}, {i: []}
+        self._solve_qps(qps, mats, [i], steps, ok, fail)
+        if not ok[i]:
+            failures[i].append("second-order correction: " + fail[i][0])
+            return None
+        return steps[i]
+
+
+class _View:
+    """One problem's slice of the cached evaluation, in the shape ``_qp_matrices`` reads."""
+
+    def __init__(self, cur, i):
+        self.hess, self.jac_eq, self.jac_in = cur["hess"][i:i + 1], cur["jac_eq"][i:i + 1], cur["jac_in"][i:i + 1]
