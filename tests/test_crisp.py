@@ -157,3 +157,53 @@ def test_other_qp_solvers_agree_on_a_small_problem(qp):
     other = CRISP(nlp, 6, CRISPConfig(qp_solver=qp)).solve(torch.zeros(1, 1), {"goal": torch.ones(1, 1)})
     assert other.status == ["converged"]
     assert torch.allclose(ref.z, other.z, atol=1e-4)
+
+
+def test_crisp_mppi_reference_alignment_and_planners():
+    from torchcontact.planners.crisp_mppi import crisp_tracking
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    # the tracking cost is zero on the reference and grows with the offset; contact only counts while active
+    ref = torch.tensor([[[0.1, 0.0, 0.2], [0.2, 0.0, 0.3]]])
+    pose, contact = crisp_tracking(ref, torch.zeros(1, 2, 2), ref, torch.ones(1, 2, 2), torch.tensor([[1.0, 0.0]]), 0.1)
+    assert pose.max() < 1e-5 and abs(float(contact[0, 0]) - math.sqrt(2)) < 1e-5 and float(contact[0, 1]) == 0.0
+
+    task = load_task("configs/tasks/push_box.yaml")
+    cfg = load_planner_config("crisp-mppi", ["crisp.horizon=12", "crisp.dt=0.25", "mppi.num_samples=64",
+                                             "mppi.iterations=1"])
+    planner = make_planner(task, cfg)
+    planner.reset(2, [0, 1])
+    state = torch.tensor([task.start_state()] * 2)
+    state[1, 1] += 0.01
+    goal = torch.tensor([task.goal] * 2)
+    u = planner.act(state, goal)
+    ref = planner.reference
+    assert u.shape == (2, 2) and torch.isfinite(u).all() and ref.last_status == ["converged", "converged"]
+    # the plan starts at the current pose, ends near the goal, and is time-aligned: the window starts one step on
+    assert torch.allclose(ref.obj[:, 0], state[:, :3].double(), atol=1e-9)
+    # (from 0.32 m away; CRISP finds local optima, 1-5 cm short or past the goal here)
+    assert (ref.obj[:, -1, :2] - goal[:, :2].double()).norm(dim=-1).max() < 0.06
+    win = ref.window(4, task.dt, torch.float64, "cpu")
+    obj, _, _ = ref._at(torch.full((2, 1), 1 * task.dt, dtype=torch.float64))  # age is 1 after the act
+    assert torch.allclose(win["crisp_obj"][:, 0], ref._at(torch.full((2, 1), 2 * task.dt, dtype=torch.float64))[0][:, 0])
+    # planned pushes sit on the object's surface, one pusher radius out
+    act = ref.active > 0
+    assert act.any()
+    th = ref.obj[:, :-1, 2]
+    from torchcontact.geometry import rotate2d
+
+    q_body = rotate2d(ref.contact - ref.obj[:, :-1, :2], torch.cos(th), -torch.sin(th))
+    phi = planner.model.sdf(q_body)
+    assert (phi[act] - planner.model.pusher.radius).abs().max() < 2e-3
+    # no re-plan while on the plan; a drifted object triggers one, warm-started
+    n = ref.plans
+    planner.act(state, goal)
+    assert ref.plans == n
+    state[:, 0] += 0.05
+    planner.act(state, goal)
+    assert ref.plans == n + 2 and ref.last_status == ["converged", "converged"]
+    ik = make_planner(task, load_planner_config("crisp-ik", ["crisp.horizon=8", "crisp.dt=0.2"]))
+    ik.reset(1)
+    v = ik.act(state[:1], goal[:1])
+    assert v.shape == (1, 2) and float(v.norm()) <= task.robot.max_speed + 1e-6

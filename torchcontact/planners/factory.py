@@ -19,6 +19,9 @@ CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "planners"
 DEFAULT_CONFIGS = {"mppi": {"name": "mppi", "mppi": dict(num_samples=512, horizon=30, temperature=0.1,
                                                         noise_sigma=0.15, spline="linear", num_knots=6,
                                                         iterations=3, anneal=True, seed=0), "costs": {}}}
+# crisp-mppi.yaml and crisp-ik.yaml: their crisp sections hold CRISPPlanConfig's defaults
+DEFAULT_CONFIGS["crisp-mppi"] = {**DEFAULT_CONFIGS["mppi"], "name": "crisp-mppi", "crisp": {}}
+DEFAULT_CONFIGS["crisp-ik"] = {"name": "crisp-ik", "crisp": {}}
 
 
 @dataclass
@@ -26,6 +29,7 @@ class PlannerConfig:
     name: str = "mppi"
     mppi: dict = field(default_factory=dict)
     costs: dict = field(default_factory=dict)
+    crisp: dict = field(default_factory=dict)  # CRISPPlanConfig fields, for crisp-mppi and crisp-ik
 
 
 class MPPIPlanner:
@@ -56,7 +60,63 @@ class MPPIPlanner:
         return self.last.action
 
 
-PLANNERS = {"mppi": MPPIPlanner}
+class CRISPMPPIPlanner(MPPIPlanner):
+    """MPPI with the hybrid reward J = alpha J_CRISP + (1 - alpha) J_SDF around a CRISP plan."""
+
+    def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
+        from .crisp_mppi import CRISPPlanConfig, CRISPReference, HybridObjective
+
+        super().__init__(task, cfg, device)
+        self.plan_cfg = from_dict(CRISPPlanConfig, dict(cfg.crisp), "planner", "crisp")
+        self.reference = CRISPReference(task, self.plan_cfg, self.model)
+        self.objective = HybridObjective(self.objective, self.plan_cfg)
+        self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
+
+    def reset(self, batch_size: int, seeds=None):
+        super().reset(batch_size, seeds)
+        self.reference.reset(batch_size)
+
+    def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        self.reference.update(state, goal, self.model.dt)
+        ctx = {"goal": goal, **self.reference.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device)}
+        with torch.no_grad():
+            self.last = self.mppi.command(state, ctx, diagnostics=False)
+        self.reference.tick()
+        return self.last.action
+
+
+class CRISPIKPlanner:
+    """The seed's CRISP + IK baseline for the pusher: follow the plan's contact points directly."""
+
+    def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
+        from .crisp_mppi import CRISPPlanConfig, CRISPReference
+
+        self.model = task.model()
+        self.max_speed = task.robot.max_speed
+        self.plan_cfg = from_dict(CRISPPlanConfig, dict(cfg.crisp), "planner", "crisp")
+        self.reference = CRISPReference(task, self.plan_cfg, self.model)
+        self.device = device
+
+    def reset(self, batch_size: int, seeds=None):
+        self.reference.reset(batch_size)
+
+    def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        from .crisp_mppi import contact_tracking_action
+
+        self.reference.update(state, goal, self.model.dt)
+        win = self.reference.window(self.plan_cfg.horizon * 4, self.model.dt, torch.float64, "cpu")
+        act = win["crisp_active"]
+        # the next knot at which the plan pushes; before it, go to where that push starts
+        first = torch.where(act > 0, torch.arange(act.shape[1], dtype=torch.float64), float("inf")).amin(-1)
+        k = first.clamp(max=act.shape[1] - 1).nan_to_num(0).long()
+        target = win["crisp_contact"][torch.arange(act.shape[0]), k]
+        none = torch.isinf(first)
+        target = torch.where(none[:, None], state[:, 3:5].double().cpu(), target)
+        self.reference.tick()
+        return contact_tracking_action(state.double().cpu(), target, self.max_speed, self.model.dt).to(state)
+
+
+PLANNERS = {"mppi": MPPIPlanner, "crisp-mppi": CRISPMPPIPlanner, "crisp-ik": CRISPIKPlanner}
 
 
 def load_planner_config(name_or_path: str = "mppi", overrides=()) -> PlannerConfig:
@@ -93,6 +153,10 @@ def _route(item: str) -> str:
         return "mppi." + item
     if key in {f.name for f in dataclasses.fields(PushingCostConfig)}:
         return "costs." + item
+    from .crisp_mppi import CRISPPlanConfig
+
+    if key in {f.name for f in dataclasses.fields(CRISPPlanConfig)}:
+        return "crisp." + item
     return item
 
 

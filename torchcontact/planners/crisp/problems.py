@@ -33,14 +33,23 @@ class _PlanarPushNLP(TrajectoryNLP):
     nx = 3
 
     def __init__(self, ls: LimitSurface, dt: float, w_goal: float = 100.0, w_force: float = 1e-3,
-                 w_goal_theta: float | None = None):
+                 w_goal_theta: float | None = None, max_force: float | None = None):
         self.ls, self.dt = ls, float(dt)
+        # optional |force| bound per contact (N): caps the planned object speed at max_force / (mu m g)
+        self.max_force = None if max_force is None else float(max_force)
         self.w_goal, self.w_force = float(w_goal), float(w_force)
         self.w_theta = float(w_goal if w_goal_theta is None else w_goal_theta)
 
     def forces(self, u):
         """``u: (..., nu) -> body force (..., 2) N, torque (...) N m, force magnitudes (..., k)``."""
         raise NotImplementedError
+
+    def _bounded(self, ineq, magnitudes):
+        """Append ``max_force - magnitude >= 0`` when a force bound is set."""
+        return ineq if self.max_force is None else torch.cat((ineq, self.max_force - magnitudes), dim=-1)
+
+    def _n_bound(self, k):
+        return 0 if self.max_force is None else k
 
     def defect(self, s, params):
         x, u, xn = self.split(s)
@@ -69,7 +78,7 @@ class PushBoxNLP(_PlanarPushNLP):
         self.a, self.b = 0.5 * float(size[0]), 0.5 * float(size[1])
         self.sign = torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=torch.float64)
         self.pairs = list(itertools.combinations(range(4), 2))
-        self.n_ineq = 18
+        self.n_ineq = 18 + self._n_bound(4)
         self.names_ineq = tuple([f"sign_{i + 1}" for i in range(4)] + [f"gap_{i + 1}" for i in range(4)]
                                 + [f"complementarity_{i + 1}" for i in range(4)]
                                 + [f"exclusive_{i + 1}{j + 1}" for i, j in self.pairs])
@@ -85,7 +94,7 @@ class PushBoxNLP(_PlanarPushNLP):
         mag = u[..., 2:] * self.sign.to(u)  # >= 0 when pushing
         gap = torch.stack((cy + self.b, cx + self.a, self.b - cy, self.a - cx), dim=-1)
         excl = torch.stack([-mag[..., i] * mag[..., j] for i, j in self.pairs], dim=-1)
-        return torch.cat((mag, gap, -mag * gap, excl), dim=-1)
+        return self._bounded(torch.cat((mag, gap, -mag * gap, excl), dim=-1), mag)
 
 
 class PolygonFaceNLP(_PlanarPushNLP):
@@ -110,7 +119,7 @@ class PolygonFaceNLP(_PlanarPushNLP):
         F = len(v)
         self.nu = 2 + F
         self.pairs = list(itertools.combinations(range(F), 2))
-        self.n_ineq = 5 * F + len(self.pairs)
+        self.n_ineq = 5 * F + len(self.pairs) + self._n_bound(F)
 
     def forces(self, u):
         c, lam = u[..., :2], u[..., 2:]
@@ -124,7 +133,7 @@ class PolygonFaceNLP(_PlanarPushNLP):
         d = (rel * self.n_out.to(u)).sum(-1)
         along = (rel * self.t.to(u)).sum(-1)
         excl = torch.stack([-lam[..., i] * lam[..., j] for i, j in self.pairs], dim=-1)
-        return torch.cat((lam, lam * d, -lam * d, lam * along, lam * (self.L.to(u) - along), excl), dim=-1)
+        return self._bounded(torch.cat((lam, lam * d, -lam * d, lam * along, lam * (self.L.to(u) - along), excl), dim=-1), lam)
 
 
 class SDFPushNLP(_PlanarPushNLP):
@@ -132,11 +141,11 @@ class SDFPushNLP(_PlanarPushNLP):
     n = -grad(phi)/|grad(phi)| at c, tau = c x F; phi(c) >= 0, lambda >= 0, -lambda phi(c) >= 0."""
 
     nu = 3
-    n_ineq = 3
     names_ineq = ("gap", "sign", "complementarity")
 
     def __init__(self, sdf: SDF, ls: LimitSurface, dt: float, **kw):
         super().__init__(ls, dt, **kw)
+        self.n_ineq = 3 + self._n_bound(1)
         if sdf.dim != 2:
             raise ValueError(f"SDFPushNLP needs a 2D SDF, got a {sdf.dim}D one")
         self.sdf = sdf
@@ -155,4 +164,4 @@ class SDFPushNLP(_PlanarPushNLP):
         _, u, _ = self.split(s)
         d, _ = self._phi(u[..., :2])
         lam = u[..., 2]
-        return torch.stack((d, lam, -lam * d), dim=-1)
+        return self._bounded(torch.stack((d, lam, -lam * d), dim=-1), lam[..., None])

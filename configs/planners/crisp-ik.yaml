@@ -1,0 +1,10 @@
+# The seed's CRISP + IK baseline: the pusher follows CRISP's contact points (IK of a point pusher
+# is the identity; the arm's lives in the xArm6 issue).
+name: crisp-ik
+crisp:
+  horizon: 30
+  dt: 0.1
+  object_speed: 0.5
+  replan_distance: 0.03
+  replan_angle: 0.25
+  replan_every: 40

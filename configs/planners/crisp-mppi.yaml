@@ -1,0 +1,23 @@
+# CRISP-guided MPPI: the seed's hybrid reward J = alpha J_CRISP + (1 - alpha) J_SDF.
+name: crisp-mppi
+mppi:
+  num_samples: 512
+  horizon: 30
+  temperature: 0.1
+  noise_sigma: 0.15
+  spline: linear
+  num_knots: 6
+  iterations: 3
+  anneal: true
+  seed: 0
+costs: {}
+crisp:
+  horizon: 30            # CRISP knots of 0.1 s: a 3 s object plan
+  dt: 0.1
+  object_speed: 0.5      # planned object speed <= half the pusher's top speed
+  replan_distance: 0.03  # m of drift from the plan before CRISP plans again
+  replan_angle: 0.25     # rad
+  replan_every: 40       # control steps (2 s at 20 Hz)
+  alpha: 0.5
+  track: 10.0
+  contact: 5.0

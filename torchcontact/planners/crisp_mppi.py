@@ -1,0 +1,207 @@
+"""CRISP-guided MPPI (the seed's hybrid reward) and the CRISP+IK baseline for the pusher.
+
+CRISP plans the object trajectory and the contact points and forces from the current object pose
+to the goal; it is re-planned at a lower rate, when the object drifts from the plan or the plan
+gets old. MPPI then scores every rollout with J = alpha J_CRISP + (1 - alpha) J_SDF: J_SDF the
+pushing objective of :mod:`~torchcontact.planners.costs`, J_CRISP the distance of the rollout's
+object poses and pusher positions from the plan's, time-aligned (the plan's clock runs from the
+moment it was made). ``crisp-ik`` drives the pusher along the plan's contact points directly (for
+a point pusher the inverse kinematics is the identity), the seed's baseline.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from ..config import from_dict
+from ..dynamics.limit_surface import LimitSurface
+from ..geometry import rotate2d, wrap_angle
+from .crisp import CRISP, CRISPConfig, PolygonFaceNLP, PushBoxNLP, SDFPushNLP
+
+
+@dataclass
+class CRISPPlanConfig:
+    """The object-level plan and how MPPI follows it (lengths m, times s)."""
+
+    horizon: int = 30               # CRISP knots
+    dt: float = 0.1                 # s per knot
+    object_speed: float = 0.5       # planned object speed bound, as a fraction of the pusher's
+    replan_distance: float = 0.03   # m of object drift from the plan that triggers a new plan
+    replan_angle: float = 0.25      # rad
+    replan_every: int = 40          # control steps: a plan older than this is redone
+    alpha: float = 0.5              # J = alpha J_CRISP + (1 - alpha) J_SDF
+    track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
+    contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
+    orientation_scale: float = 0.1  # m per rad
+    max_faces: int = 8              # polygons with more faces use the SDF-normal model
+    crisp: dict = field(default_factory=dict)
+
+
+def crisp_tracking(obj: torch.Tensor, pusher: torch.Tensor, ref_obj: torch.Tensor, ref_contact: torch.Tensor,
+                   active: torch.Tensor, orientation_scale: float, dim: int = -1):
+    """J_CRISP per step: object-pose distance and (while the plan pushes) pusher-to-contact distance.
+
+    ``obj: (..., T, 3)``, ``pusher: (..., T, 2)``, ``ref_obj: (..., T, 3)``, ``ref_contact: (..., T, 2)``
+    (world, m), ``active: (..., T)`` in [0, 1] -> ``(pose (..., T) m, contact (..., T) m)``. ``dim`` is
+    the component axis (0 for the fields-first layout).
+    """
+    dx = obj.select(dim, 0) - ref_obj.select(dim, 0)
+    dy = obj.select(dim, 1) - ref_obj.select(dim, 1)
+    dth = wrap_angle(obj.select(dim, 2) - ref_obj.select(dim, 2)) * orientation_scale
+    pose = (dx * dx + dy * dy + dth * dth + 1e-12).sqrt()
+    cx = pusher.select(dim, 0) - ref_contact.select(dim, 0)
+    cy = pusher.select(dim, 1) - ref_contact.select(dim, 1)
+    return pose, active * (cx * cx + cy * cy + 1e-12).sqrt()
+
+
+def object_nlp(task, cfg: CRISPPlanConfig):
+    """The CRISP problem for the task's object: CRISP's push box for boxes, the face model for
+    polygons with at most ``max_faces`` faces (the Tee), else the SDF-normal model."""
+    o = task.object
+    ls = task.limit_surface()
+    ls = LimitSurface(ls.mass, ls.friction, ls.radius, ls.c, ls.gravity)
+    max_force = cfg.object_speed * task.robot.max_speed * ls.f_max  # v = F / (mu m g)
+    kw = dict(max_force=max_force)
+    if o.shape == "box":
+        return PushBoxNLP(o.size, ls, cfg.dt, **kw)
+    poly = o.polygon()
+    if poly is not None and len(poly) <= cfg.max_faces:
+        return PolygonFaceNLP(poly, ls, cfg.dt, **kw)
+    return SDFPushNLP(o.sdf(), ls, cfg.dt, **kw)
+
+
+class CRISPReference:
+    """Batched CRISP plans in the world frame, re-planned per problem when needed."""
+
+    def __init__(self, task, cfg: CRISPPlanConfig, model):
+        self.cfg, self.model = cfg, model
+        self.nlp = object_nlp(task, cfg)
+        self.solver = CRISP(self.nlp, cfg.horizon, from_dict(CRISPConfig, dict(cfg.crisp), "planner", "crisp.crisp"))
+        self.B = 0
+        self.plans = 0
+        self.last_status: list[str] = []
+
+    def reset(self, B: int):
+        self.B = B
+        N = self.cfg.horizon
+        self.obj = torch.zeros(B, N + 1, 3, dtype=torch.float64)
+        self.contact = torch.zeros(B, N, 2, dtype=torch.float64)
+        self.active = torch.zeros(B, N, dtype=torch.float64)
+        self.u = torch.zeros(B, N, self.nlp.nu, dtype=torch.float64)  # the plans' controls, for warm starts
+        self.age = torch.full((B,), 10 ** 9, dtype=torch.long)  # control steps since the plan; huge: none yet
+        self.plans = 0
+
+    def _at(self, t: torch.Tensor):
+        """Reference at plan times ``t (B, M)`` s: object ``(B, M, 3)``, contact ``(B, M, 2)``, active ``(B, M)``."""
+        N, dt = self.cfg.horizon, self.cfg.dt
+        u = (t / dt).clamp(0, N)
+        i = u.floor().long().clamp(max=N - 1)
+        f = (u - i).unsqueeze(-1)
+        a = torch.gather(self.obj, 1, i[..., None].expand(-1, -1, 3))
+        b = torch.gather(self.obj, 1, (i + 1)[..., None].expand(-1, -1, 3))
+        d = b - a
+        d = torch.cat((d[..., :2], wrap_angle(d[..., 2:])), -1)
+        obj = a + f * d
+        k = u.floor().long().clamp(max=N - 1)
+        contact = torch.gather(self.contact, 1, k[..., None].expand(-1, -1, 2))
+        active = torch.gather(self.active, 1, k) * (u < N)
+        return obj, contact, active
+
+    def update(self, state: torch.Tensor, goal: torch.Tensor, dt_control: float):
+        """Re-plan the problems that need it. ``state (B, 5)``, ``goal (B, 3)``."""
+        cfg = self.cfg
+        st = state.detach().double().cpu()
+        t_now = (self.age.double() * dt_control)[:, None]
+        ref_now, _, _ = self._at(t_now.clamp_max(cfg.horizon * cfg.dt))
+        e = st[:, :3] - ref_now[:, 0]
+        drift = e[:, :2].norm(dim=-1)
+        turn = wrap_angle(e[:, 2]).abs()
+        need = (self.age >= cfg.replan_every) | (drift > cfg.replan_distance) | (turn > cfg.replan_angle)
+        idx = need.nonzero().flatten().tolist()
+        if idx:
+            self._plan(idx, st[idx, :3], goal.detach().double().cpu()[idx], t_now[idx, 0])
+            self.age[idx] = 0
+
+    def _warm_start(self, idx, pose, c, s, t0):
+        """The previous plans from ``t0`` on, in the current object frame (None for a first plan):
+        re-planning then starts next to a solution instead of from zero."""
+        first = self.age[idx] >= 10 ** 8
+        if bool(first.all()):
+            return None
+        N, dt = self.cfg.horizon, self.cfg.dt
+        t = t0[:, None] + torch.arange(N + 1, dtype=torch.float64) * dt
+        sub = CRISPReference.__new__(CRISPReference)
+        sub.cfg, sub.obj, sub.contact, sub.active = self.cfg, self.obj[idx], self.contact[idx], self.active[idx]
+        obj, _, _ = sub._at(t)
+        rel_p = rotate2d(obj[..., :2] - pose[:, None, :2], c[:, None], -s[:, None])
+        rel = torch.cat((rel_p, wrap_angle(obj[..., 2:] - pose[:, None, 2:])), -1)
+        k = (t0 / dt).round().long()[:, None] + torch.arange(N)
+        u = torch.gather(self.u[idx], 1, k.clamp(max=N - 1)[..., None].expand(-1, -1, self.u.shape[-1])).clone()
+        u[..., 2:] *= (k < N)[..., None]  # past the old plan's end the object rests: no force
+        z0 = self.nlp.pack(rel, u)
+        z0[first] = 0.0
+        return z0
+
+    def _plan(self, idx, pose, goal, t0):
+        # solve in the object's current frame (x0 = 0), as the quasi-static model is invariant to it
+        c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
+        rel = rotate2d(goal[:, :2] - pose[:, :2], c, -s)
+        g_rel = torch.cat((rel, wrap_angle(goal[:, 2:] - pose[:, 2:])), -1)
+        z0 = self._warm_start(idx, pose, c, s, t0)
+        res = self.solver.solve(torch.zeros(len(idx), 3, dtype=torch.float64), {"goal": g_rel}, z0=z0)
+        self.plans += len(idx)
+        self.last_status = res.status
+        states = res.states  # (b, N + 1, 3) in the start frame
+        wp = rotate2d(states[..., :2], c[:, None], s[:, None]) + pose[:, None, :2]
+        obj = torch.cat((wp, states[..., 2:] + pose[:, None, 2:]), -1)
+        u = res.controls
+        cb = u[..., :2]
+        _, n_out = self.model.sdf.distance_and_normal(cb.to(torch.float64))
+        r = self.model.pusher.radius
+        q_body = cb + r * n_out  # the pusher's centre touching the surface at c
+        th = obj[:, :-1, 2]
+        q = rotate2d(q_body, torch.cos(th), torch.sin(th)) + obj[:, :-1, :2]
+        mag = self.nlp.forces(u)[2].abs().sum(-1)
+        active = (mag > 1e-3 * mag.amax(-1, keepdim=True).clamp_min(1e-9)).double()
+        self.obj[idx], self.contact[idx], self.active[idx], self.u[idx] = obj, q, active, u
+
+    def window(self, T: int, dt_control: float, dtype, device):
+        """The reference over the MPPI horizon: times age*dt + k*dt, k = 1..T."""
+        t = (self.age.double()[:, None] + torch.arange(1, T + 1, dtype=torch.float64)) * dt_control
+        obj, contact, active = self._at(t)
+        return {"crisp_obj": obj.to(dtype=dtype, device=device), "crisp_contact": contact.to(dtype=dtype, device=device),
+                "crisp_active": active.to(dtype=dtype, device=device)}
+
+    def tick(self):
+        self.age += 1
+
+
+class HybridObjective:
+    """J = alpha J_CRISP + (1 - alpha) J_SDF over MPPI rollouts; ctx carries the reference window."""
+
+    def __init__(self, sdf_objective, cfg: CRISPPlanConfig):
+        self.sdf_objective, self.cfg = sdf_objective, cfg
+
+    def __call__(self, states, controls, ctx):
+        a = self.cfg.alpha
+        terms = {k: (1 - a) * v for k, v in self.sdf_objective(states, controls, ctx).items()}
+        if a > 0 and "crisp_obj" in ctx:
+            S = states[..., 1:, :].movedim(-1, 0)
+            ref_o = ctx["crisp_obj"].movedim(-1, 0)       # (3, B, 1, T): MPPI added the sample axis
+            ref_c = ctx["crisp_contact"].movedim(-1, 0)   # (2, B, 1, T)
+            act = ctx["crisp_active"]                      # (B, 1, T)
+            pose, contact = crisp_tracking(S[:3], S[3:5], ref_o, ref_c, act, self.cfg.orientation_scale, dim=0)
+            terms["crisp_track"] = a * self.cfg.track * pose.mean(-1)
+            terms["crisp_contact"] = a * self.cfg.contact * contact.mean(-1)
+        return terms
+
+
+def contact_tracking_action(state: torch.Tensor, target: torch.Tensor, max_speed: float, dt: float) -> torch.Tensor:
+    """Pusher velocity that reaches ``target`` in one control step, capped at ``max_speed``.
+
+    ``state: (B, 5)``, ``target: (B, 2)`` m -> ``(B, 2)`` m/s.
+    """
+    v = (target - state[:, 3:5]) / dt
+    speed = v.norm(dim=-1, keepdim=True)
+    return v * (max_speed / speed.clamp_min(max_speed)).clamp(max=1.0)
