@@ -7,11 +7,15 @@ The public API (see the README):
 - ``PlanarPushing``, ``Pusher``, ``LimitSurface``: the quasi-static pusher-slider model.
 - ``MPPI``, ``MPPIConfig``: batched sampling MPC; ``PushingObjective``, ``PushingCostConfig``,
   ``Obstacle``: the seed's SDF-based pushing costs.
+- ``CRISP``, ``CRISPConfig``: batched trust-region SQP for contact-implicit trajectory optimisation;
+  ``PushBoxNLP``, ``PolygonFaceNLP``, ``SDFPushNLP``: its planar pushing problems.
 """
 from . import sdf
 from .dynamics import LimitSurface, PlanarPushing, Pusher
 from .planners import MPPI, MPPIConfig, Obstacle, PushingCostConfig, PushingObjective
+from .planners.crisp import CRISP, CRISPConfig, PolygonFaceNLP, PushBoxNLP, SDFPushNLP
 
 __version__ = "0.1.0"
 __all__ = ["sdf", "LimitSurface", "PlanarPushing", "Pusher", "MPPI", "MPPIConfig", "Obstacle",
-           "PushingCostConfig", "PushingObjective"]
+           "PushingCostConfig", "PushingObjective", "CRISP", "CRISPConfig", "PushBoxNLP", "PolygonFaceNLP",
+           "SDFPushNLP"]
