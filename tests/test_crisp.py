@@ -207,3 +207,16 @@ def test_crisp_mppi_reference_alignment_and_planners():
     ik.reset(1)
     v = ik.act(state[:1], goal[:1])
     assert v.shape == (1, 2) and float(v.norm()) <= task.robot.max_speed + 1e-6
+
+
+def test_push_box_dynamics_is_the_face_model_of_the_dynamics_module():
+    from torchcontact.dynamics.object_models import face_model_step, sdf_normal_model_step
+
+    nlp = _box_nlp()
+    s = torch.randn(50, 15, dtype=D64)
+    x, u, xn = nlp.split(s)
+    assert torch.allclose(nlp.defect(s, {}), xn - face_model_step(x, u, nlp.ls, nlp.dt))
+    circ = SDFPushNLP(Circle(0.1), LimitSurface(1.0, 0.5, 0.1), 0.05)
+    s = torch.randn(50, 9, dtype=D64) * 0.1
+    x, u, xn = circ.split(s)
+    assert torch.allclose(circ.defect(s, {}), xn - sdf_normal_model_step(x, u, Circle(0.1), circ.ls, 0.05))

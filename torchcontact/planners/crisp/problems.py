@@ -17,16 +17,9 @@ import numpy as np
 import torch
 
 from ...dynamics.limit_surface import LimitSurface
+from ...dynamics.object_models import _euler  # the seed's explicit-Euler object model, shared with MPPI's tools
 from ...sdf.base import SDF
 from .nlp import TrajectoryNLP
-
-
-def _euler(x, fb, torque, ls: LimitSurface, dt: float):
-    c, s = torch.cos(x[..., 2]), torch.sin(x[..., 2])
-    vx = (c * fb[..., 0] - s * fb[..., 1]) / ls.f_max
-    vy = (s * fb[..., 0] + c * fb[..., 1]) / ls.f_max
-    w = torque / (ls.f_max * ls.rho)
-    return x + dt * torch.stack((vx, vy, w), dim=-1)
 
 
 class _PlanarPushNLP(TrajectoryNLP):

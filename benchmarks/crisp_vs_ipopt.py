@@ -1,0 +1,178 @@
+"""CRISP against IPOPT on the same contact-implicit NLP, from the all-zero initial guess.
+
+    python benchmarks/crisp_vs_ipopt.py [--goals 18] [--tee] [--json out.json]
+
+Push box (CRISP's example): box 1.0 x 0.5 m, m = 1 kg, mu = 0.5, g = 9.8, c = 0.4, N = 100,
+dt = 0.02, goal 3 m away with a 240 deg turn, plus ``--goals`` more goals 3 m away in directions
+spread around the circle (same turn). Push T (``--tee``): the Push-T block (8 faces) at 1 px = 1 mm,
+m = 1 kg, N = 50, dt = 0.05, goal 0.2 m away with a 90 deg turn. IPOPT (casadi 3.x, MUMPS) solves
+the identical NLP: the casadi functions are checked against the torch ones at a random point before
+any timing. Success = converged with max violation <= 1e-6 (both), IPOPT's "Solve_Succeeded".
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine, write_json  # noqa: E402
+
+from torchcontact.dynamics.limit_surface import LimitSurface  # noqa: E402
+from torchcontact.planners.crisp import CRISP, CRISPConfig, PolygonFaceNLP, PushBoxNLP  # noqa: E402
+from torchcontact.planners.crisp.nlp import evaluate  # noqa: E402
+from torchcontact.sdf import tee_vertices  # noqa: E402
+
+
+def casadi_nlp(nlp, N, x0, goal):
+    """The same NLP in casadi: decision vector z in CRISP's layout, constraints [defects; ineqs]."""
+    import casadi as ca
+
+    nx, nu = nlp.nx, nlp.nu
+    z = ca.SX.sym("z", N * (nx + nu))
+    cons, cost = [], 0
+    x = ca.DM(x0)
+    for k in range(N):
+        w = z[k * (nx + nu):(k + 1) * (nx + nu)]
+        u, xn = w[:nu], w[nu:]
+        fb, tau, lam = _forces_ca(nlp, u)
+        c, s = ca.cos(x[2]), ca.sin(x[2])
+        v = ca.vertcat(c * fb[0] - s * fb[1], s * fb[0] + c * fb[1]) / nlp.ls.f_max
+        w_ = tau / (nlp.ls.f_max * nlp.ls.rho)
+        cons.append(xn - (x + nlp.dt * ca.vertcat(v, w_)))
+        cons.append(_ineq_ca(nlp, u))
+        cost += nlp.w_force * ca.sumsqr(lam)
+        x = xn
+    e = x - ca.DM(goal)
+    cost += nlp.w_goal * (e[0] ** 2 + e[1] ** 2) + nlp.w_theta * e[2] ** 2
+    g = ca.vertcat(*cons)
+    n_eq = nx
+    lbg, ubg = [], []
+    for _ in range(N):
+        lbg += [0.0] * n_eq + [0.0] * nlp.n_ineq
+        ubg += [0.0] * n_eq + [ca.inf] * nlp.n_ineq
+    return z, cost, g, lbg, ubg
+
+
+def _forces_ca(nlp, u):
+    import casadi as ca
+
+    if isinstance(nlp, PushBoxNLP):
+        lam = u[2:]
+        fb = ca.vertcat(lam[1] + lam[3], lam[0] + lam[2])
+    else:
+        lam = u[2:]
+        n = nlp.n_out.numpy()
+        fb = ca.vertcat(-ca.dot(lam, ca.DM(n[:, 0])), -ca.dot(lam, ca.DM(n[:, 1])))
+    return fb, u[0] * fb[1] - u[1] * fb[0], lam
+
+
+def _ineq_ca(nlp, u):
+    import casadi as ca
+
+    cx, cy = u[0], u[1]
+    if isinstance(nlp, PushBoxNLP):
+        sgn = [1, 1, -1, -1]
+        mag = [sgn[i] * u[2 + i] for i in range(4)]
+        gap = [cy + nlp.b, cx + nlp.a, nlp.b - cy, nlp.a - cx]
+        out = mag + gap + [-mag[i] * gap[i] for i in range(4)] + [-mag[i] * mag[j] for i, j in nlp.pairs]
+        return ca.vertcat(*out)
+    lam = [u[2 + i] for i in range(len(nlp.L))]
+    a0, t, n, L = (nlp.a0.numpy(), nlp.t.numpy(), nlp.n_out.numpy(), nlp.L.numpy())
+    d = [(cx - a0[i, 0]) * n[i, 0] + (cy - a0[i, 1]) * n[i, 1] for i in range(len(L))]
+    s = [(cx - a0[i, 0]) * t[i, 0] + (cy - a0[i, 1]) * t[i, 1] for i in range(len(L))]
+    out = (lam + [lam[i] * d[i] for i in range(len(L))] + [-lam[i] * d[i] for i in range(len(L))]
+           + [lam[i] * s[i] for i in range(len(L))] + [lam[i] * (L[i] - s[i]) for i in range(len(L))]
+           + [-lam[i] * lam[j] for i, j in nlp.pairs])
+    return ca.vertcat(*out)
+
+
+def check_same_nlp(nlp, N, x0, goal):
+    import casadi as ca
+
+    z, cost, g, _, _ = casadi_nlp(nlp, N, x0, goal)
+    f = ca.Function("f", [z], [cost, g])
+    zz = np.random.default_rng(0).uniform(-0.3, 0.3, z.shape[0])
+    cv, gv = (np.asarray(v).ravel() for v in f(zz))
+    ev = evaluate(nlp, torch.tensor(zz)[None], torch.tensor(x0, dtype=torch.float64)[None],
+                  {"goal": torch.tensor(goal, dtype=torch.float64)[None]}, derivatives=False)
+    ours = np.concatenate([np.concatenate((ev.c_eq[0].reshape(N, -1)[k], ev.c_in[0].reshape(N, -1)[k]))
+                           for k in range(N)])
+    assert abs(cv[0] - ev.cost[0]) < 1e-9 * max(1, abs(cv[0])) and np.abs(gv - ours).max() < 1e-9, "NLPs differ"
+
+
+def ipopt(nlp, N, x0, goal, max_iter=3000):
+    import casadi as ca
+
+    z, cost, g, lbg, ubg = casadi_nlp(nlp, N, x0, goal)
+    solver = ca.nlpsol("s", "ipopt", {"x": z, "f": cost, "g": g},
+                       {"print_time": False, "ipopt": {"print_level": 0, "max_iter": max_iter, "tol": 1e-6,
+                                                       "constr_viol_tol": 1e-6}})
+    t = time.perf_counter()
+    sol = solver(x0=np.zeros(z.shape[0]), lbg=lbg, ubg=ubg)
+    dt = time.perf_counter() - t
+    st = solver.stats()
+    gv = np.asarray(sol["g"]).ravel()
+    viol = float(np.maximum(np.maximum(np.array(lbg) - gv, gv - np.array(ubg)), 0).max())
+    return dict(solver="ipopt", success=bool(st["success"]) and viol <= 1e-6, status=st["return_status"],
+                iterations=int(st["iter_count"]), time_s=dt, max_violation=viol, cost=float(sol["f"]))
+
+
+def crisp(nlp, N, x0, goal):
+    solver = CRISP(nlp, N, CRISPConfig())
+    res = solver.solve(torch.tensor(x0)[None], {"goal": torch.tensor(goal)[None]})
+    return dict(solver="crisp", success=res.status[0] == "converged", status=res.status[0],
+                iterations=res.iterations[0], time_s=res.time[0], max_violation=res.max_violation[0],
+                cost=res.cost[0])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--goals", type=int, default=18)
+    ap.add_argument("--tee", action="store_true", help="also push T")
+    ap.add_argument("--no-ipopt", action="store_true")
+    ap.add_argument("--json")
+    a = ap.parse_args(argv)
+    problems = []
+    ls = LimitSurface(mass=1.0, friction=0.5, radius=math.hypot(0.5, 0.25), c=0.4, gravity=9.8)
+    box = PushBoxNLP((1.0, 0.5), ls, 0.02)
+    turn = math.radians(240)
+    problems.append(("push_box", box, 100, [3.0, 0.0, turn]))
+    for k in range(a.goals):
+        ang = 2 * math.pi * (k + 0.5) / a.goals
+        problems.append((f"push_box_{k}", box, 100, [3 * math.cos(ang), 3 * math.sin(ang), turn]))
+    if a.tee:
+        v = np.asarray(tee_vertices())
+        ls_t = LimitSurface(mass=1.0, friction=0.5, radius=float(np.linalg.norm(v, axis=1).max()), c=0.4, gravity=9.8)
+        problems.append(("push_t", PolygonFaceNLP(v, ls_t, 0.05), 50, [0.2, 0.1, math.pi / 2]))
+    rows = []
+    for name, nlp, N, goal in problems:
+        x0 = [0.0, 0.0, 0.0]
+        check_same_nlp(nlp, N, x0, goal)
+        runs = [crisp(nlp, N, x0, goal)] + ([] if a.no_ipopt else [ipopt(nlp, N, x0, goal)])
+        for r in runs:
+            r.update(problem=name, N=N, goal=goal)
+            rows.append(r)
+            print(f"{name:12s} {r['solver']:6s} {r['status']:22s} it {r['iterations']:4d}  {r['time_s']:7.2f} s  "
+                  f"viol {r['max_violation']:.1e}  cost {r['cost']:.4f}", flush=True)
+    print(f"machine: {machine()}")
+    for solver in ("crisp", "ipopt"):
+        for group in ("push_box", "push_t"):
+            rs = [r for r in rows if r["solver"] == solver and (r["problem"] == "push_t") == (group == "push_t")]
+            if rs:
+                ok = [r for r in rs if r["success"]]
+                print(f"{solver:6s} {group:9s} success {len(ok)}/{len(rs)}  median time "
+                      f"{np.median([r['time_s'] for r in rs]):.2f} s  median iterations "
+                      f"{np.median([r['iterations'] for r in rs]):.0f}")
+    if a.json:
+        write_json(a.json, rows)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
