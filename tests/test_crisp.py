@@ -213,7 +213,7 @@ def test_push_box_dynamics_is_the_face_model_of_the_dynamics_module():
     from torchcontact.dynamics.object_models import face_model_step, sdf_normal_model_step
 
     nlp = _box_nlp()
-    s = torch.randn(50, 15, dtype=D64)
+    s = torch.randn(50, 12, dtype=D64)
     x, u, xn = nlp.split(s)
     assert torch.allclose(nlp.defect(s, {}), xn - face_model_step(x, u, nlp.ls, nlp.dt))
     circ = SDFPushNLP(Circle(0.1), LimitSurface(1.0, 0.5, 0.1), 0.05)
