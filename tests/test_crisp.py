@@ -220,3 +220,20 @@ def test_push_box_dynamics_is_the_face_model_of_the_dynamics_module():
     s = torch.randn(50, 9, dtype=D64) * 0.1
     x, u, xn = circ.split(s)
     assert torch.allclose(circ.defect(s, {}), xn - sdf_normal_model_step(x, u, Circle(0.1), circ.ls, 0.05))
+
+
+def test_sdf_model_plans_the_pull_circle_from_behind():
+    # the goal is on the pusher's side: the plan must push from the far side of the disk
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/pull_circle.yaml")
+    ref = CRISPReference(task, CRISPPlanConfig(), task.model())
+    ref.reset(1)
+    state = torch.tensor([task.start_state()], dtype=D64)
+    goal = torch.tensor([task.goal], dtype=D64)
+    ref.update(state, goal, task.dt)
+    assert ref.last_status == ["converged"]
+    assert (ref.obj[0, -1, :2] - goal[0, :2]).norm() < 0.01
+    pushing = ref.active[0] > 0
+    assert pushing.any() and (ref.contact[0, pushing, 0] > ref.obj[0, :-1][pushing, 0]).all()

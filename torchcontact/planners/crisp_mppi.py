@@ -63,6 +63,8 @@ def object_nlp(task, cfg: CRISPPlanConfig):
     ls = LimitSurface(ls.mass, ls.friction, ls.radius, ls.c, ls.gravity)
     max_force = cfg.object_speed * task.robot.max_speed * ls.f_max  # v = F / (mu m g)
     kw = dict(max_force=max_force)
+    if task.tolerance.orientation >= 3.14159:  # orientation is not part of the goal (a disk, say)
+        kw["w_goal_theta"] = 0.0
     if o.shape == "box":
         return PushBoxNLP(o.size, ls, cfg.dt, **kw)
     poly = o.polygon()
@@ -140,7 +142,7 @@ class CRISPReference:
         u = torch.gather(self.u[idx], 1, k.clamp(max=N - 1)[..., None].expand(-1, -1, self.u.shape[-1])).clone()
         u[..., 2:] *= (k < N)[..., None]  # past the old plan's end the object rests: no force
         z0 = self.nlp.pack(rel, u)
-        z0[first] = 0.0
+        z0[first] = 0.0  # the caller's initial guess for problems without a plan yet
         return z0
 
     def _plan(self, idx, pose, goal, t0):
@@ -149,6 +151,10 @@ class CRISPReference:
         rel = rotate2d(goal[:, :2] - pose[:, :2], c, -s)
         g_rel = torch.cat((rel, wrap_angle(goal[:, 2:] - pose[:, 2:])), -1)
         z0 = self._warm_start(idx, pose, c, s, t0)
+        if hasattr(self.nlp, "initial_guess"):
+            guess = self.nlp.initial_guess(g_rel, self.cfg.horizon)
+            first = self.age[idx] >= 10 ** 8
+            z0 = guess if z0 is None else torch.where(first[:, None], guess, z0)
         res = self.solver.solve(torch.zeros(len(idx), 3, dtype=torch.float64), {"goal": g_rel}, z0=z0)
         self.plans += len(idx)
         self.last_status = res.status

@@ -143,6 +143,21 @@ class SDFPushNLP(_PlanarPushNLP):
             raise ValueError(f"SDFPushNLP needs a 2D SDF, got a {sdf.dim}D one")
         self.sdf = sdf
 
+    def initial_guess(self, goal: torch.Tensor, N: int) -> torch.Tensor:
+        """``goal (B, 3)`` relative to x0 = 0 -> ``z0 (B, N (nu + nx))``: all zero but the contact point,
+        which starts on the surface behind the object as seen from the goal. At c = 0 (inside, where
+        an SDF's gradient may vanish, as at a disk's centre) the gap constraint has no usable
+        linearisation, so the paper's all-zero start only suits the face models."""
+        from ..costs import support_distance
+
+        e = -goal[:, :2] / goal[:, :2].norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        lo, hi = self.sdf.bounds()
+        radius = 1.5 * max(abs(v) for v in lo + hi)
+        c = e * support_distance(self.sdf, e, radius)[:, None]
+        w = torch.zeros(goal.shape[0], N, self.nu + self.nx, dtype=goal.dtype)
+        w[..., :2] = c[:, None]
+        return w.reshape(goal.shape[0], -1)
+
     def _phi(self, c):
         d, g = self.sdf.distance_and_gradient(c)
         return d, g / g.norm(dim=-1, keepdim=True).clamp_min(1e-9)
