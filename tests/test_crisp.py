@@ -184,9 +184,14 @@ def test_crisp_mppi_reference_alignment_and_planners():
     assert torch.allclose(ref.obj[:, 0], state[:, :3].double(), atol=1e-9)
     # (from 0.32 m away; CRISP finds local optima, 1-5 cm short or past the goal here)
     assert (ref.obj[:, -1, :2] - goal[:, :2].double()).norm(dim=-1).max() < 0.06
+    # the pusher starts centimetres from the planned contact: the plan's clock waits for it
+    assert (ref.age == 0).all() and (ref.since == 1).all()
     win = ref.window(4, task.dt, torch.float64, "cpu")
-    obj, _, _ = ref._at(torch.full((2, 1), 1 * task.dt, dtype=torch.float64))  # age is 1 after the act
-    assert torch.allclose(win["crisp_obj"][:, 0], ref._at(torch.full((2, 1), 2 * task.dt, dtype=torch.float64))[0][:, 0])
+    assert torch.allclose(win["crisp_obj"][:, 0], ref._at(torch.full((2, 1), task.dt, dtype=torch.float64))[0][:, 0])
+    near = state.clone()
+    near[:, 3:5] = ref.contact[:, 0].float()
+    planner.act(near, goal)
+    assert (ref.age == 1).all()
     # planned pushes sit on the object's surface, one pusher radius out
     act = ref.active > 0
     assert act.any()

@@ -30,6 +30,7 @@ class CRISPPlanConfig:
     replan_distance: float = 0.03   # m of object drift from the plan that triggers a new plan
     replan_angle: float = 0.25      # rad
     replan_every: int = 40          # control steps: a plan older than this is redone
+    engage_distance: float = 0.02   # m: the plan's clock waits until the pusher is this close to its contact
     alpha: float = 0.5              # J = alpha J_CRISP + (1 - alpha) J_SDF
     track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
     contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
@@ -92,6 +93,8 @@ class CRISPReference:
         self.active = torch.zeros(B, N, dtype=torch.float64)
         self.u = torch.zeros(B, N, self.nlp.nu, dtype=torch.float64)  # the plans' controls, for warm starts
         self.age = torch.full((B,), 10 ** 9, dtype=torch.long)  # control steps since the plan; huge: none yet
+        self._engaged = torch.ones(B, dtype=torch.bool)
+        self.since = torch.zeros(B, dtype=torch.long)  # control steps since the plan was made
         self.plans = 0
 
     def _at(self, t: torch.Tensor):
@@ -119,11 +122,20 @@ class CRISPReference:
         e = st[:, :3] - ref_now[:, 0]
         drift = e[:, :2].norm(dim=-1)
         turn = wrap_angle(e[:, 2]).abs()
-        need = (self.age >= cfg.replan_every) | (drift > cfg.replan_distance) | (turn > cfg.replan_angle)
+        need = ((self.age >= 10 ** 8) | (self.since >= cfg.replan_every) | (drift > cfg.replan_distance)
+                | (turn > cfg.replan_angle))
         idx = need.nonzero().flatten().tolist()
         if idx:
             self._plan(idx, st[idx, :3], goal.detach().double().cpu()[idx], t_now[idx, 0])
             self.age[idx] = 0
+            self.since[idx] = 0
+        # The object-level plan does not know how long the pusher needs to reach its first contact
+        # (around the object, say): its clock only runs while the pusher is engaged, i.e. near the
+        # planned contact, or while the plan does not push.
+        t = (self.age.double() * dt_control)[:, None]
+        _, q, act = self._at(t)
+        near = (st[:, 3:5] - q[:, 0]).norm(dim=-1) < self.cfg.engage_distance
+        self._engaged = near | (act[:, 0] == 0)
 
     def _warm_start(self, idx, pose, c, s, t0):
         """The previous plans from ``t0`` on, in the current object frame (None for a first plan):
@@ -180,7 +192,9 @@ class CRISPReference:
                 "crisp_active": active.to(dtype=dtype, device=device)}
 
     def tick(self):
-        self.age += 1
+        """Advance the clocks of the engaged plans by one control step."""
+        self.age += self._engaged.long()
+        self.since += 1
 
 
 class HybridObjective:
