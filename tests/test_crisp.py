@@ -170,7 +170,7 @@ def test_crisp_mppi_reference_alignment_and_planners():
     assert pose.max() < 1e-5 and abs(float(contact[0, 0]) - math.sqrt(2)) < 1e-5 and float(contact[0, 1]) == 0.0
 
     task = load_task("configs/tasks/push_box.yaml")
-    cfg = load_planner_config("crisp-mppi", ["crisp.horizon=12", "crisp.dt=0.25", "mppi.num_samples=64",
+    cfg = load_planner_config("crisp-mppi", ["crisp.horizon=12", "crisp.dt=0.25", "crisp.replan_min=0", "mppi.num_samples=64",
                                              "mppi.iterations=1"])
     planner = make_planner(task, cfg)
     planner.reset(2, [0, 1])

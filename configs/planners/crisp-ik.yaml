@@ -7,4 +7,5 @@ crisp:
   object_speed: 0.5
   replan_distance: 0.03
   replan_angle: 0.25
+  replan_min: 10         # control steps between plans at least (0.5 s)
   replan_every: 40

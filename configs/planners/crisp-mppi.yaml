@@ -17,6 +17,7 @@ crisp:
   object_speed: 0.5      # planned object speed <= half the pusher's top speed
   replan_distance: 0.03  # m of drift from the plan before CRISP plans again
   replan_angle: 0.25     # rad
+  replan_min: 10         # control steps between plans at least (0.5 s)
   replan_every: 40       # control steps (2 s at 20 Hz)
   alpha: 0.5
   track: 10.0

@@ -30,6 +30,7 @@ class CRISPPlanConfig:
     replan_distance: float = 0.03   # m of object drift from the plan that triggers a new plan
     replan_angle: float = 0.25      # rad
     replan_every: int = 40          # control steps: a plan older than this is redone
+    replan_min: int = 10            # control steps: never re-plan more often (CRISP runs at a lower rate)
     engage_distance: float = 0.02   # m: the plan's clock waits until the pusher is this close to its contact
     alpha: float = 0.5              # J = alpha J_CRISP + (1 - alpha) J_SDF
     track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
@@ -122,8 +123,8 @@ class CRISPReference:
         e = st[:, :3] - ref_now[:, 0]
         drift = e[:, :2].norm(dim=-1)
         turn = wrap_angle(e[:, 2]).abs()
-        need = ((self.age >= 10 ** 8) | (self.since >= cfg.replan_every) | (drift > cfg.replan_distance)
-                | (turn > cfg.replan_angle))
+        need = (self.age >= 10 ** 8) | (self.since >= cfg.replan_every) | (
+            (self.since >= cfg.replan_min) & ((drift > cfg.replan_distance) | (turn > cfg.replan_angle)))
         idx = need.nonzero().flatten().tolist()
         if idx:
             self._plan(idx, st[idx, :3], goal.detach().double().cpu()[idx], t_now[idx, 0])
