@@ -242,3 +242,16 @@ def test_sdf_model_plans_the_pull_circle_from_behind():
     assert (ref.obj[0, -1, :2] - goal[0, :2]).norm() < 0.01
     pushing = ref.active[0] > 0
     assert pushing.any() and (ref.contact[0, pushing, 0] > ref.obj[0, :-1][pushing, 0]).all()
+
+
+def test_penalties_carry_over_to_a_re_solve():
+    nlp = _box_nlp(dt=0.05)
+    solver = CRISP(nlp, 20)
+    goal = {"goal": torch.tensor([[0.6, 0.2, 0.8]], dtype=D64)}
+    first = solver.solve(torch.zeros(1, 3), goal)
+    mu_eq, mu_in = first.penalties
+    assert mu_eq.shape == (1, 20 * 3) and mu_in.shape == (1, 20 * 18) and mu_eq.max() > 10  # rounds happened
+    again = solver.solve(torch.zeros(1, 3), goal, z0=first.z, penalties=first.penalties)
+    assert again.status == ["converged"] and again.iterations[0] < first.iterations[0]
+    with pytest.raises(ValueError, match="penalties must be finite arrays"):
+        solver.solve(torch.zeros(1, 3), goal, penalties=(mu_eq[:, :5], mu_in))

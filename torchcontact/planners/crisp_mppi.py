@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from ..config import from_dict
@@ -96,6 +97,7 @@ class CRISPReference:
         self.age = torch.full((B,), 10 ** 9, dtype=torch.long)  # control steps since the plan; huge: none yet
         self._engaged = torch.ones(B, dtype=torch.bool)
         self.since = torch.zeros(B, dtype=torch.long)  # control steps since the plan was made
+        self.mu_eq = self.mu_in = None  # the plans' final CRISP penalties
         self.plans = 0
 
     def _at(self, t: torch.Tensor):
@@ -168,7 +170,20 @@ class CRISPReference:
             guess = self.nlp.initial_guess(g_rel, self.cfg.horizon)
             first = self.age[idx] >= 10 ** 8
             z0 = guess if z0 is None else torch.where(first[:, None], guess, z0)
-        res = self.solver.solve(torch.zeros(len(idx), 3, dtype=torch.float64), {"goal": g_rel}, z0=z0)
+        first = (self.age[idx] >= 10 ** 8).numpy()
+        pen = None
+        if self.mu_eq is not None and not first.all():
+            # a re-plan starts from the penalties its previous plan ended with: the penalty rounds
+            # that made that plan feasible need not be repeated
+            n_eq, n_in = self.mu_eq.shape[1], self.mu_in.shape[1]
+            base = self.solver.cfg.penalty
+            pen = (np.where(first[:, None], base, self.mu_eq[idx]), np.where(first[:, None], base, self.mu_in[idx]))
+            assert pen[0].shape[1] == n_eq and pen[1].shape[1] == n_in
+        res = self.solver.solve(torch.zeros(len(idx), 3, dtype=torch.float64), {"goal": g_rel}, z0=z0, penalties=pen)
+        if self.mu_eq is None:
+            self.mu_eq = np.full((self.B, res.penalties[0].shape[1]), self.solver.cfg.penalty)
+            self.mu_in = np.full((self.B, res.penalties[1].shape[1]), self.solver.cfg.penalty)
+        self.mu_eq[idx], self.mu_in[idx] = res.penalties
         self.plans += len(idx)
         self.last_status = res.status
         states = res.states  # (b, N + 1, 3) in the start frame

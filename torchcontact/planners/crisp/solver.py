@@ -91,6 +91,7 @@ class CRISPResult:
     cost: list[float]
     time: list[float]
     qp_failures: list[list[str]] = field(default_factory=list)
+    penalties: tuple | None = None  # final (mu_eq (B, N nx), mu_in (B, N m)), to warm-start a re-solve
 
     @property
     def success(self) -> list[bool]:
@@ -143,8 +144,10 @@ class CRISP:
 
     # --- main loop ------------------------------------------------------------------------------
     def solve(self, x0: torch.Tensor, params: dict | None = None, z0: torch.Tensor | None = None,
-              progress: bool = False) -> CRISPResult:
-        """``x0: (B, nx)``; ``z0: (B, n)`` initial guess (default all zeros, as in the paper)."""
+              progress: bool = False, penalties=None) -> CRISPResult:
+        """``x0: (B, nx)``; ``z0: (B, n)`` initial guess (default all zeros, as in the paper);
+        ``penalties``: ``(mu_eq (B, N nx), mu_in (B, N m))`` to start from (a previous result's
+        ``penalties`` when re-solving a similar problem), default ``penalty`` everywhere."""
         from tqdm import tqdm
 
         cfg, nlp = self.cfg, self.nlp
@@ -169,6 +172,13 @@ class CRISP:
         delta = np.full(B, cfg.trust_radius)
         mu_eq = np.full((B, me), cfg.penalty)
         mu_in = np.full((B, mi), cfg.penalty)
+        if penalties is not None:
+            pe, pi = (np.asarray(x, dtype=np.float64) for x in penalties)
+            if pe.shape != (B, me) or pi.shape != (B, mi) or not (np.isfinite(pe).all() and np.isfinite(pi).all()):
+                raise ValueError(f"penalties must be finite arrays of shapes ({B}, {me}) and ({B}, {mi}), "
+                                 f"got {pe.shape} and {pi.shape}")
+            mu_eq = np.clip(pe, cfg.penalty, cfg.penalty_max)
+            mu_in = np.clip(pi, cfg.penalty, cfg.penalty_max)
         status = [RUNNING] * B
         iters = [0] * B
         hist: list[list[float]] = [[] for _ in range(B)]
@@ -287,7 +297,8 @@ class CRISP:
         states, controls = nlp.unpack(z, x0)
         return CRISPResult(z=z, states=states, controls=controls, status=status, iterations=iters,
                            merit_history=hist, max_violation=_violation(cur["c_eq"], cur["c_in"]).tolist(),
-                           cost=cur["cost"].tolist(), time=t_done, qp_failures=failures)
+                           cost=cur["cost"].tolist(), time=t_done, qp_failures=failures,
+                           penalties=(mu_eq, mu_in))
 
     def _solve_qps(self, qps, mats, act, steps, ok, failures):
         n = self.dims[0]
