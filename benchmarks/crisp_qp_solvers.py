@@ -20,7 +20,7 @@ from common import machine, write_json  # noqa: E402
 from torchcontact.dynamics.limit_surface import LimitSurface  # noqa: E402
 from torchcontact.planners.crisp import CRISP, CRISPConfig, PushBoxNLP  # noqa: E402
 from torchcontact.planners.crisp.nlp import evaluate  # noqa: E402
-from torchcontact.planners.crisp.solver import INF, _View  # noqa: E402
+from torchcontact.planners.crisp.solver import INF  # noqa: E402
 
 
 def first_qp(mu: float):
@@ -31,7 +31,7 @@ def first_qp(mu: float):
     x0 = torch.zeros(1, 3, dtype=torch.float64)
     goal = torch.tensor([[3.0, 0.0, math.radians(240)]], dtype=torch.float64)
     ev = evaluate(nlp, torch.zeros(1, n, dtype=torch.float64), x0, {"goal": goal}, True)
-    H, Aeq, Ain, Hq, A, C = solver._qp_matrices(_View(dict(hess=ev.hess, jac_eq=ev.jac_eq, jac_in=ev.jac_in), 0), 0)
+    H, Aeq, Ain, Hq, A, C = solver._qp_matrices(ev.hess[0], ev.jac_eq[0], ev.jac_in[0])
     g = np.concatenate((ev.grad[0], np.full(2 * me + mi, mu)))
     lo = np.concatenate((-ev.c_in[0], np.full(n, -1.0), np.zeros(2 * me + mi)))
     hi = np.concatenate((np.full(mi, INF), np.full(n, 1.0), np.full(2 * me + mi, INF)))
@@ -49,7 +49,7 @@ def main(argv=None):
         ref = None
         for name in ("clarabel", "osqp", "proxsuite"):
             solver.cfg = CRISPConfig(qp_solver=name)
-            ts, x = [], None
+            ts = []
             for _ in range(a.repeats if name != "proxsuite" else 1):
                 mats = {0: (None, None, None, *qp)}
                 steps, ok, fail = {}, {}, {0: []}

@@ -107,8 +107,8 @@ def test_push_box_from_zero_converges_to_a_feasible_contact_plan():
     gaps = torch.stack((u[:, 1] + 0.25, u[:, 0] + 0.5, 0.25 - u[:, 1], 0.5 - u[:, 0]), -1)
     assert ((mag * gaps).abs() < 1e-5).all()
     assert ((mag > 1e-4).sum(-1) <= 1).all()
-    # the merit history of an l1 trust-region method never increases between penalty updates
-    assert res.iterations[0] == len(res.merit_history[0])
+    # no QP failed, so every iteration recorded its merit
+    assert res.qp_failures == [[]] and res.iterations[0] == len(res.merit_history[0])
 
 
 def test_batched_problems_match_single_solves():

@@ -97,23 +97,26 @@ class CRISPReference:
         self.age = torch.full((B,), 10 ** 9, dtype=torch.long)  # control steps since the plan; huge: none yet
         self._engaged = torch.ones(B, dtype=torch.bool)
         self.since = torch.zeros(B, dtype=torch.long)  # control steps since the plan was made
-        self.mu_eq = self.mu_in = None  # the plans' final CRISP penalties
+        _, me, mi = self.solver.dims
+        self.mu_eq = np.full((B, me), self.solver.cfg.penalty)  # the plans' final CRISP penalties
+        self.mu_in = np.full((B, mi), self.solver.cfg.penalty)
         self.plans = 0
 
-    def _at(self, t: torch.Tensor):
-        """Reference at plan times ``t (B, M)`` s: object ``(B, M, 3)``, contact ``(B, M, 2)``, active ``(B, M)``."""
+    def _at(self, t: torch.Tensor, rows=slice(None)):
+        """Reference of the plans ``rows`` (all by default) at plan times ``t (b, M)`` s: object
+        ``(b, M, 3)``, contact ``(b, M, 2)``, active ``(b, M)``."""
         N, dt = self.cfg.horizon, self.cfg.dt
         u = (t / dt).clamp(0, N)
         i = u.floor().long().clamp(max=N - 1)
         f = (u - i).unsqueeze(-1)
-        a = torch.gather(self.obj, 1, i[..., None].expand(-1, -1, 3))
-        b = torch.gather(self.obj, 1, (i + 1)[..., None].expand(-1, -1, 3))
+        plan_obj = self.obj[rows]
+        a = torch.gather(plan_obj, 1, i[..., None].expand(-1, -1, 3))
+        b = torch.gather(plan_obj, 1, (i + 1)[..., None].expand(-1, -1, 3))
         d = b - a
         d = torch.cat((d[..., :2], wrap_angle(d[..., 2:])), -1)
         obj = a + f * d
-        k = u.floor().long().clamp(max=N - 1)
-        contact = torch.gather(self.contact, 1, k[..., None].expand(-1, -1, 2))
-        active = torch.gather(self.active, 1, k) * (u < N)
+        contact = torch.gather(self.contact[rows], 1, i[..., None].expand(-1, -1, 2))
+        active = torch.gather(self.active[rows], 1, i) * (u < N)
         return obj, contact, active
 
     def update(self, state: torch.Tensor, goal: torch.Tensor, dt_control: float):
@@ -140,24 +143,19 @@ class CRISPReference:
         near = (st[:, 3:5] - q[:, 0]).norm(dim=-1) < self.cfg.engage_distance
         self._engaged = near | (act[:, 0] == 0)
 
-    def _warm_start(self, idx, pose, c, s, t0):
-        """The previous plans from ``t0`` on, in the current object frame (None for a first plan):
-        re-planning then starts next to a solution instead of from zero."""
-        first = self.age[idx] >= 10 ** 8
-        if bool(first.all()):
-            return None
+    def _warm_start(self, idx, first, pose, c, s, t0):
+        """The previous plans from ``t0`` on, in the current object frame (zeros where ``first``, no
+        plan yet): re-planning then starts next to a solution instead of from zero."""
         N, dt = self.cfg.horizon, self.cfg.dt
         t = t0[:, None] + torch.arange(N + 1, dtype=torch.float64) * dt
-        sub = CRISPReference.__new__(CRISPReference)
-        sub.cfg, sub.obj, sub.contact, sub.active = self.cfg, self.obj[idx], self.contact[idx], self.active[idx]
-        obj, _, _ = sub._at(t)
+        obj, _, _ = self._at(t, idx)
         rel_p = rotate2d(obj[..., :2] - pose[:, None, :2], c[:, None], -s[:, None])
         rel = torch.cat((rel_p, wrap_angle(obj[..., 2:] - pose[:, None, 2:])), -1)
         k = (t0 / dt).round().long()[:, None] + torch.arange(N)
         u = torch.gather(self.u[idx], 1, k.clamp(max=N - 1)[..., None].expand(-1, -1, self.u.shape[-1])).clone()
         u[..., 2:] *= (k < N)[..., None]  # past the old plan's end the object rests: no force
         z0 = self.nlp.pack(rel, u)
-        z0[first] = 0.0  # the caller's initial guess for problems without a plan yet
+        z0[first] = 0.0
         return z0
 
     def _plan(self, idx, pose, goal, t0):
@@ -165,24 +163,14 @@ class CRISPReference:
         c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
         rel = rotate2d(goal[:, :2] - pose[:, :2], c, -s)
         g_rel = torch.cat((rel, wrap_angle(goal[:, 2:] - pose[:, 2:])), -1)
-        z0 = self._warm_start(idx, pose, c, s, t0)
+        first = self.age[idx] >= 10 ** 8
+        z0 = self._warm_start(idx, first, pose, c, s, t0)
         if hasattr(self.nlp, "initial_guess"):
-            guess = self.nlp.initial_guess(g_rel, self.cfg.horizon)
-            first = self.age[idx] >= 10 ** 8
-            z0 = guess if z0 is None else torch.where(first[:, None], guess, z0)
-        first = (self.age[idx] >= 10 ** 8).numpy()
-        pen = None
-        if self.mu_eq is not None and not first.all():
-            # a re-plan starts from the penalties its previous plan ended with: the penalty rounds
-            # that made that plan feasible need not be repeated
-            n_eq, n_in = self.mu_eq.shape[1], self.mu_in.shape[1]
-            base = self.solver.cfg.penalty
-            pen = (np.where(first[:, None], base, self.mu_eq[idx]), np.where(first[:, None], base, self.mu_in[idx]))
-            assert pen[0].shape[1] == n_eq and pen[1].shape[1] == n_in
+            z0 = torch.where(first[:, None], self.nlp.initial_guess(g_rel, self.cfg.horizon), z0)
+        # a re-plan starts from the penalties its previous plan ended with (reset() holds the base
+        # penalty for a first plan): the penalty rounds that made that plan feasible are not repeated
+        pen = (self.mu_eq[idx], self.mu_in[idx])
         res = self.solver.solve(torch.zeros(len(idx), 3, dtype=torch.float64), {"goal": g_rel}, z0=z0, penalties=pen)
-        if self.mu_eq is None:
-            self.mu_eq = np.full((self.B, res.penalties[0].shape[1]), self.solver.cfg.penalty)
-            self.mu_in = np.full((self.B, res.penalties[1].shape[1]), self.solver.cfg.penalty)
         self.mu_eq[idx], self.mu_in[idx] = res.penalties
         self.plans += len(idx)
         self.last_status = res.status

@@ -95,7 +95,6 @@ class CRISPIKPlanner:
         self.max_speed = task.robot.max_speed
         self.plan_cfg = from_dict(CRISPPlanConfig, dict(cfg.crisp), "planner", "crisp")
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
-        self.device = device
 
     def reset(self, batch_size: int, seeds=None):
         self.reference.reset(batch_size)

@@ -75,8 +75,7 @@ class Evaluation:
     grad: np.ndarray | None = None     # (B, n)
     jac_eq: np.ndarray | None = None   # (B, N, nx, ns) per-step blocks
     jac_in: np.ndarray | None = None   # (B, N, m, ns)
-    hess: np.ndarray | None = None     # (B, N, ns, ns) stage blocks
-    hess_T: np.ndarray | None = None   # (B, nx, nx) terminal block
+    hess: np.ndarray | None = None     # (B, N, ns, ns) objective blocks (the terminal cost in the last)
 
 
 def _batched_jacobian(out: torch.Tensor, inp: torch.Tensor, create_graph: bool = False) -> torch.Tensor:

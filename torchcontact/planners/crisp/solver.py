@@ -132,11 +132,12 @@ class CRISP:
         self._hpad = sp.csc_matrix((ny - n, ny - n))
 
     # --- QP -------------------------------------------------------------------------------------
-    def _qp_matrices(self, ev, i):
+    def _qp_matrices(self, hess, jac_eq, jac_in):
+        """One problem's per-step blocks -> H, A_eq, A_in over z and the slack QP's H, A, C."""
         pat = self.pattern
-        H = SparsePattern.assemble(pat.hess, ev.hess[i])
-        Aeq = SparsePattern.assemble(pat.eq, ev.jac_eq[i])
-        Ain = SparsePattern.assemble(pat.inq, ev.jac_in[i])
+        H = SparsePattern.assemble(pat.hess, hess)
+        Aeq = SparsePattern.assemble(pat.eq, jac_eq)
+        Ain = SparsePattern.assemble(pat.inq, jac_in)
         Hq = sp.block_diag((sp.triu(H), self._hpad), format="csc")
         A = sp.hstack((Aeq, self._slack_eq), format="csc")
         C = sp.vstack((sp.hstack((Ain, self._slack_in)), self._eye), format="csc")
@@ -190,12 +191,11 @@ class CRISP:
         def sub(i_list):
             return {k: (v[i_list] if torch.is_tensor(v) else v) for k, v in params.items()}
 
-        idx = np.arange(B)
         ev = evaluate(nlp, z, x0, params, derivatives=True)
         cur = dict(cost=ev.cost.copy(), c_eq=ev.c_eq.copy(), c_in=ev.c_in.copy(), grad=ev.grad.copy(),
                    jac_eq=ev.jac_eq.copy(), jac_in=ev.jac_in.copy(), hess=ev.hess.copy())
         bar = tqdm(total=cfg.max_iterations, desc="crisp", disable=not progress)
-        for it in range(cfg.max_iterations):
+        for _ in range(cfg.max_iterations):
             act = [i for i in range(B) if status[i] == RUNNING]
             if not act:
                 break
@@ -207,7 +207,7 @@ class CRISP:
             # build and solve the QPs of the active problems
             mats, steps, ok = {}, {}, {}
             for i in act:
-                H, Aeq, Ain, Hq, A, C = self._qp_matrices(_View(cur, i), 0)
+                H, Aeq, Ain, Hq, A, C = self._qp_matrices(cur["hess"][i], cur["jac_eq"][i], cur["jac_in"][i])
                 g = np.concatenate((cur["grad"][i], mu_eq[i], mu_eq[i], mu_in[i]))
                 b = -cur["c_eq"][i]
                 lo = np.concatenate((-cur["c_in"][i], np.full(n, -delta[i]), np.zeros(2 * me + mi)))
@@ -407,10 +407,3 @@ class CRISP:
             failures[i].append("second-order correction: " + fail[i][0])
             return None
         return steps[i]
-
-
-class _View:
-    """One problem's slice of the cached evaluation, in the shape ``_qp_matrices`` reads."""
-
-    def __init__(self, cur, i):
-        self.hess, self.jac_eq, self.jac_in = cur["hess"][i:i + 1], cur["jac_eq"][i:i + 1], cur["jac_in"][i:i + 1]
