@@ -1,7 +1,11 @@
 """Force-controlled object models of the seed (and CRISP), for contact-implicit trajectory optimisation.
 
 The object moves by explicit Euler: p' = p + dt R(theta) F_b / (mu m g), theta' = theta + dt tau / (mu m g c r),
-F_b and tau from the contact point c (body frame) and the contact force.
+F_b and tau from the contact point c (body frame) and the contact force. That rotation rate is the CRISP
+paper's; it is not the ellipsoidal limit surface's, whose twist is (F / f_max^2, tau / tau_max^2): scaled
+to the same translation, theta' = tau / (mu m g rho^2) with rho = c r. The two differ by a factor 1 / rho
+(26 for a 10 cm box), so a plan in the paper's model turns far less than the object does under the same
+push. ``rotation="limit_surface"`` gives the consistent rate (what a closed loop plans with).
 """
 from __future__ import annotations
 
@@ -13,10 +17,14 @@ from ..sdf.base import SDF
 from .limit_surface import LimitSurface
 
 
-def _euler(state: torch.Tensor, force_b: torch.Tensor, torque: torch.Tensor, ls: LimitSurface, dt: float):
+ROTATIONS = ("paper", "limit_surface")
+
+
+def _euler(state: torch.Tensor, force_b: torch.Tensor, torque: torch.Tensor, ls: LimitSurface, dt: float,
+           rotation: str = "paper"):
     theta = state[..., 2]
     v = rotate2d(force_b, torch.cos(theta), torch.sin(theta)) / ls.f_max
-    w = torque / (ls.f_max * ls.rho)
+    w = torque / (ls.f_max * (ls.rho if rotation == "paper" else ls.rho ** 2))
     return state + dt * torch.cat((v, w[..., None]), dim=-1)
 
 

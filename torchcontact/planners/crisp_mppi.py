@@ -17,7 +17,7 @@ import torch
 
 from ..config import from_dict
 from ..dynamics.limit_surface import LimitSurface
-from ..geometry import rotate2d, wrap_angle
+from ..geometry import body_to_world2d, rotate2d, wrap_angle
 from .crisp import CRISP, CRISPConfig, PolygonFaceNLP, PushBoxNLP, SDFPushNLP
 
 
@@ -38,6 +38,7 @@ class CRISPPlanConfig:
     contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
     orientation_scale: float = 0.1  # m per rad
     max_faces: int = 8              # polygons with more faces use the SDF-normal model
+    contact_margin: float | None = None  # m, inset of face contacts from corners; None: the pusher's radius
     crisp: dict = field(default_factory=dict)
 
 
@@ -65,14 +66,16 @@ def object_nlp(task, cfg: CRISPPlanConfig):
     ls = task.limit_surface()
     ls = LimitSurface(ls.mass, ls.friction, ls.radius, ls.c, ls.gravity)
     max_force = cfg.object_speed * task.robot.max_speed * ls.f_max  # v = F / (mu m g)
-    kw = dict(max_force=max_force)
+    kw = dict(max_force=max_force, rotation="limit_surface")
+    margin = task.robot.radius if cfg.contact_margin is None else float(cfg.contact_margin)
     if task.tolerance.orientation >= 3.14159:  # orientation is not part of the goal (a disk, say)
         kw["w_goal_theta"] = 0.0
     if o.shape == "box":
-        return PushBoxNLP(o.size, ls, cfg.dt, **kw)
+        return PushBoxNLP(o.size, ls, cfg.dt, contact_margin=min(margin, 0.25 * min(o.size)), **kw)
     poly = o.polygon()
     if poly is not None and len(poly) <= cfg.max_faces:
-        return PolygonFaceNLP(poly, ls, cfg.dt, **kw)
+        shortest = float(np.linalg.norm(np.roll(poly, -1, 0) - np.asarray(poly), axis=1).min())
+        return PolygonFaceNLP(poly, ls, cfg.dt, contact_margin=min(margin, 0.25 * shortest), **kw)
     return SDFPushNLP(o.sdf(), ls, cfg.dt, **kw)
 
 
@@ -91,7 +94,8 @@ class CRISPReference:
         self.B = B
         N = self.cfg.horizon
         self.obj = torch.zeros(B, N + 1, 3, dtype=torch.float64)
-        self.contact = torch.zeros(B, N, 2, dtype=torch.float64)
+        self.contact = torch.zeros(B, N, 2, dtype=torch.float64)  # world, at the knots
+        self.contact_body = torch.zeros(B, N, 2, dtype=torch.float64)  # pusher centre in the object frame
         self.active = torch.zeros(B, N, dtype=torch.float64)
         self.u = torch.zeros(B, N, self.nlp.nu, dtype=torch.float64)  # the plans' controls, for warm starts
         self.age = torch.full((B,), 10 ** 9, dtype=torch.long)  # control steps since the plan; huge: none yet
@@ -115,7 +119,8 @@ class CRISPReference:
         d = b - a
         d = torch.cat((d[..., :2], wrap_angle(d[..., 2:])), -1)
         obj = a + f * d
-        contact = torch.gather(self.contact[rows], 1, i[..., None].expand(-1, -1, 2))
+        # the knot's contact, on the object where the plan has it at t (not where it was at the knot)
+        contact = body_to_world2d(torch.gather(self.contact_body[rows], 1, i[..., None].expand(-1, -1, 2)), obj)
         active = torch.gather(self.active[rows], 1, i) * (u < N)
         return obj, contact, active
 
@@ -185,8 +190,13 @@ class CRISPReference:
         th = obj[:, :-1, 2]
         q = rotate2d(q_body, torch.cos(th), torch.sin(th)) + obj[:, :-1, :2]
         mag = self.nlp.forces(u)[2].abs().sum(-1)
-        active = (mag > 1e-3 * mag.amax(-1, keepdim=True).clamp_min(1e-9)).double()
+        # a push: a force worth the name (1 % of the bound, or of the plan's largest) at a point on the
+        # surface; a converged plan leaves tiny forces at interior points where it does not push
+        scale = self.nlp.max_force if self.nlp.max_force is not None else mag.amax(-1, keepdim=True).clamp_min(1e-9)
+        on_surface = self.model.sdf(cb.to(torch.float64)).abs() < 2e-3
+        active = ((mag > 1e-2 * scale) & on_surface).double()
         self.obj[idx], self.contact[idx], self.active[idx], self.u[idx] = obj, q, active, u
+        self.contact_body[idx] = q_body
 
     def window(self, T: int, dt_control: float, dtype, device):
         """The reference over the MPPI horizon: times age*dt + k*dt, k = 1..T."""

@@ -86,33 +86,27 @@ class CRISPMPPIPlanner(MPPIPlanner):
 
 
 class CRISPIKPlanner:
-    """The seed's CRISP + IK baseline for the pusher: follow the plan's contact points directly."""
+    """The seed's CRISP + IK baseline for the pusher: execute the plan's contact trajectory
+    (:class:`~torchcontact.planners.contact_tracking.ContactTracker`), re-planning as crisp-mppi does."""
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
+        from .contact_tracking import ContactTracker
         from .crisp_mppi import CRISPPlanConfig, CRISPReference
 
         self.model = task.model()
-        self.max_speed = task.robot.max_speed
         self.plan_cfg = from_dict(CRISPPlanConfig, dict(cfg.crisp), "planner", "crisp")
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
+        self.tracker = ContactTracker(self.reference, self.model, task.robot.max_speed, self.model.dt)
 
     def reset(self, batch_size: int, seeds=None):
         self.reference.reset(batch_size)
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        from .crisp_mppi import contact_tracking_action
-
         self.reference.update(state, goal, self.model.dt)
-        win = self.reference.window(self.plan_cfg.horizon * 4, self.model.dt, torch.float64, "cpu")
-        act = win["crisp_active"]
-        # the next knot at which the plan pushes; before it, go to where that push starts
-        first = torch.where(act > 0, torch.arange(act.shape[1], dtype=torch.float64), float("inf")).amin(-1)
-        k = first.clamp(max=act.shape[1] - 1).nan_to_num(0).long()
-        target = win["crisp_contact"][torch.arange(act.shape[0]), k]
-        none = torch.isinf(first)
-        target = torch.where(none[:, None], state[:, 3:5].double().cpu(), target)
+        v, engaged = self.tracker.act(state.detach().double().cpu())
+        self.reference._engaged = engaged
         self.reference.tick()
-        return contact_tracking_action(state.double().cpu(), target, self.max_speed, self.model.dt).to(state)
+        return v.to(state)
 
 
 PLANNERS = {"mppi": MPPIPlanner, "crisp-mppi": CRISPMPPIPlanner, "crisp-ik": CRISPIKPlanner}

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from ...dynamics.limit_surface import LimitSurface
-from ...dynamics.object_models import _euler  # the seed's explicit-Euler object model, shared with MPPI's tools
+from ...dynamics.object_models import ROTATIONS, _euler  # the seed's explicit-Euler object model, shared with MPPI's tools
 from ...sdf.base import SDF
 from .nlp import TrajectoryNLP
 
@@ -26,8 +26,19 @@ class _PlanarPushNLP(TrajectoryNLP):
     nx = 3
 
     def __init__(self, ls: LimitSurface, dt: float, w_goal: float = 100.0, w_force: float = 1e-3,
-                 w_goal_theta: float | None = None, max_force: float | None = None):
+                 w_goal_theta: float | None = None, max_force: float | None = None, contact_margin: float = 0.0,
+                 rotation: str = "paper"):
         self.ls, self.dt = ls, float(dt)
+        # "paper": CRISP's rotation rate tau / (mu m g c r); "limit_surface": the ellipsoidal limit
+        # surface's tau / (mu m g (c r)^2), the one the object obeys (see dynamics.object_models)
+        if rotation not in ROTATIONS:
+            raise ValueError(f"rotation must be one of {ROTATIONS}, got {rotation!r}")
+        self.rotation = rotation
+        # optional inset (m) of a face's contacts from its ends: a pusher executing the plan slips off
+        # a corner; 0 is CRISP's formulation
+        self.margin = float(contact_margin)
+        if self.margin < 0:
+            raise ValueError(f"contact_margin must be >= 0 m, got {contact_margin!r}")
         # optional |force| bound per contact (N): caps the planned object speed at max_force / (mu m g)
         self.max_force = None if max_force is None else float(max_force)
         self.w_goal, self.w_force = float(w_goal), float(w_force)
@@ -47,7 +58,7 @@ class _PlanarPushNLP(TrajectoryNLP):
     def defect(self, s, params):
         x, u, xn = self.split(s)
         fb, tau, _ = self.forces(u)
-        return xn - _euler(x, fb, tau, self.ls, self.dt)
+        return xn - _euler(x, fb, tau, self.ls, self.dt, self.rotation)
 
     def stage_cost(self, s, params):
         _, u, _ = self.split(s)
@@ -71,7 +82,10 @@ class PushBoxNLP(_PlanarPushNLP):
         self.a, self.b = 0.5 * float(size[0]), 0.5 * float(size[1])
         self.sign = torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=torch.float64)
         self.pairs = list(itertools.combinations(range(4), 2))
-        self.n_ineq = 18 + self._n_bound(4)
+        if self.margin >= min(self.a, self.b):
+            raise ValueError(f"contact_margin must be below half the shorter side ({min(self.a, self.b)} m), "
+                             f"got {self.margin}")
+        self.n_ineq = 18 + self._n_bound(4) + (8 if self.margin > 0 else 0)
         self.names_ineq = tuple([f"sign_{i + 1}" for i in range(4)] + [f"gap_{i + 1}" for i in range(4)]
                                 + [f"complementarity_{i + 1}" for i in range(4)]
                                 + [f"exclusive_{i + 1}{j + 1}" for i, j in self.pairs])
@@ -87,7 +101,13 @@ class PushBoxNLP(_PlanarPushNLP):
         mag = u[..., 2:] * self.sign.to(u)  # >= 0 when pushing
         gap = torch.stack((cy + self.b, cx + self.a, self.b - cy, self.a - cx), dim=-1)
         excl = torch.stack([-mag[..., i] * mag[..., j] for i, j in self.pairs], dim=-1)
-        return self._bounded(torch.cat((mag, gap, -mag * gap, excl), dim=-1), mag)
+        out = self._bounded(torch.cat((mag, gap, -mag * gap, excl), dim=-1), mag)
+        if self.margin > 0:
+            # a pushing face's contact at least margin from its ends: bottom/top along x, left/right along y
+            along = torch.stack((cx, cy, cx, cy), dim=-1)
+            half = torch.tensor([self.a, self.b, self.a, self.b], dtype=u.dtype) - self.margin
+            out = torch.cat((out, mag * (half - along), mag * (half + along)), dim=-1)
+        return out
 
 
 class PolygonFaceNLP(_PlanarPushNLP):
@@ -112,6 +132,9 @@ class PolygonFaceNLP(_PlanarPushNLP):
         F = len(v)
         self.nu = 2 + F
         self.pairs = list(itertools.combinations(range(F), 2))
+        if self.margin > 0 and 2 * self.margin >= float(L.min()):
+            raise ValueError(f"contact_margin must be below half the shortest face ({float(L.min()) / 2:.4g} m), "
+                             f"got {self.margin}")
         self.n_ineq = 5 * F + len(self.pairs) + self._n_bound(F)
 
     def forces(self, u):
@@ -126,7 +149,9 @@ class PolygonFaceNLP(_PlanarPushNLP):
         d = (rel * self.n_out.to(u)).sum(-1)
         along = (rel * self.t.to(u)).sum(-1)
         excl = torch.stack([-lam[..., i] * lam[..., j] for i, j in self.pairs], dim=-1)
-        return self._bounded(torch.cat((lam, lam * d, -lam * d, lam * along, lam * (self.L.to(u) - along), excl), dim=-1), lam)
+        m = self.margin
+        return self._bounded(torch.cat((lam, lam * d, -lam * d, lam * (along - m), lam * (self.L.to(u) - m - along), excl),
+                                       dim=-1), lam)
 
 
 class SDFPushNLP(_PlanarPushNLP):
