@@ -1,5 +1,5 @@
 """One CRISP QP (push box, N = 100, the first iteration from the all-zero guess, mu = 10 and, as
-later in a solve, mu = 1e4) solved by ProxSuite (sparse backend), OSQP and Clarabel.
+later in a solve, mu = 1e4) solved by ProxSuite (sparse backend), OSQP, Clarabel and PIQP.
 
     python benchmarks/crisp_qp_solvers.py [--repeats 3] [--json out.json]
 """
@@ -47,14 +47,14 @@ def main(argv=None):
     for mu in (10.0, 1e4):
         solver, qp = first_qp(mu)
         ref = None
-        for name in ("clarabel", "osqp", "proxsuite"):
+        for name in ("clarabel", "piqp", "osqp", "proxsuite"):
             solver.cfg = CRISPConfig(qp_solver=name)
             ts = []
             for _ in range(a.repeats if name != "proxsuite" else 1):
                 mats = {0: (None, None, None, *qp)}
                 steps, ok, fail = {}, {}, {0: []}
                 t = time.perf_counter()
-                solver._solve_qps([None], mats, [0], steps, ok, fail)
+                solver._solve_qps([None], mats, [0], steps, ok, fail)  # a fresh solver each time
                 ts.append(time.perf_counter() - t)
             diff = None
             if ok[0]:

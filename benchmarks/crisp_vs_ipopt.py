@@ -123,10 +123,10 @@ def ipopt(nlp, N, x0, goal, max_iter=3000):
                 iterations=int(st["iter_count"]), time_s=dt, max_violation=viol, cost=float(sol["f"]))
 
 
-def crisp(nlp, N, x0, goal):
-    solver = CRISP(nlp, N, CRISPConfig())
+def crisp(nlp, N, x0, goal, qp_solver="piqp"):
+    solver = CRISP(nlp, N, CRISPConfig(qp_solver=qp_solver))
     res = solver.solve(torch.tensor(x0)[None], {"goal": torch.tensor(goal)[None]})
-    return dict(solver="crisp", success=res.status[0] == "converged", status=res.status[0],
+    return dict(solver="crisp" if qp_solver == "piqp" else f"crisp-{qp_solver}", success=res.status[0] == "converged", status=res.status[0],
                 iterations=res.iterations[0], time_s=res.time[0], max_violation=res.max_violation[0],
                 cost=res.cost[0])
 
@@ -136,6 +136,7 @@ def main(argv=None):
     ap.add_argument("--goals", type=int, default=18)
     ap.add_argument("--tee", action="store_true", help="also push T")
     ap.add_argument("--no-ipopt", action="store_true")
+    ap.add_argument("--qp-solvers", default="piqp", help="CRISP's QP solvers to run, comma-separated")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     problems = []
@@ -154,14 +155,15 @@ def main(argv=None):
     for name, nlp, N, goal in problems:
         x0 = [0.0, 0.0, 0.0]
         check_same_nlp(nlp, N, x0, goal)
-        runs = [crisp(nlp, N, x0, goal)] + ([] if a.no_ipopt else [ipopt(nlp, N, x0, goal)])
+        runs = [crisp(nlp, N, x0, goal, q) for q in a.qp_solvers.split(",")]
+        runs += [] if a.no_ipopt else [ipopt(nlp, N, x0, goal)]
         for r in runs:
             r.update(problem=name, N=N, goal=goal)
             rows.append(r)
-            print(f"{name:12s} {r['solver']:6s} {r['status']:22s} it {r['iterations']:4d}  {r['time_s']:7.2f} s  "
+            print(f"{name:12s} {r['solver']:14s} {r['status']:22s} it {r['iterations']:4d}  {r['time_s']:7.2f} s  "
                   f"viol {r['max_violation']:.1e}  cost {r['cost']:.4f}", flush=True)
     print(f"machine: {machine()}")
-    for solver in ("crisp", "ipopt"):
+    for solver in sorted({r["solver"] for r in rows}):
         for group in ("push_box", "push_t"):
             rs = [r for r in rows if r["solver"] == solver and (r["problem"] == "push_t") == (group == "push_t")]
             if rs:

@@ -150,7 +150,7 @@ def test_bad_input_is_refused():
         PolygonFaceNLP([[0, 0], [0, 0], [1, 1]], LimitSurface(1.0, 0.5, 0.1), 0.05)
 
 
-@pytest.mark.parametrize("qp", ["osqp", "proxsuite"])
+@pytest.mark.parametrize("qp", ["osqp", "proxsuite", "piqp"])
 def test_other_qp_solvers_agree_on_a_small_problem(qp):
     nlp = Integrator()
     ref = CRISP(nlp, 6).solve(torch.zeros(1, 1), {"goal": torch.ones(1, 1)})

@@ -94,3 +94,26 @@ def test_results_are_written_atomically(tmp_path):
 
     write_json(tmp_path / "r" / "results.json", [{"a": 1}])
     assert [p.name for p in (tmp_path / "r").iterdir()] == ["results.json"]
+
+
+def test_bench_sweeps_write_tables_and_plots(tmp_path):
+    import json
+
+    import yaml
+
+    from torchcontact.evaluate import bench
+    from torchcontact.tasks import load_task
+
+    data = yaml.safe_load(open("configs/tasks/push_box.yaml"))
+    data["time_limit"] = 0.2  # four control steps: this checks the bookkeeping, not the planner
+    path = tmp_path / "short.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "bench"
+    records = bench([load_task(path)], ["mppi"], trials=2, seed=0, out=str(out),
+                    sweeps=["mppi.num_samples=16,32"], progress=False)
+    assert len(records) == 4 and sorted({r["mppi.num_samples"] for r in records}) == [16, 32]
+    assert json.loads((out / "results.json").read_text()) == records
+    summary = (out / "summary.md").read_text()
+    assert summary.count("| push_box | mppi |") == 2
+    for png in ("latency.png", "success_vs_mppi_num_samples.png"):
+        assert (out / png).stat().st_size > 1000

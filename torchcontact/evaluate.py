@@ -85,7 +85,8 @@ def summarize(records: list[dict], keys=("task", "planner")) -> list[dict]:
                          time_to_goal=med("time_to_goal"), final_position_error=med("final_position_error"),
                          final_orientation_error=med("final_orientation_error"),
                          peak_penetration=med("peak_penetration"), latency_ms_p95=med("latency_ms_p95"),
-                         object_path_length=med("object_path_length"), robot_path_length=med("robot_path_length")))
+                         object_path_length=med("object_path_length"), robot_path_length=med("robot_path_length"),
+                         latency_ms_mean=med("latency_ms_mean")))
     return rows
 
 
@@ -114,8 +115,8 @@ def parse_sweeps(items) -> list[tuple[str, list]]:
 
 def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: str, sweeps=(), device="cpu",
           progress=True) -> list[dict]:
-    """Every task x planner x combination of swept values. Writes ``results.json``, ``summary.md`` and,
-    per swept parameter, ``success_vs_<param>.png``."""
+    """Every task x planner x combination of swept values. Writes ``results.json``, ``summary.md``,
+    ``latency.png`` (planner latency per control step) and, per swept parameter, ``success_vs_<param>.png``."""
     sweeps = parse_sweeps(sweeps)
     names = [k for k, _ in sweeps]
     records = []
@@ -134,8 +135,9 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
     keys = ("task", "planner") + tuple(names)
     rows = summarize(records, keys)
     write_text(outdir / "summary.md", f"# Benchmark\n\n{summary_markdown(rows, keys)}")
-    from .viz import plot_sweep
+    from .viz import plot_latency, plot_sweep
 
+    plot_latency(summarize(records, ("task", "planner")), str(outdir / "latency.png"))
     for k in names:
         sweep_rows = [dict(task=r["task"], planner=r["planner"], value=r[k], success_rate=r["success_rate"])
                       for r in summarize(records, ("task", "planner", k))]

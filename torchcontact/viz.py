@@ -89,3 +89,34 @@ def plot_sweep(rows, param: str, path: str) -> str:
     plt.close(fig)
     os.replace(tmp, path)
     return path
+
+
+def plot_latency(rows, path: str) -> str:
+    """Planner latency per control step, grouped bars per task: mean and p95 for every planner.
+    ``rows``: dicts with task, planner, latency_ms_mean, latency_ms_p95 (ms)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({r["task"] for r in rows})
+    planners = sorted({r["planner"] for r in rows})
+    w = 0.8 / max(1, len(planners))
+    fig, ax = plt.subplots(figsize=(max(6, 1.4 * len(tasks)), 4))
+    for j, p in enumerate(planners):
+        mean = [next((r["latency_ms_mean"] for r in rows if r["task"] == t and r["planner"] == p), np.nan) for t in tasks]
+        p95 = [next((r["latency_ms_p95"] for r in rows if r["task"] == t and r["planner"] == p), np.nan) for t in tasks]
+        x = np.arange(len(tasks)) + (j - (len(planners) - 1) / 2) * w
+        bars = ax.bar(x, mean, w, label=f"{p} (mean)")
+        ax.scatter(x, p95, marker="_", s=200, color=bars.patches[0].get_facecolor() if bars.patches else None,
+                   label=f"{p} (p95)")
+    ax.set_xticks(np.arange(len(tasks)), tasks, rotation=20, fontsize=8)
+    ax.set_ylabel("planner latency per control step (ms)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7)
+    tmp = _atomic_path(path)
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path

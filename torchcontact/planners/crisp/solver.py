@@ -26,7 +26,7 @@ from ..._checks import check_finite, check_positive
 from .nlp import SparsePattern, TrajectoryNLP, evaluate
 
 INF = 1e20
-QP_SOLVERS = ("clarabel", "osqp", "proxsuite")
+QP_SOLVERS = ("clarabel", "osqp", "proxsuite", "piqp")
 
 CONVERGED = "converged"
 INFEASIBLE = "penalty_maxed"        # penalties at their cap and constraints still violated
@@ -304,6 +304,8 @@ class CRISP:
         n = self.dims[0]
         if self.cfg.qp_solver == "clarabel":
             results = {i: self._clarabel(*mats[i][3:]) for i in act}
+        elif self.cfg.qp_solver == "piqp":
+            results = {i: self._piqp(qps, i, *mats[i][3:]) for i in act}
         elif self.cfg.qp_solver == "osqp":
             results = {i: self._osqp(qps, i, *mats[i][3:]) for i in act}
         else:
@@ -334,6 +336,35 @@ class CRISP:
         if str(r.status) not in ("Solved", "AlmostSolved") or not np.all(np.isfinite(x)):
             return None, f"Clarabel status {r.status} after {r.iterations} iterations"
         return x, ""
+
+    def _piqp(self, qps, i, Hq, g, A, b, C, lo, hi):
+        """PIQP (proximal interior point) with the trust region and the slacks' signs as variable bounds,
+        so only the linearised inequalities are constraint rows. The solver of problem ``i`` is kept and
+        updated in place (same sparsity: no new symbolic factorisation)."""
+        import piqp
+
+        mi = self.dims[2]
+        P, G = sp.triu(Hq, format="csc"), C[:mi].tocsc()
+        h_u = np.full(mi, np.inf)
+        x_u = np.where(hi[mi:] >= INF / 2, np.inf, hi[mi:])
+        key = (P.nnz, A.nnz, G.nnz)
+        if qps[i] is not None and qps[i][1] == key:
+            s = qps[i][0]
+            s.update(P=P, c=g, A=A, b=b, G=G, h_l=lo[:mi], h_u=h_u, x_l=lo[mi:], x_u=x_u)
+        else:
+            s = piqp.SparseSolver()
+            st = s.settings
+            st.verbose = False
+            st.eps_abs, st.eps_rel = self.cfg.qp_eps_abs, 0.0
+            st.max_iter = 200
+            s.setup(P, g, A, b, G, lo[:mi], h_u, lo[mi:], x_u)
+            qps[i] = (s, key)
+        status = s.solve()
+        x = np.asarray(s.result.x)
+        if status != piqp.PIQP_SOLVED or not np.all(np.isfinite(x)):
+            qps[i] = None
+            return None, f"PIQP status {status} after {s.result.info.iter} iterations"
+        return x.copy(), ""
 
     def _osqp(self, qps, i, Hq, g, A, b, C, lo, hi):
         """OSQP on [A; C] with l = [b; lo], u = [b; hi]; warm-started from the last solution."""
