@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from torchcontact.sim import SimState, build_scene
+from torchcontact.sim.scene import ArmSimState
 from torchcontact.sim.decompose import convex_pieces
 from torchcontact.sdf import tee_vertices
 from torchcontact.tasks import load_task
@@ -39,7 +40,10 @@ def test_scene_matches_task(path):
     task = load_task(path)
     m = build_scene(task).model()
     d = mujoco.MjData(m)
-    io = SimState(m, task)
+    arm = task.robot.kind == "xarm6"
+    io = ArmSimState(m, task) if arm else SimState(m, task)
+    if arm:  # the arm's joints start at zero in the MJCF: the task's start comes from IK
+        io.set_planar(d, np.asarray(task.start_state()))
     mujoco.mj_forward(m, d)
     assert np.allclose(io.planar(d), task.start_state(), atol=1e-9)
     assert m.body("object").mass[0] == pytest.approx(task.object.mass)
@@ -47,12 +51,12 @@ def test_scene_matches_task(path):
     kind = lambda g: re.sub(r"\d+$", "", m.geom(g).name.split("_")[0])  # noqa: E731
     fr = {frozenset((kind(g1), kind(g2))): m.pair_friction[i, 0] for i, (g1, g2) in enumerate(zip(m.pair_geom1, m.pair_geom2))}
     assert fr[frozenset(("pad", "table"))] == pytest.approx(task.object.friction)  # the table carries it on pads
-    assert fr[frozenset(("object", "pusher"))] == pytest.approx(task.robot.friction)
+    assert fr[frozenset(("object", "tip" if arm else "pusher"))] == pytest.approx(task.robot.friction)
     # the object rests on the table and stays put without a push
     for _ in range(250):
         mujoco.mj_step(m, d)
     assert np.allclose(io.planar(d)[:3], task.start.object, atol=2e-4)
-    s = np.array([0.05, -0.02, 0.4, *task.start.robot])
+    s = np.array([0.05, -0.02, 0.4, *task.start_state()[3:]])
     io.set_planar(d, s)
     mujoco.mj_forward(m, d)
     assert np.allclose(io.planar(d), s, atol=1e-9)

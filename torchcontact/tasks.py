@@ -166,27 +166,50 @@ class ObjectSpec(ShapeSpec):
 
 @dataclass
 class RobotSpec:
-    """``pusher``: a disk of ``radius``; ``cube_pusher``: a square of half side ``radius``.
-    ``friction``: pusher-object; ``max_speed`` m/s."""
+    """``pusher``: a disk of ``radius``; ``cube_pusher``: a square of half side ``radius``;
+    ``xarm6``: the arm with its base at ``base`` (x, y, z m, yaw rad) and a vertical stick end
+    effector of ``stick_length`` whose spherical tip has ``radius``, joint speeds bounded by
+    ``joint_speed`` rad/s. ``friction``: pusher (tip)-object; ``max_speed`` m/s: of the pusher or tip."""
 
     kind: str = "pusher"
     radius: float = 0.01
     friction: float = 0.2
     max_speed: float = 0.3
+    base: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    joint_speed: float = 1.0
+    stick_length: float = 0.18
+    end_effector: str = "stick"
 
     def __post_init__(self):
         if self.kind not in ROBOTS:
             raise ValueError(f"kind must be one of {ROBOTS}, got {self.kind!r}")
-        if self.kind == "xarm6":
-            raise ValueError("robot kind 'xarm6' is not supported yet: it arrives with the xArm6 issue")
-        for k in ("radius", "max_speed"):
+        for k in ("radius", "max_speed", "joint_speed", "stick_length"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"{k} must be > 0, got {getattr(self, k)}")
         if not self.friction >= 0:
             raise ValueError(f"friction must be >= 0, got {self.friction}")
+        if self.kind == "xarm6":
+            from .robots.xarm6 import VELOCITY_LIMIT
+
+            if self.joint_speed > VELOCITY_LIMIT:
+                raise ValueError(f"joint_speed {self.joint_speed} rad/s exceeds the xArm6's limit {VELOCITY_LIMIT} rad/s")
+            if len(self.base) != 4:
+                raise ValueError(f"base must be [x, y, z, yaw] (m, rad), got {list(self.base)}")
+            if self.end_effector != "stick":
+                # the planar model pushes with a sphere; a plate would need a rotating pusher in it
+                raise ValueError(f"end_effector {self.end_effector!r}: the planners support 'stick' (the MJCF and "
+                                 f"kinematics also build 'plate', robots.EndEffector)")
+
+    def kinematics(self, dtype=torch.float32, device="cpu"):
+        """The xArm6's :class:`~torchcontact.robots.ArmKinematics` at its base pose."""
+        from .robots import ArmKinematics, EndEffector
+
+        x, y, z, yaw = self.base
+        return ArmKinematics((x, y, z), yaw, EndEffector(stick_length=self.stick_length, tip_radius=self.radius),
+                             dtype=dtype, device=device)
 
     def pusher(self) -> Pusher:
-        return Pusher.disk(self.radius) if self.kind == "pusher" else Pusher.cube(self.radius)
+        return Pusher.cube(self.radius) if self.kind == "cube_pusher" else Pusher.disk(self.radius)
 
 
 @dataclass
@@ -243,7 +266,9 @@ class Task:
                          ("start.robot", self.start.robot)):
             if abs(xy[0]) > hx or abs(xy[1]) > hy:
                 raise ValueError(f"{what} {list(xy)} is outside the table (|x| <= {hx}, |y| <= {hy} m)")
-        gap = float(self.model().contact(torch.tensor(self.start_state(), dtype=torch.float64))[0])
+        if self.robot.kind == "xarm6":
+            self._check_reach()
+        gap = float(self.planar_model().contact(torch.tensor(self.planar_start(), dtype=torch.float64))[0])
         if gap < 0:
             raise ValueError(f"start.robot overlaps the object at start.object (gap {gap:.4f} m); "
                              f"move the pusher at least {-gap:.4f} m away")
@@ -252,14 +277,63 @@ class Task:
     def limit_surface(self) -> LimitSurface:
         return LimitSurface(self.object.mass, self.object.friction, radius=self.object.pressure_radius(), c=1.0)
 
-    def model(self, **kw) -> PlanarPushing:
+    def planar_model(self, **kw) -> PlanarPushing:
+        """The quasi-static pusher model (for the arm: of its tip)."""
         kw.setdefault("dt", self.dt)
         kw.setdefault("max_speed", self.robot.max_speed)
         return PlanarPushing(self.object.sdf(), self.limit_surface(), self.robot.pusher(),
                              pusher_friction=self.robot.friction, **kw)
 
-    def start_state(self) -> list[float]:
+    def model(self, **kw):
+        """The planners' model: :class:`PlanarPushing` for a pusher, :class:`~torchcontact.dynamics.ArmPushing`
+        (joint velocities through the forward kinematics) for the xArm6."""
+        if self.robot.kind != "xarm6":
+            return self.planar_model(**kw)
+        from .dynamics.arm_pushing import ArmPushing
+
+        return ArmPushing(self.planar_model(**kw), self.robot.kinematics(), self.object.height)
+
+    @property
+    def push_height(self) -> float:
+        """Height (m) of the tip's centre when it pushes the object's side."""
+        return 0.5 * self.object.height
+
+    def start_joints(self) -> list[float]:
+        """The arm's start: the tip at ``start.robot`` at the pushing height, stick vertical (by IK)."""
+        if getattr(self, "_q0", None) is None:
+            from .robots.ik import reach
+
+            kin = self.robot.kinematics(torch.float64)
+            tgt = torch.tensor([[*self.start.robot, self.push_height]], dtype=torch.float64)
+            self._q0 = reach(kin, tgt, "start.robot")[0].tolist()
+        return list(self._q0)
+
+    def _check_reach(self) -> None:
+        """Every point the tip must reach to push the object from start to goal, before any run: the
+        start, and the four sides of the object at its start and at its goal."""
+        from .robots.ik import reach
+
+        kin = self.robot.kinematics(torch.float64)
+        lo, hi = self.object.sdf().bounds()
+        r = max(abs(v) for v in lo + hi) + self.robot.radius + 0.01
+        pts, what = [], []
+        for name, (x, y) in (("start.object", self.start.object[:2]), ("goal", self.goal[:2])):
+            for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r)):
+                pts.append([x + dx, y + dy, self.push_height])
+                what.append(f"a pushing point beside {name}")
+        for p, w in zip(pts, what):
+            reach(kin, torch.tensor([p], dtype=torch.float64), w)
+        self.start_joints()
+
+    def planar_start(self) -> list[float]:
+        """Object pose and pusher (tip) position ``(5,)``."""
         return list(self.start.object) + list(self.start.robot)
+
+    def start_state(self) -> list[float]:
+        """The model's start: object pose then pusher position, or for the arm its 6 joint angles."""
+        if self.robot.kind == "xarm6":
+            return list(self.start.object) + self.start_joints()
+        return self.planar_start()
 
     def obstacle_list(self):
         from .planners import Obstacle

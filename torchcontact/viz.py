@@ -23,7 +23,8 @@ def _footprint(outline: np.ndarray, pose) -> np.ndarray:
 
 
 def plot_trajectory(task, states: np.ndarray, path: str, title: str | None = None, every: int | None = None) -> str:
-    """Object footprints over time, the pusher path, obstacles and the goal. ``states (T, 5)``."""
+    """Object footprints over time, the pusher path, obstacles and the goal. ``states (T, 5)``, or
+    ``(T, 9)`` for the arm (object pose, joints: the tip's path is drawn, and the arm's base)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -42,7 +43,14 @@ def plot_trajectory(task, states: np.ndarray, path: str, title: str | None = Non
     for ob in task.obstacles:
         f = _footprint(ob.outline(64), ob.pose)
         ax.fill(f[:, 0], f[:, 1], color="0.5", alpha=0.6)
-    ax.plot(states[:, 3], states[:, 4], color="tab:red", lw=1.0, label="pusher")
+    if states.shape[-1] >= 9:
+        import torch
+
+        tip = task.robot.kinematics(torch.float64).tip(torch.as_tensor(states[:, 3:9], dtype=torch.float64)).numpy()
+        ax.plot(tip[:, 0], tip[:, 1], color="tab:red", lw=1.0, label="tip")
+        ax.plot(*task.robot.base[:2], marker="s", color="0.3", ls="none", label="arm base")
+    else:
+        ax.plot(states[:, 3], states[:, 4], color="tab:red", lw=1.0, label="pusher")
     ax.plot(states[:, 0], states[:, 1], color="tab:blue", lw=1.0, ls="--", label="object centre")
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")

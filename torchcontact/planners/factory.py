@@ -14,6 +14,7 @@ from ..config import ConfigError, apply_overrides, from_dict, load_yaml
 from .costs import PushingCostConfig, PushingObjective
 from .mppi import MPPI, MPPIConfig
 
+ARM_OFF_PLANE_NOISE = 0.3  # fraction of the arm's joint noise left on the height and tilt directions
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "planners"
 # configs/planners/mppi.yaml, embedded so an installed package plans without the repository
 DEFAULT_CONFIGS = {"mppi": {"name": "mppi", "mppi": dict(num_samples=512, horizon=30, temperature=0.1,
@@ -30,6 +31,7 @@ class PlannerConfig:
     mppi: dict = field(default_factory=dict)
     costs: dict = field(default_factory=dict)
     crisp: dict = field(default_factory=dict)  # CRISPPlanConfig fields, for crisp-mppi and crisp-ik
+    arm_costs: dict = field(default_factory=dict)  # ArmCostConfig fields, for tasks with the xArm6
 
 
 class MPPIPlanner:
@@ -37,17 +39,28 @@ class MPPIPlanner:
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
         self.model = task.model()
+        arm = self.arm = task.robot.kind == "xarm6"
+        if arm and device != "cpu":
+            self.model.kin = task.robot.kinematics(device=device)
+        vmax = task.robot.joint_speed if arm else task.robot.max_speed
         mcfg = dict(cfg.mppi)
         mcfg.setdefault("dt", self.model.dt)
-        mcfg.setdefault("u_min", -task.robot.max_speed)
-        mcfg.setdefault("u_max", task.robot.max_speed)
+        mcfg.setdefault("u_min", -vmax)
+        mcfg.setdefault("u_max", vmax)
         mcfg["device"] = device
         self.mppi_cfg = from_dict(MPPIConfig, mcfg, "planner", "mppi")
         costs = dict(cfg.costs)
         if task.tolerance.orientation >= math.pi:  # orientation is not part of the goal (a disk, say)
             costs.setdefault("orientation_scale", 0.0)
         self.cost_cfg = from_dict(PushingCostConfig, costs, "planner", "costs")
-        self.objective = PushingObjective(self.model, self.cost_cfg, task.obstacle_list())
+        if arm:
+            from .arm_costs import ArmCostConfig, ArmObjective
+
+            self.arm_cfg = from_dict(ArmCostConfig, dict(cfg.arm_costs), "planner", "arm_costs")
+            self.objective = ArmObjective(self.model, task.push_height, self.cost_cfg, self.arm_cfg,
+                                          task.obstacle_list())
+        else:
+            self.objective = PushingObjective(self.model, self.cost_cfg, task.obstacle_list())
         self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
         self.last = None
 
@@ -56,8 +69,18 @@ class MPPIPlanner:
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            self.last = self.mppi.command(state, {"goal": goal}, diagnostics=False)
+            self.last = self.mppi.command(state, self._context(state, goal), diagnostics=False)
         return self.last.action
+
+    def _context(self, state, goal) -> dict:
+        ctx = {"goal": goal}
+        if self.arm:
+            # joint noise on the directions that keep the tip's height and the stick vertical: random
+            # joint velocities otherwise mostly lift, sink or tilt the tip, and those samples all lose
+            # (some noise stays off them, or a drift of the height could never be corrected)
+            P = self.model.kin.planar_projector(state[:, 3:9]).to(state)
+            ctx["noise_map"] = P + ARM_OFF_PLANE_NOISE * (torch.eye(6, dtype=P.dtype, device=P.device) - P)
+        return ctx
 
 
 class CRISPMPPIPlanner(MPPIPlanner):
@@ -78,7 +101,8 @@ class CRISPMPPIPlanner(MPPIPlanner):
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         self.reference.update(state, goal, self.model.dt)
-        ctx = {"goal": goal, **self.reference.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device)}
+        ctx = {**self._context(state, goal),
+               **self.reference.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device)}
         with torch.no_grad():
             self.last = self.mppi.command(state, ctx, diagnostics=False)
         self.reference.tick()

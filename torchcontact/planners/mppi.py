@@ -92,7 +92,9 @@ class MPPI:
 
     ``command(state (B, nx), context)`` runs ``iterations`` MPPI updates and returns an :class:`MPPIResult`;
     the mean plan is kept and shifted one step for the next call (warm start). ``context`` holds
-    per-problem tensors with leading dim B (e.g. ``goal``), handed to the objective as ``(B, 1, ...)``.
+    per-problem tensors with leading dim B (e.g. ``goal``), handed to the objective as ``(B, 1, ...)``;
+    ``context["noise_map"] (B, nu, nu)``, if given, maps every noise sample (eps <- M eps): correlated
+    noise, or noise projected onto the directions a task allows (the arm's, say).
     """
 
     def __init__(self, model, objective: Objective, config: MPPIConfig | None = None, **overrides):
@@ -196,6 +198,8 @@ class MPPI:
         """Perturb, roll out, score, reweight: ``z (B, K, H, nu)`` standard normal noise
         ``-> (new mean (B, H, nu), weights (B, K), costs (B, K))``."""
         eps = z * sigma
+        if "noise_map" in ctx:  # (B, 1, nu, nu): correlated, or projected onto a subspace
+            eps = torch.einsum("bkhu,bzvu->bkhv", eps, ctx["noise_map"])
         if self.cfg.include_nominal:
             eps = torch.cat((torch.zeros_like(eps[:, :1]), eps[:, 1:]), dim=1)
         knots = self._clamp(mean[:, None] + eps)  # bounds applied, so the update sees the clamped noise

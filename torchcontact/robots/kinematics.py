@@ -107,6 +107,16 @@ class ArmKinematics:
         J = torch.cat((R @ J[:, :3], R @ J[:, 3:]), dim=1)
         return J.reshape(q.shape[:-1] + (6, 6))
 
+    def planar_projector(self, q: torch.Tensor, damping: float = 1e-3) -> torch.Tensor:
+        """Joint-velocity projector onto the motions that keep the tip's height and the stick's tilt
+        (to first order): I - Jc^+ Jc with Jc the tip's z and the roll and pitch rate rows of the
+        Jacobian. ``q (..., 6) -> (..., 6, 6)``; what is left moves the tip in x, y and turns it about z."""
+        J = self.jacobian(q)
+        Jc = J[..., [2, 3, 4], :]
+        A = Jc @ Jc.transpose(-1, -2) + damping ** 2 * torch.eye(3, dtype=J.dtype, device=J.device)
+        pinv = Jc.transpose(-1, -2) @ torch.linalg.inv(A)
+        return torch.eye(6, dtype=J.dtype, device=J.device) - pinv @ Jc
+
     def capsules(self, q: torch.Tensor, frames=None):
         """Link capsules in the world: ``(..., 6) -> p0 (..., C, 3), p1 (..., C, 3)`` m; radii in
         :attr:`capsule_radius` ``(C,)``. ``frames``: :meth:`rotations_translations` of ``q`` if known."""

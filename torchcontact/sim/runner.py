@@ -13,7 +13,7 @@ import torch
 from tqdm import tqdm
 
 from ..tasks import Task
-from .scene import TIMESTEP, SimState, build_scene
+from .scene import TIMESTEP, ArmSimState, SimState, build_scene
 
 HOLD_S = 0.5  # success: within tolerance for this long
 
@@ -22,12 +22,21 @@ def perturbed_starts(task: Task, trials: int, seed: int, pos_sigma=0.01, ang_sig
     """Seeded random start perturbations ``(trials, 5)``: object pose and pusher position; the first
     trial is the task's own start. Draws that put the pusher within ``min_gap`` of the object are redrawn."""
     rng = np.random.default_rng(seed)
-    model = task.model()
+    model = task.planar_model()
     base = np.asarray(task.start_state(), dtype=np.float64)
+    arm = task.robot.kind == "xarm6"
+    kin = task.robot.kinematics(torch.float64) if arm else None
     out = [base]
     while len(out) < trials:
-        s = base + np.concatenate((rng.normal(0, pos_sigma, 2), rng.normal(0, ang_sigma, 1), rng.normal(0, pos_sigma, 2)))
-        if float(model.contact(torch.tensor(s))[0]) >= min_gap:
+        obj = base[:3] + np.concatenate((rng.normal(0, pos_sigma, 2), rng.normal(0, ang_sigma, 1)))
+        if arm:  # joint noise of about pos_sigma at the tip, kept within the limits
+            q = np.clip(base[3:] + rng.normal(0, pos_sigma / 0.5, 6), kin.lower.numpy(), kin.upper.numpy())
+            s = np.concatenate((obj, q))
+            tip = kin.tip(torch.tensor(q)).numpy()
+            planar = np.concatenate((obj, tip[:2]))
+        else:
+            s = planar = np.concatenate((obj, base[3:5] + rng.normal(0, pos_sigma, 2)))
+        if float(model.contact(torch.tensor(planar))[0]) >= min_gap:
             out.append(s)
     return np.stack(out[:trials])
 
@@ -46,7 +55,8 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     scene = build_scene(task)
     m = scene.model()
     datas = [mujoco.MjData(m) for _ in range(trials)]
-    io = SimState(m, task)
+    arm = task.robot.kind == "xarm6"
+    io = ArmSimState(m, task) if arm else SimState(m, task)
     starts = perturbed_starts(task, trials, seed)
     for d, s in zip(datas, starts):
         io.set_planar(d, s)
@@ -57,7 +67,9 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     n_sub = max(1, round(task.dt / TIMESTEP))
     steps = int(round(task.time_limit / task.dt))
     hold = int(math.ceil(HOLD_S / task.dt))
-    vmax = task.robot.max_speed
+    vmax = task.robot.joint_speed if arm else task.robot.max_speed
+    link_pen = np.zeros(trials)
+    joint_excess = np.zeros(trials)
 
     inside = np.zeros(trials, dtype=int)
     done = np.full(trials, -1)
@@ -74,6 +86,7 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     frames = []
     renderer = mujoco.Renderer(m, 240, 320) if render else None
     state = np.stack([io.planar(d) for d in datas])
+    tips = np.stack([io.tip(d) for d in datas]) if arm else None
     history = [state]
     t_start = time.perf_counter()
     for k in tqdm(range(steps), desc=f"{task.name} / {planner_name}", disable=not progress, leave=False):
@@ -100,9 +113,17 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
             prev_touch[i], prev_force[i] = touch, f
             v = d.qvel[io.pusher_dofs]
             viol[i] = max(viol[i], float(np.abs(v).max() - vmax), float(np.abs(u[i]).max() - vmax), 0.0)
+            if arm:
+                link_pen[i] = max(link_pen[i], io.link_table_penetration(d))
+                joint_excess[i] = max(joint_excess[i], io.joint_limit_excess(d))
         new = np.stack([io.planar(d) for d in datas])
         obj_path += np.where(active, np.linalg.norm(new[:, :2] - state[:, :2], axis=1), 0)
-        rob_path += np.where(active, np.linalg.norm(new[:, 3:] - state[:, 3:], axis=1), 0)
+        if arm:
+            tips_new = np.stack([io.tip(d) for d in datas])
+            rob_path += np.where(active, np.linalg.norm(tips_new - tips, axis=1), 0)
+            tips = tips_new
+        else:
+            rob_path += np.where(active, np.linalg.norm(new[:, 3:] - state[:, 3:], axis=1), 0)
         state = new
         history.append(state)
         pos_err = np.linalg.norm(state[:, :2] - goal_np[:2], axis=1)
@@ -131,4 +152,6 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
             latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
             wall_time=float(wall), steps=int(n),
         ))
+        if arm:
+            records[-1].update(link_table_penetration=float(link_pen[i]), joint_limit_excess=float(joint_excess[i]))
     return records, np.stack(history), frames

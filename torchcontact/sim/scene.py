@@ -108,6 +108,17 @@ def build_scene(task: Task) -> Scene:
         pusher_geom = f'<geom name="pusher" type="cylinder" size="{_fmt([r.radius, ph])}" rgba="0.2 0.4 0.9 1" mass="1"/>'
     else:
         pusher_geom = f'<geom name="pusher" type="box" size="{_fmt([r.radius, r.radius, ph])}" rgba="0.2 0.4 0.9 1" mass="1"/>'
+    arm_links: list[str] = []
+    if r.kind == "xarm6":
+        from ..robots.xarm6 import CAPSULES, EndEffector, mjcf_body
+
+        ee = EndEffector(stick_length=r.stick_length, tip_radius=r.radius)
+        bx, by, bz, byaw = r.base
+        arm_xml, arm_acts = mjcf_body((bx, by, bz), byaw, ee)
+        per_link: dict = {}
+        for c in CAPSULES + ee.capsules():
+            per_link[c[0]] = per_link.get(c[0], 0) + 1
+        arm_links = [f"{ln}_{i}" for ln, n in per_link.items() for i in range(n)]
     obstacles = []
     obstacle_geoms = []
     for i, ob in enumerate(task.obstacles):
@@ -124,19 +135,35 @@ def build_scene(task: Task) -> Scene:
     pairs = []
     for i in range(len(pads)):
         pairs.append(f'<pair geom1="pad{i}" geom2="table" condim="3" friction="{mu} {mu} 0.001 0.0001 0.0001"/>')
+    tool = "tip" if r.kind == "xarm6" else "pusher"
     for g in names:
-        pairs.append(f'<pair geom1="{g}" geom2="pusher" condim="3" friction="{mup} {mup} 0.001 0.0001 0.0001"/>')
+        pairs.append(f'<pair geom1="{g}" geom2="{tool}" condim="3" friction="{mup} {mup} 0.001 0.0001 0.0001"/>')
+        for lg in arm_links:  # the arm's links touch the object too, if the planner lets them
+            pairs.append(f'<pair geom1="{g}" geom2="{lg}" condim="3" friction="0.1 0.1 0.001 0.0001 0.0001"/>')
+    for lg in arm_links + (["tip"] if arm_links else []):
+        if not lg.startswith("link_base"):  # the base stands on the table
+            pairs.append(f'<pair geom1="{lg}" geom2="table" condim="3" friction="0.1 0.1 0.001 0.0001 0.0001"/>')
         for og in obstacle_geoms:
             pairs.append(f'<pair geom1="{g}" geom2="{og}" condim="3" friction="{mu} {mu} 0.001 0.0001 0.0001"/>')
     for og in obstacle_geoms:
-        pairs.append(f'<pair geom1="pusher" geom2="{og}" condim="3" friction="0.1 0.1 0.001 0.0001 0.0001"/>')
+        pairs.append(f'<pair geom1="{tool}" geom2="{og}" condim="3" friction="0.1 0.1 0.001 0.0001 0.0001"/>')
     gx, gy, gth = task.goal
     ghost = shape_geoms(o, "goal_", assets, "0.2 0.8 0.3 0.35", 'mass="0"')
     ghost = [g.replace('<geom name="goal_', '<geom group="1" name="goal_') for g in ghost]
     hx, hy = task.table.size[0] / 2, task.table.size[1] / 2
     cx, cy = (x + gx) / 2, (y + gy) / 2  # the camera looks down on the middle of start and goal
     span = max(math.hypot(gx - x, gy - y) + 0.3, 0.4)
-    force = 20.0 * max(1.0, o.mass * o.friction * 9.81)
+    if r.kind == "xarm6":
+        pusher_body, actuators = arm_xml, arm_acts
+    else:
+        pusher_body = f"""<body name="pusher" pos="{_fmt([task.start.robot[0], task.start.robot[1], o.height / 2])}">
+      <joint name="pusher_x" type="slide" axis="1 0 0"/>
+      <joint name="pusher_y" type="slide" axis="0 1 0"/>
+      {pusher_geom}
+    </body>"""
+        f = f"{20.0 * max(1.0, o.mass * o.friction * 9.81):.6g}"
+        actuators = f"""<velocity name="vx" joint="pusher_x" kv="{KV}" forcelimited="true" forcerange="-{f} {f}"/>
+    <velocity name="vy" joint="pusher_y" kv="{KV}" forcelimited="true" forcerange="-{f} {f}"/>"""
     xml = f"""<mujoco model="{task.name}">
   <compiler angle="radian"/>
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="10"/>
@@ -157,16 +184,11 @@ def build_scene(task: Task) -> Scene:
       <inertial pos="0 0 0" mass="{o.mass:.9g}" diaginertia="{_fmt(inertia)}"/>
       {"".join(obj_geoms)}
     </body>
-    <body name="pusher" pos="{_fmt([task.start.robot[0], task.start.robot[1], o.height / 2])}">
-      <joint name="pusher_x" type="slide" axis="1 0 0"/>
-      <joint name="pusher_y" type="slide" axis="0 1 0"/>
-      {pusher_geom}
-    </body>
+    {pusher_body}
     {"".join(obstacles)}
   </worldbody>
   <actuator>
-    <velocity name="vx" joint="pusher_x" kv="{KV}" forcelimited="true" forcerange="-{force:.6g} {force:.6g}"/>
-    <velocity name="vy" joint="pusher_y" kv="{KV}" forcelimited="true" forcerange="-{force:.6g} {force:.6g}"/>
+    {actuators}
   </actuator>
   <contact>{"".join(pairs)}</contact>
 </mujoco>"""
@@ -227,3 +249,56 @@ class SimState:
             elif g & self.object_geoms and self.table_geom not in g:
                 pen_o = max(pen_o, -c.dist)
         return pen_p, pen_o, force
+
+
+class ArmSimState(SimState):
+    """:class:`SimState` for the xArm6: the state is the object pose and the 6 joint angles ``(9,)``;
+    adds the worst link-table penetration and joint-limit excess."""
+
+    def __init__(self, model, task: Task):
+        import mujoco
+
+        from ..robots.xarm6 import JOINTS
+
+        self.m = model
+        self.obj_q = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "object")]
+        self.q_adr = np.array([model.jnt_qposadr[model.joint(n).id] for n, *_ in JOINTS])
+        self.pusher_dofs = [model.jnt_dofadr[model.joint(n).id] for n, *_ in JOINTS]
+        self.lower = np.array([j[5] for j in JOINTS])
+        self.upper = np.array([j[6] for j in JOINTS])
+        self.object_geoms = {i for i in range(model.ngeom) if model.geom_bodyid[i] == model.body("object").id}
+        self.pusher_geom = model.geom("tip").id
+        self.table_geom = model.geom("table").id
+        arm_bodies = {model.body(n).id for n in ("link1", "link2", "link3", "link4", "link5", "link6")}
+        self.link_geoms = [i for i in range(model.ngeom) if model.geom_bodyid[i] in arm_bodies
+                           and i != self.pusher_geom]
+        self.tip_site = model.site("tip").id
+
+    def planar(self, d) -> np.ndarray:
+        q = d.qpos[self.obj_q:self.obj_q + 7]
+        return np.concatenate(([q[0], q[1], yaw_from_quat(q[3:7])], d.qpos[self.q_adr]))
+
+    def set_planar(self, d, state) -> None:
+        x, y, th = state[:3]
+        q = d.qpos
+        q[self.obj_q:self.obj_q + 3] = (x, y, q[self.obj_q + 2])
+        q[self.obj_q + 3:self.obj_q + 7] = (math.cos(th / 2), 0.0, 0.0, math.sin(th / 2))
+        q[self.q_adr] = state[3:9]
+        d.qvel[:] = 0
+
+    def tip(self, d) -> np.ndarray:
+        return d.site_xpos[self.tip_site].copy()
+
+    def link_table_penetration(self, d) -> float:
+        """Deepest point of any link capsule below the table top (m, >= 0), from the geometry itself."""
+        worst = 0.0
+        for g in self.link_geoms:
+            r, half = self.m.geom_size[g, 0], self.m.geom_size[g, 1]
+            axis = d.geom_xmat[g].reshape(3, 3)[:, 2]
+            low = d.geom_xpos[g, 2] - abs(axis[2]) * half - r
+            worst = max(worst, -low)
+        return worst
+
+    def joint_limit_excess(self, d) -> float:
+        q = d.qpos[self.q_adr]
+        return float(max(0.0, (self.lower - q).max(), (q - self.upper).max()))

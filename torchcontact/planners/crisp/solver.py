@@ -55,9 +55,12 @@ class CRISPConfig:
     # all-zero start the state jump otherwise hops step by step, one penalty round each);
     # "constraint": only the violated constraint's own penalty, the paper's literal rule
     penalty_update: str = "kind"
-    # "clarabel" (interior point: about 10 iterations whatever the penalties), "osqp" (ADMM: fast
-    # while the penalties are small, stalls once they grow), "proxsuite" (its sparse backend took
-    # 4-100 s per push-box QP here); BENCHMARKS.md has the measurements
+    # "clarabel" (interior point: about 10 iterations whatever the penalties), "piqp" (proximal
+    # interior point with the trust region as variable bounds: 2.5x faster on CRISP's push box, but
+    # it stalls on some high-penalty QPs, where Clarabel takes over, and its SQP paths ended farther
+    # from the goal on closed-loop re-plans), "osqp" (ADMM: fast while the penalties are small, stalls
+    # once they grow), "proxsuite" (its sparse backend took 4-100 s per push-box QP here);
+    # BENCHMARKS.md has the measurements
     qp_solver: str = "clarabel"
     qp_eps_abs: float = 1e-6
     qp_max_iter: int = 4000
@@ -306,6 +309,10 @@ class CRISP:
             results = {i: self._clarabel(*mats[i][3:]) for i in act}
         elif self.cfg.qp_solver == "piqp":
             results = {i: self._piqp(qps, i, *mats[i][3:]) for i in act}
+            for i in act:  # PIQP stalls now and then on the high-penalty QPs: Clarabel takes those
+                if results[i][0] is None:
+                    x, msg = self._clarabel(*mats[i][3:])
+                    results[i] = (x, "") if x is not None else (None, results[i][1] + "; then " + msg)
         elif self.cfg.qp_solver == "osqp":
             results = {i: self._osqp(qps, i, *mats[i][3:]) for i in act}
         else:
