@@ -130,3 +130,21 @@ def test_mujoco_scene_state_and_a_short_closed_loop(task):
         assert r["link_table_penetration"] < 0.005 and r["joint_limit_excess"] == 0.0
     tips = task.robot.kinematics(torch.float64).tip(torch.tensor(history[-1, :, 3:])).numpy()
     assert np.abs(tips[:, 2] - task.push_height).max() < 0.01  # the servos hold the tip at pushing height
+
+
+@pytest.mark.parametrize("planner", ["crisp-ik", "configs/planners/xarm6-crisp-mppi.yaml"])
+def test_crisp_planners_drive_the_arm(task, planner):
+    from torchcontact.planners.factory import load_planner_config, make_planner
+
+    over = ["mppi.num_samples=32", "mppi.iterations=1"] if planner.endswith("yaml") else []
+    p = make_planner(task, load_planner_config(planner, over))
+    x = torch.tensor([task.start_state()] * 2)
+    goal = torch.tensor([task.goal] * 2)
+    p.reset(2)
+    for _ in range(3):
+        u = p.act(x, goal)
+        assert u.shape == (2, 6) and float(u.abs().max()) <= task.robot.joint_speed + 1e-5
+        x = p.model.step(x, u)
+    assert p.reference.plans == 2  # one CRISP plan per problem, in the tip's planar frame
+    tip = p.model.tip(x[:, 3:])
+    assert (tip[:, 2] - task.push_height).abs().max() < 0.01

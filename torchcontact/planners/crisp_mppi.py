@@ -214,8 +214,10 @@ class CRISPReference:
 class HybridObjective:
     """J = alpha J_CRISP + (1 - alpha) J_SDF over MPPI rollouts; ctx carries the reference window."""
 
-    def __init__(self, sdf_objective, cfg: CRISPPlanConfig):
-        self.sdf_objective, self.cfg = sdf_objective, cfg
+    def __init__(self, sdf_objective, cfg: CRISPPlanConfig, pusher: slice = slice(3, 5)):
+        # ``pusher``: the channels of the rollout states that hold the pusher's (x, y): 3:5 for the
+        # pusher, 9:11 (the tip) for the arm
+        self.sdf_objective, self.cfg, self.pusher = sdf_objective, cfg, pusher
 
     def __call__(self, states, controls, ctx):
         a = self.cfg.alpha
@@ -225,7 +227,7 @@ class HybridObjective:
             ref_o = ctx["crisp_obj"].movedim(-1, 0)       # (3, B, 1, T): MPPI added the sample axis
             ref_c = ctx["crisp_contact"].movedim(-1, 0)   # (2, B, 1, T)
             act = ctx["crisp_active"]                      # (B, 1, T)
-            pose, contact = crisp_tracking(S[:3], S[3:5], ref_o, ref_c, act, self.cfg.orientation_scale, dim=0)
+            pose, contact = crisp_tracking(S[:3], S[self.pusher], ref_o, ref_c, act, self.cfg.orientation_scale, dim=0)
             terms["crisp_track"] = a * self.cfg.track * pose.mean(-1)
             terms["crisp_contact"] = a * self.cfg.contact * contact.mean(-1)
         return terms

@@ -92,7 +92,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
         super().__init__(task, cfg, device)
         self.plan_cfg = from_dict(CRISPPlanConfig, dict(cfg.crisp), "planner", "crisp")
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
-        self.objective = HybridObjective(self.objective, self.plan_cfg)
+        self.objective = HybridObjective(self.objective, self.plan_cfg, slice(9, 11) if self.arm else slice(3, 5))
         self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
 
     def reset(self, batch_size: int, seeds=None):
@@ -100,7 +100,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
         self.reference.reset(batch_size)
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        self.reference.update(state, goal, self.model.dt)
+        self.reference.update(planar_state(self.model, state), goal, self.model.dt)
         ctx = {**self._context(state, goal),
                **self.reference.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device)}
         with torch.no_grad():
@@ -110,27 +110,46 @@ class CRISPMPPIPlanner(MPPIPlanner):
 
 
 class CRISPIKPlanner:
-    """The seed's CRISP + IK baseline for the pusher: execute the plan's contact trajectory
-    (:class:`~torchcontact.planners.contact_tracking.ContactTracker`), re-planning as crisp-mppi does."""
+    """The seed's CRISP + IK baseline: execute the plan's contact trajectory
+    (:class:`~torchcontact.planners.contact_tracking.ContactTracker`), re-planning as crisp-mppi does.
+    For the pusher the IK is the identity; the arm follows the tip commands by resolved rates."""
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
         from .contact_tracking import ContactTracker
         from .crisp_mppi import CRISPPlanConfig, CRISPReference
 
         self.model = task.model()
+        self.arm = task.robot.kind == "xarm6"
         self.plan_cfg = from_dict(CRISPPlanConfig, dict(cfg.crisp), "planner", "crisp")
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
         self.tracker = ContactTracker(self.reference, self.model, task.robot.max_speed, self.model.dt)
+        if self.arm:
+            from ..robots.ik import ResolvedRate
+
+            self.ik = ResolvedRate(task.robot.kinematics(torch.float64), task.push_height, task.robot.joint_speed,
+                                   self.model.dt)
 
     def reset(self, batch_size: int, seeds=None):
         self.reference.reset(batch_size)
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        self.reference.update(state, goal, self.model.dt)
-        v, engaged = self.tracker.act(state.detach().double().cpu())
+        planar = planar_state(self.model, state)
+        self.reference.update(planar, goal, self.model.dt)
+        v, engaged = self.tracker.act(planar.detach().double().cpu())
         self.reference._engaged = engaged
         self.reference.tick()
+        if self.arm:
+            v = self.ik.joint_velocities(state[:, 3:9].detach().double().cpu(), v)
         return v.to(state)
+
+
+def planar_state(model, state: torch.Tensor) -> torch.Tensor:
+    """``(B, 5)`` object pose and pusher position: the state itself for a pusher, the tip's (x, y) by
+    forward kinematics for the arm."""
+    if state.shape[-1] == 5:
+        return state
+    tip = model.kin.tip(state[..., 3:9]).to(state)
+    return torch.cat((state[..., :3], tip[..., :2]), dim=-1)
 
 
 PLANNERS = {"mppi": MPPIPlanner, "crisp-mppi": CRISPMPPIPlanner, "crisp-ik": CRISPIKPlanner}

@@ -79,3 +79,32 @@ def reach(kin, target: torch.Tensor, what: str = "target", tol: float = 2e-3, an
                       f"at {list(kin.base_pos)} m, yaw {kin.base_yaw} rad: best tip error {float(e[i]) * 1e3:.1f} mm, "
                       f"tilt {float(a[i]):.3f} rad")
     return q
+
+
+class ResolvedRate:
+    """Tip velocity commands to joint velocities: damped least squares on the Jacobian, holding the tip at
+    ``height`` m and the stick vertical; joint speeds capped at ``joint_speed`` rad/s (all joints scaled
+    together, so the tip keeps its direction). A joint that would leave its limits within the step is
+    stopped there, and counted in :attr:`limit_stops`, not clipped silently."""
+
+    def __init__(self, kin, height: float, joint_speed: float, dt: float, damping: float = 0.02, gain: float = 5.0):
+        self.kin, self.height, self.joint_speed, self.dt = kin, float(height), float(joint_speed), float(dt)
+        self.damping, self.gain = float(damping), float(gain)
+        self.limit_stops = 0
+
+    def joint_velocities(self, q: torch.Tensor, v_xy: torch.Tensor) -> torch.Tensor:
+        """``q (B, 6)`` rad, ``v_xy (B, 2)`` m/s -> ``(B, 6)`` rad/s."""
+        q = q.to(self.kin.dtype)
+        R, t = self.kin.rotations_translations(q)
+        z = R[:, 6, :, 2]
+        down = torch.tensor([0.0, 0.0, -1.0], dtype=q.dtype).expand_as(z)
+        v = torch.cat((v_xy.to(q.dtype), self.gain * (self.height - t[:, 7, 2:3]),
+                       self.gain * torch.linalg.cross(z, down)), dim=-1)
+        J = self.kin.jacobian(q)
+        A = J @ J.transpose(-1, -2) + self.damping ** 2 * torch.eye(6, dtype=q.dtype)
+        qd = (J.transpose(-1, -2) @ torch.linalg.solve(A, v[..., None]))[..., 0]
+        qd = qd * (self.joint_speed / qd.abs().amax(-1, keepdim=True).clamp_min(self.joint_speed))
+        nxt = q + self.dt * qd
+        out = (nxt < self.kin.lower) | (nxt > self.kin.upper)
+        self.limit_stops += int(out.sum())
+        return torch.where(out, torch.zeros_like(qd), qd)

@@ -1,0 +1,25 @@
+# CRISP-guided MPPI for the xArm6: the hybrid reward around a CRISP plan of the cube and the tip.
+name: crisp-mppi
+mppi:
+  num_samples: 256
+  horizon: 20
+  temperature: 0.1
+  noise_sigma: 0.4      # rad/s per joint
+  spline: linear
+  num_knots: 5
+  iterations: 2
+  anneal: true
+  seed: 0
+costs: {}
+arm_costs: {}
+crisp:
+  horizon: 30
+  dt: 0.1
+  object_speed: 0.5
+  replan_distance: 0.03
+  replan_angle: 0.25
+  replan_min: 10
+  replan_every: 40
+  alpha: 0.5
+  track: 10.0
+  contact: 5.0
