@@ -9,13 +9,16 @@ The public API (see the README):
   ``Obstacle``: the seed's SDF-based pushing costs.
 - ``CRISP``, ``CRISPConfig``: batched trust-region SQP for contact-implicit trajectory optimisation;
   ``PushBoxNLP``, ``PolygonFaceNLP``, ``SDFPushNLP``: its planar pushing problems.
+- ``ArmKinematics``, ``EndEffector``, ``ArmPushing``: the xArm6 (one description for pytorch-kinematics
+  and MuJoCo) and the object pushed by its tip.
 """
 from . import sdf
-from .dynamics import LimitSurface, PlanarPushing, Pusher
+from .dynamics import ArmPushing, LimitSurface, PlanarPushing, Pusher
+from .robots import ArmKinematics, EndEffector
 from .planners import MPPI, MPPIConfig, Obstacle, PushingCostConfig, PushingObjective
 from .planners.crisp import CRISP, CRISPConfig, PolygonFaceNLP, PushBoxNLP, SDFPushNLP
 
 __version__ = "0.1.0"
 __all__ = ["sdf", "LimitSurface", "PlanarPushing", "Pusher", "MPPI", "MPPIConfig", "Obstacle",
            "PushingCostConfig", "PushingObjective", "CRISP", "CRISPConfig", "PushBoxNLP", "PolygonFaceNLP",
-           "SDFPushNLP"]
+           "SDFPushNLP", "ArmKinematics", "EndEffector", "ArmPushing"]
