@@ -12,7 +12,7 @@ robot:
   radius: 0.012           # the stick's spherical tip, m
   stick_length: 0.18      # flange to tip centre, m
   friction: 0.3           # tip-object
-  max_speed: 0.25         # tip speed the planner allows, m/s
+  max_speed: 0.24         # tip speed the planner allows, m/s (one model sub-step per 0.05 s at 1.2 cm)
   joint_speed: 1.5        # rad/s, MPPI's bound (the arm's limit is 3.14)
 start:
   object: [0.0, 0.0, 0.0]

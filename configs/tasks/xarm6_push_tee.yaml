@@ -7,7 +7,7 @@ robot:
   radius: 0.012
   stick_length: 0.18
   friction: 0.3
-  max_speed: 0.25
+  max_speed: 0.24
   joint_speed: 1.5
 start: {object: [0.0, 0.0, 0.0], robot: [0.0, -0.12]}
 goal: [0.08, 0.12, 0.785398]

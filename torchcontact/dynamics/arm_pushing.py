@@ -60,18 +60,20 @@ class ArmPushing:
         """Object poses ``(..., T+1, 3)`` for the tip path ``(..., T+1, 3)``, sub-stepped linearly."""
         P = self.planar
         S = P.substeps
-        ox, oy, th = obj0[..., 0], obj0[..., 1], obj0[..., 2]
+        # time-first contiguous fields: element-wise ops on strided views are several times slower
+        X = tip[..., 0].movedim(-1, 0).contiguous()
+        Y = tip[..., 1].movedim(-1, 0).contiguous()
         # the tip reaches the object's side only below its top face (plus the sphere's radius)
-        low = tip[..., 2] < self.height + self.pusher.radius
+        low = (tip[..., 2] < self.height + self.pusher.radius).movedim(-1, 0).contiguous()
+        ox, oy, th = (obj0[..., i].contiguous() for i in range(3))
         xs, ys, ths = [ox], [oy], [th]
-        for t in range(tip.shape[-2] - 1):
-            a, b = tip[..., t, :2], tip[..., t + 1, :2]
-            d = (b - a) / S
+        for t in range(X.shape[0] - 1):
+            dx, dy = (X[t + 1] - X[t]) / S, (Y[t + 1] - Y[t]) / S
+            nx, ny, nth = ox, oy, th
             for j in range(S):
-                p = a + d * (j + 1)
-                nx, ny, nth = P._substep(ox, oy, th, p[..., 0], p[..., 1], d[..., 0], d[..., 1])
-                on = low[..., t + 1]
-                ox, oy, th = torch.where(on, nx, ox), torch.where(on, ny, oy), torch.where(on, nth, th)
+                nx, ny, nth = P._substep(nx, ny, nth, X[t] + dx * (j + 1), Y[t] + dy * (j + 1), dx, dy)
+            on = low[t + 1]
+            ox, oy, th = torch.where(on, nx, ox), torch.where(on, ny, oy), torch.where(on, nth, th)
             xs.append(ox)
             ys.append(oy)
             ths.append(th)

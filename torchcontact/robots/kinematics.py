@@ -55,28 +55,37 @@ class ArmKinematics:
             raise ValueError(f"q must have shape (..., 6) (joint angles, rad), got {tuple(q.shape)}")
         return q.to(dtype=self.dtype, device=self.device).reshape(-1, 6)
 
-    def rotations_translations(self, q: torch.Tensor):
+    def rotations_translations(self, q: torch.Tensor, tip_only: bool = False):
         """World rotations ``(..., 8, 3, 3)`` and origins ``(..., 8, 3)`` m of link_base, link1..link6
-        and the tip (the fused forward pass)."""
+        and the tip (the fused forward pass); ``tip_only``: just the tip's origin ``(..., 3)``."""
         q = q.to(dtype=self.dtype, device=self.device)
         if q.shape[-1] != 6:
             raise ValueError(f"q must have shape (..., 6) (joint angles, rad), got {tuple(q.shape)}")
+        lead = q.shape[:-1]
+        q = q.reshape(-1, 6)
+        n = q.shape[0]
         c, s = torch.cos(q), torch.sin(q)
-        R = self.base[:3, :3].expand(q.shape[:-1] + (3, 3))
-        t = self.base[:3, 3].expand(q.shape[:-1] + (3,))
+        R = self.base[:3, :3].expand(n, 3, 3)
+        t = self.base[:3, 3].expand(n, 3)
         Rs, ts = [R], [t]
         for i in range(6):
-            # child = parent * origin_i * Rz(q_i): the columns of R R0 mixed by the joint's rotation
-            t = t + (R @ self._t0[i])
-            RO = R @ self._R0[i]
-            ci, si = c[..., i, None], s[..., i, None]
-            x, y = RO[..., :, 0], RO[..., :, 1]
-            R = torch.stack((ci * x + si * y, ci * y - si * x, RO[..., :, 2]), dim=-1)
-            Rs.append(R)
-            ts.append(t)
-        ts.append(t + R @ self._tip)
+            # child = parent * origin_i * Rz(q_i); products with the constant origin as one GEMM over
+            # all rows (a batched 3x3 matmul is several times slower on a CPU)
+            R2 = R.reshape(-1, 3)
+            t = t + (R2 @ self._t0[i]).reshape(n, 3)
+            RO = (R2 @ self._R0[i]).reshape(n, 3, 3)
+            ci, si = c[:, i, None], s[:, i, None]
+            x, y = RO[..., 0], RO[..., 1]
+            R = torch.stack((ci * x + si * y, ci * y - si * x, RO[..., 2]), dim=-1)
+            if not tip_only:
+                Rs.append(R)
+                ts.append(t)
+        tip = t + (R.reshape(-1, 3) @ self._tip).reshape(n, 3)
+        if tip_only:
+            return tip.reshape(lead + (3,))
+        ts.append(tip)
         Rs.append(R)
-        return torch.stack(Rs, dim=-3), torch.stack(ts, dim=-2)
+        return torch.stack(Rs, dim=-3).reshape(lead + (8, 3, 3)), torch.stack(ts, dim=-2).reshape(lead + (8, 3))
 
     def frames(self, q: torch.Tensor) -> torch.Tensor:
         """World frames of link_base, link1..link6 and the tip: ``q (..., 6) -> (..., 8, 4, 4)``."""
@@ -93,7 +102,7 @@ class ArmKinematics:
 
     def tip(self, q: torch.Tensor) -> torch.Tensor:
         """Centre of the end effector's tip: ``(..., 6) -> (..., 3)`` m."""
-        return self.rotations_translations(q)[1][..., 7, :]
+        return self.rotations_translations(q, tip_only=True)
 
     def flange(self, q: torch.Tensor) -> torch.Tensor:
         """The link6 frame: ``(..., 6) -> (..., 4, 4)``."""
