@@ -255,3 +255,23 @@ def test_penalties_carry_over_to_a_re_solve():
     assert again.status == ["converged"] and again.iterations[0] < first.iterations[0]
     with pytest.raises(ValueError, match="penalties must be finite arrays"):
         solver.solve(torch.zeros(1, 3), goal, penalties=(mu_eq[:, :5], mu_in))
+
+
+def test_hybrid_objective_hands_over_to_the_sdf_terms_near_the_goal():
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, HybridObjective
+    from torchcontact.planners.costs import PushingObjective
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    model = task.model()
+    sdf_obj = PushingObjective(model)
+    hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5))
+    states = torch.randn(2, 4, 6, 5) * 0.05
+    controls = torch.randn(2, 4, 5, 2) * 0.1
+    ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]),
+           "crisp_obj": torch.zeros(2, 1, 5, 3), "crisp_contact": torch.zeros(2, 1, 5, 2),
+           "crisp_active": torch.ones(2, 1, 5), "crisp_on": torch.tensor([[1.0], [0.0]])}
+    h, s = hyb(states, controls, ctx), sdf_obj(states, controls, ctx)
+    for k in s:
+        assert torch.allclose(h[k][0], 0.5 * s[k][0]) and torch.allclose(h[k][1], s[k][1])
+    assert (h["crisp_track"][0] > 0).all() and (h["crisp_track"][1] == 0).all()

@@ -34,6 +34,10 @@ class CRISPPlanConfig:
     replan_min: int = 10            # control steps: never re-plan more often (CRISP runs at a lower rate)
     engage_distance: float = 0.02   # m: the plan's clock waits until the pusher is this close to its contact
     alpha: float = 0.5              # J = alpha J_CRISP + (1 - alpha) J_SDF
+    # near the goal the plan has nothing left to add and its own residual (a local optimum, a force
+    # bound) can hold the object just outside the tolerance: J_SDF alone finishes the push
+    handover_distance: float = 0.03  # m
+    handover_angle: float = 0.3      # rad
     track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
     contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
     orientation_scale: float = 0.1  # m per rad
@@ -221,8 +225,10 @@ class HybridObjective:
 
     def __call__(self, states, controls, ctx):
         a = self.cfg.alpha
+        if "crisp_on" in ctx:  # (B, 1): 0 for the problems handed over to J_SDF near their goal
+            a = a * ctx["crisp_on"]
         terms = {k: (1 - a) * v for k, v in self.sdf_objective(states, controls, ctx).items()}
-        if a > 0 and "crisp_obj" in ctx:
+        if self.cfg.alpha > 0 and "crisp_obj" in ctx:
             S = states[..., 1:, :].movedim(-1, 0)
             ref_o = ctx["crisp_obj"].movedim(-1, 0)       # (3, B, 1, T): MPPI added the sample axis
             ref_c = ctx["crisp_contact"].movedim(-1, 0)   # (2, B, 1, T)

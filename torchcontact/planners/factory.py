@@ -12,6 +12,7 @@ import torch
 
 from ..config import ConfigError, apply_overrides, from_dict, load_yaml
 from .costs import PushingCostConfig, PushingObjective
+from ..geometry import wrap_angle
 from .mppi import MPPI, MPPIConfig
 
 ARM_OFF_PLANE_NOISE = 0.3  # fraction of the arm's joint noise left on the height and tilt directions
@@ -103,6 +104,10 @@ class CRISPMPPIPlanner(MPPIPlanner):
         self.reference.update(planar_state(self.model, state), goal, self.model.dt)
         ctx = {**self._context(state, goal),
                **self.reference.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device)}
+        c = self.plan_cfg
+        near = ((state[:, :2] - goal[:, :2]).norm(dim=-1) < c.handover_distance) & (
+            wrap_angle(state[:, 2] - goal[:, 2]).abs() < c.handover_angle)
+        ctx["crisp_on"] = (~near).to(state.dtype)
         with torch.no_grad():
             self.last = self.mppi.command(state, ctx, diagnostics=False)
         self.reference.tick()
