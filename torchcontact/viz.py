@@ -57,11 +57,7 @@ def plot_trajectory(task, states: np.ndarray, path: str, title: str | None = Non
     ax.set_ylabel("y (m)")
     ax.legend(loc="best", fontsize=8)
     ax.set_title(title or task.name)
-    tmp = _atomic_path(path)
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return _save(fig, path)
 
 
 def write_gif(frames, path: str, fps: int = 10) -> str:
@@ -70,6 +66,17 @@ def write_gif(frames, path: str, fps: int = 10) -> str:
     imgs = [Image.fromarray(np.asarray(f)) for f in frames]
     tmp = _atomic_path(path)
     imgs[0].save(tmp, format="GIF", save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
+    os.replace(tmp, path)
+    return path
+
+
+def _save(fig, path: str) -> str:
+    """Write a figure to a temporary file beside ``path`` and rename it: never a half-written PNG."""
+    import matplotlib.pyplot as plt
+
+    tmp = _atomic_path(path)
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
     os.replace(tmp, path)
     return path
 
@@ -92,11 +99,7 @@ def plot_sweep(rows, param: str, path: str) -> str:
     ax.set_ylim(-5, 105)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    tmp = _atomic_path(path)
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return _save(fig, path)
 
 
 def plot_latency(rows, path: str) -> str:
@@ -123,8 +126,4 @@ def plot_latency(rows, path: str) -> str:
     ax.set_yscale("log")
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=7)
-    tmp = _atomic_path(path)
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return _save(fig, path)
