@@ -20,5 +20,7 @@ crisp:
   replan_min: 10         # control steps between plans at least (0.5 s)
   replan_every: 40       # control steps (2 s at 20 Hz)
   alpha: 0.5
+  handover_distance: 0.03  # m and rad from the goal: J_SDF alone finishes the push
+  handover_angle: 0.3
   track: 10.0
   contact: 5.0
