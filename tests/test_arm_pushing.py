@@ -148,3 +148,29 @@ def test_crisp_planners_drive_the_arm(task, planner):
     assert p.reference.plans == 2  # one CRISP plan per problem, in the tip's planar frame
     tip = p.model.tip(x[:, 3:])
     assert (tip[:, 2] - task.push_height).abs().max() < 0.01
+
+
+def test_resolved_rate_follows_tip_commands_and_stops_at_limits(task):
+    from torchcontact.robots.ik import ResolvedRate
+
+    kin = task.robot.kinematics(torch.float64)
+    rr = ResolvedRate(kin, task.push_height, task.robot.joint_speed, task.dt)
+    q = torch.tensor([task.start_state()[3:]], dtype=torch.float64)
+    qd = rr.joint_velocities(q, torch.tensor([[0.1, -0.05]], dtype=torch.float64))
+    v = (kin.jacobian(q) @ qd[..., None])[0, :, 0]
+    assert torch.allclose(v[:2], torch.tensor([0.1, -0.05], dtype=torch.float64), atol=5e-3)
+    assert v[2:].abs().max() < 5e-3  # height and tilt held
+    assert rr.limit_stops == 0
+    at_limit = q.clone()
+    at_limit[0, 2] = float(kin.upper[2])  # joint3 at its upper limit
+    free = ResolvedRate(kin, task.push_height, task.robot.joint_speed, task.dt)
+    cmd = torch.tensor([[0.2, 0.0]], dtype=torch.float64)
+    kin_free = task.robot.kinematics(torch.float64)
+    kin_free.upper = kin_free.upper + 1.0  # the same arm with room past joint3's limit
+    free.kin = kin_free
+    if float(free.joint_velocities(at_limit, cmd)[0, 2]) < 0:
+        cmd = -cmd  # the command that drives joint3 up, past its limit
+    assert float(free.joint_velocities(at_limit, cmd)[0, 2]) > 0
+    qd = rr.joint_velocities(at_limit, cmd)
+    assert float(qd[0, 2]) == 0.0 and rr.limit_stops == 1
+    assert ((at_limit + task.dt * qd) <= kin.upper + 1e-12).all()
