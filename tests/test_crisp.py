@@ -275,3 +275,26 @@ def test_hybrid_objective_hands_over_to_the_sdf_terms_near_the_goal():
     for k in s:
         assert torch.allclose(h[k][0], 0.5 * s[k][0]) and torch.allclose(h[k][1], s[k][1])
     assert (h["crisp_track"][0] > 0).all() and (h["crisp_track"][1] == 0).all()
+
+
+def test_a_near_goal_is_planned_from_a_push_not_from_zero():
+    # from zero forces and an interior contact CRISP stops at once (a stationary point); the
+    # reference starts such plans from a push behind the object
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    ref = CRISPReference(task, CRISPPlanConfig(), task.model())
+    ref.reset(2)
+    goal = torch.tensor([task.goal] * 2, dtype=D64)
+    x = goal.clone()
+    x[0, 0] -= 0.035
+    x[1, 1] -= 0.035
+    state = torch.cat((x, x[:, :2] - torch.tensor([[0.1, 0.0], [0.0, 0.1]], dtype=D64)), -1)
+    ref.update(state, goal, task.dt)
+    assert (ref.active.sum(-1) > 0).all()
+    assert ((ref.obj[:, -1, :2] - goal[:, :2]).norm(dim=-1) < 0.015).all()
+    z = torch.zeros(2, 30 * (ref.nlp.nu + 3), dtype=D64)
+    res = ref.solver.solve(torch.zeros(2, 3, dtype=D64), {"goal": torch.tensor([[0.035, 0, 0], [0, 0.035, 0]],
+                                                                                dtype=D64)}, z0=z)
+    assert (res.states[:, -1, :2].abs().max(-1).values < 1e-6).all()  # the all-zero start does not move

@@ -174,8 +174,11 @@ class CRISPReference:
         g_rel = torch.cat((rel, wrap_angle(goal[:, 2:] - pose[:, 2:])), -1)
         first = self.age[idx] >= 10 ** 8
         z0 = self._warm_start(idx, first, pose, c, s, t0)
-        if hasattr(self.nlp, "initial_guess"):
-            z0 = torch.where(first[:, None], self.nlp.initial_guess(g_rel, self.cfg.horizon), z0)
+        # no plan yet, or one that no longer pushes: start from a push from behind the object (from
+        # zero forces CRISP cannot start a push towards a near goal)
+        u0 = z0.reshape(len(idx), self.cfg.horizon, -1)[..., :self.nlp.nu]
+        idle = self.nlp.forces(u0)[2].abs().flatten(1).amax(-1) < 1e-3 * self.nlp.ls.f_max
+        z0 = torch.where((first | idle)[:, None], self.nlp.initial_guess(g_rel, self.cfg.horizon), z0)
         # a re-plan starts from the penalties its previous plan ended with (reset() holds the base
         # penalty for a first plan): the penalty rounds that made that plan feasible are not repeated
         pen = (self.mu_eq[idx], self.mu_in[idx])

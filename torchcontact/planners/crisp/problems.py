@@ -48,6 +48,24 @@ class _PlanarPushNLP(TrajectoryNLP):
         """``u: (..., nu) -> body force (..., 2) N, torque (...) N m, force magnitudes (..., k)``."""
         raise NotImplementedError
 
+    def push_control(self, direction: torch.Tensor) -> torch.Tensor:
+        """A control that pushes the object along body-frame unit ``direction (B, 2)``: the contact
+        on the face (or surface point) behind it, a small force there. ``-> (B, nu)``."""
+        raise NotImplementedError
+
+    def initial_guess(self, goal: torch.Tensor, N: int) -> torch.Tensor:
+        """``goal (B, 3)`` relative to x0 = 0 -> ``z0 (B, N (nu + nx))``: states at rest, every control a
+        small push from behind the object as seen from the goal. The all-zero guess (the paper's) is a
+        stationary point when the goal is near: with no force and the contact inside, the
+        complementarity's linearisation forbids the first push, and CRISP "converges" without moving."""
+        e = goal[:, :2] / goal[:, :2].norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        w = torch.zeros(goal.shape[0], N, self.nu + self.nx, dtype=goal.dtype)
+        w[..., :self.nu] = self.push_control(e)[:, None]
+        return w.reshape(goal.shape[0], -1)
+
+    def _seed_force(self) -> float:
+        return 0.1 * (self.max_force if self.max_force is not None else self.ls.f_max)
+
     def _bounded(self, ineq, magnitudes):
         """Append ``max_force - magnitude >= 0`` when a force bound is set."""
         return ineq if self.max_force is None else torch.cat((ineq, self.max_force - magnitudes), dim=-1)
@@ -95,6 +113,16 @@ class PushBoxNLP(_PlanarPushNLP):
         fb = torch.stack((lam[..., 1] + lam[..., 3], lam[..., 0] + lam[..., 2]), dim=-1)
         return fb, u[..., 0] * fb[..., 1] - u[..., 1] * fb[..., 0], lam
 
+    def push_control(self, direction):
+        # faces 1..4 push along +y, +x, -y, -x from (0, -b), (-a, 0), (0, b), (a, 0)
+        pushes = torch.tensor([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]], dtype=direction.dtype)
+        face = (direction @ pushes.T).argmax(-1)
+        points = torch.tensor([[0.0, -self.b], [-self.a, 0.0], [0.0, self.b], [self.a, 0.0]], dtype=direction.dtype)
+        u = torch.zeros(direction.shape[0], 6, dtype=direction.dtype)
+        u[:, :2] = points[face]
+        u[torch.arange(len(face)), 2 + face] = self.sign.to(direction)[face] * self._seed_force()
+        return u
+
     def inequalities(self, s, params):
         _, u, _ = self.split(s)
         cx, cy = u[..., 0], u[..., 1]
@@ -137,6 +165,13 @@ class PolygonFaceNLP(_PlanarPushNLP):
                              f"got {self.margin}")
         self.n_ineq = 5 * F + len(self.pairs) + self._n_bound(F)
 
+    def push_control(self, direction):
+        face = (direction @ (-self.n_out.to(direction)).T).argmax(-1)  # inward normal most along it
+        u = torch.zeros(direction.shape[0], self.nu, dtype=direction.dtype)
+        u[:, :2] = (self.a0 + 0.5 * self.L[:, None] * self.t).to(direction)[face]  # the face's middle
+        u[torch.arange(len(face)), 2 + face] = self._seed_force()
+        return u
+
     def forces(self, u):
         c, lam = u[..., :2], u[..., 2:]
         fb = -(lam[..., :, None] * self.n_out.to(u)).sum(-2)
@@ -168,20 +203,18 @@ class SDFPushNLP(_PlanarPushNLP):
             raise ValueError(f"SDFPushNLP needs a 2D SDF, got a {sdf.dim}D one")
         self.sdf = sdf
 
-    def initial_guess(self, goal: torch.Tensor, N: int) -> torch.Tensor:
-        """``goal (B, 3)`` relative to x0 = 0 -> ``z0 (B, N (nu + nx))``: all zero but the contact point,
-        which starts on the surface behind the object as seen from the goal. At c = 0 (inside, where
-        an SDF's gradient may vanish, as at a disk's centre) the gap constraint has no usable
-        linearisation, so the paper's all-zero start only suits the face models."""
+    def push_control(self, direction):
+        """The contact on the surface behind the object seen from ``direction``, a small force. At c = 0
+        (inside, where an SDF's gradient may vanish, as at a disk's centre) the gap constraint has no
+        usable linearisation, so this shape needs the guess whatever the goal."""
         from ..costs import support_distance
 
-        e = -goal[:, :2] / goal[:, :2].norm(dim=-1, keepdim=True).clamp_min(1e-9)
         lo, hi = self.sdf.bounds()
         radius = 1.5 * max(abs(v) for v in lo + hi)
-        c = e * support_distance(self.sdf, e, radius)[:, None]
-        w = torch.zeros(goal.shape[0], N, self.nu + self.nx, dtype=goal.dtype)
-        w[..., :2] = c[:, None]
-        return w.reshape(goal.shape[0], -1)
+        u = torch.zeros(direction.shape[0], 3, dtype=direction.dtype)
+        u[:, :2] = -direction * support_distance(self.sdf, -direction, radius)[:, None]
+        u[:, 2] = self._seed_force()
+        return u
 
     def _phi(self, c):
         d, g = self.sdf.distance_and_gradient(c)
