@@ -1,7 +1,7 @@
 # SDF-guided MPPI over the xArm6's joint velocities (the seed's Task B planner).
 name: mppi
 mppi:
-  num_samples: 256
+  num_samples: 128     # p95 latency <= 50 ms per control step on 2 cores (BENCHMARKS.md)
   horizon: 20           # steps of the task's dt (0.05 s): 1 s
   temperature: 0.1
   noise_sigma: 0.4      # rad/s per joint
