@@ -1,7 +1,7 @@
 # CRISP-guided MPPI for the xArm6: the hybrid reward around a CRISP plan of the cube and the tip.
 name: crisp-mppi
 mppi:
-  num_samples: 128     # p95 latency <= 50 ms per control step on 2 cores (BENCHMARKS.md)
+  num_samples: 256     # 19/20 in MuJoCo; at 128 (real time) 14/20, near misses (BENCHMARKS.md)
   horizon: 20
   temperature: 0.1
   noise_sigma: 0.4      # rad/s per joint
