@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, write_json  # noqa: E402
+from common import finish  # noqa: E402
 
 from torchcontact.planners.factory import load_planner_config, make_planner  # noqa: E402
 from torchcontact.tasks import load_task  # noqa: E402
@@ -58,10 +58,7 @@ def main(argv=None):
             rows.append(r)
             print(f"{p:45s} threads {th}  median {r['ms_median']:7.1f} ms  p95 {r['ms_p95']:7.1f} ms  "
                   f"max {r['ms_max']:7.1f} ms", flush=True)
-    print(f"machine: {machine()}")
-    if a.json:
-        write_json(a.json, rows)
-    return rows
+    return finish(rows, a.json)
 
 
 if __name__ == "__main__":

@@ -53,3 +53,11 @@ def median_ms(fns: dict, repeats: int, warmup: int = 2, sync=None) -> dict:
                 sync()
             times[k].append((time.perf_counter() - t) * 1e3)
     return {k: statistics.median(v) for k, v in times.items()}
+
+
+def finish(rows, json_path=None):
+    """The benchmarks' epilogue: print the machine, write the records atomically if asked, return them."""
+    print(f"machine: {machine()}")
+    if json_path:
+        write_json(json_path, rows)
+    return rows

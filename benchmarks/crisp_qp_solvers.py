@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, write_json  # noqa: E402
+from common import finish  # noqa: E402
 
 from torchcontact.dynamics.limit_surface import LimitSurface  # noqa: E402
 from torchcontact.planners.crisp import CRISP, CRISPConfig, PushBoxNLP  # noqa: E402
@@ -64,10 +64,7 @@ def main(argv=None):
                              message=fail[0][0] if fail[0] else "", step_difference=diff))
             print(f"mu {mu:8.0f} {name:10s} {rows[-1]['ms']:10.1f} ms  solved {ok[0]}  step diff {diff}  "
                   f"{rows[-1]['message']}", flush=True)
-    print(f"machine: {machine()}")
-    if a.json:
-        write_json(a.json, rows)
-    return rows
+    return finish(rows, a.json)
 
 
 if __name__ == "__main__":
