@@ -38,6 +38,9 @@ class CRISPPlanConfig:
     # bound) can hold the object just outside the tolerance: J_SDF alone finishes the push
     handover_distance: float = 0.03  # m
     handover_angle: float = 0.3      # rad
+    # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan
+    # that pushes from elsewhere the two pull apart. False: the term waits for the handover
+    approach_under_plan: bool = True
     track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
     contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
     orientation_scale: float = 0.1  # m per rad
@@ -231,6 +234,8 @@ class HybridObjective:
         if "crisp_on" in ctx:  # (B, 1): 0 for the problems handed over to J_SDF near their goal
             a = a * ctx["crisp_on"]
         terms = {k: (1 - a) * v for k, v in self.sdf_objective(states, controls, ctx).items()}
+        if not self.cfg.approach_under_plan and "approach" in terms and "crisp_on" in ctx:
+            terms["approach"] = terms["approach"] * (1 - ctx["crisp_on"])
         if self.cfg.alpha > 0 and "crisp_obj" in ctx:
             S = states[..., 1:, :].movedim(-1, 0)
             ref_o = ctx["crisp_obj"].movedim(-1, 0)       # (3, B, 1, T): MPPI added the sample axis
