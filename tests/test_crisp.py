@@ -265,7 +265,7 @@ def test_hybrid_objective_hands_over_to_the_sdf_terms_near_the_goal():
     task = load_task("configs/tasks/push_box.yaml")
     model = task.model()
     sdf_obj = PushingObjective(model)
-    hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5))
+    hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, approach_under_plan=True))
     states = torch.randn(2, 4, 6, 5) * 0.05
     controls = torch.randn(2, 4, 5, 2) * 0.1
     ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]),

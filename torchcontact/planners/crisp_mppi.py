@@ -40,7 +40,7 @@ class CRISPPlanConfig:
     handover_angle: float = 0.3      # rad
     # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan
     # that pushes from elsewhere the two pull apart. False: the term waits for the handover
-    approach_under_plan: bool = True
+    approach_under_plan: bool = False
     track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
     contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
     orientation_scale: float = 0.1  # m per rad
