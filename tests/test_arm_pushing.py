@@ -1,5 +1,4 @@
 """Pushing with the xArm6: the joint-velocity model, the arm's costs, task validation and MuJoCo."""
-import math
 
 import numpy as np
 import pytest

@@ -27,7 +27,8 @@ def test_limit_surface_rotation_matches_the_motion_cone_of_a_sticking_push(offse
         vc = v + w * torch.stack((-c[1], c[0]))
         t, dth = model.motion_cone(c, torch.tensor([1.0, 0.0], dtype=D64), vc)
         match = torch.allclose(t, v, atol=1e-9) and torch.allclose(dth, w, atol=1e-9)
-        assert match == agrees or offset == 0.0
+        # through the centre there is no torque, so the two rates agree there
+        assert match == (agrees or offset == 0.0)
 
 
 def test_contact_margin_keeps_face_forces_off_the_corners():

@@ -257,24 +257,34 @@ def test_penalties_carry_over_to_a_re_solve():
         solver.solve(torch.zeros(1, 3), goal, penalties=(mu_eq[:, :5], mu_in))
 
 
-def test_hybrid_objective_hands_over_to_the_sdf_terms_near_the_goal():
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, HybridObjective
+def _hybrid_case(**cfg):
+    """A hybrid objective on the push box and random rollouts of 2 problems: the first under its
+    plan (crisp_on 1), the second handed over (crisp_on 0). -> (hybrid terms, J_SDF terms)."""
     from torchcontact.planners.costs import PushingObjective
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, HybridObjective
     from torchcontact.tasks import load_task
 
-    task = load_task("configs/tasks/push_box.yaml")
-    model = task.model()
-    sdf_obj = PushingObjective(model)
-    hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, approach_under_plan=True))
+    sdf_obj = PushingObjective(load_task("configs/tasks/push_box.yaml").model())
+    hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, **cfg))
     states = torch.randn(2, 4, 6, 5) * 0.05
     controls = torch.randn(2, 4, 5, 2) * 0.1
     ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]),
            "crisp_obj": torch.zeros(2, 1, 5, 3), "crisp_contact": torch.zeros(2, 1, 5, 2),
            "crisp_active": torch.ones(2, 1, 5), "crisp_on": torch.tensor([[1.0], [0.0]])}
-    h, s = hyb(states, controls, ctx), sdf_obj(states, controls, ctx)
+    return hyb(states, controls, ctx), sdf_obj(states, controls, ctx)
+
+
+def test_hybrid_objective_hands_over_to_the_sdf_terms_near_the_goal():
+    h, s = _hybrid_case(approach_under_plan=True)
     for k in s:
         assert torch.allclose(h[k][0], 0.5 * s[k][0]) and torch.allclose(h[k][1], s[k][1])
     assert (h["crisp_track"][0] > 0).all() and (h["crisp_track"][1] == 0).all()
+
+
+def test_approach_term_can_wait_for_the_handover():
+    h, s = _hybrid_case(approach_under_plan=False)
+    assert (h["approach"][0] == 0).all() and torch.allclose(h["approach"][1], s["approach"][1])
+    assert (s["approach"][0] > 0).all()
 
 
 def test_a_near_goal_is_planned_from_a_push_not_from_zero():
@@ -298,21 +308,3 @@ def test_a_near_goal_is_planned_from_a_push_not_from_zero():
     res = ref.solver.solve(torch.zeros(2, 3, dtype=D64), {"goal": torch.tensor([[0.035, 0, 0], [0, 0.035, 0]],
                                                                                 dtype=D64)}, z0=z)
     assert (res.states[:, -1, :2].abs().max(-1).values < 1e-6).all()  # the all-zero start does not move
-
-
-def test_approach_term_can_wait_for_the_handover():
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, HybridObjective
-    from torchcontact.planners.costs import PushingObjective
-    from torchcontact.tasks import load_task
-
-    task = load_task("configs/tasks/push_box.yaml")
-    sdf_obj = PushingObjective(task.model())
-    hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, approach_under_plan=False))
-    states = torch.randn(2, 4, 6, 5) * 0.05
-    controls = torch.randn(2, 4, 5, 2) * 0.1
-    ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]),
-           "crisp_obj": torch.zeros(2, 1, 5, 3), "crisp_contact": torch.zeros(2, 1, 5, 2),
-           "crisp_active": torch.ones(2, 1, 5), "crisp_on": torch.tensor([[1.0], [0.0]])}
-    h, s = hyb(states, controls, ctx), sdf_obj(states, controls, ctx)
-    assert (h["approach"][0] == 0).all() and torch.allclose(h["approach"][1], s["approach"][1])
-    assert (s["approach"][0] > 0).all()

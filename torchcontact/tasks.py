@@ -321,8 +321,7 @@ class Task:
             for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r)):
                 pts.append([x + dx, y + dy, self.push_height])
                 what.append(f"a pushing point beside {name}")
-        for p, w in zip(pts, what):
-            reach(kin, torch.tensor([p], dtype=torch.float64), w)
+        reach(kin, torch.tensor(pts, dtype=torch.float64), what)  # one batched IK for all of them
         self.start_joints()
 
     def planar_start(self) -> list[float]:

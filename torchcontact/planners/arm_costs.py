@@ -53,7 +53,7 @@ class ArmObjective:
         # link capsules checked against the object: all but the rod (the last, just above the tip);
         # against the table: all but the base's, which stands on it
         self._links = torch.arange(len(self.kin.capsule_radius) - 1)
-        self._moving = (self.kin._cap_link > 0).nonzero().flatten()
+        self._moving = (self.kin.capsule_link > 0).nonzero().flatten()
 
     def __call__(self, states: torch.Tensor, controls: torch.Tensor, ctx: Mapping[str, torch.Tensor]):
         c = self.cfg

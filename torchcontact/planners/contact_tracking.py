@@ -14,12 +14,7 @@ import math
 
 import torch
 
-from ..geometry import body_to_world2d, world_to_body2d
-
-
-def _rot(v: torch.Tensor, th: torch.Tensor) -> torch.Tensor:
-    c, s = torch.cos(th), torch.sin(th)
-    return torch.stack((c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]), -1)
+from ..geometry import body_to_world2d, rotate2d, world_to_body2d
 
 
 def capped_velocity(delta: torch.Tensor, max_speed: float, dt: float) -> torch.Tensor:
@@ -45,10 +40,11 @@ def route_velocity(model, pose: torch.Tensor, pusher: torch.Tensor, target_body:
     """
     sdf, reach = model.sdf, pusher_reach(model.pusher)
     p = world_to_body2d(pusher, pose)
-    s = torch.linspace(0.0, 1.0, samples, dtype=p.dtype, device=p.device)[:, None]
-    seg = p[:, None] + s * (target_body - p)[:, None]
+    frac = torch.linspace(0.0, 1.0, samples, dtype=p.dtype, device=p.device)[:, None]
+    seg = p[:, None] + frac * (target_body - p)[:, None]
     blocked = (sdf(seg) - reach).amin(-1) < 0.5 * clearance
-    straight = capped_velocity(_rot(target_body - p, pose[:, 2]), max_speed, dt)
+    c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
+    straight = capped_velocity(rotate2d(target_body - p, c, s), max_speed, dt)
     phi, g = sdf.distance_and_normal(p)
     gap = phi - reach
     tangent = torch.stack((-g[:, 1], g[:, 0]), -1)  # counter-clockwise around a convex shape
@@ -56,7 +52,7 @@ def route_velocity(model, pose: torch.Tensor, pusher: torch.Tensor, target_body:
     turn = torch.where(turn == 0, torch.ones_like(turn), turn)
     hold = ((clearance - gap) / clearance).clamp(-1.0, 1.0)
     d = turn[:, None] * tangent + hold[:, None] * g
-    around = _rot(d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9), pose[:, 2]) * max_speed
+    around = rotate2d(d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9), c, s) * max_speed
     return torch.where(blocked[:, None], around, straight)
 
 
@@ -64,9 +60,10 @@ class ContactTracker:
     """Pusher commands that execute a :class:`~torchcontact.planners.crisp_mppi.CRISPReference`.
 
     Per problem and step: while the plan pushes and the pusher is at the planned contact (within
-    ``engage`` m, in the object's current frame), move the contact as the plan moves it; while the plan pushes but the pusher is elsewhere, go to the
-    contact's approach point ``clearance`` m out along the normal (around the object), then in along
-    the normal; a gap that opens in contact is closed, at most ``press`` m per step; while the plan does not push, go to the approach point of its next push.
+    ``engage`` m, in the object's current frame), move the contact as the plan moves it, closing a
+    gap that opens by at most ``press`` m per step; while the plan pushes but the pusher is elsewhere,
+    go to the contact's approach point ``clearance`` m out along the normal (around the object), then
+    in along the normal; while the plan does not push, go to the approach point of its next push.
     """
 
     def __init__(self, reference, model, max_speed: float, dt: float, clearance: float = 0.01,
@@ -104,7 +101,7 @@ class ContactTracker:
         now = pushing[:, 0]
         engaged = now & at_contact
         # in contact: the plan's contact displacement over one step, relative to the planned pose, on
-        # the object as it is now, pressed in along the normal
+        # the object as it is now
         rel = world_to_body2d(body_to_world2d(qb[:, 1], obj[:, 1]), obj[:, 0])
         gap = self.model.sdf(world_to_body2d(p, pose)) - pusher_reach(self.model.pusher)
         # close a gap that opened (the simulator's contact is soft), never press on a touching pusher:

@@ -10,6 +10,7 @@ a point pusher the inverse kinematics is the identity), the seed's baseline.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,7 +76,7 @@ def object_nlp(task, cfg: CRISPPlanConfig):
     max_force = cfg.object_speed * task.robot.max_speed * ls.f_max  # v = F / (mu m g)
     kw = dict(max_force=max_force, rotation="limit_surface")
     margin = task.robot.radius if cfg.contact_margin is None else float(cfg.contact_margin)
-    if task.tolerance.orientation >= 3.14159:  # orientation is not part of the goal (a disk, say)
+    if task.tolerance.orientation >= math.pi:  # orientation is not part of the goal (a disk, say)
         kw["w_goal_theta"] = 0.0
     if o.shape == "box":
         return PushBoxNLP(o.size, ls, cfg.dt, contact_margin=min(margin, 0.25 * min(o.size)), **kw)
@@ -215,9 +216,11 @@ class CRISPReference:
         return {"crisp_obj": obj.to(dtype=dtype, device=device), "crisp_contact": contact.to(dtype=dtype, device=device),
                 "crisp_active": active.to(dtype=dtype, device=device)}
 
-    def tick(self):
-        """Advance the clocks of the engaged plans by one control step."""
-        self.age += self._engaged.long()
+    def tick(self, engaged: torch.Tensor | None = None):
+        """Advance the clocks of the engaged plans by one control step. ``engaged (B,)`` bool, if given,
+        replaces :meth:`update`'s own test (crisp-ik's tracker knows where the pusher is in the
+        object's current frame)."""
+        self.age += (self._engaged if engaged is None else engaged).long()
         self.since += 1
 
 
@@ -245,13 +248,3 @@ class HybridObjective:
             terms["crisp_track"] = a * self.cfg.track * pose.mean(-1)
             terms["crisp_contact"] = a * self.cfg.contact * contact.mean(-1)
         return terms
-
-
-def contact_tracking_action(state: torch.Tensor, target: torch.Tensor, max_speed: float, dt: float) -> torch.Tensor:
-    """Pusher velocity that reaches ``target`` in one control step, capped at ``max_speed``.
-
-    ``state: (B, 5)``, ``target: (B, 2)`` m -> ``(B, 2)`` m/s.
-    """
-    v = (target - state[:, 3:5]) / dt
-    speed = v.norm(dim=-1, keepdim=True)
-    return v * (max_speed / speed.clamp_min(max_speed)).clamp(max=1.0)

@@ -11,8 +11,8 @@ from pathlib import Path
 import torch
 
 from ..config import ConfigError, apply_overrides, from_dict, load_yaml
-from .costs import PushingCostConfig, PushingObjective
 from ..geometry import wrap_angle
+from .costs import PushingCostConfig, PushingObjective
 from .mppi import MPPI, MPPIConfig
 
 ARM_OFF_PLANE_NOISE = 0.3  # fraction of the arm's joint noise left on the height and tilt directions
@@ -141,8 +141,7 @@ class CRISPIKPlanner:
         planar = planar_state(self.model, state)
         self.reference.update(planar, goal, self.model.dt)
         v, engaged = self.tracker.act(planar.detach().double().cpu())
-        self.reference._engaged = engaged
-        self.reference.tick()
+        self.reference.tick(engaged)
         if self.arm:
             v = self.ik.joint_velocities(state[:, 3:9].detach().double().cpu(), v)
         return v.to(state)

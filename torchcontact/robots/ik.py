@@ -67,15 +67,17 @@ def solve_ik(kin, target: torch.Tensor, q0: torch.Tensor | None = None, vertical
     return q, pos_err, ang
 
 
-def reach(kin, target: torch.Tensor, what: str = "target", tol: float = 2e-3, angle_tol: float = 0.05,
+def reach(kin, target: torch.Tensor, what="target", tol: float = 2e-3, angle_tol: float = 0.05,
           q0: torch.Tensor | None = None) -> torch.Tensor:
     """:func:`solve_ik` that raises :class:`IKError` naming the point when the arm cannot reach it with
-    the stick vertical (position error above ``tol`` m or tilt above ``angle_tol`` rad)."""
+    the stick vertical (position error above ``tol`` m or tilt above ``angle_tol`` rad). ``what``: a
+    name for every row of ``target (B, 3)``, or one for all."""
     q, e, a = solve_ik(kin, target, q0)
     bad = (e > tol) | (a > angle_tol)
     if bad.any():
         i = int(bad.nonzero()[0])
-        raise IKError(f"{what} {[round(float(v), 4) for v in target[i]]} m is out of the xArm6's reach with its base "
+        name = what if isinstance(what, str) else what[i]
+        raise IKError(f"{name} {[round(float(v), 4) for v in target[i]]} m is out of the xArm6's reach with its base "
                       f"at {list(kin.base_pos)} m, yaw {kin.base_yaw} rad: best tip error {float(e[i]) * 1e3:.1f} mm, "
                       f"tilt {float(a[i]):.3f} rad")
     return q

@@ -41,7 +41,7 @@ class ArmKinematics:
         self.upper = torch.tensor(upper_limits(), dtype=dtype, device=device)
         self.velocity_limit = VELOCITY_LIMIT
         caps = CAPSULES + self.ee.capsules()
-        self._cap_link = torch.tensor([LINKS.index(c[0]) for c in caps], device=device)
+        self.capsule_link = torch.tensor([LINKS.index(c[0]) for c in caps], device=device)
         self._cap_p0 = torch.tensor([c[1] for c in caps], dtype=dtype, device=device)
         self._cap_p1 = torch.tensor([c[2] for c in caps], dtype=dtype, device=device)
         self.capsule_radius = torch.tensor([c[3] for c in caps], dtype=dtype, device=device)
@@ -128,9 +128,10 @@ class ArmKinematics:
 
     def capsules(self, q: torch.Tensor, frames=None):
         """Link capsules in the world: ``(..., 6) -> p0 (..., C, 3), p1 (..., C, 3)`` m; radii in
-        :attr:`capsule_radius` ``(C,)``. ``frames``: :meth:`rotations_translations` of ``q`` if known."""
+        :attr:`capsule_radius` ``(C,)``, their links (indices into LINKS) in :attr:`capsule_link`.
+        ``frames``: :meth:`rotations_translations` of ``q`` if known."""
         R, t = self.rotations_translations(q) if frames is None else frames
-        R, t = R[..., self._cap_link, :, :], t[..., self._cap_link, :]
+        R, t = R[..., self.capsule_link, :, :], t[..., self.capsule_link, :]
         p0 = (R @ self._cap_p0[..., None])[..., 0] + t
         p1 = (R @ self._cap_p1[..., None])[..., 0] + t
         return p0, p1

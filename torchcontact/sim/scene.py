@@ -218,19 +218,26 @@ class SimState:
         self.pusher_geom = gid("pusher")
         self.table_geom = gid("table")
 
-    def planar(self, d) -> np.ndarray:
-        """``(5,)``: object x, y, yaw and pusher x, y (world)."""
+    def object_pose(self, d) -> list[float]:
+        """The object's planar pose (x, y, yaw) from its free joint."""
         q = d.qpos[self.obj_q:self.obj_q + 7]
-        return np.array([q[0], q[1], yaw_from_quat(q[3:7]), self.pusher0[0] + d.qpos[self.px],
-                         self.pusher0[1] + d.qpos[self.py]])
+        return [q[0], q[1], yaw_from_quat(q[3:7])]
 
-    def set_planar(self, d, state) -> None:
-        x, y, th, px, py = state
+    def set_object_pose(self, d, pose) -> None:
+        """Place the object at planar ``pose`` (x, y, yaw), keeping its height; velocities zeroed."""
+        x, y, th = pose
         q = d.qpos
         q[self.obj_q:self.obj_q + 3] = (x, y, q[self.obj_q + 2])
         q[self.obj_q + 3:self.obj_q + 7] = (math.cos(th / 2), 0.0, 0.0, math.sin(th / 2))
-        q[self.px], q[self.py] = px - self.pusher0[0], py - self.pusher0[1]
         d.qvel[:] = 0
+
+    def planar(self, d) -> np.ndarray:
+        """``(5,)``: object x, y, yaw and pusher x, y (world)."""
+        return np.array(self.object_pose(d) + [self.pusher0[0] + d.qpos[self.px], self.pusher0[1] + d.qpos[self.py]])
+
+    def set_planar(self, d, state) -> None:
+        self.set_object_pose(d, state[:3])
+        d.qpos[self.px], d.qpos[self.py] = state[3] - self.pusher0[0], state[4] - self.pusher0[1]
 
     def contacts(self, d):
         """Deepest penetrations (m, >= 0) of pusher-object and of object-anything-but-table contacts,
@@ -275,16 +282,11 @@ class ArmSimState(SimState):
         self.tip_site = model.site("tip").id
 
     def planar(self, d) -> np.ndarray:
-        q = d.qpos[self.obj_q:self.obj_q + 7]
-        return np.concatenate(([q[0], q[1], yaw_from_quat(q[3:7])], d.qpos[self.q_adr]))
+        return np.concatenate((self.object_pose(d), d.qpos[self.q_adr]))
 
     def set_planar(self, d, state) -> None:
-        x, y, th = state[:3]
-        q = d.qpos
-        q[self.obj_q:self.obj_q + 3] = (x, y, q[self.obj_q + 2])
-        q[self.obj_q + 3:self.obj_q + 7] = (math.cos(th / 2), 0.0, 0.0, math.sin(th / 2))
-        q[self.q_adr] = state[3:9]
-        d.qvel[:] = 0
+        self.set_object_pose(d, state[:3])
+        d.qpos[self.q_adr] = state[3:9]
 
     def tip(self, d) -> np.ndarray:
         return d.site_xpos[self.tip_site].copy()
