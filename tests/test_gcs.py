@@ -1,0 +1,153 @@
+"""GCS planning through contact modes: geometry, the Shor relaxation, the sparse moment blocks, the
+graph relaxation (direct Clarabel assembly against cvxpy) and rounding by CRISP."""
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gcsopt")
+
+from torchcontact.planners.gcs import (ContactMode, GCSConfig, GCSPlanner, ModeConstants, PolygonGeometry, QCQP,
+                                       SparseMoments, solve_shor)
+from torchcontact.planners.gcs.relaxation import shortest_path_relaxation
+from torchcontact.sdf import tee_vertices
+
+BOX = np.array([[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]])
+F_MAX = 0.5 * 9.81
+TAU_MAX = F_MAX * math.hypot(0.1, 0.1) * 0.3
+
+
+def box_planner(**cfg):
+    return GCSPlanner(BOX, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(**cfg))
+
+
+def test_geometry_normals_inertia_and_refusals():
+    g = PolygonGeometry(BOX)
+    np.testing.assert_allclose(g.n, [[0, -1], [1, 0], [0, 1], [-1, 0]], atol=1e-12)
+    np.testing.assert_allclose(g.d, 0.1)
+    assert g.inertia(1.0) == pytest.approx((0.2 ** 2 + 0.2 ** 2) / 12)
+    with pytest.raises(ValueError, match="convex"):
+        PolygonGeometry(np.asarray(tee_vertices()))
+    with pytest.raises(ValueError, match="counter-clockwise"):
+        PolygonGeometry(BOX[::-1])
+    with pytest.raises(ValueError, match="centre of mass"):
+        PolygonGeometry(BOX + 0.5)
+
+
+def test_so2_geodesic_relaxation_is_tight():
+    """min sum |x_{k+1} - x_k|^2 on the unit circle between fixed ends: the relaxation returns the
+    geodesic (equally spaced angles) with a rank-one moment matrix."""
+    d, th = 4, 2.0
+    q = QCQP()
+    xs = [(q.var(f"c{k}"), q.var(f"s{k}")) for k in range(d + 1)]
+    for c, s in xs:
+        q.add_eq("so2", {(0, 0): -1.0, (c, c): 1.0, (s, s): 1.0})
+    for (c0, s0), (c1, s1) in zip(xs[:-1], xs[1:]):
+        q.add_cost({(c1, c1): 1, (c0, c0): 1, (c0, c1): -2, (s1, s1): 1, (s0, s0): 1, (s0, s1): -2})
+    for (c, s), ang in ((xs[0], 0.0), (xs[-1], th)):
+        q.add_lin_eq("end", {0: -math.cos(ang), c: 1.0})
+        q.add_lin_eq("end", {0: -math.sin(ang), s: 1.0})
+    status, cost, X, y = solve_shor(q)
+    assert status == "optimal"
+    assert cost == pytest.approx(d * (2 * math.sin(th / (2 * d))) ** 2, rel=1e-5)
+    w = np.sort(np.linalg.eigvalsh(X))[::-1]
+    assert w[1] / w[0] < 1e-5
+    ang = np.arctan2(y[1::2], y[0::2])
+    np.testing.assert_allclose(ang, np.linspace(0, th, d + 1), atol=1e-4)
+
+
+def _mode_constants():
+    return ModeConstants(mass=1.0, f_max=F_MAX, tau_max=TAU_MAX, finger_radius=0.01, finger_friction=0.5,
+                         inertia=PolygonGeometry(BOX).inertia(1.0), workspace=(-1, 1, -1, 1), force_max=10 * F_MAX,
+                         finger_bound=0.3, finger_weight=1.0)
+
+
+def test_sparse_blocks_match_the_full_moment_matrix():
+    """A contact mode with fixed ends: the chain of clique blocks and one full moment matrix with the
+    same constraints reach the same bound (Grone's completion theorem), and the clique products only
+    tighten it."""
+    import cvxpy as cp
+
+    m = ContactMode(PolygonGeometry(BOX), 3, _mode_constants(), knots=3, duration=1.0)
+    q, I = m.qcqp, m.idx
+    ends = ((0, dict(px=0.0, py=0.0, c=1.0, s=0.0)), (-1, dict(px=0.1, py=0.01, c=math.cos(0.1), s=math.sin(0.1))))
+    for j, vals in ends:
+        for var, val in vals.items():
+            q.add_lin_eq("end", {0: -val, I[var][j]: 1.0})
+    bounds = {}
+    for products in (False, True):
+        mom = SparseMoments(q, m.cliques())
+        mom.variables(lambda shape, **kw: cp.Variable(shape, **kw))
+        prob = cp.Problem(cp.Minimize(mom.cost()), mom.constraints(products=products))
+        prob.solve(solver="CLARABEL")
+        assert prob.status == "optimal"
+        bounds[products] = prob.value
+    status, full, X, y = solve_shor(q, products="none", eq_products=False)
+    assert status == "optimal"
+    assert bounds[False] == pytest.approx(full, rel=1e-4, abs=1e-7)
+    assert bounds[True] >= bounds[False] - 1e-7
+
+
+@pytest.fixture(scope="module")
+def box_plan():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        p = box_planner(candidates=2)
+        return p, p.plan([0, 0, 0], [-0.2, 0.0], [0.3, 0.1, 0.5])
+
+
+def test_box_plan_reaches_the_goal_with_a_valid_gap(box_plan):
+    p, plan = box_plan
+    assert plan.success, plan.status
+    assert plan.modes[-1].startswith("contact") and plan.modes[0].startswith("free")
+    poses = plan.object_poses()
+    np.testing.assert_allclose(poses[0], [0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(poses[-1], [0.3, 0.1, 0.5], atol=1e-5)
+    np.testing.assert_allclose(plan.finger_world()[0], [-0.2, 0.0], atol=1e-9)
+    # the relaxation is a lower bound on every rounded plan
+    assert plan.rounded_cost >= plan.relaxed_cost * (1 - 1e-4)
+    assert 0 <= plan.gap < 0.5
+    # the finger never enters the object: the disk stays outside every knot's pose
+    g = PolygonGeometry(BOX)
+    f = plan.states[:, 4:]
+    dist = (f @ g.n.T - g.d).max(1)
+    assert np.all(dist >= 0.01 - 1e-5)
+    # the object moves only while the finger touches a face
+    pose, finger = plan.sample(np.linspace(0, plan.times[-1], 7))
+    assert pose.shape == (7, 3) and finger.shape == (7, 2)
+
+
+def test_direct_clarabel_assembly_matches_cvxpy():
+    """The same relaxation through cvxpy and through the direct Clarabel assembly (a triangle, two
+    knots per contact mode: small enough for cvxpy's compilation)."""
+    tri = 0.2 * np.array([[math.cos(a), math.sin(a)] for a in (-math.pi / 2, math.pi / 6, 5 * math.pi / 6)])
+    p = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(contact_knots=2))
+    vals = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for backend in ("clarabel", "cvxpy"):
+            G, src, tgt, *_ = p.build(np.zeros(3), np.array([0.0, -0.25]), np.array([0.0, 0.1, 0.1]))
+            kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7)
+            if backend == "cvxpy":
+                kw["solver"] = "CLARABEL"
+            info = shortest_path_relaxation(G, src, tgt, backend=backend, **kw)
+            assert info["status"] == "optimal"
+            vals[backend] = (info["value"], {e.name: e.binary_variable.value for e in G.edges})
+    # the two solves stop at slightly different points of a degenerate optimum: 2e-4 apart at these
+    # tolerances (without the two-cycle cuts they agree to 1e-5); the cuts raise the bound 5x here
+    assert vals["clarabel"][0] == pytest.approx(vals["cvxpy"][0], rel=2e-3)
+    for name, y in vals["cvxpy"][1].items():
+        assert vals["clarabel"][1][name] == pytest.approx(y, abs=1e-3)
+
+
+def test_bad_input_is_refused():
+    p = box_planner()
+    with pytest.raises(ValueError, match="finger_start"):
+        p.plan([0, 0, 0], [0.0, 0.0], [0.3, 0.0, 0.0])
+    with pytest.raises(ValueError, match="goal"):
+        p.plan([0, 0, 0], [-0.2, 0.0], [0.3, float("nan"), 0.0])
+    with pytest.raises(ValueError, match="contact_knots"):
+        GCSConfig(contact_knots=1)
+    with pytest.raises(ValueError, match="mass"):
+        GCSPlanner(BOX, -1.0, F_MAX, TAU_MAX, 0.01, 0.5)

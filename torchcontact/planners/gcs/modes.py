@@ -1,0 +1,255 @@
+"""Contact modes of planar pushing with a point finger, each owning its convex set.
+
+The object is a convex polygon (vertices counter-clockwise about its centre of mass, m) resting on
+the table; the finger is a disk of radius ``r``. A **face-contact mode** (one per face) has N knots
+with, per knot, the contact location ``lambda`` on the face, the rotation ``(c, s) = (cos th, sin th)``
+and the position ``p``, and per interval the normal and friction forces ``(c_n, c_f)`` of the finger
+on the object (body frame, sticking: ``|c_f| <= mu_p c_n``). Quasi-static with the ellipsoidal limit
+surface (ANCHORS section 2): the body twist is proportional to the body wrench,
+
+    p_{k+1} - p_k = h R_k f_B / f_max^2,   c_k s_{k+1} - s_k c_{k+1} = h tau / tau_max^2,
+
+with ``tau = p_c x f_B`` and ``c^2 + s^2 = 1`` per knot: a QCQP, relaxed by :func:`qcqp.shor_constraints`.
+A **non-collision mode** (one per face) lets the finger move around the resting object through the
+half-plane outside that face (a linear set in the object's frame, so the mode is convex as it is).
+The cost is the seed's kinetic energy: ``k_v |p_{k+1} - p_k|^2 + k_w |r_{k+1} - r_k|^2`` in contact
+(``k_v = m / 2h``, ``k_w = I / 4h``) and ``k_f |f_{k+1} - f_k|^2`` for the finger in free motion.
+
+Every mode exposes its first and last **boundary** ``(p_x, p_y, c, s, f_x, f_y)`` (``f``: the finger
+centre in the object frame) as affine cvxpy expressions: the graph's edges equate them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .qcqp import QCQP, SparseMoments
+
+
+@dataclass
+class PolygonGeometry:
+    """A convex polygon's faces: vertices ``v (V, 2)`` (CCW, m, about the centre of mass),
+    edge vectors ``e``, unit tangents ``t``, outward normals ``n`` and offsets ``d = n . v`` (m)."""
+
+    vertices: np.ndarray
+
+    def __post_init__(self):
+        v = np.asarray(self.vertices, dtype=np.float64)
+        if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3:
+            raise ValueError(f"vertices must be a (V >= 3, 2) array, got shape {v.shape}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError("vertices must be finite")
+        e = np.roll(v, -1, axis=0) - v
+        cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+        if np.any(np.linalg.norm(e, axis=1) < 1e-9):
+            raise ValueError("vertices must not repeat (a face of zero length)")
+        if np.all(cross < 0):
+            raise ValueError("vertices must be counter-clockwise, got a clockwise polygon")
+        if not np.all(cross > 1e-12):
+            raise ValueError("the GCS planner needs a convex polygon; this one is not convex "
+                             f"(turn signs {np.sign(cross).astype(int).tolist()}); decompose it or use crisp-mppi")
+        self.vertices = v
+        self.e = e
+        self.length = np.linalg.norm(e, axis=1)
+        self.t = e / self.length[:, None]
+        self.n = np.stack((self.t[:, 1], -self.t[:, 0]), axis=1)
+        self.d = (self.n * v).sum(1)
+        if np.any(self.d <= 0):
+            raise ValueError("the centre of mass (the origin) must lie inside the polygon")
+
+    @property
+    def faces(self) -> int:
+        return len(self.vertices)
+
+    @property
+    def radius(self) -> float:
+        return float(np.linalg.norm(self.vertices, axis=1).max())
+
+    def inertia(self, mass: float) -> float:
+        """Polar moment of inertia about the centroid of a uniform lamina, kg m^2."""
+        v, w = self.vertices, np.roll(self.vertices, -1, axis=0)
+        cr = v[:, 0] * w[:, 1] - w[:, 0] * v[:, 1]
+        area = cr.sum() / 2
+        j = (cr * ((v ** 2).sum(1) + (v * w).sum(1) + (w ** 2).sum(1))).sum() / 12
+        return float(mass * j / area)
+
+    def finger_on_face(self, i: int, lam, radius: float):
+        """Finger centre (object frame) touching face ``i`` at ``lam in [0, 1]``: ``v + lam e + r n``."""
+        return self.vertices[i] + np.multiply.outer(lam, self.e[i]) + radius * self.n[i]
+
+    def regions_of(self, f: np.ndarray, radius: float) -> list[int]:
+        """Faces whose non-collision half-plane holds the finger centre ``f (2,)``."""
+        return [j for j in range(self.faces) if self.n[j] @ f >= self.d[j] + radius - 1e-9]
+
+
+@dataclass
+class ModeConstants:
+    """Physical constants shared by the modes (SI)."""
+
+    mass: float
+    f_max: float           # mu m g, N
+    tau_max: float         # f_max r c, N m
+    finger_radius: float   # m
+    finger_friction: float
+    inertia: float         # kg m^2
+    workspace: tuple       # (x_min, x_max, y_min, y_max) of the object's position, m
+    force_max: float       # N, bound on c_n (keeps the relaxation bounded)
+    finger_bound: float    # m, |f|_inf bound of the finger in the object frame in free motion
+    finger_weight: float   # k_f of the free motion, per m^2
+
+
+BOUNDARY = ("px", "py", "c", "s", "fx", "fy")
+
+
+class ContactMode:
+    """Face ``face`` in sticking contact for ``knots`` knots over ``duration`` s: a QCQP and its Shor set."""
+
+    kind = "contact"
+
+    def __init__(self, geom: PolygonGeometry, face: int, k: ModeConstants, knots: int = 4, duration: float = 2.0,
+                 name: str | None = None):
+        if knots < 2:
+            raise ValueError(f"knots must be >= 2, got {knots}")
+        self.geom, self.face, self.k, self.knots, self.duration = geom, face, k, knots, duration
+        self.h = duration / (knots - 1)
+        self.name = name or f"contact_{face}"
+        self.qcqp = self._build()
+
+    def _build(self) -> QCQP:
+        g, k, i, N, h = self.geom, self.k, self.face, self.knots, self.h
+        q = QCQP()
+        lam = [q.var(f"lam{j}") for j in range(N)]
+        c = [q.var(f"c{j}") for j in range(N)]
+        s = [q.var(f"s{j}") for j in range(N)]
+        px = [q.var(f"px{j}") for j in range(N)]
+        py = [q.var(f"py{j}") for j in range(N)]
+        cn = [q.var(f"cn{j}") for j in range(N - 1)]
+        cf = [q.var(f"cf{j}") for j in range(N - 1)]
+        v, e, t, nin = g.vertices[i], g.e[i], g.t[i], -g.n[i]
+        a = h / k.f_max ** 2
+        b = h / k.tau_max ** 2
+        x0, x1, y0, y1 = k.workspace
+        mu = k.finger_friction
+        for j in range(N):
+            q.add_eq("so2", {(0, 0): -1.0, (c[j], c[j]): 1.0, (s[j], s[j]): 1.0})
+            q.add_lin(f"@{j}", {lam[j]: 1.0})
+            q.add_lin(f"@{j}", {0: 1.0, lam[j]: -1.0})
+            for var, lo, hi in ((c[j], -1, 1), (s[j], -1, 1), (px[j], x0, x1), (py[j], y0, y1)):
+                q.add_lin(f"@{j}", {0: -lo, var: 1.0})
+                q.add_lin(f"@{j}", {0: hi, var: -1.0})
+        for j in range(N - 1):
+            # f_B = c_n n_in + c_f t (body frame)
+            fB = [{cn[j]: nin[0], cf[j]: t[0]}, {cn[j]: nin[1], cf[j]: t[1]}]
+            # p_{k+1} - p_k = a R_k f_B: world-frame, so the bilinear terms are rotation x force, both
+            # tightly bounded (the body-frame form R_k'(p_{k+1} - p_k) = a f_B pairs the rotation with
+            # the positions, whose bounds are the whole workspace, and its relaxation was far looser)
+            Rf = [{}, {}]
+            for var, coef_x, coef_y in ((cn[j], nin[0], nin[1]), (cf[j], t[0], t[1])):
+                # R f = (c fx - s fy, s fx + c fy)
+                Rf[0][(c[j], var)] = Rf[0].get((c[j], var), 0.0) + coef_x
+                Rf[0][(s[j], var)] = Rf[0].get((s[j], var), 0.0) - coef_y
+                Rf[1][(s[j], var)] = Rf[1].get((s[j], var), 0.0) + coef_x
+                Rf[1][(c[j], var)] = Rf[1].get((c[j], var), 0.0) + coef_y
+            for pos, row in ((px, Rf[0]), (py, Rf[1])):
+                terms = {(0, pos[j + 1]): 1.0, (0, pos[j]): -1.0}
+                for key, val in row.items():
+                    terms[key] = terms.get(key, 0.0) - a * val
+                q.add_eq("force_balance", _ordered(terms))
+            # tau = p_c x f_B, p_c = v + lam e: c_n (v x n_in) + c_f (v x t) + lam c_n (e x n_in)
+            vxn, vxt, exn = _cross(v, nin), _cross(v, t), _cross(e, nin)
+            terms = {(c[j], s[j + 1]): 1.0, (s[j], c[j + 1]): -1.0,
+                     (0, cn[j]): -b * vxn, (0, cf[j]): -b * vxt, (lam[j], cn[j]): -b * exn}
+            q.add_eq("torque_balance", _ordered(terms))
+            q.add_lin(f"@{j}", {cn[j]: 1.0})
+            q.add_lin(f"@{j}", {0: k.force_max, cn[j]: -1.0})
+            q.add_lin(f"@{j}", {cn[j]: mu, cf[j]: -1.0})
+            q.add_lin(f"@{j}", {cn[j]: mu, cf[j]: 1.0})
+            kv, kw = k.mass / (2 * h), k.inertia / (4 * h)
+            for var, w in ((px, kv), (py, kv), (c, kw), (s, kw)):
+                q.add_cost({(var[j + 1], var[j + 1]): w, (var[j], var[j]): w, (var[j], var[j + 1]): -2 * w})
+        self.idx = dict(lam=lam, c=c, s=s, px=px, py=py, cn=cn, cf=cf)
+        return q
+
+    # --- the convex set ------------------------------------------------------------------------
+    def cliques(self) -> list[list[int]]:
+        """One clique per interval: knot j, knot j + 1 and the forces of interval j. Every term of the
+        QCQP lives in one of them, so the chain of 13 x 13 blocks is as tight as the full moment matrix."""
+        I, N = self.idx, self.knots
+        knot = lambda j: [I[k][j] for k in ("lam", "c", "s", "px", "py")]  # noqa: E731
+        return [knot(j) + knot(j + 1) + [I["cn"][j], I["cf"][j]] for j in range(N - 1)]
+
+    def add_to(self, vertex):
+        """Declare the block moment matrices on a gcsopt vertex with the relaxation's constraints and cost."""
+        mom = SparseMoments(self.qcqp, self.cliques())
+        mom.variables(vertex.add_variable)
+        vertex.add_constraints(mom.constraints())
+        vertex.add_cost(mom.cost())
+        return mom
+
+    def boundary(self, mom, which: str):
+        """``(px, py, c, s, fx, fy)`` at the first (``"in"``) or last (``"out"``) knot, affine in the blocks."""
+        import cvxpy as cp
+
+        j = 0 if which == "in" else self.knots - 1
+        I = self.idx
+        f = self.geom.finger_on_face(self.face, 0.0, self.k.finger_radius)
+        lam = mom.first(I["lam"][j])
+        e = self.geom.e[self.face]
+        return cp.hstack((mom.first(I["px"][j]), mom.first(I["py"][j]), mom.first(I["c"][j]), mom.first(I["s"][j]),
+                          f[0] + lam * e[0], f[1] + lam * e[1]))
+
+    def values(self, mom) -> dict:
+        """Per-knot relaxed values (first moments) after a solve."""
+        y = mom.first_values()
+        return {key: y[np.asarray(ix) - 1] for key, ix in self.idx.items()}
+
+
+class FreeMode:
+    """The finger moves through the half-plane outside face ``face`` while the object rests."""
+
+    kind = "free"
+
+    def __init__(self, geom: PolygonGeometry, face: int, k: ModeConstants, knots: int = 2, duration: float = 1.0,
+                 name: str | None = None):
+        if knots < 2:
+            raise ValueError(f"knots must be >= 2, got {knots}")
+        self.geom, self.face, self.k, self.knots, self.duration = geom, face, k, knots, duration
+        self.h = duration / (knots - 1)
+        self.name = name or f"free_{face}"
+
+    def add_to(self, vertex):
+        import cvxpy as cp
+
+        k, g, i = self.k, self.geom, self.face
+        pose = vertex.add_variable(4)
+        f = vertex.add_variable((self.knots, 2))
+        x0, x1, y0, y1 = k.workspace
+        cons = [pose[0] >= x0, pose[0] <= x1, pose[1] >= y0, pose[1] <= y1,
+                cp.norm(pose[2:4]) <= 1,
+                f @ g.n[i] >= g.d[i] + k.finger_radius,
+                cp.abs(f) <= k.finger_bound]
+        vertex.add_constraints(cons)
+        vertex.add_cost(k.finger_weight * cp.sum_squares(f[1:] - f[:-1]))
+        self.pose, self.f = pose, f
+        return pose, f
+
+    def boundary(self, vars_, which: str):
+        import cvxpy as cp
+
+        pose, f = vars_
+        j = 0 if which == "in" else self.knots - 1
+        return cp.hstack((pose, f[j]))
+
+
+def _cross(a, b) -> float:
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
+def _ordered(terms: dict) -> dict:
+    """Keys (i, j) with i <= j, summed."""
+    out: dict = {}
+    for (i, j), v in terms.items():
+        key = (i, j) if i <= j else (j, i)
+        out[key] = out.get(key, 0.0) + v
+    return out

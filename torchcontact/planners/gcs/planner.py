@@ -1,0 +1,341 @@
+"""GCS planning through contact modes: the graph of modes, its convex relaxation, rounding by CRISP.
+
+The graph (Graesdal et al., RSS 2024; ANCHORS section 2): a source and a target singleton, one
+face-contact mode and one non-collision mode per face. Edges: source -> the non-collision modes that
+hold the finger's start, non-collision i <-> contact i, non-collision i <-> non-collision j where their
+half-planes meet, and every mode -> target. Each edge equates the boundary (pose and finger) of its
+two modes. The shortest path's convex relaxation (gcsopt, cvxpy with Clarabel) gives a lower bound on
+the cost and edge flows; candidate paths are drawn from the flows (the greedy path plus randomised
+depth-first searches), and each is rounded by CRISP on its fixed mode sequence from the relaxed
+solution. The best feasible rounding is the plan.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..crisp.solver import CRISP, CRISPConfig
+from .modes import ContactMode, FreeMode, ModeConstants, PolygonGeometry
+from .relaxation import shortest_path_relaxation
+from .rounding import ModeSequenceNLP, guess_from_relaxation
+
+
+@dataclass
+class GCSConfig:
+    """Knots and durations per mode, the kinetic-energy weights' ingredients, solver settings."""
+
+    contact_knots: int = 4
+    contact_time: float = 2.0          # s per contact mode
+    free_knots: int = 2
+    free_time: float = 1.0             # s per non-collision mode
+    finger_weight: float = 1.0         # k_f of free finger motion, per m^2
+    workspace_margin: float = 1.0      # m around start and goal for the object's position bounds
+    force_max: float | None = None     # N bound on c_n; None: 10 f_max
+    candidates: int = 5                # paths drawn from the relaxation and rounded
+    cycle_cuts: bool = True            # the two-cycle cuts (relaxation.py): without them the bound collapses
+    # "clarabel": the relaxation assembled straight into Clarabel's conic form; "cvxpy": the same
+    # problem through cvxpy (15 s of compilation for the box), kept to cross-check the assembly
+    backend: str = "clarabel"
+    solver_tol: float = 1e-6
+    seed: int = 0
+    crisp: dict = field(default_factory=lambda: {"max_iterations": 300})
+
+    def __post_init__(self):
+        if self.contact_knots < 2 or self.free_knots < 2:
+            raise ValueError(f"contact_knots and free_knots must be >= 2, got {self.contact_knots}, {self.free_knots}")
+        for k in ("contact_time", "free_time", "finger_weight", "solver_tol"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"{k} must be > 0, got {getattr(self, k)!r}")
+        if self.backend not in ("clarabel", "cvxpy"):
+            raise ValueError(f"backend must be 'clarabel' or 'cvxpy', got {self.backend!r}")
+        if self.candidates < 1:
+            raise ValueError(f"candidates must be >= 1, got {self.candidates}")
+
+
+@dataclass
+class GCSPlan:
+    """A rounded plan. ``states (N + 1, 6)``: (p_x, p_y, c, s, f_x, f_y) per knot (f: finger centre in
+    the object frame, m); ``controls (N, 2)``: (c_n, c_f) N; ``times (N + 1,)`` s; ``modes``: the mode
+    names on the path; costs, the gap, timings (s) and what happened to each candidate."""
+
+    status: str
+    modes: list[str]
+    states: np.ndarray | None
+    controls: np.ndarray | None
+    times: np.ndarray | None
+    relaxed_cost: float
+    rounded_cost: float
+    gap: float
+    relaxation_time: float
+    rounding_time: float
+    candidates: list[dict]
+    solver_status: str
+
+    @property
+    def success(self) -> bool:
+        return self.status == "ok"
+
+    def object_poses(self) -> np.ndarray:
+        """``(N + 1, 3)`` (x, y, theta) of the object at the knots."""
+        s = self.states
+        return np.stack((s[:, 0], s[:, 1], np.arctan2(s[:, 3], s[:, 2])), 1)
+
+    def finger_world(self) -> np.ndarray:
+        """``(N + 1, 2)`` finger centre in the world, m."""
+        s = self.states
+        c, sn = s[:, 2], s[:, 3]
+        return s[:, :2] + np.stack((c * s[:, 4] - sn * s[:, 5], sn * s[:, 4] + c * s[:, 5]), 1)
+
+    def sample(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """Object pose ``(..., 3)`` and finger world position ``(..., 2)`` at times ``t (...)`` s,
+        linear between knots (held after the end)."""
+        t = np.clip(np.asarray(t, dtype=np.float64), self.times[0], self.times[-1])
+        poses, fw = self.object_poses(), self.finger_world()
+        th = np.unwrap(poses[:, 2])
+        out = np.stack([np.interp(t, self.times, col) for col in (poses[:, 0], poses[:, 1], th)], -1)
+        fo = np.stack([np.interp(t, self.times, fw[:, i]) for i in range(2)], -1)
+        return out, fo
+
+
+class GCSPlanner:
+    """Plan pushes of a convex polygon with a disk finger through its contact modes.
+
+    ``vertices (V, 2)`` m CCW about the centre of mass; the limit surface's ``f_max`` and ``tau_max``;
+    finger radius (m) and finger-object friction.
+    """
+
+    def __init__(self, vertices, mass: float, f_max: float, tau_max: float, finger_radius: float,
+                 finger_friction: float, config: GCSConfig | None = None):
+        self.geom = PolygonGeometry(vertices)
+        for name, val in (("mass", mass), ("f_max", f_max), ("tau_max", tau_max), ("finger_friction", finger_friction)):
+            if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
+                raise ValueError(f"{name} must be a positive number, got {val!r}")
+        if not finger_radius >= 0:
+            raise ValueError(f"finger_radius must be >= 0 m, got {finger_radius!r}")
+        self.cfg = config or GCSConfig()
+        self.mass, self.f_max, self.tau_max = float(mass), float(f_max), float(tau_max)
+        self.finger_radius, self.finger_friction = float(finger_radius), float(finger_friction)
+
+    @classmethod
+    def from_task(cls, task, config: GCSConfig | None = None) -> "GCSPlanner":
+        v = task.object.polygon()
+        if v is None:
+            raise ValueError(f"the gcs planner needs a polygonal object, task {task.name!r} has shape "
+                             f"{task.object.shape!r}")
+        ls = task.limit_surface()
+        return cls(v, task.object.mass, ls.f_max, ls.tau_max, task.robot.radius, task.robot.friction, config)
+
+    # --- the graph ------------------------------------------------------------------------------
+    def constants(self, start, goal) -> ModeConstants:
+        cfg = self.cfg
+        lo = np.minimum(start[:2], goal[:2]) - cfg.workspace_margin
+        hi = np.maximum(start[:2], goal[:2]) + cfg.workspace_margin
+        return ModeConstants(
+            mass=self.mass, f_max=self.f_max, tau_max=self.tau_max, finger_radius=self.finger_radius,
+            finger_friction=self.finger_friction, inertia=self.geom.inertia(self.mass),
+            workspace=(lo[0], hi[0], lo[1], hi[1]),
+            force_max=cfg.force_max if cfg.force_max is not None else 10 * self.f_max,
+            finger_bound=2.0 * self.geom.radius + 2 * self.finger_radius, finger_weight=cfg.finger_weight)
+
+    def _regions_meet(self, i: int, j: int, k: ModeConstants) -> bool:
+        from scipy.optimize import linprog
+
+        g = self.geom
+        A = -np.stack((g.n[i], g.n[j]))
+        b = -np.array([g.d[i], g.d[j]]) - k.finger_radius
+        r = linprog(np.zeros(2), A_ub=A, b_ub=b, bounds=[(-k.finger_bound, k.finger_bound)] * 2, method="highs")
+        return r.status == 0
+
+    def build(self, start, finger_start, goal, finger_goal=None):
+        """The gcsopt graph for one problem; returns ``(graph, source, target, modes by name, handles)``."""
+        import cvxpy as cp
+        import gcsopt
+
+        cfg, g = self.cfg, self.geom
+        k = self.constants(start, goal)
+        R0 = np.array([[math.cos(start[2]), -math.sin(start[2])], [math.sin(start[2]), math.cos(start[2])]])
+        f0 = R0.T @ (np.asarray(finger_start, dtype=np.float64) - start[:2])
+        regions = g.regions_of(f0, k.finger_radius)
+        if not regions:
+            raise ValueError(f"finger_start {list(finger_start)} is within the finger radius of the object's faces "
+                             f"(or too near a corner): no non-collision mode holds it")
+        if np.abs(f0).max() > k.finger_bound:
+            raise ValueError(f"finger_start {list(finger_start)} is {np.abs(f0).max():.3f} m from the object, beyond "
+                             f"the free-motion bound {k.finger_bound:.3f} m")
+        G = gcsopt.GraphOfConvexSets()
+        src = G.add_vertex("source")
+        zs = src.add_variable(6)
+        src.add_constraint(zs == np.concatenate((start[:2], [math.cos(start[2]), math.sin(start[2])], f0)))
+        tgt = G.add_vertex("target")
+        zt = tgt.add_variable(6)
+        cons = [zt[:4] == np.array([goal[0], goal[1], math.cos(goal[2]), math.sin(goal[2])]),
+                cp.abs(zt[4:]) <= k.finger_bound]
+        if finger_goal is not None:
+            Rg = np.array([[math.cos(goal[2]), -math.sin(goal[2])], [math.sin(goal[2]), math.cos(goal[2])]])
+            cons.append(zt[4:] == Rg.T @ (np.asarray(finger_goal, dtype=np.float64) - goal[:2]))
+        tgt.add_constraints(cons)
+        modes, vert, handle = {}, {}, {}
+        for i in range(g.faces):
+            for m in (ContactMode(g, i, k, cfg.contact_knots, cfg.contact_time),
+                      FreeMode(g, i, k, cfg.free_knots, cfg.free_time)):
+                v = G.add_vertex(m.name)
+                handle[m.name] = m.add_to(v)
+                modes[m.name], vert[m.name] = m, v
+
+        def bnd(name, which):
+            return modes[name].boundary(handle[name], which)
+
+        def edge(a, b):
+            e = G.add_edge(vert[a] if a in vert else src, vert[b] if b in vert else tgt)
+            ua = zs if a == "source" else bnd(a, "out")
+            ub = zt if b == "target" else bnd(b, "in")
+            e.add_constraint(ua == ub)
+
+        for j in regions:
+            edge("source", f"free_{j}")
+        for i in range(g.faces):
+            edge(f"free_{i}", f"contact_{i}")
+            edge(f"contact_{i}", f"free_{i}")
+            edge(f"contact_{i}", "target")
+            edge(f"free_{i}", "target")
+            for j in range(g.faces):
+                if j != i and self._regions_meet(i, j, k):
+                    edge(f"free_{i}", f"free_{j}")
+        return G, src, tgt, modes, handle, k
+
+    # --- planning -------------------------------------------------------------------------------
+    def plan(self, start, finger_start, goal, finger_goal=None, progress: bool = False) -> GCSPlan:
+        """``start``, ``goal``: object poses (x, y, theta) m, rad; ``finger_start`` (and optionally
+        ``finger_goal``): finger centre (x, y) m in the world."""
+        start = _pose("start", start)
+        goal = _pose("goal", goal)
+        finger_start = _point("finger_start", finger_start)
+        if finger_goal is not None:
+            finger_goal = _point("finger_goal", finger_goal)
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        G, src, tgt, modes, handle, k = self.build(start, finger_start, goal, finger_goal)
+        kw = dict(tol_gap_abs=cfg.solver_tol, tol_gap_rel=cfg.solver_tol, tol_feas=cfg.solver_tol, max_iter=500)
+        if cfg.backend == "cvxpy":
+            kw["solver"] = "CLARABEL"
+        try:
+            info = shortest_path_relaxation(G, src, tgt, cycle_cuts=cfg.cycle_cuts, backend=cfg.backend, **kw)
+        except Exception as exc:  # cvxpy raises SolverError on numerical failures
+            return _failed(f"relaxation failed: {exc}", time.perf_counter() - t0)
+        t_relax = time.perf_counter() - t0
+        status = info["status"]
+        if status not in ("optimal", "optimal_inaccurate") or info["value"] is None:
+            return _failed(f"relaxation status {status}", t_relax, status)
+        relaxed = info["value"]
+        flows = {e.name: float(e.binary_variable.value) for e in G.edges}
+        paths = candidate_paths(flows, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))
+        t1 = time.perf_counter()
+        results, best = [], None
+        for path in paths:
+            ms = [modes[n] for n in path[1:-1]]
+            vals = []
+            for m in ms:
+                if m.kind == "contact":
+                    mom = handle[m.name]
+                    vals.append(m.values(mom) if mom.X[0].value is not None else None)
+                else:
+                    pose, f = handle[m.name]
+                    vals.append(None if pose.value is None else {"pose": pose.value, "f": f.value})
+            r = self.round(ms, vals, start, finger_start, goal, finger_goal, k)
+            r["path"] = path[1:-1]
+            results.append(r)
+            if r["success"] and (best is None or r["cost"] < best["cost"]):
+                best = r
+        t_round = time.perf_counter() - t1
+        if best is None:
+            return GCSPlan("rounding_failed", paths[0][1:-1] if paths else [], None, None, None, relaxed,
+                           float("nan"), float("nan"), t_relax, t_round,
+                           [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status)
+        gap = (best["cost"] - relaxed) / max(relaxed, 1e-12)
+        times = np.concatenate(([0.0], np.cumsum([m.h for n in best["path"] for m in [modes[n]]
+                                                   for _ in range(m.knots - 1)])))
+        return GCSPlan("ok", best["path"], best["states"], best["controls"], times, relaxed, best["cost"], gap,
+                       t_relax, t_round,
+                       [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status)
+
+    def round(self, ms, vals, start, finger_start, goal, finger_goal, k) -> dict:
+        """CRISP on the fixed mode sequence ``ms`` from the relaxed values ``vals``."""
+        nlp = ModeSequenceNLP(self.geom, k, ms, finger_goal=finger_goal is not None)
+        R0 = np.array([[math.cos(start[2]), -math.sin(start[2])], [math.sin(start[2]), math.cos(start[2])]])
+        x0 = np.concatenate((start[:2], [math.cos(start[2]), math.sin(start[2])],
+                             R0.T @ (finger_start - start[:2])))
+        if any(v is None for v in vals):
+            return dict(success=False, status="no relaxed values on the path", cost=float("nan"), iterations=0)
+        states, controls = guess_from_relaxation(ms, vals)
+        states[0] = x0
+        goal_vec = [goal[0], goal[1], math.cos(goal[2]), math.sin(goal[2])]
+        if finger_goal is not None:
+            Rg = np.array([[math.cos(goal[2]), -math.sin(goal[2])], [math.sin(goal[2]), math.cos(goal[2])]])
+            goal_vec += list(Rg.T @ (finger_goal - goal[:2]))
+        solver = CRISP(nlp, nlp.N, CRISPConfig(**self.cfg.crisp))
+        z0 = nlp.pack(torch.from_numpy(states)[None], torch.from_numpy(controls)[None])
+        res = solver.solve(torch.from_numpy(x0)[None], {"goal": torch.tensor([goal_vec], dtype=torch.float64)}, z0=z0)
+        st = res.states[0].numpy()
+        ok = res.status[0] == "converged"
+        return dict(success=ok, status=res.status[0], cost=nlp.cost(st) if ok else float("nan"),
+                    iterations=res.iterations[0], max_violation=res.max_violation[0], time=res.time[0],
+                    states=st, controls=res.controls[0].numpy())
+
+
+def candidate_paths(flows: dict, source: str, target: str, count: int, rng) -> list[list[str]]:
+    """Source-target paths through edges with positive relaxed flow: the greedy (largest-flow) path
+    first, then randomised depth-first searches that pick edges in proportion to their flow."""
+    out = {}
+    adj: dict[str, list[tuple[str, float]]] = {}
+    for (a, b), y in flows.items():
+        if y is not None and y > 1e-4:
+            adj.setdefault(a, []).append((b, y))
+
+    def walk(greedy: bool):
+        path, dead = [source], set()
+        while path:
+            if path[-1] == target:
+                return path
+            nxt = [(b, y) for b, y in adj.get(path[-1], []) if b not in path and b not in dead]
+            if not nxt:
+                dead.add(path.pop())
+                continue
+            if greedy:
+                path.append(max(nxt, key=lambda t: t[1])[0])
+            else:
+                w = np.array([y for _, y in nxt])
+                path.append(nxt[int(rng.choice(len(nxt), p=w / w.sum()))][0])
+        return None
+
+    p = walk(True)
+    if p:
+        out[tuple(p)] = p
+    for _ in range(20 * count):
+        if len(out) >= count:
+            break
+        p = walk(False)
+        if p:
+            out.setdefault(tuple(p), p)
+    return list(out.values())
+
+
+def _failed(msg, t, status="error") -> GCSPlan:
+    return GCSPlan(msg, [], None, None, None, float("nan"), float("nan"), float("nan"), t, 0.0, [], status)
+
+
+def _pose(name, v) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be a finite (x, y, theta) pose, got {v!r}")
+    return a
+
+
+def _point(name, v) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    if a.shape != (2,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be a finite (x, y) point, got {v!r}")
+    return a

@@ -1,0 +1,296 @@
+"""Quadratically constrained quadratic programs and their semidefinite (Shor) relaxation.
+
+A QCQP over ``y (n,)`` is written in the homogeneous vector ``x = [1, y]``: every function is
+``x' M x`` with a symmetric ``M (n + 1, n + 1)``, so an affine function ``a'y + b`` has ``M[0, 1:] =
+a / 2`` and ``M[0, 0] = b``. The relaxation replaces ``x x'`` by a matrix ``X`` with ``X >= 0`` (PSD)
+and ``X[0, 0] = 1``; linear inequalities ``g_i(y) >= 0`` also give the products ``g_i g_j >= 0``
+(which contain the McCormick envelopes of the bilinear terms). The relaxation is exact when ``X`` has
+rank one, and then ``y = X[1:, 0]``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class QCQP:
+    """Named scalar variables, quadratic equalities ``= 0``, quadratic and linear inequalities ``>= 0``
+    and a quadratic cost, all as ``(n + 1, n + 1)`` matrices over ``[1, y]``."""
+
+    names: list[str] = field(default_factory=list)
+    eqs: list[tuple[str, np.ndarray]] = field(default_factory=list)      # (kind, M): x'Mx = 0
+    ineqs: list[tuple[str, np.ndarray]] = field(default_factory=list)    # quadratic x'Mx >= 0
+    lins: list[tuple[str, np.ndarray]] = field(default_factory=list)     # (kind, a (n+1,)): a'x >= 0
+    lin_eqs: list[tuple[str, np.ndarray]] = field(default_factory=list)  # a'x = 0
+    cost_terms: list[np.ndarray] = field(default_factory=list)
+
+    def var(self, name: str) -> int:
+        """Add a variable; returns its index in ``x`` (1-based: 0 is the constant)."""
+        if name in self.names:
+            raise ValueError(f"variable {name!r} defined twice")
+        self.names.append(name)
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name) + 1
+
+    @property
+    def n(self) -> int:
+        return len(self.names)
+
+    # Functions are dicts {(i, j): coef} with i <= j over x's indices (0 = constant), grown to full
+    # matrices only when the problem is complete, because variables may be added after a term.
+    def matrix(self, terms: dict) -> np.ndarray:
+        M = np.zeros((self.n + 1, self.n + 1))
+        for (i, j), v in terms.items():
+            if i == j:
+                M[i, i] += v
+            else:
+                M[i, j] += v / 2
+                M[j, i] += v / 2
+        return M
+
+    def vector(self, terms: dict) -> np.ndarray:
+        a = np.zeros(self.n + 1)
+        for i, v in terms.items():
+            a[i] += v
+        return a
+
+    def add_eq(self, kind: str, terms: dict):
+        self.eqs.append((kind, terms))
+
+    def add_ineq(self, kind: str, terms: dict):
+        self.ineqs.append((kind, terms))
+
+    def add_lin(self, kind: str, terms: dict):
+        self.lins.append((kind, terms))
+
+    def add_lin_eq(self, kind: str, terms: dict):
+        self.lin_eqs.append((kind, terms))
+
+    def add_cost(self, terms: dict):
+        self.cost_terms.append(terms)
+
+    # --- evaluation -------------------------------------------------------------------------
+    def cost_matrix(self) -> np.ndarray:
+        M = np.zeros((self.n + 1, self.n + 1))
+        for t in self.cost_terms:
+            M += self.matrix(t)
+        return M
+
+    def residuals(self, y: np.ndarray) -> dict[str, float]:
+        """Largest violation per constraint kind at ``y (n,)``: |x'Mx| for equalities, max(0, -g) for
+        inequalities."""
+        x = np.concatenate(([1.0], np.asarray(y, dtype=np.float64)))
+        out: dict[str, float] = {}
+        for kind, t in self.eqs:
+            out[kind] = max(out.get(kind, 0.0), abs(float(x @ self.matrix(t) @ x)))
+        for kind, t in self.lin_eqs:
+            out[kind] = max(out.get(kind, 0.0), abs(float(self.vector(t) @ x)))
+        for kind, t in self.ineqs:
+            out[kind] = max(out.get(kind, 0.0), max(0.0, -float(x @ self.matrix(t) @ x)))
+        for kind, t in self.lins:
+            out[kind] = max(out.get(kind, 0.0), max(0.0, -float(self.vector(t) @ x)))
+        return out
+
+    def cost(self, y: np.ndarray) -> float:
+        x = np.concatenate(([1.0], np.asarray(y, dtype=np.float64)))
+        return float(x @ self.cost_matrix() @ x)
+
+
+def shor_constraints(q: QCQP, X, products: str = "all", one=1.0, eq_products: bool = True):
+    """cvxpy constraints of the Shor relaxation on ``X ((n + 1, n + 1), symmetric)``.
+
+    ``products``: "all" pairs of linear inequalities, "none", or a callable ``(kind_i, kind_j) ->
+    bool`` that selects the pairs. ``one`` is what ``X[0, 0]`` equals (1, or the perspective scale).
+    ``eq_products``: linear equalities also multiply every variable (``E X = 0``), not just ``E x = 0``.
+    """
+    import cvxpy as cp
+
+    cons = [X >> 0, X[0, 0] == one]
+    for _, t in q.eqs:
+        cons.append(cp.trace(q.matrix(t) @ X) == 0)
+    for _, t in q.ineqs:
+        cons.append(cp.trace(q.matrix(t) @ X) >= 0)
+    if q.lin_eqs:
+        E = np.stack([q.vector(t) for _, t in q.lin_eqs])
+        cons.append(E @ X[:, 0] == 0)
+        if eq_products:
+            # a'x = 0 times every variable: E X = 0, which tightens the relaxation a lot
+            cons.append(E @ X == 0)
+    if q.lins:
+        G = np.stack([q.vector(t) for _, t in q.lins])
+        cons.append(G @ X[:, 0] >= 0)
+        if products != "none":
+            kinds = [k for k, _ in q.lins]
+            if products == "all":
+                pairs = [(i, j) for i in range(len(kinds)) for j in range(i + 1, len(kinds))]
+            else:
+                pairs = [(i, j) for i in range(len(kinds)) for j in range(i + 1, len(kinds))
+                         if products(kinds[i], kinds[j])]
+            if pairs:
+                I = np.array([p[0] for p in pairs])
+                J = np.array([p[1] for p in pairs])
+                GX = G @ X
+                # (g_i' x)(g_j' x) >= 0  ->  g_i' X g_j >= 0, vectorised over the pairs
+                cons.append(cp.sum(cp.multiply(GX[I, :], G[J, :]), axis=1) >= 0)
+    return cons
+
+
+def rank_one_ratio(X: np.ndarray) -> float:
+    """Second over first eigenvalue of a (relaxed) moment matrix: 0 for an exact (rank-one) relaxation."""
+    w = np.linalg.eigvalsh(0.5 * (X + X.T))
+    w = np.sort(np.abs(w))[::-1]
+    return float(w[1] / w[0]) if w[0] > 0 else float("nan")
+
+
+def solve_shor(q: QCQP, products="all", solver: str = "CLARABEL", eq_products: bool = True, **solver_kw):
+    """Solve the relaxation of ``q`` alone: ``(status, cost, X (n + 1, n + 1), y = X[1:, 0])``."""
+    import cvxpy as cp
+
+    X = cp.Variable((q.n + 1, q.n + 1), symmetric=True)
+    prob = cp.Problem(cp.Minimize(cp.trace(q.cost_matrix() @ X)), shor_constraints(q, X, products, eq_products=eq_products))
+    prob.solve(solver=solver, **solver_kw)
+    if X.value is None:
+        return prob.status, float("nan"), None, None
+    Xv = X.value
+    return prob.status, float(prob.value), Xv, Xv[1:, 0].copy()
+
+
+class SparseMoments:
+    """The Shor relaxation over overlapping cliques of variables instead of one moment matrix.
+
+    ``cliques``: lists of variable indices (1-based, as :meth:`QCQP.var` returns); each gets its own
+    moment matrix over ``[1, y_clique]``, and overlapping blocks are equated. Every term of the QCQP
+    (and every product of two linear inequalities) is placed in a clique that holds all its variables;
+    a pair that fits in none is left out. When the cliques form a chordal pattern (a chain of
+    overlapping time steps, say), the PSD blocks are exactly as tight as one full moment matrix
+    restricted to the same terms (Grone et al.'s completion theorem), at a fraction of the cost: a
+    contact mode of 4 knots has three 13 x 13 blocks instead of one 27 x 27.
+    """
+
+    def __init__(self, q: QCQP, cliques: list[list[int]]):
+        self.q = q
+        self.cliques = [[0] + sorted(set(c) - {0}) for c in cliques]
+        self.pos = [{g: i for i, g in enumerate(c)} for c in self.cliques]
+        missing = set(range(1, q.n + 1)) - {g for c in self.cliques for g in c}
+        if missing:
+            raise ValueError(f"variables {sorted(q.names[i - 1] for i in missing)} are in no clique")
+
+    def _home(self, support) -> int | None:
+        for k, c in enumerate(self.pos):
+            if all(i in c for i in support):
+                return k
+        return None
+
+    def _local_matrix(self, k: int, terms: dict) -> np.ndarray:
+        n = len(self.cliques[k])
+        M = np.zeros((n, n))
+        p = self.pos[k]
+        for (i, j), v in terms.items():
+            a, b = p[i], p[j]
+            if a == b:
+                M[a, a] += v
+            else:
+                M[a, b] += v / 2
+                M[b, a] += v / 2
+        return M
+
+    def _local_vector(self, k: int, terms: dict) -> np.ndarray:
+        a = np.zeros(len(self.cliques[k]))
+        for i, v in terms.items():
+            a[self.pos[k][i]] += v
+        return a
+
+    def _place_quadratic(self, terms: dict) -> int:
+        sup = {i for key in terms for i in key} - {0}
+        k = self._home(sup)
+        if k is None:
+            raise ValueError(f"a term over {sorted(sup)} fits in no clique")
+        return k
+
+    def variables(self, add_variable):
+        """Create the block matrices with ``add_variable(shape, symmetric=True)`` (a gcsopt vertex's
+        ``add_variable``, or cvxpy's ``Variable``)."""
+        self.X = [add_variable((len(c), len(c)), symmetric=True) for c in self.cliques]
+        return self.X
+
+    def constraints(self, one=1.0, products: bool = True):
+        """The relaxation's constraints; linear equalities of the QCQP act on the first moments, and with
+        ``products`` they and the linear inequalities are also multiplied within their clique."""
+        import cvxpy as cp
+
+        q, X = self.q, self.X
+        cons = []
+        for k, Xk in enumerate(X):
+            cons += [Xk >> 0, Xk[0, 0] == one]
+        # equal overlaps: the shared rows and columns of consecutive (or any) cliques
+        for a in range(len(X)):
+            for b in range(a + 1, len(X)):
+                shared = [g for g in self.cliques[a] if g in self.pos[b]]
+                if len(shared) > 1:
+                    ia = [self.pos[a][g] for g in shared]
+                    ib = [self.pos[b][g] for g in shared]
+                    cons.append(X[a][np.ix_(ia, ia)] == X[b][np.ix_(ib, ib)])
+        for group, sense in ((q.eqs, "eq"), (q.ineqs, "ineq")):
+            for _, t in group:
+                k = self._place_quadratic(t)
+                e = cp.trace(self._local_matrix(k, t) @ X[k])
+                cons.append(e == 0 if sense == "eq" else e >= 0)
+        for _, t in q.lin_eqs:
+            k = self._home({i for i in t if i != 0})
+            a = self._local_vector(k, t)
+            cons.append((a @ X[k][:, 0] == 0) if not products else (a @ X[k] == 0))
+        lins = [(kind, t, {i for i in t if i != 0}) for kind, t in q.lins]
+        per_clique: dict[int, list] = {}
+        for kind, t, sup in lins:
+            k = self._home(sup)
+            per_clique.setdefault(k, []).append(self._local_vector(k, t))
+        for k, rows in per_clique.items():
+            cons.append(np.stack(rows) @ X[k][:, 0] >= 0)
+        # products of pairs of linear inequalities whose variables share a clique
+        pairs: dict[int, tuple[list, list]] = {}
+        for a in range(len(lins) if products else 0):
+            for b in range(a + 1, len(lins)):
+                k = self._home(lins[a][2] | lins[b][2])
+                if k is None:
+                    continue
+                ga, gb = pairs.setdefault(k, ([], []))
+                ga.append(self._local_vector(k, lins[a][1]))
+                gb.append(self._local_vector(k, lins[b][1]))
+        for k, (ga, gb) in pairs.items():
+            A, B = np.stack(ga), np.stack(gb)
+            cons.append(cp.sum(cp.multiply(A @ X[k], B), axis=1) >= 0)
+        return cons
+
+    def cost(self):
+        import cvxpy as cp
+
+        total = 0
+        for t in self.q.cost_terms:
+            k = self._place_quadratic(t)
+            total = total + cp.trace(self._local_matrix(k, t) @ self.X[k])
+        return total
+
+    def first(self, g: int):
+        """The first moment (the relaxed value) of variable ``g``: an entry of a block's first column."""
+        for k, p in enumerate(self.pos):
+            if g in p:
+                return self.X[k][p[g], 0]
+        raise KeyError(g)
+
+    def first_values(self) -> np.ndarray:
+        """``y (n,)`` read from the solved blocks."""
+        y = np.zeros(self.q.n)
+        for g in range(1, self.q.n + 1):
+            for k, p in enumerate(self.pos):
+                if g in p and self.X[k].value is not None:
+                    y[g - 1] = self.X[k].value[p[g], 0]
+                    break
+        return y
+
+    def rank_ratio(self) -> float:
+        """Largest second-over-first eigenvalue ratio over the blocks."""
+        return max(rank_one_ratio(Xk.value) for Xk in self.X)

@@ -1,0 +1,280 @@
+"""The shortest-path convex relaxation of a gcsopt graph, with the two-cycle cuts.
+
+gcsopt's ``solve_shortest_path(binary=False)`` is the plain perspective formulation (flow conservation,
+vertex flow <= 1). The graph of contact modes is full of two-cycles (free_i <-> contact_i, free_i <->
+free_j), and in the plain relaxation flow circulates around them: a vertex's edge copies then hold
+different points whose flow-weighted mean is the vertex's, and the bound collapses (a 324 % gap on a
+single push of the box). The two-cycle cuts of Marcucci et al. (2023, "Shortest paths in graphs of
+convex sets", section 5.3) remove that: for edges e = (u, v) and e' = (v, u),
+
+    y_e + y_e' <= y_v,   z_v - z^v_e - z^v_e'  in  (y_v - y_e - y_e') X_v   (the perspective of v's set),
+
+and the same at u. Built on gcsopt's conic graph (its homogenisations of every vertex and edge set),
+solved by cvxpy (``backend="cvxpy"``) or assembled straight into Clarabel's sparse conic form
+(``backend="clarabel"``, the default: cvxpy's compilation of gcsopt's dense expressions took 15 s of
+the 23 s of a push-box relaxation, the assembly here well under one).
+"""
+from __future__ import annotations
+
+import time
+
+import cvxpy as cp
+import numpy as np
+
+
+def shortest_path_relaxation(graph, source, target, cycle_cuts: bool = True, backend: str = "clarabel",
+                             **solve_kw):
+    """Solve the relaxation of the source-target shortest path on ``graph`` (a gcsopt
+    GraphOfConvexSets) and write the values back to its vertices and edges (flows in their
+    ``binary_variable``, points as conditional values z / y). Returns a dict with ``status``,
+    ``value``, ``solve_time`` (the solver's) and ``setup_time`` (the conic reformulation and cvxpy's
+    compilation), in s."""
+    from gcsopt.graph_problems.utils import define_variables, enforce_edge_programs, set_solution
+
+    t0 = time.perf_counter()
+    conic = graph.to_conic()
+    src, tgt = conic.get_vertex(source.name), conic.get_vertex(target.name)
+    if backend == "clarabel":
+        out = _clarabel_relaxation(conic, src, tgt, cycle_cuts, **solve_kw)
+        graph._set_solution(conic)
+        out["setup_time"] = time.perf_counter() - t0 - out["solve_time"]
+        return out
+    if backend != "cvxpy":
+        raise ValueError(f"backend must be 'clarabel' or 'cvxpy', got {backend!r}")
+    yv, zv, ye, ze, ze_tail, ze_head = define_variables(conic, False)
+    cost, cons = enforce_edge_programs(conic, ye, ze, ze_tail, ze_head)
+    cons += [ye >= 0]
+    for i, v in enumerate(conic.vertices):
+        inc, out = conic.incoming_edge_indices(v), conic.outgoing_edge_indices(v)
+        if v is src:
+            cost += v.cost_homogenization(zv[i], 1)
+            cons += [yv[i] == 1, sum(ye[out]) == 1, zv[i] == sum(ze_tail[out])]
+            cons += [ye[k] == 0 for k in inc]
+        elif v is tgt:
+            cost += v.cost_homogenization(zv[i], 1)
+            cons += [yv[i] == 1, sum(ye[inc]) == 1, zv[i] == sum(ze_head[inc])]
+            cons += [ye[k] == 0 for k in out]
+        else:
+            cost += v.cost_homogenization(zv[i], yv[i])
+            cons += [yv[i] <= 1, yv[i] == sum(ye[inc]), yv[i] == sum(ye[out]),
+                     zv[i] == sum(ze_head[inc]), zv[i] == sum(ze_tail[out])]
+    if cycle_cuts:
+        index = {e.name: k for k, e in enumerate(conic.edges)}
+        for k, e in enumerate(conic.edges):
+            u, v = e.name
+            k2 = index.get((v, u))
+            if k2 is None or k2 < k:
+                continue
+            for w in (e.tail, e.head):
+                if w is src or w is tgt:
+                    continue
+                i = conic.vertex_index(w)
+                # w's copies in the two edges: the head copy of the edge into w, the tail copy of the one out
+                into, outof = (k, k2) if e.head is w else (k2, k)
+                rest_y = yv[i] - ye[k] - ye[k2]
+                cons += [rest_y >= 0]
+                cons += w.constraint_homogenization(zv[i] - ze_head[into] - ze_tail[outof], rest_y)
+    prob = cp.Problem(cp.Minimize(cost), cons)
+    t1 = time.perf_counter()
+    prob.solve(**solve_kw)
+    total = time.perf_counter() - t1
+    set_solution(conic, prob, ye, ze, yv, zv, 1e-4)
+    graph._set_solution(conic)
+    stats = prob.solver_stats
+    solve_time = float(stats.solve_time) if stats is not None and stats.solve_time is not None else total
+    return dict(status=str(prob.status), value=None if prob.value is None else float(prob.value),
+                solve_time=solve_time, setup_time=(t1 - t0) + max(0.0, total - solve_time))
+
+
+class _Conic:
+    """Rows ``G x + h`` in cones, assembled sparse; columns allocated per block of variables."""
+
+    def __init__(self):
+        self.n = 0
+        self.rows, self.cols, self.vals, self.h, self.cones = [], [], [], [], []
+        self.m = 0
+        self.c: list = []
+
+    def block(self, size: int) -> int:
+        start = self.n
+        self.n += size
+        return start
+
+    def add(self, cone, size: int, terms, const=None):
+        """``terms``: list of (column start, dense matrix (size x k)) or (column index array, coefs)."""
+        for col, M in terms:
+            M = np.atleast_2d(np.asarray(M, dtype=np.float64))
+            r, c = np.nonzero(M)
+            self.rows.append(r + self.m)
+            self.cols.append((col + c) if np.isscalar(col) else np.asarray(col)[c])
+            self.vals.append(M[r, c])
+        self.h.append(np.zeros(size) if const is None else np.asarray(const, dtype=np.float64))
+        self.cones.append(cone)  # (kind, dimension): rows for zero / nonneg / soc, the matrix side for psd
+        self.m += size
+
+    def add_program(self, prog, x_cols, y_col, y_const=None):
+        """``A x + b y in K`` of a gcsopt conic program; ``y_col`` None means y = ``y_const``."""
+        if prog.A.shape[0] == 0:
+            return
+        start = 0
+        for cone, size in prog.K:
+            A = prog.A[start:start + size]
+            b = prog.b[start:start + size]
+            name = cone.__name__
+            if name == "SvecPSD":
+                n = int(round((-1 + (1 + 8 * size) ** 0.5) / 2))
+                # gcsopt: the upper triangle row by row; Clarabel: the upper triangle column by column
+                order = [(i, j) for i in range(n) for j in range(i, n)]
+                perm = np.argsort([j * (j + 1) // 2 + i for i, j in order])
+                A, b = A[perm], b[perm]
+                cone_key = ("psd", n)
+            elif name == "PSD":
+                raise NotImplementedError("full PSD cones: declare symmetric variables (gcsopt gives SvecPSD)")
+            elif name in ("Zero", "NonNeg", "SOC"):
+                cone_key = (name.lower(), size)
+            else:
+                raise NotImplementedError(f"cone {name}")
+            terms = [(x_cols, A)]
+            const = None
+            if y_col is not None:
+                terms.append((np.array([y_col]), b[:, None]))
+            else:
+                const = b * y_const
+            self.add(cone_key, size, terms, const)
+            start += size
+
+    def solve(self, cost, settings):
+        import clarabel
+        import scipy.sparse as sp
+
+        G = sp.csc_matrix((np.concatenate(self.vals), (np.concatenate(self.rows), np.concatenate(self.cols))),
+                          shape=(self.m, self.n))
+        h = np.concatenate(self.h)
+        # Clarabel: s = b - A x in K  with  s = G x + h  ->  A = -G, b = h; equal cones merged
+        cones, last = [], None
+        for (kind, size) in self.cones:
+            if kind in ("zero", "nonneg") and last is not None and last[0] == kind:
+                last[1] += size
+                continue
+            last = [kind, size]
+            cones.append(last)
+        cl = {"zero": clarabel.ZeroConeT, "nonneg": clarabel.NonnegativeConeT,
+              "soc": clarabel.SecondOrderConeT, "psd": clarabel.PSDTriangleConeT}
+        K = [cl[k](s) for k, s in cones]
+        P = sp.csc_matrix((self.n, self.n))
+        st = clarabel.DefaultSettings()
+        st.verbose = bool(settings.pop("verbose", False))
+        for k, v in settings.items():
+            setattr(st, k, v)
+        t = time.perf_counter()
+        solver = clarabel.DefaultSolver(P, cost, -G.tocsc(), h, K, st)
+        r = solver.solve()
+        return r, time.perf_counter() - t
+
+
+def _clarabel_relaxation(conic, src, tgt, cycle_cuts, **settings):
+    settings.pop("solver", None)
+    P = _Conic()
+    V, E = conic.vertices, conic.edges
+    yv = P.block(len(V))
+    ye = P.block(len(E))
+    zv = [P.block(v.size) for v in V]
+    zt = [P.block(e.tail.size) for e in E]
+    zh = [P.block(e.head.size) for e in E]
+    zs = [P.block(e.slack_size) for e in E]
+    cost = np.zeros(0)
+    c = {}
+
+    def add_cost(col, vec):
+        for j, v in enumerate(np.atleast_1d(vec)):
+            if v:
+                c[col + j] = c.get(col + j, 0.0) + float(v)
+
+    def cols(start, size):
+        return np.arange(start, start + size)
+
+    for k, e in enumerate(E):
+        x_cols = np.concatenate((cols(zt[k], e.tail.size), cols(zh[k], e.head.size), cols(zs[k], e.slack_size)))
+        add_cost(0, np.zeros(0))
+        for j, v in zip(x_cols, e.c):
+            add_cost(int(j), v)
+        add_cost(ye + k, e.d)
+        P.add_program(e, x_cols, ye + k)
+        P.add_program(e.tail, cols(zt[k], e.tail.size), ye + k)
+        P.add_program(e.head, cols(zh[k], e.head.size), ye + k)
+    P.add(("nonneg", len(E)), len(E), [(ye, np.eye(len(E)))])
+    vidx = {id(v): i for i, v in enumerate(V)}
+    for i, v in enumerate(V):
+        inc = [k for k, e in enumerate(E) if e.head is v]
+        out = [k for k, e in enumerate(E) if e.tail is v]
+        for j, cv in enumerate(v.c):
+            add_cost(zv[i] + j, cv)
+        add_cost(yv + i, v.d)
+        n = v.size
+        one = np.ones((1, 1))
+
+        def flow(ks):
+            return [(np.array([ye + k]), -one) for k in ks]
+
+        def copies(starts):
+            return [(s, -np.eye(n)) for s in starts]
+
+        if v is src or v is tgt:
+            P.add(("zero", 1), 1, [(np.array([yv + i]), one)], [-1.0])
+            through, blocked = (out, inc) if v is src else (inc, out)
+            P.add(("zero", 1), 1, flow(through), [1.0])
+            if blocked:
+                P.add(("zero", len(blocked)), len(blocked), [(np.array([ye + k for k in blocked]), np.eye(len(blocked)))])
+            P.add(("zero", n), n, [(zv[i], np.eye(n))] + copies([zt[k] for k in out] if v is src else [zh[k] for k in inc]))
+        else:
+            P.add(("nonneg", 1), 1, [(np.array([yv + i]), -one)], [1.0])
+            P.add(("zero", 1), 1, [(np.array([yv + i]), one)] + flow(inc))
+            P.add(("zero", 1), 1, [(np.array([yv + i]), one)] + flow(out))
+            P.add(("zero", n), n, [(zv[i], np.eye(n))] + copies([zh[k] for k in inc]))
+            P.add(("zero", n), n, [(zv[i], np.eye(n))] + copies([zt[k] for k in out]))
+    if cycle_cuts:
+        index = {e.name: k for k, e in enumerate(E)}
+        for k, e in enumerate(E):
+            k2 = index.get((e.name[1], e.name[0]))
+            if k2 is None or k2 < k:
+                continue
+            for w in (e.tail, e.head):
+                if w is src or w is tgt:
+                    continue
+                i = vidx[id(w)]
+                into, outof = (k, k2) if e.head is w else (k2, k)
+                ycols = np.array([yv + i, ye + k, ye + k2])
+                P.add(("nonneg", 1), 1, [(ycols, np.array([[1.0, -1.0, -1.0]]))])
+                # w's program at (z_w - z_head(into) - z_tail(outof), y_w - y_k - y_k2): a fresh block
+                # equal to that difference keeps every row of the program sparse
+                d = P.block(w.size)
+                dy = P.block(1)
+                P.add(("zero", w.size), w.size, [(d, np.eye(w.size)), (zv[i], -np.eye(w.size)),
+                                                  (zh[into], np.eye(w.size)), (zt[outof], np.eye(w.size))])
+                P.add(("zero", 1), 1, [(np.array([dy]), one), (ycols, -np.array([[1.0, -1.0, -1.0]]))])
+                P.add_program(w, cols(d, w.size), dy)
+    cvec = np.zeros(P.n)
+    for j, v in c.items():
+        cvec[j] = v
+    const = sum(float(v.d) for v in (src, tgt)) * 0.0  # y fixed at 1: their d enters through yv's cost
+    r, t_solve = P.solve(cvec, dict(settings))
+    x = np.asarray(r.x)
+    status = str(r.status)
+    ok = status in ("Solved", "AlmostSolved") and np.all(np.isfinite(x))
+    tol = 1e-4
+    for i, v in enumerate(V):
+        y = float(x[yv + i]) if ok else None
+        v.binary_variable.value = y
+        if v.size:
+            v.x.value = x[zv[i]:zv[i] + v.size] / y if ok and y > tol else None
+    for k, e in enumerate(E):
+        y = float(x[ye + k]) if ok else None
+        e.binary_variable.value = y
+        if ok and y > tol and e.tail.x.value is not None and e.head.x.value is not None:
+            slack = x[zs[k]:zs[k] + e.slack_size] / y
+            e.x.value = np.concatenate((e.tail.x.value, e.head.x.value, slack)) if e.size else None
+        elif e.size:
+            e.x.value = None
+    value = float(r.obj_val) + const if ok else None
+    return dict(status={"Solved": "optimal", "AlmostSolved": "optimal_inaccurate"}.get(status, status),
+                value=value, solve_time=t_solve, iterations=int(r.iterations))
