@@ -122,6 +122,13 @@ def cmd_sdf_report(args) -> int:
     return 0
 
 
+def cmd_gcs_tightness(args) -> int:
+    from .planners.gcs.tightness import main
+
+    main(args.out)
+    return 0
+
+
 def cmd_view(args) -> int:
     import os
 
@@ -183,6 +190,9 @@ def main(argv=None) -> int:
     sr.add_argument("mesh")
     sr.add_argument("--out", default="out/sdf_report")
     sr.set_defaults(fn=cmd_sdf_report)
+    gt = sub.add_parser("gcs-tightness", help="the seed's tightness study of the SDP relaxation: table, JSON, PNG")
+    gt.add_argument("--out", default="benchmarks/results/gcs_tightness")
+    gt.set_defaults(fn=cmd_gcs_tightness)
     w = sub.add_parser("view", help="the scene in MuJoCo's interactive viewer (needs a display)")
     w.add_argument("task")
     w.set_defaults(fn=cmd_view)

@@ -1,0 +1,159 @@
+"""The seed's tightness study: how exact is the semidefinite relaxation of one contact mode?
+
+``torchcontact gcs-tightness --out DIR`` writes ``tightness.json``, ``tightness.md`` and
+``tightness.png``:
+
+- the flip-up of a triangle, a box and a pentagon (1 kg, centre of mass 0.2 m from every vertex,
+  forces reported against the reference force m g) about their bottom-right corner, for goals at 30,
+  60 and 90 % of the angle where the centre of mass passes over the pivot: the rank of the relaxed
+  moment matrix (second over first eigenvalue) and the worst violation of force balance, torque
+  balance, SO(2) and Newton's third law at its first moments;
+- the seed's minimal SO(2) problem, ``min sum |x_{k+1} - x_k|^2  s.t. |x_k|^2 = 1`` with fixed ends:
+  its semidefinite relaxation against the naive second-order-cone relaxation ``|x_k| <= 1``.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .flipup import VIOLATIONS, FlipUpProblem, balance_angle, default_flip, regular_polygon, solve_flipup
+from .qcqp import QCQP, rank_one_ratio, solve_shor
+
+SHAPES = {"triangle": 3, "box": 4, "pentagon": 5}
+
+
+def so2_minimal(d: int = 3, theta: float = 2.0):
+    """The minimal SO(2) problem with ``d`` segments from angle 0 to ``theta``: the SDP relaxation's
+    points, cost and rank ratio, the SOCP relaxation's points and cost, and the true optimum."""
+    import cvxpy as cp
+
+    q = QCQP()
+    xs = [(q.var(f"c{k}"), q.var(f"s{k}")) for k in range(d + 1)]
+    for c, s in xs:
+        q.add_eq("so2", {(0, 0): -1.0, (c, c): 1.0, (s, s): 1.0})
+    for (c0, s0), (c1, s1) in zip(xs[:-1], xs[1:]):
+        q.add_cost({(c1, c1): 1, (c0, c0): 1, (c0, c1): -2, (s1, s1): 1, (s0, s0): 1, (s0, s1): -2})
+    for (c, s), ang in ((xs[0], 0.0), (xs[-1], theta)):
+        q.add_lin_eq("end", {0: -math.cos(ang), c: 1.0})
+        q.add_lin_eq("end", {0: -math.sin(ang), s: 1.0})
+    status, cost, X, y = solve_shor(q)
+    P = cp.Variable((d + 1, 2))
+    cons = [cp.norm(P, axis=1) <= 1, P[0] == [1.0, 0.0], P[-1] == [math.cos(theta), math.sin(theta)]]
+    socp = cp.Problem(cp.Minimize(cp.sum_squares(P[1:] - P[:-1])), cons)
+    socp.solve(solver="CLARABEL")
+    return dict(status=status, sdp_cost=cost, sdp_points=y.reshape(-1, 2).tolist(), sdp_rank_ratio=rank_one_ratio(X),
+                socp_cost=float(socp.value), socp_points=P.value.tolist(),
+                optimum=d * (2 * math.sin(theta / (2 * d))) ** 2)
+
+
+def study(fractions=(0.3, 0.6, 0.9), knots: int = 5, friction: float = 1.0, progress: bool = True) -> dict:
+    """Run the flip-ups and the minimal problem; ``friction`` is both the finger's and the ground's (at
+    0.5 the triangle cannot be held at rest by a finger on its left face: the relaxation says infeasible)."""
+    from tqdm import tqdm
+
+    rows = []
+    jobs = [(name, f) for name in SHAPES for f in fractions]
+    for name, frac in tqdm(jobs, desc="flip-ups", disable=not progress):
+        v = regular_polygon(SHAPES[name], 0.2)
+        pivot, face = default_flip(v)
+        goal = frac * balance_angle(v, pivot)
+        pr = FlipUpProblem(v, pivot, face, knots=knots, theta_goal=goal, finger_friction=friction,
+                           ground_friction=friction)
+        r = solve_flipup(pr)
+        rows.append(dict(shape=name, goal_fraction=frac, theta_goal=goal, status=r.status, cost=r.cost,
+                         rank_ratio=r.rank_ratio, **{k: r.violations[k] for k in VIOLATIONS},
+                         theta=r.theta.tolist(), finger_world=r.finger_world.tolist(),
+                         com_world=r.com_world.tolist(), vertices=v.tolist(), pivot=pivot))
+    return dict(flipups=rows, so2=so2_minimal(), knots=knots, friction=friction)
+
+
+def markdown(res: dict) -> str:
+    lines = ["| shape | goal (rad) | rank ratio | force balance | torque balance | SO(2) | third law |",
+             "|---|---|---|---|---|---|---|"]
+    for r in res["flipups"]:
+        lines.append(f"| {r['shape']} | {r['theta_goal']:.3f} ({100 * r['goal_fraction']:.0f} %) | {r['rank_ratio']:.2e} | "
+                     + " | ".join(f"{r[k]:.1e}" for k in VIOLATIONS) + " |")
+    s = res["so2"]
+    lines += ["", f"Minimal SO(2) problem (3 segments, 0 -> 2 rad): optimum {s['optimum']:.5f}; SDP "
+              f"{s['sdp_cost']:.5f}, rank ratio {s['sdp_rank_ratio']:.1e} (points on the circle); SOCP "
+              f"{s['socp_cost']:.5f} (points inside it: |x| = "
+              + ", ".join(f"{np.linalg.norm(p):.3f}" for p in s["socp_points"]) + ")",
+              "", "Violations at the relaxation's first moments: forces over m g, torque over m g r "
+              "(r: the centre of mass to vertex distance), SO(2) |c^2 + s^2 - 1|."]
+    return "\n".join(lines) + "\n"
+
+
+def figure(res: dict, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import os
+
+    from ...viz import _atomic_path
+
+    fig, axes = plt.subplots(2, 3, figsize=(14, 8.5))
+    for ax, name in zip(axes[0], SHAPES):
+        rows = [r for r in res["flipups"] if r["shape"] == name]
+        r = rows[-1]
+        v = np.asarray(r["vertices"])
+        for th, com in zip(r["theta"], r["com_world"]):
+            R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+            P = np.asarray(com) + v @ R.T
+            ax.fill(P[:, 0], P[:, 1], alpha=0.15, color="C0", ec="C0")
+        fw = np.asarray(r["finger_world"])
+        ax.plot(fw[:, 0], fw[:, 1], "o-", color="C3", label="finger contact")
+        ax.axhline(0, color="k", lw=1)
+        ax.set_aspect("equal")
+        ax.set_title(f"{name}: flip-up to {r['theta_goal']:.2f} rad (rank ratio {r['rank_ratio']:.1e})")
+        ax.legend(loc="upper left", fontsize=8)
+    ax = axes[1, 0]
+    width = 0.8 / len(SHAPES)
+    for i, name in enumerate(SHAPES):
+        rows = [r for r in res["flipups"] if r["shape"] == name]
+        worst = [max(r[k] for r in rows) for k in VIOLATIONS]
+        ax.bar(np.arange(len(VIOLATIONS)) + i * width, np.maximum(worst, 1e-12), width, label=name)
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(len(VIOLATIONS)) + width, VIOLATIONS, rotation=15)
+    ax.set_title("worst violation at the first moments")
+    ax.legend(fontsize=8)
+    ax = axes[1, 1]
+    for name in SHAPES:
+        rows = [r for r in res["flipups"] if r["shape"] == name]
+        ax.plot([r["goal_fraction"] for r in rows], [r["rank_ratio"] for r in rows], "o-", label=name)
+    ax.set_yscale("log")
+    ax.set_xlabel("goal angle / balance angle")
+    ax.set_title("rank ratio lambda_2 / lambda_1")
+    ax.legend(fontsize=8)
+    ax = axes[1, 2]
+    s = res["so2"]
+    t = np.linspace(0, 2 * math.pi, 200)
+    ax.plot(np.cos(t), np.sin(t), color="0.7")
+    for key, style, label in (("sdp_points", "o-", "SDP relaxation"), ("socp_points", "s--", "SOCP |x| <= 1")):
+        P = np.asarray(s[key])
+        ax.plot(P[:, 0], P[:, 1], style, label=f"{label}: cost {s[key.split('_')[0] + '_cost']:.3f}")
+    ax.set_aspect("equal")
+    ax.set_title(f"minimal SO(2) problem (optimum {s['optimum']:.3f})")
+    ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    tmp = _atomic_path(str(path))
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def main(out) -> dict:
+    from ...evaluate import write_json, write_text
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    res = study()
+    write_json(out / "tightness.json", res)
+    write_text(out / "tightness.md", markdown(res))
+    figure(res, out / "tightness.png")
+    print(markdown(res))
+    print(f"-> {out / 'tightness.json'}, {out / 'tightness.md'}, {out / 'tightness.png'}")
+    return res
