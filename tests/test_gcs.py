@@ -194,3 +194,34 @@ def test_so2_minimal_problem_sdp_tight_socp_loose():
     assert r["sdp_rank_ratio"] < 1e-5
     assert r["socp_cost"] < r["optimum"] - 0.1
     assert min(np.linalg.norm(p) for p in r["socp_points"]) < 0.9
+
+
+def test_gcs_reference_for_the_closed_loop():
+    """gcs-mppi's reference from one GCS plan of push_box: it starts at the object's pose, ends at the
+    goal, pushes only in contact steps with the planned finger on a face, and the plan's clock waits
+    for the pusher to reach the first contact."""
+    import torch
+
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    planner = make_planner(task, load_planner_config("gcs-mppi", ["gcs.candidates=1"]))
+    ref = planner.reference
+    ref.reset(1)
+    state = torch.tensor([task.start_state()], dtype=torch.float64)
+    goal = torch.tensor([task.goal], dtype=torch.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref.update(state, goal, 0.05)
+    assert ref.plans == 1 and ref.failures == 0, ref.last_status
+    np.testing.assert_allclose(ref.obj[0, 0].numpy(), task.start_state()[:3], atol=1e-6)
+    np.testing.assert_allclose(ref.obj[0, -1].numpy(), task.goal, atol=1e-4)
+    act = ref.active[0].numpy()
+    assert act.sum() > 0 and act[0] == 0  # the finger first travels, then pushes
+    g = PolygonGeometry(task.object.polygon())
+    f = ref.contact_body[0].numpy()[act > 0]
+    gap = (f @ g.n.T - g.d).max(1)
+    np.testing.assert_allclose(gap, task.robot.radius, atol=2e-3)
+    with pytest.raises(Exception, match="pusher"):
+        make_planner(load_task("configs/tasks/xarm6_push_cube.yaml"), load_planner_config("gcs-mppi"))

@@ -24,6 +24,7 @@ DEFAULT_CONFIGS = {"mppi": {"name": "mppi", "mppi": dict(num_samples=512, horizo
 # crisp-mppi.yaml and crisp-ik.yaml: their crisp sections hold CRISPPlanConfig's defaults
 DEFAULT_CONFIGS["crisp-mppi"] = {**DEFAULT_CONFIGS["mppi"], "name": "crisp-mppi", "crisp": {}}
 DEFAULT_CONFIGS["crisp-ik"] = {"name": "crisp-ik", "crisp": {}}
+DEFAULT_CONFIGS["gcs-mppi"] = {**DEFAULT_CONFIGS["mppi"], "name": "gcs-mppi", "crisp": {}, "gcs": {}}
 
 
 @dataclass
@@ -33,6 +34,7 @@ class PlannerConfig:
     costs: dict = field(default_factory=dict)
     crisp: dict = field(default_factory=dict)  # CRISPPlanConfig fields, for crisp-mppi and crisp-ik
     arm_costs: dict = field(default_factory=dict)  # ArmCostConfig fields, for tasks with the xArm6
+    gcs: dict = field(default_factory=dict)  # GCSConfig fields, for gcs-mppi
 
 
 class MPPIPlanner:
@@ -114,6 +116,25 @@ class CRISPMPPIPlanner(MPPIPlanner):
         return self.last.action
 
 
+class GCSMPPIPlanner(CRISPMPPIPlanner):
+    """crisp-mppi's hybrid reward around a GCS plan (:mod:`~torchcontact.planners.gcs_mppi`): GCS
+    picks the contact modes, MPPI tracks the plan. The ``crisp`` section sets the reference grid and
+    re-planning (defaults: ``gcs_mppi.GCS_REFERENCE_DEFAULTS``), ``gcs`` the GCS planner."""
+
+    def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
+        from .crisp_mppi import CRISPPlanConfig, HybridObjective
+        from .gcs import GCSConfig
+        from .gcs_mppi import GCS_REFERENCE_DEFAULTS, GCSReference
+
+        if task.robot.kind != "pusher":
+            raise ConfigError(f"gcs-mppi plans for a disk pusher; task {task.name!r} has robot.kind {task.robot.kind!r}")
+        MPPIPlanner.__init__(self, task, cfg, device)
+        self.plan_cfg = from_dict(CRISPPlanConfig, {**GCS_REFERENCE_DEFAULTS, **dict(cfg.crisp)}, "planner", "crisp")
+        self.reference = GCSReference(task, self.plan_cfg, self.model, from_dict(GCSConfig, dict(cfg.gcs), "planner", "gcs"))
+        self.objective = HybridObjective(self.objective, self.plan_cfg)
+        self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
+
+
 class CRISPIKPlanner:
     """The seed's CRISP + IK baseline: execute the plan's contact trajectory
     (:class:`~torchcontact.planners.contact_tracking.ContactTracker`), re-planning as crisp-mppi does.
@@ -156,7 +177,7 @@ def planar_state(model, state: torch.Tensor) -> torch.Tensor:
     return torch.cat((state[..., :3], tip[..., :2]), dim=-1)
 
 
-PLANNERS = {"mppi": MPPIPlanner, "crisp-mppi": CRISPMPPIPlanner, "crisp-ik": CRISPIKPlanner}
+PLANNERS = {"mppi": MPPIPlanner, "crisp-mppi": CRISPMPPIPlanner, "crisp-ik": CRISPIKPlanner, "gcs-mppi": GCSMPPIPlanner}
 
 
 def load_planner_config(name_or_path: str = "mppi", overrides=()) -> PlannerConfig:

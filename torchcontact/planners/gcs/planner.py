@@ -74,6 +74,7 @@ class GCSPlan:
     rounding_time: float
     candidates: list[dict]
     solver_status: str
+    step_modes: list[str] = field(default_factory=list)  # the mode of each of the N steps
 
     @property
     def success(self) -> bool:
@@ -130,8 +131,12 @@ class GCSPlanner:
         return cls(v, task.object.mass, ls.f_max, ls.tau_max, task.robot.radius, task.robot.friction, config)
 
     # --- the graph ------------------------------------------------------------------------------
-    def constants(self, start, goal) -> ModeConstants:
+    def constants(self, start, goal, finger_body=None) -> ModeConstants:
+        """``finger_body``: the finger's start in the object frame; the free-motion box must hold it."""
         cfg = self.cfg
+        bound = 2.0 * self.geom.radius + 2 * self.finger_radius
+        if finger_body is not None:
+            bound = max(bound, 1.2 * float(np.abs(finger_body).max()))
         lo = np.minimum(start[:2], goal[:2]) - cfg.workspace_margin
         hi = np.maximum(start[:2], goal[:2]) + cfg.workspace_margin
         return ModeConstants(
@@ -139,7 +144,7 @@ class GCSPlanner:
             finger_friction=self.finger_friction, inertia=self.geom.inertia(self.mass),
             workspace=(lo[0], hi[0], lo[1], hi[1]),
             force_max=cfg.force_max if cfg.force_max is not None else 10 * self.f_max,
-            finger_bound=2.0 * self.geom.radius + 2 * self.finger_radius, finger_weight=cfg.finger_weight)
+            finger_bound=bound, finger_weight=cfg.finger_weight)
 
     def _regions_meet(self, i: int, j: int, k: ModeConstants) -> bool:
         from scipy.optimize import linprog
@@ -156,16 +161,16 @@ class GCSPlanner:
         import gcsopt
 
         cfg, g = self.cfg, self.geom
-        k = self.constants(start, goal)
         R0 = np.array([[math.cos(start[2]), -math.sin(start[2])], [math.sin(start[2]), math.cos(start[2])]])
         f0 = R0.T @ (np.asarray(finger_start, dtype=np.float64) - start[:2])
+        if np.abs(f0).max() > 1.0:
+            raise ValueError(f"finger_start {list(finger_start)} is {np.abs(f0).max():.2f} m from the object: "
+                             f"more than 1 m, expected the finger near the object it pushes")
+        k = self.constants(start, goal, f0)
         regions = g.regions_of(f0, k.finger_radius)
         if not regions:
             raise ValueError(f"finger_start {list(finger_start)} is within the finger radius of the object's faces "
                              f"(or too near a corner): no non-collision mode holds it")
-        if np.abs(f0).max() > k.finger_bound:
-            raise ValueError(f"finger_start {list(finger_start)} is {np.abs(f0).max():.3f} m from the object, beyond "
-                             f"the free-motion bound {k.finger_bound:.3f} m")
         G = gcsopt.GraphOfConvexSets()
         src = G.add_vertex("source")
         zs = src.add_variable(6)
@@ -256,11 +261,12 @@ class GCSPlanner:
                            float("nan"), float("nan"), t_relax, t_round,
                            [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status)
         gap = (best["cost"] - relaxed) / max(relaxed, 1e-12)
-        times = np.concatenate(([0.0], np.cumsum([m.h for n in best["path"] for m in [modes[n]]
-                                                   for _ in range(m.knots - 1)])))
+        steps = [(n, modes[n].h) for n in best["path"] for _ in range(modes[n].knots - 1)]
+        times = np.concatenate(([0.0], np.cumsum([h for _, h in steps])))
         return GCSPlan("ok", best["path"], best["states"], best["controls"], times, relaxed, best["cost"], gap,
                        t_relax, t_round,
-                       [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status)
+                       [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
+                       [n for n, _ in steps])
 
     def round(self, ms, vals, start, finger_start, goal, finger_goal, k) -> dict:
         """CRISP on the fixed mode sequence ``ms`` from the relaxed values ``vals``."""

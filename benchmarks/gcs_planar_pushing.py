@@ -1,0 +1,90 @@
+"""GCS planning through contact on seeded random start/goal pairs, against the paper's figures.
+
+    python benchmarks/gcs_planar_pushing.py [--pairs 100] [--task configs/tasks/push_box.yaml] [--json OUT]
+
+Per pair: the object's start and goal poses uniform in a 0.6 x 0.6 m square with orientations in
+[-pi/2, pi/2], the finger 0.2 m (or twice the object's circumradius if larger) from the start's
+centre in a random direction outside the object; the task file gives the polygon, mass, friction and
+finger. Reported: relaxation time (setup + Clarabel), rounding time (CRISP on the candidate paths),
+the gap (C_round - C_relax) / C_relax and rounding success. The paper (MOSEK, a desktop): box 7.05 s
+with a 8.33 % mean gap, Tee 83.6 s with 10.4 %, 100 % rounding success. The Tee is not convex: this
+planner refuses it (``PolygonGeometry``), and the script says so.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine, write_json  # noqa: E402
+
+from torchcontact.planners.gcs import GCSConfig, GCSPlanner  # noqa: E402
+from torchcontact.tasks import load_task  # noqa: E402
+
+
+def pairs(n: int, radius: float, seed: int):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        start = np.array([*rng.uniform(-0.3, 0.3, 2), rng.uniform(-math.pi / 2, math.pi / 2)])
+        goal = np.array([*rng.uniform(-0.3, 0.3, 2), rng.uniform(-math.pi / 2, math.pi / 2)])
+        a = rng.uniform(0, 2 * math.pi)
+        finger = start[:2] + max(0.2, 2 * radius) * np.array([math.cos(a), math.sin(a)])
+        out.append((start, finger, goal))
+    return out
+
+
+def main(argv=None):
+    from tqdm import tqdm
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--pairs", type=int, default=100)
+    ap.add_argument("--task", default="configs/tasks/push_box.yaml")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--candidates", type=int, default=3)
+    ap.add_argument("--json")
+    a = ap.parse_args(argv)
+    task = load_task(a.task)
+    try:
+        planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates))
+    except ValueError as exc:
+        print(f"{task.name}: not planned: {exc}")
+        return []
+    rows = []
+    warnings.simplefilter("ignore")  # cvxpy's notes on gcsopt's expressions
+    for i, (start, finger, goal) in enumerate(tqdm(pairs(a.pairs, planner.geom.radius, a.seed), desc=task.name)):
+        try:
+            plan = planner.plan(start, finger, goal)
+        except ValueError as exc:
+            rows.append(dict(pair=i, status=f"refused: {exc}", success=False))
+            continue
+        rows.append(dict(pair=i, start=start.tolist(), finger=finger.tolist(), goal=goal.tolist(), status=plan.status,
+                         success=plan.success, modes=plan.modes, relaxed_cost=plan.relaxed_cost,
+                         rounded_cost=plan.rounded_cost, gap=plan.gap, relaxation_time=plan.relaxation_time,
+                         rounding_time=plan.rounding_time, candidates=len(plan.candidates),
+                         solver_status=plan.solver_status))
+    ok = [r for r in rows if r["success"]]
+    relaxed = [r for r in rows if "relaxation_time" in r]
+    print(f"machine: {machine()}")
+    print(f"{task.name}: {len(rows)} pairs, rounding success {len(ok)}/{len(rows)}")
+    if relaxed:
+        for key in ("relaxation_time", "rounding_time"):
+            v = np.array([r[key] for r in relaxed])
+            print(f"  {key:16s} mean {v.mean():7.2f} s  median {np.median(v):7.2f} s  max {v.max():7.2f} s")
+    if ok:
+        g = 100 * np.array([r["gap"] for r in ok])
+        print(f"  gap              mean {g.mean():6.1f} %  median {np.median(g):6.1f} %  max {g.max():6.1f} %")
+        modes = np.array([sum(m.startswith("contact") for m in r["modes"]) for r in ok])
+        print(f"  contact modes per plan: {np.bincount(modes).tolist()} (count of plans with 0, 1, 2, ... modes)")
+    if a.json:
+        write_json(a.json, dict(task=task.name, machine=machine(), rows=rows))
+    return rows
+
+
+if __name__ == "__main__":
+    main()

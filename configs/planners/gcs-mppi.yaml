@@ -1,0 +1,33 @@
+# GCS-guided MPPI: GCS plans the contact modes and the object and finger trajectories; MPPI tracks
+# them with crisp-mppi's hybrid reward J = alpha J_plan + (1 - alpha) J_SDF.
+name: gcs-mppi
+mppi:
+  num_samples: 512
+  horizon: 30
+  temperature: 0.1
+  noise_sigma: 0.15
+  spline: linear
+  num_knots: 6
+  iterations: 3
+  anneal: true
+  seed: 0
+costs: {}
+crisp:                   # the reference grid and re-planning (CRISPPlanConfig fields)
+  horizon: 80            # 8 s of 0.1 s knots
+  dt: 0.1
+  replan_distance: 0.03
+  replan_angle: 0.25
+  replan_min: 40         # control steps (2 s): GCS re-plans seldom
+  replan_every: 100
+  alpha: 0.5
+  handover_distance: 0.03
+  handover_angle: 0.3
+  approach_under_plan: false
+  track: 10.0
+  contact: 5.0
+gcs:
+  contact_knots: 4
+  contact_time: 2.0      # s per contact mode
+  free_knots: 2
+  free_time: 1.0
+  candidates: 3

@@ -1,0 +1,98 @@
+"""GCS plans tracked by MPPI in the closed loop (``gcs-mppi``), like crisp-mppi.
+
+The GCS planner decides the mode sequence (which face to push, how the finger goes round) and the
+object and finger trajectories; :class:`GCSReference` turns a rounded plan into the same reference
+window crisp-mppi's hybrid reward reads (object poses, the finger's planned contact in the object's
+frame, whether the plan pushes), and re-plans on drift as crisp-mppi does. GCS solves one problem
+at a time (seconds each, a relaxation per plan), so it re-plans seldom.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..geometry import body_to_world2d
+from .crisp_mppi import CRISPPlanConfig, CRISPReference
+from .gcs import GCSConfig, GCSPlanner
+
+# The reference a GCS plan fills: 8 s of 0.1 s knots by default (a plan is a few modes of 1-2 s), and
+# re-plans at most every 2 s and at least every 5 s.
+GCS_REFERENCE_DEFAULTS = dict(horizon=80, dt=0.1, replan_min=40, replan_every=100, replan_distance=0.03,
+                              replan_angle=0.25)
+
+
+class GCSReference(CRISPReference):
+    """CRISPReference's windows and clocks, filled by GCS plans."""
+
+    def __init__(self, task, cfg: CRISPPlanConfig, model, gcs_cfg: GCSConfig):
+        self.cfg, self.model = cfg, model
+        self.planner = GCSPlanner.from_task(task, gcs_cfg)
+        self.B = 0
+        self.plans = 0
+        self.last_status: list[str] = []
+        self.failures = 0
+
+    def reset(self, B: int):
+        self.B = B
+        N = self.cfg.horizon
+        self.obj = torch.zeros(B, N + 1, 3, dtype=torch.float64)
+        self.contact = torch.zeros(B, N, 2, dtype=torch.float64)
+        self.contact_body = torch.zeros(B, N, 2, dtype=torch.float64)
+        self.active = torch.zeros(B, N, dtype=torch.float64)
+        self.age = torch.full((B,), 10 ** 9, dtype=torch.long)
+        self._engaged = torch.ones(B, dtype=torch.bool)
+        self.since = torch.zeros(B, dtype=torch.long)
+        self.plans = 0
+        self.failures = 0
+
+    def update(self, state: torch.Tensor, goal: torch.Tensor, dt_control: float):
+        self._state = state.detach().double().cpu()
+        super().update(state, goal, dt_control)
+
+    def _finger_start(self, pose: np.ndarray, finger: np.ndarray) -> np.ndarray:
+        """The pusher's position, moved out of the object's faces to its radius plus 1 mm if it sits
+        closer (in contact, say): GCS starts in a non-collision mode."""
+        g, r = self.planner.geom, self.planner.finger_radius
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        R = np.array([[c, -s], [s, c]])
+        f = R.T @ (finger - pose[:2])
+        gap = f @ g.n.T - g.d
+        j = int(np.argmax(gap))
+        if gap[j] < r + 1e-3:
+            f = f + (r + 1e-3 - gap[j]) * g.n[j]
+        return pose[:2] + R @ f
+
+    def _plan(self, idx, pose, goal, t0):
+        N, dt = self.cfg.horizon, self.cfg.dt
+        status = []
+        for j, i in enumerate(idx):
+            p = pose[j].numpy()
+            f0 = self._finger_start(p, self._state[i, 3:5].numpy())
+            try:
+                plan = self.planner.plan(p, f0, goal[j].numpy())
+            except ValueError as exc:  # the finger too far from the object, say: no reference
+                plan, msg = None, str(exc)
+            else:
+                msg = plan.status
+            status.append(msg)
+            self.plans += 1
+            if plan is None or not plan.success:
+                self.failures += 1
+                # no plan: rest at the current pose with no push, so J_SDF drives
+                self.obj[i] = torch.as_tensor(p).expand(N + 1, 3)
+                self.active[i] = 0.0
+                continue
+            t = np.arange(N + 1) * dt
+            obj, _ = plan.sample(t)
+            # finger (object frame) and whether the plan pushes, per reference step
+            fb = np.stack([np.interp(t[:-1], plan.times, plan.states[:, 4 + a]) for a in range(2)], -1)
+            step_contact = np.array([n.startswith("contact") for n in plan.step_modes], dtype=np.float64)
+            k = np.clip(np.searchsorted(plan.times, t[:-1] + 0.5 * dt) - 1, 0, len(step_contact) - 1)
+            act = step_contact[k] * (t[:-1] < plan.times[-1])
+            self.obj[i] = torch.as_tensor(obj)
+            self.contact_body[i] = torch.as_tensor(fb)
+            self.contact[i] = body_to_world2d(self.contact_body[i], self.obj[i, :-1])
+            self.active[i] = torch.as_tensor(act)
+        self.last_status = status
