@@ -225,3 +225,21 @@ def test_gcs_reference_for_the_closed_loop():
     np.testing.assert_allclose(gap, task.robot.radius, atol=2e-3)
     with pytest.raises(Exception, match="pusher"):
         make_planner(load_task("configs/tasks/xarm6_push_cube.yaml"), load_planner_config("gcs-mppi"))
+
+
+@pytest.mark.parametrize("size,sim_friction", [((0.2, 0.1), 1.0), ((0.24, 0.12), 0.8)])
+def test_flipup_plan_executes_upright_in_mujoco(size, sim_friction):
+    """The relaxation's flip-up plan, executed in MuJoCo by a servoed finger, stands the box on its end
+    (turned by -pi/2 and at rest), for two sizes and simulated frictions."""
+    from torchcontact.sim.flipup import execute_flipup, plan_flipup
+
+    pr, res = plan_flipup(size=size)
+    assert res.status == "optimal"
+    run = execute_flipup(pr, res, friction=sim_friction)
+    assert run["success"], run["final_angle"]
+    assert run["final_angle"] == pytest.approx(-math.pi / 2, abs=0.05)
+    # the box followed the quasi-static plan while the finger executed it (within 0.1 rad at its end)
+    t = np.asarray(run["time"])
+    a = np.asarray(run["angle"])
+    at_end = a[np.searchsorted(t, 1.0 + 4.0)]
+    assert at_end == pytest.approx(res.theta[-1], abs=0.1)

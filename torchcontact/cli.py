@@ -129,6 +129,12 @@ def cmd_gcs_tightness(args) -> int:
     return 0
 
 
+def cmd_gcs_flipup(args) -> int:
+    from .sim.flipup import main
+
+    return 0 if main(args.out, gif=not args.no_gif)["run"]["success"] else 1
+
+
 def cmd_view(args) -> int:
     import os
 
@@ -193,6 +199,10 @@ def main(argv=None) -> int:
     gt = sub.add_parser("gcs-tightness", help="the seed's tightness study of the SDP relaxation: table, JSON, PNG")
     gt.add_argument("--out", default="benchmarks/results/gcs_tightness")
     gt.set_defaults(fn=cmd_gcs_tightness)
+    gf = sub.add_parser("gcs-flipup", help="a box flipped up about a corner: the relaxation's plan executed in MuJoCo")
+    gf.add_argument("--out", default="benchmarks/results/gcs_flipup")
+    gf.add_argument("--no-gif", action="store_true")
+    gf.set_defaults(fn=cmd_gcs_flipup)
     w = sub.add_parser("view", help="the scene in MuJoCo's interactive viewer (needs a display)")
     w.add_argument("task")
     w.set_defaults(fn=cmd_view)

@@ -52,7 +52,7 @@ class FlipUpProblem:
 
     def __init__(self, vertices, pivot: int, face: int, mass: float = 1.0, finger_friction: float = 0.5,
                  ground_friction: float = 0.5, gravity: float = 9.81, knots: int = 5, theta_start: float = 0.0,
-                 theta_goal: float = -0.4, force_weight: float = 1e-3):
+                 theta_goal: float = -0.4, force_weight: float = 1e-3, contact_margin: float = 0.0):
         self.geom = PolygonGeometry(vertices)
         V = self.geom.faces
         if not 0 <= pivot < V or not 0 <= face < V:
@@ -65,6 +65,11 @@ class FlipUpProblem:
         self.mu_f, self.mu_g, self.gravity = float(finger_friction), float(ground_friction), float(gravity)
         self.theta = (float(theta_start), float(theta_goal))
         self.force_weight = float(force_weight)
+        # m kept free at both ends of the finger's face: a finger planned at a corner slips over it
+        L = float(self.geom.length[face])
+        if not 0 <= contact_margin < L / 2:
+            raise ValueError(f"contact_margin must be in [0, {L / 2:.3f}) m (half the face), got {contact_margin!r}")
+        self.lam_lo, self.lam_hi = contact_margin / L, 1 - contact_margin / L
         self.pivot_world = np.zeros(2)
         self.q = self._build()
 
@@ -104,8 +109,8 @@ class FlipUpProblem:
             q.add_eq("third_law", _ordered({(c, hx): 1.0, (s, hz): -1.0, (0, gx): -1.0}))
             q.add_eq("third_law", _ordered({(s, hx): 1.0, (c, hz): 1.0, (0, gz): -1.0}))
             tag = f"@{j}"
-            q.add_lin(tag, {lam: 1.0})
-            q.add_lin(tag, {0: 1.0, lam: -1.0})
+            q.add_lin(tag, {0: -self.lam_lo, lam: 1.0})
+            q.add_lin(tag, {0: self.lam_hi, lam: -1.0})
             q.add_lin(tag, {cn: 1.0})
             q.add_lin(tag, {0: Fmax, cn: -1.0})
             q.add_lin(tag, {cn: self.mu_f, cf: -1.0})
