@@ -24,6 +24,7 @@ def write_json(path, obj) -> None:
     with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
         json.dump(obj, f, indent=1)
         tmp = f.name
+    os.chmod(tmp, 0o644)  # NamedTemporaryFile makes it private
     os.replace(tmp, path)
 
 
@@ -33,6 +34,7 @@ def write_text(path, text: str) -> None:
     with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
         f.write(text)
         tmp = f.name
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
 
 
