@@ -308,3 +308,25 @@ def test_a_near_goal_is_planned_from_a_push_not_from_zero():
     res = ref.solver.solve(torch.zeros(2, 3, dtype=D64), {"goal": torch.tensor([[0.035, 0, 0], [0, 0.035, 0]],
                                                                                 dtype=D64)}, z0=z)
     assert (res.states[:, -1, :2].abs().max(-1).values < 1e-6).all()  # the all-zero start does not move
+
+
+def test_approach_term_guides_the_pusher_until_it_engages():
+    """'until_engaged': the approach term stays on for a problem whose pusher has not reached the
+    plan's contact, and is off for one that has (both under their plan)."""
+    from torchcontact.planners.costs import PushingObjective
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, HybridObjective
+    from torchcontact.tasks import load_task
+
+    sdf_obj = PushingObjective(load_task("configs/tasks/push_box.yaml").model())
+    hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, approach_under_plan="until_engaged"))
+    states = torch.randn(2, 4, 6, 5) * 0.05
+    controls = torch.randn(2, 4, 5, 2) * 0.1
+    ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]),
+           "crisp_obj": torch.zeros(2, 1, 5, 3), "crisp_contact": torch.zeros(2, 1, 5, 2),
+           "crisp_active": torch.ones(2, 1, 5), "crisp_on": torch.ones(2, 1),
+           "crisp_engaged": torch.tensor([[0.0], [1.0]])}
+    h, s = hyb(states, controls, ctx), sdf_obj(states, controls, ctx)
+    assert torch.allclose(h["approach"][0], 0.5 * s["approach"][0]) and (s["approach"][0] > 0).all()
+    assert (h["approach"][1] == 0).all()
+    with pytest.raises(ValueError, match="approach_under_plan"):
+        HybridObjective(sdf_obj, CRISPPlanConfig(approach_under_plan="sometimes"))

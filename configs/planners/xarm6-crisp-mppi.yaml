@@ -23,6 +23,6 @@ crisp:
   alpha: 0.5
   handover_distance: 0.03  # m and rad from the goal: J_SDF alone finishes the push
   handover_angle: 0.3
-  approach_under_plan: true   # as measured for the arm (19/20); the pusher's default is false
+  approach_under_plan: always  # as measured for the arm (19/20)
   track: 10.0
   contact: 5.0

@@ -40,8 +40,11 @@ class CRISPPlanConfig:
     handover_distance: float = 0.03  # m
     handover_angle: float = 0.3      # rad
     # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan
-    # that pushes from elsewhere the two pull apart. False: the term waits for the handover
-    approach_under_plan: bool = False
+    # that pushes from elsewhere the two pull apart. "always" (or true): on; "never" (or false): off
+    # until the handover; "until_engaged": on while the pusher travels to the plan's contact (it is
+    # what brings the pusher round the object: with "never" pull_circle fell to 8/20) and off once
+    # it pushes as planned
+    approach_under_plan: str = "until_engaged"
     track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
     contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
     orientation_scale: float = 0.1  # m per rad
@@ -231,14 +234,22 @@ class HybridObjective:
         # ``pusher``: the channels of the rollout states that hold the pusher's (x, y): 3:5 for the
         # pusher, 9:11 (the tip) for the arm
         self.sdf_objective, self.cfg, self.pusher = sdf_objective, cfg, pusher
+        mode = cfg.approach_under_plan
+        mode = {True: "always", False: "never"}.get(mode, mode) if isinstance(mode, bool) else str(mode)
+        if mode not in ("always", "never", "until_engaged"):
+            raise ValueError(f"approach_under_plan must be 'always', 'never' or 'until_engaged' (or a bool), got {mode!r}")
+        self.approach_mode = mode
 
     def __call__(self, states, controls, ctx):
         a = self.cfg.alpha
         if "crisp_on" in ctx:  # (B, 1): 0 for the problems handed over to J_SDF near their goal
             a = a * ctx["crisp_on"]
         terms = {k: (1 - a) * v for k, v in self.sdf_objective(states, controls, ctx).items()}
-        if not self.cfg.approach_under_plan and "approach" in terms and "crisp_on" in ctx:
-            terms["approach"] = terms["approach"] * (1 - ctx["crisp_on"])
+        if self.approach_mode != "always" and "approach" in terms and "crisp_on" in ctx:
+            off = ctx["crisp_on"]
+            if self.approach_mode == "until_engaged" and "crisp_engaged" in ctx:
+                off = off * ctx["crisp_engaged"]
+            terms["approach"] = terms["approach"] * (1 - off)
         if self.cfg.alpha > 0 and "crisp_obj" in ctx:
             S = states[..., 1:, :].movedim(-1, 0)
             ref_o = ctx["crisp_obj"].movedim(-1, 0)       # (3, B, 1, T): MPPI added the sample axis
