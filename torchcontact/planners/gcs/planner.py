@@ -40,6 +40,9 @@ class GCSConfig:
     # "clarabel": the relaxation assembled straight into Clarabel's conic form; "cvxpy": the same
     # problem through cvxpy (15 s of compilation for the box), kept to cross-check the assembly
     backend: str = "clarabel"
+    # Clarabel's KKT factorisation: "qdldl" took 3.3 s where its default "faer" took 6.4 s on the
+    # push-box relaxation here (2 cores, both busy); "faer" is multithreaded and may win on more cores
+    linear_solver: str = "qdldl"
     solver_tol: float = 1e-6
     seed: int = 0
     crisp: dict = field(default_factory=lambda: {"max_iterations": 300})
@@ -224,7 +227,8 @@ class GCSPlanner:
         cfg = self.cfg
         t0 = time.perf_counter()
         G, src, tgt, modes, handle, k = self.build(start, finger_start, goal, finger_goal)
-        kw = dict(tol_gap_abs=cfg.solver_tol, tol_gap_rel=cfg.solver_tol, tol_feas=cfg.solver_tol, max_iter=500)
+        kw = dict(tol_gap_abs=cfg.solver_tol, tol_gap_rel=cfg.solver_tol, tol_feas=cfg.solver_tol, max_iter=500,
+                  direct_solve_method=cfg.linear_solver)
         if cfg.backend == "cvxpy":
             kw["solver"] = "CLARABEL"
         try:
