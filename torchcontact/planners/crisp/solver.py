@@ -64,6 +64,8 @@ class CRISPConfig:
     qp_solver: str = "clarabel"
     qp_eps_abs: float = 1e-6
     qp_max_iter: int = 4000
+    # Clarabel's iterative refinement of each KKT solve: off, a push-box QP took 17 ms instead of 29
+    qp_refinement: bool = True
     threads: int | None = None          # ProxSuite's parallel solve; None: its default
     time_limit: float | None = None     # s, for the whole batch
 
@@ -338,6 +340,7 @@ class CRISP:
         st.tol_gap_abs = st.tol_gap_rel = self.cfg.qp_eps_abs
         st.tol_feas = self.cfg.qp_eps_abs
         st.max_iter = 200
+        st.iterative_refinement_enable = self.cfg.qp_refinement
         r = clarabel.DefaultSolver(sp.triu(Hq, format="csc"), g, M, rhs, cones, st).solve()
         x = np.asarray(r.x)
         if str(r.status) not in ("Solved", "AlmostSolved") or not np.all(np.isfinite(x)):
