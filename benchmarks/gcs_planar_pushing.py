@@ -7,8 +7,8 @@ Per pair: the object's start and goal poses uniform in a 0.6 x 0.6 m square with
 centre in a random direction outside the object; the task file gives the polygon, mass, friction and
 finger. Reported: relaxation time (setup + Clarabel), rounding time (CRISP on the candidate paths),
 the gap (C_round - C_relax) / C_relax and rounding success. The paper (MOSEK, a desktop): box 7.05 s
-with a 8.33 % mean gap, Tee 83.6 s with 10.4 %, 100 % rounding success. The Tee is not convex: this
-planner refuses it (``PolygonGeometry``), and the script says so.
+with a 8.33 % mean gap, Tee 83.6 s with 10.4 %, 100 % rounding success. The Tee is not convex: its
+non-collision regions are cut back at its two concave corners (``PolygonGeometry.region``).
 """
 from __future__ import annotations
 

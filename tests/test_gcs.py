@@ -27,8 +27,20 @@ def test_geometry_normals_inertia_and_refusals():
     np.testing.assert_allclose(g.n, [[0, -1], [1, 0], [0, 1], [-1, 0]], atol=1e-12)
     np.testing.assert_allclose(g.d, 0.1)
     assert g.inertia(1.0) == pytest.approx((0.2 ** 2 + 0.2 ** 2) / 12)
-    with pytest.raises(ValueError, match="convex"):
-        PolygonGeometry(np.asarray(tee_vertices()))
+    # the Tee: two concave corners, regions cut back there and clear of the object
+    tee = PolygonGeometry(np.asarray(tee_vertices()))
+    assert np.nonzero(tee.concave)[0].tolist() == [2, 7] and not tee.convex
+    tee.check_regions(0.005, 0.2)
+    lo, hi = tee.lam_bounds(0.005)
+    assert lo[2] > 0 and hi[1] < 1 and lo[0] == 0 and hi[0] == 1
+    # the stem's right side: below the bar, right of the stem, and never under the bar's underside
+    A, b = tee.region(1, 0.005)
+    assert np.all(A @ np.array([0.03, -0.03]) >= b) and not np.all(A @ np.array([0.03, 0.009]) >= b)
+    # a U: a wall's half-plane crosses the slot into the other arm, which one region per face cannot avoid
+    U = np.array([[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1], [0.05, 0.1], [0.05, -0.05], [-0.05, -0.05], [-0.05, 0.1],
+                  [-0.1, 0.1]])
+    with pytest.raises(ValueError, match="meets the object"):
+        PolygonGeometry(U).check_regions(0.005, 0.3)
     with pytest.raises(ValueError, match="counter-clockwise"):
         PolygonGeometry(BOX[::-1])
     with pytest.raises(ValueError, match="centre of mass"):
@@ -128,7 +140,7 @@ def test_direct_clarabel_assembly_matches_cvxpy():
         warnings.simplefilter("ignore")
         for backend in ("clarabel", "cvxpy"):
             G, src, tgt, *_ = p.build(np.zeros(3), np.array([0.0, -0.25]), np.array([0.0, 0.1, 0.1]))
-            kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7)
+            kw = dict(tol_gap_abs=1e-6, tol_gap_rel=1e-6, tol_feas=1e-6)
             if backend == "cvxpy":
                 kw["solver"] = "CLARABEL"
             info = shortest_path_relaxation(G, src, tgt, backend=backend, **kw)

@@ -1,6 +1,6 @@
 """Contact modes of planar pushing with a point finger, each owning its convex set.
 
-The object is a convex polygon (vertices counter-clockwise about its centre of mass, m) resting on
+The object is a polygon (convex, or non-convex when one region per face keeps clear of it: the Tee) (vertices counter-clockwise about its centre of mass, m) resting on
 the table; the finger is a disk of radius ``r``. A **face-contact mode** (one per face) has N knots
 with, per knot, the contact location ``lambda`` on the face, the rotation ``(c, s) = (cos th, sin th)``
 and the position ``p``, and per interval the normal and friction forces ``(c_n, c_f)`` of the finger
@@ -11,7 +11,8 @@ surface (ANCHORS section 2): the body twist is proportional to the body wrench,
 
 with ``tau = p_c x f_B`` and ``c^2 + s^2 = 1`` per knot: a QCQP, relaxed by :func:`qcqp.shor_constraints`.
 A **non-collision mode** (one per face) lets the finger move around the resting object through the
-half-plane outside that face (a linear set in the object's frame, so the mode is convex as it is).
+half-plane outside that face, cut back at concave corners (a linear set in the object's frame, so the
+mode is convex as it is).
 The cost is the seed's kinetic energy: ``k_v |p_{k+1} - p_k|^2 + k_w |r_{k+1} - r_k|^2`` in contact
 (``k_v = m / 2h``, ``k_w = I / 4h``) and ``k_f |f_{k+1} - f_k|^2`` for the finger in free motion.
 
@@ -29,8 +30,15 @@ from .qcqp import QCQP, SparseMoments
 
 @dataclass
 class PolygonGeometry:
-    """A convex polygon's faces: vertices ``v (V, 2)`` (CCW, m, about the centre of mass),
-    edge vectors ``e``, unit tangents ``t``, outward normals ``n`` and offsets ``d = n . v`` (m)."""
+    """A simple polygon's faces: vertices ``v (V, 2)`` (CCW, m, about the centre of mass), edge vectors
+    ``e``, unit tangents ``t``, outward normals ``n`` and offsets ``d = n . v`` (m); ``concave[i]``:
+    vertex i is a reflex (inward) corner.
+
+    Convex polygons get the paper's non-collision regions, the half-plane outside each face. For a
+    non-convex one (the Tee) a face's half-plane can hold the object itself, so a region is cut back
+    at the face's concave ends (the finger stays a radius from the neighbouring face's line) and every
+    region is checked against the object's convex pieces: a shape whose regions still meet it (a deep
+    U, say) is refused with a message."""
 
     vertices: np.ndarray
 
@@ -41,21 +49,23 @@ class PolygonGeometry:
         if not np.all(np.isfinite(v)):
             raise ValueError("vertices must be finite")
         e = np.roll(v, -1, axis=0) - v
-        cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
         if np.any(np.linalg.norm(e, axis=1) < 1e-9):
             raise ValueError("vertices must not repeat (a face of zero length)")
-        if np.all(cross < 0):
+        area = 0.5 * float((v[:, 0] * np.roll(v, -1, 0)[:, 1] - np.roll(v, -1, 0)[:, 0] * v[:, 1]).sum())
+        if area <= 0:
             raise ValueError("vertices must be counter-clockwise, got a clockwise polygon")
-        if not np.all(cross > 1e-12):
-            raise ValueError("the GCS planner needs a convex polygon; this one is not convex "
-                             f"(turn signs {np.sign(cross).astype(int).tolist()}); decompose it or use crisp-mppi")
+        # turn at vertex i, between face i - 1 and face i
+        ep = np.roll(e, 1, axis=0)
+        cross = ep[:, 0] * e[:, 1] - ep[:, 1] * e[:, 0]
         self.vertices = v
         self.e = e
         self.length = np.linalg.norm(e, axis=1)
         self.t = e / self.length[:, None]
         self.n = np.stack((self.t[:, 1], -self.t[:, 0]), axis=1)
         self.d = (self.n * v).sum(1)
-        if np.any(self.d <= 0):
+        self.concave = cross < -1e-12
+        self.convex = not self.concave.any()
+        if self.convex and np.any(self.d <= 0):
             raise ValueError("the centre of mass (the origin) must lie inside the polygon")
 
     @property
@@ -78,9 +88,61 @@ class PolygonGeometry:
         """Finger centre (object frame) touching face ``i`` at ``lam in [0, 1]``: ``v + lam e + r n``."""
         return self.vertices[i] + np.multiply.outer(lam, self.e[i]) + radius * self.n[i]
 
+    def lam_bounds(self, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """Contact locations a finger of ``radius`` reaches on each face: ``[lo, hi]`` in [0, 1], cut by
+        a radius at concave ends (where the neighbouring face stands in the way)."""
+        lo = np.where(self.concave, radius / self.length, 0.0)
+        hi = 1.0 - np.where(np.roll(self.concave, -1), radius / self.length, 0.0)
+        if np.any(lo >= hi):
+            bad = int(np.nonzero(lo >= hi)[0][0])
+            raise ValueError(f"face {bad} ({self.length[bad]:.4f} m) is too short for a finger of radius {radius} m "
+                             f"between its concave corners")
+        return lo, hi
+
+    def region(self, i: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """Non-collision region of face ``i`` in the object frame: ``A f >= b``, ``A (m, 2)``."""
+        A, b = [self.n[i]], [self.d[i] + radius]
+        if self.concave[i]:  # the face's start: stay a radius along the face from the corner
+            A.append(self.t[i])
+            b.append(float(self.t[i] @ self.vertices[i]) + radius)
+        if self.concave[(i + 1) % self.faces]:
+            A.append(-self.t[i])
+            b.append(-float(self.t[i] @ self.vertices[(i + 1) % self.faces]) + radius)
+        return np.array(A), np.array(b)
+
     def regions_of(self, f: np.ndarray, radius: float) -> list[int]:
-        """Faces whose non-collision half-plane holds the finger centre ``f (2,)``."""
-        return [j for j in range(self.faces) if self.n[j] @ f >= self.d[j] + radius - 1e-9]
+        """Faces whose non-collision region holds the finger centre ``f (2,)``."""
+        out = []
+        for j in range(self.faces):
+            A, b = self.region(j, radius)
+            if np.all(A @ f >= b - 1e-9):
+                out.append(j)
+        return out
+
+    def check_regions(self, radius: float, bound: float) -> None:
+        """Every face's region (within ``|f|_inf <= bound``) clear of the object grown by ``radius``
+        (each convex piece offset by it, a superset of the true growth); raises ValueError if not."""
+        if self.convex:
+            return  # a half-plane outside a face of a convex polygon never meets it
+        from scipy.optimize import linprog
+
+        from ...sim.decompose import convex_pieces
+
+        pieces = []
+        for P in convex_pieces(self.vertices):
+            E = np.roll(P, -1, 0) - P
+            N = np.stack((E[:, 1], -E[:, 0]), 1) / np.linalg.norm(E, axis=1, keepdims=True)
+            pieces.append((N, (N * P).sum(1) + radius))
+        for i in range(self.faces):
+            A, b = self.region(i, radius)
+            for N, c in pieces:
+                # max s: A f >= b + s, N f <= c - s: s > 0 means the region enters the grown piece
+                res = linprog([0, 0, -1], A_ub=np.vstack((np.hstack((-A, np.ones((len(A), 1)))),
+                                                          np.hstack((N, np.ones((len(N), 1)))))),
+                              b_ub=np.concatenate((-b, c)), bounds=[(-bound, bound)] * 2 + [(None, 1.0)], method="highs")
+                if res.status == 0 and -res.fun > 1e-7:
+                    raise ValueError(f"face {i}'s non-collision region meets the object: this shape needs a finer "
+                                     f"free-space decomposition than one region per face")
 
 
 @dataclass
@@ -118,6 +180,7 @@ class ContactMode:
 
     def _build(self) -> QCQP:
         g, k, i, N, h = self.geom, self.k, self.face, self.knots, self.h
+        lam_lo, lam_hi = (float(x[i]) for x in g.lam_bounds(k.finger_radius))
         q = QCQP()
         lam = [q.var(f"lam{j}") for j in range(N)]
         c = [q.var(f"c{j}") for j in range(N)]
@@ -133,8 +196,8 @@ class ContactMode:
         mu = k.finger_friction
         for j in range(N):
             q.add_eq("so2", {(0, 0): -1.0, (c[j], c[j]): 1.0, (s[j], s[j]): 1.0})
-            q.add_lin(f"@{j}", {lam[j]: 1.0})
-            q.add_lin(f"@{j}", {0: 1.0, lam[j]: -1.0})
+            q.add_lin(f"@{j}", {0: -lam_lo, lam[j]: 1.0})
+            q.add_lin(f"@{j}", {0: lam_hi, lam[j]: -1.0})
             for var, lo, hi in ((c[j], -1, 1), (s[j], -1, 1), (px[j], x0, x1), (py[j], y0, y1)):
                 q.add_lin(f"@{j}", {0: -lo, var: 1.0})
                 q.add_lin(f"@{j}", {0: hi, var: -1.0})
@@ -227,8 +290,9 @@ class FreeMode:
         x0, x1, y0, y1 = k.workspace
         cons = [pose[0] >= x0, pose[0] <= x1, pose[1] >= y0, pose[1] <= y1,
                 cp.norm(pose[2:4]) <= 1,
-                f @ g.n[i] >= g.d[i] + k.finger_radius,
                 cp.abs(f) <= k.finger_bound]
+        A, b = g.region(i, k.finger_radius)
+        cons += [f @ A.T >= b[None, :]]
         vertex.add_constraints(cons)
         vertex.add_cost(k.finger_weight * cp.sum_squares(f[1:] - f[:-1]))
         self.pose, self.f = pose, f

@@ -153,8 +153,11 @@ class GCSPlanner:
         from scipy.optimize import linprog
 
         g = self.geom
-        A = -np.stack((g.n[i], g.n[j]))
-        b = -np.array([g.d[i], g.d[j]]) - k.finger_radius
+        Ai, bi = g.region(i, k.finger_radius)
+        Aj, bj = g.region(j, k.finger_radius)
+        # a common point with some room (1 mm): regions that only touch along a line are not an edge
+        A = -np.vstack((Ai, Aj))
+        b = -np.concatenate((bi, bj)) - 1e-3
         r = linprog(np.zeros(2), A_ub=A, b_ub=b, bounds=[(-k.finger_bound, k.finger_bound)] * 2, method="highs")
         return r.status == 0
 
@@ -170,6 +173,7 @@ class GCSPlanner:
             raise ValueError(f"finger_start {list(finger_start)} is {np.abs(f0).max():.2f} m from the object: "
                              f"more than 1 m, expected the finger near the object it pushes")
         k = self.constants(start, goal, f0)
+        g.check_regions(k.finger_radius, k.finger_bound)
         regions = g.regions_of(f0, k.finger_radius)
         if not regions:
             raise ValueError(f"finger_start {list(finger_start)} is within the finger radius of the object's faces "

@@ -44,12 +44,21 @@ class ModeSequenceNLP(TrajectoryNLP):
         self.v, self.e = f64(geom.vertices[face]), f64(geom.e[face])
         self.t, self.n = f64(geom.t[face]), f64(geom.n[face])
         self.d, self.L = f64(geom.d[face]), f64(geom.length[face])
+        lo, hi = geom.lam_bounds(k.finger_radius)
+        self.t_lo, self.t_hi = f64(lo[face] * geom.length[face]), f64(hi[face] * geom.length[face])
+        # each free step's region A f >= b, padded to 3 rows with 0 f >= -1
+        A = np.zeros((N, 3, 2))
+        b = np.full((N, 3), -1.0)
+        for j, fc in enumerate(face):
+            Ai, bi = geom.region(int(fc), k.finger_radius)
+            A[j, :len(Ai)], b[j, :len(bi)] = Ai, bi
+        self.RA, self.Rb = f64(A), f64(b)
         last = torch.zeros(N, dtype=torch.float64)
         last[-1] = 1.0
         self.last = last
         self.finger_goal = bool(finger_goal)
         ng = 6 if finger_goal else 4
-        self.n_ineq = 8 + 2 * ng
+        self.n_ineq = 10 + 2 * ng
         kv = torch.tensor([m.k.mass / (2 * m.h) if m.kind == "contact" else 0.0
                            for m in modes for _ in range(m.knots - 1)], dtype=torch.float64)
         kw = torch.tensor([m.k.inertia / (4 * m.h) if m.kind == "contact" else 0.0
@@ -87,10 +96,12 @@ class ModeSequenceNLP(TrajectoryNLP):
         tk = ((f - self.v) * self.t).sum(-1)
         tn = ((fn - self.v) * self.t).sum(-1)
         mu = k.finger_friction
-        contact = torch.stack((mu * cn - cf, mu * cn + cf, cn, one, tk, self.L - tk, tn, self.L - tn), dim=-1)
-        reach = (f * self.n).sum(-1) - self.d - k.finger_radius
-        reach_n = (fn * self.n).sum(-1) - self.d - k.finger_radius
-        free = torch.stack((cn, -cn, cf, -cf, reach, reach_n, one, one), dim=-1)
+        contact = torch.stack((mu * cn - cf, mu * cn + cf, cn, one,
+                               tk - self.t_lo, self.t_hi - tk, tn - self.t_lo, self.t_hi - tn, one, one), dim=-1)
+        # the finger in the step's region at both knots: (A f - b) for 3 padded rows each
+        rk = (self.RA * f[..., None, :]).sum(-1) - self.Rb
+        rn = (self.RA * fn[..., None, :]).sum(-1) - self.Rb
+        free = torch.cat((torch.stack((cn, -cn, cf, -cf), dim=-1), rk, rn), dim=-1)
         rows = torch.where(self.is_contact[:, None], contact, free)
         g = params["goal"]  # (B, 1, 4 or 6)
         ng = g.shape[-1]
@@ -124,7 +135,8 @@ def guess_from_relaxation(modes: list, values: list[dict]) -> tuple[np.ndarray, 
         if isinstance(m, ContactMode):
             r = np.stack((val["c"], val["s"]), 1)
             r = r / np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-9)
-            lam = np.clip(val["lam"], 0.0, 1.0)
+            lo, hi = m.geom.lam_bounds(m.k.finger_radius)
+            lam = np.clip(val["lam"], lo[m.face], hi[m.face])
             f = m.geom.finger_on_face(m.face, lam, m.k.finger_radius)
             xs = np.concatenate((np.stack((val["px"], val["py"]), 1), r, f), 1)
             us = np.stack((val["cn"], val["cf"]), 1)
