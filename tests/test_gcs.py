@@ -50,16 +50,10 @@ def test_geometry_normals_inertia_and_refusals():
 def test_so2_geodesic_relaxation_is_tight():
     """min sum |x_{k+1} - x_k|^2 on the unit circle between fixed ends: the relaxation returns the
     geodesic (equally spaced angles) with a rank-one moment matrix."""
+    from torchcontact.planners.gcs.tightness import so2_qcqp
+
     d, th = 4, 2.0
-    q = QCQP()
-    xs = [(q.var(f"c{k}"), q.var(f"s{k}")) for k in range(d + 1)]
-    for c, s in xs:
-        q.add_eq("so2", {(0, 0): -1.0, (c, c): 1.0, (s, s): 1.0})
-    for (c0, s0), (c1, s1) in zip(xs[:-1], xs[1:]):
-        q.add_cost({(c1, c1): 1, (c0, c0): 1, (c0, c1): -2, (s1, s1): 1, (s0, s0): 1, (s0, s1): -2})
-    for (c, s), ang in ((xs[0], 0.0), (xs[-1], th)):
-        q.add_lin_eq("end", {0: -math.cos(ang), c: 1.0})
-        q.add_lin_eq("end", {0: -math.sin(ang), s: 1.0})
+    q = so2_qcqp(d, th)
     status, cost, X, y = solve_shor(q)
     assert status == "optimal"
     assert cost == pytest.approx(d * (2 * math.sin(th / (2 * d))) ** 2, rel=1e-5)

@@ -43,14 +43,7 @@ class QCQP:
     # Functions are dicts {(i, j): coef} with i <= j over x's indices (0 = constant), grown to full
     # matrices only when the problem is complete, because variables may be added after a term.
     def matrix(self, terms: dict) -> np.ndarray:
-        M = np.zeros((self.n + 1, self.n + 1))
-        for (i, j), v in terms.items():
-            if i == j:
-                M[i, i] += v
-            else:
-                M[i, j] += v / 2
-                M[j, i] += v / 2
-        return M
+        return _symmetric(terms, self.n + 1)
 
     def vector(self, terms: dict) -> np.ndarray:
         a = np.zeros(self.n + 1)
@@ -98,6 +91,20 @@ class QCQP:
     def cost(self, y: np.ndarray) -> float:
         x = np.concatenate(([1.0], np.asarray(y, dtype=np.float64)))
         return float(x @ self.cost_matrix() @ x)
+
+
+def _symmetric(terms: dict, size: int, index=None) -> np.ndarray:
+    """``{(i, j): coef}`` -> the symmetric ``M`` with ``x'Mx = sum coef x_i x_j`` (``index`` maps the
+    variables to rows, e.g. into a clique)."""
+    M = np.zeros((size, size))
+    for (i, j), v in terms.items():
+        a, b = (i, j) if index is None else (index[i], index[j])
+        if a == b:
+            M[a, a] += v
+        else:
+            M[a, b] += v / 2
+            M[b, a] += v / 2
+    return M
 
 
 def shor_constraints(q: QCQP, X, products: str = "all", one=1.0, eq_products: bool = True):
@@ -186,17 +193,7 @@ class SparseMoments:
         return None
 
     def _local_matrix(self, k: int, terms: dict) -> np.ndarray:
-        n = len(self.cliques[k])
-        M = np.zeros((n, n))
-        p = self.pos[k]
-        for (i, j), v in terms.items():
-            a, b = p[i], p[j]
-            if a == b:
-                M[a, a] += v
-            else:
-                M[a, b] += v / 2
-                M[b, a] += v / 2
-        return M
+        return _symmetric(terms, len(self.cliques[k]), self.pos[k])
 
     def _local_vector(self, k: int, terms: dict) -> np.ndarray:
         a = np.zeros(len(self.cliques[k]))

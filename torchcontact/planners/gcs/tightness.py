@@ -24,11 +24,9 @@ from .qcqp import QCQP, rank_one_ratio, solve_shor
 SHAPES = {"triangle": 3, "box": 4, "pentagon": 5}
 
 
-def so2_minimal(d: int = 3, theta: float = 2.0):
-    """The minimal SO(2) problem with ``d`` segments from angle 0 to ``theta``: the SDP relaxation's
-    points, cost and rank ratio, the SOCP relaxation's points and cost, and the true optimum."""
-    import cvxpy as cp
-
+def so2_qcqp(d: int, theta: float) -> QCQP:
+    """``min sum |x_{k+1} - x_k|^2  s.t. |x_k|^2 = 1``, x_0 at angle 0 and x_d at ``theta``; the
+    variables are (c_k, s_k) in order."""
     q = QCQP()
     xs = [(q.var(f"c{k}"), q.var(f"s{k}")) for k in range(d + 1)]
     for c, s in xs:
@@ -38,7 +36,15 @@ def so2_minimal(d: int = 3, theta: float = 2.0):
     for (c, s), ang in ((xs[0], 0.0), (xs[-1], theta)):
         q.add_lin_eq("end", {0: -math.cos(ang), c: 1.0})
         q.add_lin_eq("end", {0: -math.sin(ang), s: 1.0})
-    status, cost, X, y = solve_shor(q)
+    return q
+
+
+def so2_minimal(d: int = 3, theta: float = 2.0):
+    """The minimal SO(2) problem with ``d`` segments from angle 0 to ``theta``: the SDP relaxation's
+    points, cost and rank ratio, the SOCP relaxation's points and cost, and the true optimum."""
+    import cvxpy as cp
+
+    status, cost, X, y = solve_shor(so2_qcqp(d, theta))
     P = cp.Variable((d + 1, 2))
     cons = [cp.norm(P, axis=1) <= 1, P[0] == [1.0, 0.0], P[-1] == [math.cos(theta), math.sin(theta)]]
     socp = cp.Problem(cp.Minimize(cp.sum_squares(P[1:] - P[:-1])), cons)
