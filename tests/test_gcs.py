@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("gcsopt")
 
-from torchcontact.planners.gcs import (ContactMode, GCSConfig, GCSPlanner, ModeConstants, PolygonGeometry, QCQP,
+from torchcontact.planners.gcs import (ContactMode, GCSConfig, GCSPlanner, ModeConstants, PolygonGeometry,
                                        SparseMoments, solve_shor)
 from torchcontact.planners.gcs.relaxation import shortest_path_relaxation
 from torchcontact.sdf import tee_vertices

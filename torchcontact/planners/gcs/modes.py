@@ -202,11 +202,10 @@ class ContactMode:
                 q.add_lin(f"@{j}", {0: -lo, var: 1.0})
                 q.add_lin(f"@{j}", {0: hi, var: -1.0})
         for j in range(N - 1):
-            # f_B = c_n n_in + c_f t (body frame)
-            fB = [{cn[j]: nin[0], cf[j]: t[0]}, {cn[j]: nin[1], cf[j]: t[1]}]
             # p_{k+1} - p_k = a R_k f_B: world-frame, so the bilinear terms are rotation x force, both
             # tightly bounded (the body-frame form R_k'(p_{k+1} - p_k) = a f_B pairs the rotation with
-            # the positions, whose bounds are the whole workspace, and its relaxation was far looser)
+            # the positions, whose McCormick bounds span the workspace; on six box problems the two
+            # gave about the same bounds)
             Rf = [{}, {}]
             for var, coef_x, coef_y in ((cn[j], nin[0], nin[1]), (cf[j], t[0], t[1])):
                 # R f = (c fx - s fy, s fx + c fy)

@@ -182,7 +182,6 @@ def _clarabel_relaxation(conic, src, tgt, cycle_cuts, **settings):
     zt = [P.block(e.tail.size) for e in E]
     zh = [P.block(e.head.size) for e in E]
     zs = [P.block(e.slack_size) for e in E]
-    cost = np.zeros(0)
     c = {}
 
     def add_cost(col, vec):
@@ -195,7 +194,6 @@ def _clarabel_relaxation(conic, src, tgt, cycle_cuts, **settings):
 
     for k, e in enumerate(E):
         x_cols = np.concatenate((cols(zt[k], e.tail.size), cols(zh[k], e.head.size), cols(zs[k], e.slack_size)))
-        add_cost(0, np.zeros(0))
         for j, v in zip(x_cols, e.c):
             add_cost(int(j), v)
         add_cost(ye + k, e.d)
