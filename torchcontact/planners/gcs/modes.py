@@ -218,11 +218,29 @@ class ContactMode:
                 for key, val in row.items():
                     terms[key] = terms.get(key, 0.0) - a * val
                 q.add_eq("force_balance", _ordered(terms))
+            # redundant forms of the same law, exact on SO(2) but not implied in the relaxation (they
+            # cut off relaxed plans that turn the push's direction through mixed rotations): the body
+            # frame R_k'(p_{k+1} - p_k) = a f_B, and |p_{k+1} - p_k|^2 = a^2 (c_n^2 + c_f^2)
+            fB = [{cn[j]: nin[0], cf[j]: t[0]}, {cn[j]: nin[1], cf[j]: t[1]}]
+            dpx = {(c[j], px[j + 1]): 1.0, (c[j], px[j]): -1.0, (s[j], py[j + 1]): 1.0, (s[j], py[j]): -1.0}
+            dpy = {(s[j], px[j + 1]): -1.0, (s[j], px[j]): 1.0, (c[j], py[j + 1]): 1.0, (c[j], py[j]): -1.0}
+            for row, f in ((dpx, fB[0]), (dpy, fB[1])):
+                terms = dict(row)
+                for var, coef in f.items():
+                    terms[(0, var)] = terms.get((0, var), 0.0) - a * coef
+                q.add_eq("force_balance_body", _ordered(terms))
+            q.add_eq("speed", _ordered({(px[j + 1], px[j + 1]): 1.0, (px[j], px[j]): 1.0, (px[j], px[j + 1]): -2.0,
+                                        (py[j + 1], py[j + 1]): 1.0, (py[j], py[j]): 1.0, (py[j], py[j + 1]): -2.0,
+                                        (cn[j], cn[j]): -a * a, (cf[j], cf[j]): -a * a}))
             # tau = p_c x f_B, p_c = v + lam e: c_n (v x n_in) + c_f (v x t) + lam c_n (e x n_in)
             vxn, vxt, exn = _cross(v, nin), _cross(v, t), _cross(e, nin)
             terms = {(c[j], s[j + 1]): 1.0, (s[j], c[j + 1]): -1.0,
                      (0, cn[j]): -b * vxn, (0, cf[j]): -b * vxt, (lam[j], cn[j]): -b * exn}
             q.add_eq("torque_balance", _ordered(terms))
+            # cos of the turn per interval >= 0: the rotation law fixes only its sine, so without this
+            # a knot can turn by pi - dtheta instead of dtheta (the rounding found such plans, and the
+            # relaxation is tighter with it)
+            q.add_ineq("turn", {(c[j], c[j + 1]): 1.0, (s[j], s[j + 1]): 1.0})
             q.add_lin(f"@{j}", {cn[j]: 1.0})
             q.add_lin(f"@{j}", {0: k.force_max, cn[j]: -1.0})
             q.add_lin(f"@{j}", {cn[j]: mu, cf[j]: -1.0})

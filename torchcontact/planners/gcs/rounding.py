@@ -96,7 +96,8 @@ class ModeSequenceNLP(TrajectoryNLP):
         tk = ((f - self.v) * self.t).sum(-1)
         tn = ((fn - self.v) * self.t).sum(-1)
         mu = k.finger_friction
-        contact = torch.stack((mu * cn - cf, mu * cn + cf, cn, one,
+        turn = x[..., 2] * xn[..., 2] + x[..., 3] * xn[..., 3]  # cos of the step's turn >= 0, as in the relaxation
+        contact = torch.stack((mu * cn - cf, mu * cn + cf, cn, turn,
                                tk - self.t_lo, self.t_hi - tk, tn - self.t_lo, self.t_hi - tn, one, one), dim=-1)
         # the finger in the step's region at both knots: (A f - b) for 3 padded rows each
         rk = (self.RA * f[..., None, :]).sum(-1) - self.Rb
