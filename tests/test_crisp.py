@@ -188,10 +188,12 @@ def test_crisp_mppi_reference_alignment_and_planners():
     assert (ref.age == 0).all() and (ref.since == 1).all()
     win = ref.window(4, task.dt, torch.float64, "cpu")
     assert torch.allclose(win["crisp_obj"][:, 0], ref._at(torch.full((2, 1), task.dt, dtype=torch.float64))[0][:, 0])
+    assert not ref.ever_engaged.any()  # J_SDF's approach term still guides the pushers
     near = state.clone()
     near[:, 3:5] = ref.contact[:, 0].float()
     planner.act(near, goal)
     assert (ref.age == 1).all()
+    assert ref.ever_engaged.all()  # at the planned contact while the plan pushes: the latch is set
     # planned pushes sit on the object's surface, one pusher radius out
     act = ref.active > 0
     assert act.any()

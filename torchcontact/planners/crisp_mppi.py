@@ -41,9 +41,10 @@ class CRISPPlanConfig:
     handover_angle: float = 0.3      # rad
     # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan
     # that pushes from elsewhere the two pull apart. "always" (or true): on; "never" (or false): off
-    # until the handover; "until_engaged": on while the pusher travels to the plan's contact (it is
-    # what brings the pusher round the object: with "never" pull_circle fell to 8/20) and off once
-    # it pushes as planned
+    # until the handover; "until_engaged": on until the pusher first reaches a plan's contact (it is
+    # what brings the pusher round the object: with "never" pull_circle fell to 8/20), then off
+    # until the handover (on again whenever the pusher leaves the contact, push_rectangle fell to
+    # 14/20 against 19/20)
     approach_under_plan: str = "until_engaged"
     track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
     contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
@@ -111,6 +112,8 @@ class CRISPReference:
         self.u = torch.zeros(B, N, self.nlp.nu, dtype=torch.float64)  # the plans' controls, for warm starts
         self.age = torch.full((B,), 10 ** 9, dtype=torch.long)  # control steps since the plan; huge: none yet
         self._engaged = torch.ones(B, dtype=torch.bool)
+        # whether the pusher has reached a plan's contact while it pushes, ever in this episode
+        self.ever_engaged = torch.zeros(B, dtype=torch.bool)
         self.since = torch.zeros(B, dtype=torch.long)  # control steps since the plan was made
         _, me, mi = self.solver.dims
         self.mu_eq = np.full((B, me), self.solver.cfg.penalty)  # the plans' final CRISP penalties
@@ -158,6 +161,7 @@ class CRISPReference:
         _, q, act = self._at(t)
         near = (st[:, 3:5] - q[:, 0]).norm(dim=-1) < self.cfg.engage_distance
         self._engaged = near | (act[:, 0] == 0)
+        self.ever_engaged |= near & (act[:, 0] > 0)
 
     def _warm_start(self, idx, first, pose, c, s, t0):
         """The previous plans from ``t0`` on, in the current object frame (zeros where ``first``, no

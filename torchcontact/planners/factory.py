@@ -110,8 +110,8 @@ class CRISPMPPIPlanner(MPPIPlanner):
         near = ((state[:, :2] - goal[:, :2]).norm(dim=-1) < c.handover_distance) & (
             wrap_angle(state[:, 2] - goal[:, 2]).abs() < c.handover_angle)
         ctx["crisp_on"] = (~near).to(state.dtype)
-        # (B,): the pusher at the plan's contact (or the plan not pushing now), from update()
-        ctx["crisp_engaged"] = self.reference._engaged.to(device=state.device, dtype=state.dtype)
+        # (B,): the pusher has reached a plan's contact while it pushed, this episode (from update())
+        ctx["crisp_engaged"] = self.reference.ever_engaged.to(device=state.device, dtype=state.dtype)
         with torch.no_grad():
             self.last = self.mppi.command(state, ctx, diagnostics=False)
         self.reference.tick()
