@@ -188,7 +188,14 @@ def test_crisp_mppi_reference_alignment_and_planners():
     assert (ref.age == 0).all() and (ref.since == 1).all()
     win = ref.window(4, task.dt, torch.float64, "cpu")
     assert torch.allclose(win["crisp_obj"][:, 0], ref._at(torch.full((2, 1), task.dt, dtype=torch.float64))[0][:, 0])
-    assert not ref.ever_engaged.any()  # J_SDF's approach term still guides the pushers
+    assert not ref.ever_engaged.any()
+    # the pushers start behind the box, on the plan's side: nothing blocks the way to the contact
+    assert not ref.blocked.any()
+    far = state.clone()
+    far[:, 3] = -far[:, 3]  # the pushers moved to the far side: the box stands in the way
+    ref.update(far, goal, task.dt)
+    assert ref.blocked.all()
+    ref.update(state, goal, task.dt)
     near = state.clone()
     near[:, 3:5] = ref.contact[:, 0].float()
     planner.act(near, goal)
@@ -330,5 +337,8 @@ def test_approach_term_guides_the_pusher_until_it_engages():
     h, s = hyb(states, controls, ctx), sdf_obj(states, controls, ctx)
     assert torch.allclose(h["approach"][0], 0.5 * s["approach"][0]) and (s["approach"][0] > 0).all()
     assert (h["approach"][1] == 0).all()
+    hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, approach_under_plan="when_blocked"))
+    h = hyb(states, controls, {**ctx, "crisp_blocked": torch.tensor([[1.0], [0.0]])})
+    assert torch.allclose(h["approach"][0], 0.5 * s["approach"][0]) and (h["approach"][1] == 0).all()
     with pytest.raises(ValueError, match="approach_under_plan"):
         HybridObjective(sdf_obj, CRISPPlanConfig(approach_under_plan="sometimes"))

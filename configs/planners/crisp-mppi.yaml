@@ -22,6 +22,6 @@ crisp:
   alpha: 0.5
   handover_distance: 0.03  # m and rad from the goal: J_SDF alone finishes the push
   handover_angle: 0.3
-  approach_under_plan: until_engaged  # J_SDF's approach term guides the pusher to the plan's contact, then waits for the handover (BENCHMARKS.md)
+  approach_under_plan: when_blocked  # J_SDF's approach term routes the pusher round the object to the plan's contact (BENCHMARKS.md)
   track: 10.0
   contact: 5.0

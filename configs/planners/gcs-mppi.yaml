@@ -22,7 +22,7 @@ crisp:                   # the reference grid and re-planning (CRISPPlanConfig f
   alpha: 0.5
   handover_distance: 0.03
   handover_angle: 0.3
-  approach_under_plan: until_engaged
+  approach_under_plan: when_blocked
   track: 10.0
   contact: 5.0
 gcs:

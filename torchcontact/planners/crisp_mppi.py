@@ -18,7 +18,7 @@ import torch
 
 from ..config import from_dict
 from ..dynamics.limit_surface import LimitSurface
-from ..geometry import body_to_world2d, rotate2d, wrap_angle
+from ..geometry import body_to_world2d, rotate2d, world_to_body2d, wrap_angle
 from .crisp import CRISP, CRISPConfig, PolygonFaceNLP, PushBoxNLP, SDFPushNLP
 
 
@@ -41,11 +41,11 @@ class CRISPPlanConfig:
     handover_angle: float = 0.3      # rad
     # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan
     # that pushes from elsewhere the two pull apart. "always" (or true): on; "never" (or false): off
-    # until the handover; "until_engaged": on until the pusher first reaches a plan's contact (it is
-    # what brings the pusher round the object: with "never" pull_circle fell to 8/20), then off
-    # until the handover (on again whenever the pusher leaves the contact, push_rectangle fell to
-    # 14/20 against 19/20)
-    approach_under_plan: str = "until_engaged"
+    # until the handover; "until_engaged": on until the pusher first reaches a plan's contact, then
+    # off until the handover (push_rectangle 13/20 against 19/20 with "never"); "when_blocked": on only
+    # while the object stands between the pusher and the plan's contact, i.e. to route the pusher
+    # round it (with "never" pull_circle fell to 8/20)
+    approach_under_plan: str = "when_blocked"
     track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
     contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
     orientation_scale: float = 0.1  # m per rad
@@ -114,6 +114,7 @@ class CRISPReference:
         self._engaged = torch.ones(B, dtype=torch.bool)
         # whether the pusher has reached a plan's contact while it pushes, ever in this episode
         self.ever_engaged = torch.zeros(B, dtype=torch.bool)
+        self.blocked = torch.zeros(B, dtype=torch.bool)
         self.since = torch.zeros(B, dtype=torch.long)  # control steps since the plan was made
         _, me, mi = self.solver.dims
         self.mu_eq = np.full((B, me), self.solver.cfg.penalty)  # the plans' final CRISP penalties
@@ -162,6 +163,11 @@ class CRISPReference:
         near = (st[:, 3:5] - q[:, 0]).norm(dim=-1) < self.cfg.engage_distance
         self._engaged = near | (act[:, 0] == 0)
         self.ever_engaged |= near & (act[:, 0] > 0)
+        # the object stands between the pusher and the planned contact: the straight way is blocked
+        seg = st[:, None, 3:5] + torch.linspace(0, 1, 9, dtype=st.dtype)[None, :, None] * (q[:, :1] - st[:, None, 3:5])
+        body = world_to_body2d(seg, st[:, None, :3])
+        clear = self.model.sdf(body.to(torch.float64)) > self.model.pusher.radius * 0.5
+        self.blocked = ~clear.all(dim=-1) & (act[:, 0] > 0)
 
     def _warm_start(self, idx, first, pose, c, s, t0):
         """The previous plans from ``t0`` on, in the current object frame (zeros where ``first``, no
@@ -240,8 +246,9 @@ class HybridObjective:
         self.sdf_objective, self.cfg, self.pusher = sdf_objective, cfg, pusher
         mode = cfg.approach_under_plan
         mode = {True: "always", False: "never"}.get(mode, mode) if isinstance(mode, bool) else str(mode)
-        if mode not in ("always", "never", "until_engaged"):
-            raise ValueError(f"approach_under_plan must be 'always', 'never' or 'until_engaged' (or a bool), got {mode!r}")
+        if mode not in ("always", "never", "until_engaged", "when_blocked"):
+            raise ValueError("approach_under_plan must be 'always', 'never', 'until_engaged' or 'when_blocked' "
+                             f"(or a bool), got {mode!r}")
         self.approach_mode = mode
 
     def __call__(self, states, controls, ctx):
@@ -253,6 +260,8 @@ class HybridObjective:
             off = ctx["crisp_on"]
             if self.approach_mode == "until_engaged" and "crisp_engaged" in ctx:
                 off = off * ctx["crisp_engaged"]
+            if self.approach_mode == "when_blocked" and "crisp_blocked" in ctx:
+                off = off * (1 - ctx["crisp_blocked"])
             terms["approach"] = terms["approach"] * (1 - off)
         if self.cfg.alpha > 0 and "crisp_obj" in ctx:
             S = states[..., 1:, :].movedim(-1, 0)

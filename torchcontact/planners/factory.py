@@ -112,6 +112,8 @@ class CRISPMPPIPlanner(MPPIPlanner):
         ctx["crisp_on"] = (~near).to(state.dtype)
         # (B,): the pusher has reached a plan's contact while it pushed, this episode (from update())
         ctx["crisp_engaged"] = self.reference.ever_engaged.to(device=state.device, dtype=state.dtype)
+        # (B,): the object between the pusher and the plan's contact now (from update())
+        ctx["crisp_blocked"] = self.reference.blocked.to(device=state.device, dtype=state.dtype)
         with torch.no_grad():
             self.last = self.mppi.command(state, ctx, diagnostics=False)
         self.reference.tick()

@@ -44,6 +44,7 @@ class GCSReference(CRISPReference):
         self.age = torch.full((B,), 10 ** 9, dtype=torch.long)
         self._engaged = torch.ones(B, dtype=torch.bool)
         self.ever_engaged = torch.zeros(B, dtype=torch.bool)
+        self.blocked = torch.zeros(B, dtype=torch.bool)
         self.since = torch.zeros(B, dtype=torch.long)
         self.plans = 0
         self.failures = 0
