@@ -178,7 +178,7 @@ class PushingObjective:
             if c.penetration:
                 terms["penetration"] = c.penetration * penetration(gap).sum(-1)
         if c.approach:
-            terms["approach"] = c.approach * self._approach(S, ctx["goal"])
+            terms["approach"] = c.approach * self._approach(S, ctx["goal"], ctx.get("approach_point"))
         if self.obstacles:
             obj = states[..., 1:, :3]
             pusher = states[..., :-1, 3:5]
@@ -197,19 +197,23 @@ class PushingObjective:
             terms["obstacle_penetration"] = c.penetration * pen.sum(-1)
         return terms
 
-    def _approach(self, S, goal):
+    def _approach(self, S, goal, point=None):
         """Mean distance of the pusher from the pushing point: behind the object, seen from the goal,
-        at the start of the horizon; the point then rides along with the object.
+        at the start of the horizon (or ``point``, given in the object's frame: a plan's contact); the
+        point then rides along with the object.
 
-        ``S: (5, B, K, T+1)`` fields-first states, ``goal: (B, 1, 3) -> (B, K)``."""
+        ``S: (5, B, K, T+1)`` fields-first states, ``goal: (B, 1, 3)``, ``point: (B, 1, 2)`` m -> ``(B, K)``."""
         o0 = S[:3, :, :1, 0].movedim(0, -1)  # the same for every sample: (B, 1, 3)
         e = goal[..., :2] - o0[..., :2]
         dist = e.norm(dim=-1, keepdim=True)
         e = e / dist.clamp_min(1e-9)
         th = o0[..., 2]
-        eb = rotate2d(-e, torch.cos(th), -torch.sin(th))
-        reach = support_distance(self.model.sdf, eb, self._bound_radius) + self.model.pusher.radius
-        off = (e * reach[..., None])[..., None, :]  # (B, 1, 1, 2)
+        if point is None:
+            eb = rotate2d(-e, torch.cos(th), -torch.sin(th))
+            reach = support_distance(self.model.sdf, eb, self._bound_radius) + self.model.pusher.radius
+            off = (e * reach[..., None])[..., None, :]  # (B, 1, 1, 2)
+        else:
+            off = -rotate2d(point, torch.cos(th), torch.sin(th))[..., None, :]
         dx = S[3, ..., 1:] - S[0, ..., 1:] + off[..., 0]
         dy = S[4, ..., 1:] - S[1, ..., 1:] + off[..., 1]
         d = (dx * dx + dy * dy).sqrt().mean(-1)

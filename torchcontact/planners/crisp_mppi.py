@@ -142,6 +142,7 @@ class CRISPReference:
     def update(self, state: torch.Tensor, goal: torch.Tensor, dt_control: float):
         """Re-plan the problems that need it. ``state (B, 5)``, ``goal (B, 3)``."""
         cfg = self.cfg
+        self._dt_control = float(dt_control)
         st = state.detach().double().cpu()
         t_now = (self.age.double() * dt_control)[:, None]
         ref_now, _, _ = self._at(t_now.clamp_max(cfg.horizon * cfg.dt))
@@ -222,6 +223,12 @@ class CRISPReference:
         self.obj[idx], self.contact[idx], self.active[idx], self.u[idx] = obj, q, active, u
         self.contact_body[idx] = q_body
 
+    def current_contact_body(self) -> torch.Tensor:
+        """``(B, 2)`` the plan's contact now (the pusher's centre, object frame, m)."""
+        N = self.contact_body.shape[1]
+        k = (self.age.double() * self._dt_control / self.cfg.dt).floor().long().clamp(0, N - 1)
+        return self.contact_body[torch.arange(self.B), k]
+
     def window(self, T: int, dt_control: float, dtype, device):
         """The reference over the MPPI horizon: times age*dt + k*dt, k = 1..T."""
         t = (self.age.double()[:, None] + torch.arange(1, T + 1, dtype=torch.float64)) * dt_control
@@ -257,12 +264,21 @@ class HybridObjective:
             a = a * ctx["crisp_on"]
         terms = {k: (1 - a) * v for k, v in self.sdf_objective(states, controls, ctx).items()}
         if self.approach_mode != "always" and "approach" in terms and "crisp_on" in ctx:
-            off = ctx["crisp_on"]
-            if self.approach_mode == "until_engaged" and "crisp_engaged" in ctx:
-                off = off * ctx["crisp_engaged"]
+            on = ctx["crisp_on"]
             if self.approach_mode == "when_blocked" and "crisp_blocked" in ctx:
-                off = off * (1 - ctx["crisp_blocked"])
-            terms["approach"] = terms["approach"] * (1 - off)
+                # under a plan the term only routes the pusher round the object while it stands in the
+                # way, and towards the plan's contact (J_SDF's own pushing point is elsewhere)
+                blocked = ctx["crisp_blocked"]
+                routed = terms["approach"] * 0.0
+                if "crisp_contact_body" in ctx:
+                    routed = (1 - a) * self.sdf_objective.cfg.approach * self.sdf_objective._approach(
+                        states.movedim(-1, 0), ctx["goal"], ctx["crisp_contact_body"])
+                terms["approach"] = terms["approach"] * (1 - on) + routed * on * blocked
+            else:
+                off = on
+                if self.approach_mode == "until_engaged" and "crisp_engaged" in ctx:
+                    off = off * ctx["crisp_engaged"]
+                terms["approach"] = terms["approach"] * (1 - off)
         if self.cfg.alpha > 0 and "crisp_obj" in ctx:
             S = states[..., 1:, :].movedim(-1, 0)
             ref_o = ctx["crisp_obj"].movedim(-1, 0)       # (3, B, 1, T): MPPI added the sample axis

@@ -114,6 +114,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
         ctx["crisp_engaged"] = self.reference.ever_engaged.to(device=state.device, dtype=state.dtype)
         # (B,): the object between the pusher and the plan's contact now (from update())
         ctx["crisp_blocked"] = self.reference.blocked.to(device=state.device, dtype=state.dtype)
+        ctx["crisp_contact_body"] = self.reference.current_contact_body().to(device=state.device, dtype=state.dtype)
         with torch.no_grad():
             self.last = self.mppi.command(state, ctx, diagnostics=False)
         self.reference.tick()
