@@ -249,3 +249,13 @@ def test_flipup_plan_executes_upright_in_mujoco(size, sim_friction):
     a = np.asarray(run["angle"])
     at_end = a[np.searchsorted(t, 1.0 + 4.0)]
     assert at_end == pytest.approx(res.theta[-1], abs=0.1)
+
+
+def test_infeasible_relaxation_is_reported_not_planned():
+    """A finger goal inside the object at its goal pose: no graph path exists; the plan says so with
+    the solver's status and carries no trajectory."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plan = box_planner(candidates=1).plan([0, 0, 0], [-0.2, 0.0], [0.3, 0.0, 0.0], finger_goal=[0.3, 0.0])
+    assert not plan.success
+    assert "Infeasible" in plan.status and plan.states is None and plan.modes == []
