@@ -254,7 +254,6 @@ def _clarabel_relaxation(conic, src, tgt, cycle_cuts, **settings):
     cvec = np.zeros(P.n)
     for j, v in c.items():
         cvec[j] = v
-    const = sum(float(v.d) for v in (src, tgt)) * 0.0  # y fixed at 1: their d enters through yv's cost
     r, t_solve = P.solve(cvec, dict(settings))
     x = np.asarray(r.x)
     status = str(r.status)
@@ -273,6 +272,6 @@ def _clarabel_relaxation(conic, src, tgt, cycle_cuts, **settings):
             e.x.value = np.concatenate((e.tail.x.value, e.head.x.value, slack)) if e.size else None
         elif e.size:
             e.x.value = None
-    value = float(r.obj_val) + const if ok else None
+    value = float(r.obj_val) if ok else None  # constants (d) sit on yv and ye, so none are left out
     return dict(status={"Solved": "optimal", "AlmostSolved": "optimal_inaccurate"}.get(status, status),
                 value=value, solve_time=t_solve, iterations=int(r.iterations))
