@@ -110,16 +110,19 @@ class CRISPReference:
         self.contact_body = torch.zeros(B, N, 2, dtype=torch.float64)  # pusher centre in the object frame
         self.active = torch.zeros(B, N, dtype=torch.float64)
         self.u = torch.zeros(B, N, self.nlp.nu, dtype=torch.float64)  # the plans' controls, for warm starts
+        self._reset_clocks(B)
+        _, me, mi = self.solver.dims
+        self.mu_eq = np.full((B, me), self.solver.cfg.penalty)  # the plans' final CRISP penalties
+        self.mu_in = np.full((B, mi), self.solver.cfg.penalty)
+        self.plans = 0
+
+    def _reset_clocks(self, B: int):
         self.age = torch.full((B,), 10 ** 9, dtype=torch.long)  # control steps since the plan; huge: none yet
         self._engaged = torch.ones(B, dtype=torch.bool)
         # whether the pusher has reached a plan's contact while it pushes, ever in this episode
         self.ever_engaged = torch.zeros(B, dtype=torch.bool)
         self.blocked = torch.zeros(B, dtype=torch.bool)
         self.since = torch.zeros(B, dtype=torch.long)  # control steps since the plan was made
-        _, me, mi = self.solver.dims
-        self.mu_eq = np.full((B, me), self.solver.cfg.penalty)  # the plans' final CRISP penalties
-        self.mu_in = np.full((B, mi), self.solver.cfg.penalty)
-        self.plans = 0
 
     def _at(self, t: torch.Tensor, rows=slice(None)):
         """Reference of the plans ``rows`` (all by default) at plan times ``t (b, M)`` s: object

@@ -41,11 +41,7 @@ class GCSReference(CRISPReference):
         self.contact = torch.zeros(B, N, 2, dtype=torch.float64)
         self.contact_body = torch.zeros(B, N, 2, dtype=torch.float64)
         self.active = torch.zeros(B, N, dtype=torch.float64)
-        self.age = torch.full((B,), 10 ** 9, dtype=torch.long)
-        self._engaged = torch.ones(B, dtype=torch.bool)
-        self.ever_engaged = torch.zeros(B, dtype=torch.bool)
-        self.blocked = torch.zeros(B, dtype=torch.bool)
-        self.since = torch.zeros(B, dtype=torch.long)
+        self._reset_clocks(B)
         self.plans = 0
         self.failures = 0
 
