@@ -346,3 +346,130 @@ def test_approach_term_guides_the_pusher_until_it_engages():
     assert (h["approach"][1] == 0).all()
     with pytest.raises(ValueError, match="approach_under_plan"):
         HybridObjective(sdf_obj, CRISPPlanConfig(approach_under_plan="sometimes"))
+
+
+def test_crisp_mppi_asynchronous_replan_is_taken_up_after_its_delay():
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    base = ["crisp.horizon=12", "crisp.dt=0.25", "crisp.replan_min=0", "crisp.replan_every=2", "mppi.num_samples=32",
+            "mppi.iterations=1", "crisp.replan_iterations=4"]
+
+    def run(extra):
+        planner = make_planner(task, load_planner_config("crisp-mppi", base + extra))
+        planner.reset(2, [0, 1])
+        ref = planner.reference
+        x = torch.tensor([task.start_state()] * 2)
+        x[1, 1] += 0.01
+        goal = torch.tensor([task.goal] * 2)
+        plans, objs, us = [], [], []
+        for _ in range(10):
+            u = planner.act(x, goal)
+            us.append(u)
+            plans.append(ref.plans)
+            objs.append(ref.obj.clone())
+            x = planner.model.step(x, u)
+        return plans, objs, us, ref
+
+    # the first plan is solved at once; a re-plan asked at step 2 (the plan is 2 steps old) runs in the
+    # background while the old plan stays in force, and is taken up at step 2 + 3
+    plans, objs, us, ref = run(["crisp.replan_async=true", "crisp.replan_delay=3"])
+    assert plans[:6] == [2, 2, 2, 2, 2, 4]
+    for k in (3, 4):
+        assert torch.equal(objs[k], objs[2])
+    assert not torch.equal(objs[5], objs[4])
+    # taken up, it is as old as the steps since it was asked for (3): the next one is asked for at the
+    # next step (6) and taken up at 9
+    assert plans[6:] == [4, 4, 4, 6]
+    # the same run again: the same actions, however long the solves took
+    plans2, _, us2, _ = run(["crisp.replan_async=true", "crisp.replan_delay=3"])
+    assert plans2 == plans and all(torch.equal(a, b) for a, b in zip(us, us2))
+    # the synchronous loop re-plans at step 2 itself
+    plans_sync, _, _, _ = run([])
+    assert plans_sync[:3] == [2, 2, 4]
+    ref.reset(2)  # nothing pending any more
+    assert ref._pending is None
+    with pytest.raises(ValueError, match="replan_delay"):
+        make_planner(task, load_planner_config("crisp-mppi", ["crisp.replan_async=true", "crisp.replan_delay=0"]))
+    with pytest.raises(ValueError, match="replan_iterations"):
+        make_planner(task, load_planner_config("crisp-mppi", ["crisp.replan_iterations=0"]))
+
+
+def test_crisp_iteration_limit_per_solve():
+    nlp = _box_nlp(dt=0.1)
+    solver = CRISP(nlp, 6)
+    x0 = torch.zeros(2, 3, dtype=D64)
+    goal = torch.tensor([[0.3, 0.0, 0.0], [0.2, 0.1, 0.3]], dtype=D64)
+    res = solver.solve(x0, {"goal": goal}, max_iterations=2)
+    assert res.iterations == [2] * len(res.iterations) and set(res.status) == {"iteration_limit"}
+    with pytest.raises(ValueError, match="max_iterations"):
+        solver.solve(x0, {"goal": goal}, max_iterations=0)
+
+
+def _clearance(states, obj_sdf, obs_sdf, obs_pose, n=128):
+    """Smallest distance (m) from the object's boundary at every knot to an obstacle, densely sampled."""
+    pts = obj_sdf.boundary_points(n).double()
+    c, s = torch.cos(states[..., 2]), torch.sin(states[..., 2])
+    wx = states[..., None, 0] + c[..., None] * pts[:, 0] - s[..., None] * pts[:, 1]
+    wy = states[..., None, 1] + s[..., None] * pts[:, 0] + c[..., None] * pts[:, 1]
+    loc = torch.stack((wx - obs_pose[0], wy - obs_pose[1]), -1)
+    return float(obs_sdf(loc).min())
+
+
+def test_crisp_plan_keeps_clear_of_obstacles():
+    from torchcontact.sdf import Box2D
+
+    ls = LimitSurface(mass=0.5, friction=0.5, radius=0.07, c=0.6)
+    obj, obs = Box2D((0.1, 0.1)), Circle(0.03)
+    pose = torch.tensor([[[0.15, 0.065, 0.0]]], dtype=D64)
+    goal = torch.tensor([[0.3, 0.0, 0.0]], dtype=D64)
+    x0 = torch.zeros(1, 3, dtype=D64)
+
+    def plan(with_obstacle):
+        nlp = PushBoxNLP((0.1, 0.1), ls, 0.1, max_force=0.5 * ls.f_max, rotation="limit_surface")
+        params = {"goal": goal}
+        if with_obstacle:
+            nlp.set_obstacles(obj, [obs], margin=0.01)
+            params["obstacles"] = pose[0][None]
+        res = CRISP(nlp, 15).solve(x0, params, z0=nlp.initial_guess(goal, 15))
+        return nlp, res
+
+    nlp, res = plan(True)
+    assert nlp.n_ineq == 22 + 16  # 18 contact rows, 4 force bounds; 8 object points against the circle, 8 circle points against the box
+    # the rows: the clearance minus the margin, negative for a pose that overlaps the obstacle
+    s = torch.zeros(1, 1, 9 + 3, dtype=D64)
+    s[..., 9:] = torch.tensor([0.15, 0.0, 0.0])  # the box straight under the circle: 1.5 cm overlap
+    rows = nlp.inequalities(s, {"obstacles": pose})[..., 22:]
+    assert float(rows.min()) == pytest.approx(-0.015 - 0.01, abs=2e-3)
+    with pytest.raises(ValueError, match="obstacles"):
+        nlp.inequalities(s, {})
+    # the planned box keeps (about) the margin at every knot, where the plan without it runs through
+    assert res.max_violation[0] < 1e-3
+    assert _clearance(res.states[0], obj, obs, pose[0, 0]) > 0.01 - 3e-3
+    _, free = plan(False)
+    assert _clearance(free.states[0], obj, obs, pose[0, 0]) < 0.0
+
+
+def test_obstacle_rows_jacobian_matches_finite_differences():
+    from torchcontact.sdf import Box2D
+
+    nlp = SDFPushNLP(Circle(0.05), LimitSurface(0.5, 0.5, 0.05), 0.1)
+    nlp.set_obstacles(Circle(0.05), [Box2D((0.06, 0.04)), Circle(0.03)], margin=0.01)
+    N = 3
+    pat = SparsePattern(N, nlp.nx, nlp.nu, nlp.n_ineq)
+    g = torch.Generator().manual_seed(1)
+    z = torch.rand(1, pat.n, generator=g, dtype=D64) * 0.1
+    x0 = torch.tensor([[0.0, 0.0, 0.1]], dtype=D64)
+    params = {"goal": torch.tensor([[0.3, 0.0, 0.0]], dtype=D64),
+              "obstacles": torch.tensor([[[0.12, 0.05, 0.4], [0.1, -0.09, 0.0]]], dtype=D64)}
+    ev = evaluate(nlp, z, x0, params, derivatives=True)
+    Ain = SparsePattern.assemble(pat.inq, ev.jac_in[0]).toarray()
+    fd = np.zeros_like(Ain)
+    for j in range(pat.n):
+        dz = torch.zeros_like(z)
+        dz[0, j] = 1e-6
+        a, b = (evaluate(nlp, z + s * dz, x0, params, derivatives=False) for s in (1, -1))
+        fd[:, j] = (a.c_in[0] - b.c_in[0]) / 2e-6
+    assert nlp.n_ineq == 3 + 2 * 8 + 2 * 8
+    assert np.allclose(Ain, fd, atol=1e-5)

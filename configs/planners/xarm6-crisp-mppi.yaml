@@ -1,7 +1,7 @@
 # CRISP-guided MPPI for the xArm6: the hybrid reward around a CRISP plan of the cube and the tip.
 name: crisp-mppi
 mppi:
-  num_samples: 256     # 19/20 in MuJoCo; at 128 (real time) 14/20, near misses (BENCHMARKS.md)
+  num_samples: 256     # 20/20 in MuJoCo; at 128 14/20 (near misses); real time with compile: true (BENCHMARKS.md)
   horizon: 20
   temperature: 0.1
   noise_sigma: 0.4      # rad/s per joint
@@ -20,6 +20,12 @@ crisp:
   replan_angle: 0.25
   replan_min: 10
   replan_every: 40
+  # a re-plan: at most 5 SQP iterations from the previous plan, solved beside the loop and taken up
+  # 10 control steps after it was asked for (20/20 in MuJoCo; blocking re-plans of 5 iterations
+  # 19/20, of CRISP's own limit 19/20 with 0.5-6 s stalls: BENCHMARKS.md)
+  replan_iterations: 5
+  replan_async: true
+  replan_delay: 10
   alpha: 0.5
   handover_distance: 0.03  # m and rad from the goal: J_SDF alone finishes the push
   handover_angle: 0.3

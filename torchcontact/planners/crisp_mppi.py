@@ -11,6 +11,7 @@ a point pusher the inverse kinematics is the identity), the seed's baseline.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +34,16 @@ class CRISPPlanConfig:
     replan_angle: float = 0.25      # rad
     replan_every: int = 40          # control steps: a plan older than this is redone
     replan_min: int = 10            # control steps: never re-plan more often (CRISP runs at a lower rate)
+    # A re-plan solved in a background thread while MPPI keeps following the current plan, so the
+    # loop does not stall for the solve (0.5-5 s). The new plan is taken up exactly ``replan_delay``
+    # control steps after it was asked for (the loop waits then if it is not done): the closed loop
+    # does not depend on how fast the machine is. A first plan is always solved at once.
+    replan_async: bool = False
+    replan_delay: int = 10          # control steps
+    # SQP iterations a re-plan may take (None: CRISP's own limit). A re-plan starts next to a solution
+    # (the previous plan and its penalties); what it adds after a few iterations is precision MPPI
+    # does not need, and a closed loop at 20 Hz cannot wait seconds for it.
+    replan_iterations: int | None = None
     engage_distance: float = 0.02   # m: the plan's clock waits until the pusher is this close to its contact
     alpha: float = 0.5              # J = alpha J_CRISP + (1 - alpha) J_SDF
     # near the goal the plan has nothing left to add and its own residual (a local optimum, a force
@@ -50,6 +61,9 @@ class CRISPPlanConfig:
     contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
     orientation_scale: float = 0.1  # m per rad
     max_faces: int = 8              # polygons with more faces use the SDF-normal model
+    # the planned object keeps this clear of the task's obstacles at every knot (m); without it CRISP
+    # plans straight through them and J_CRISP pulls the object into them. None: obstacles left to J_SDF
+    obstacle_margin: float | None = 0.01
     contact_margin: float | None = None  # m, inset of face contacts from corners; None: the pusher's radius
     crisp: dict = field(default_factory=dict)
 
@@ -82,13 +96,17 @@ def object_nlp(task, cfg: CRISPPlanConfig):
     margin = task.robot.radius if cfg.contact_margin is None else float(cfg.contact_margin)
     if task.tolerance.orientation >= math.pi:  # orientation is not part of the goal (a disk, say)
         kw["w_goal_theta"] = 0.0
-    if o.shape == "box":
-        return PushBoxNLP(o.size, ls, cfg.dt, contact_margin=min(margin, 0.25 * min(o.size)), **kw)
     poly = o.polygon()
-    if poly is not None and len(poly) <= cfg.max_faces:
+    if o.shape == "box":
+        nlp = PushBoxNLP(o.size, ls, cfg.dt, contact_margin=min(margin, 0.25 * min(o.size)), **kw)
+    elif poly is not None and len(poly) <= cfg.max_faces:
         shortest = float(np.linalg.norm(np.roll(poly, -1, 0) - np.asarray(poly), axis=1).min())
-        return PolygonFaceNLP(poly, ls, cfg.dt, contact_margin=min(margin, 0.25 * shortest), **kw)
-    return SDFPushNLP(o.sdf(), ls, cfg.dt, **kw)
+        nlp = PolygonFaceNLP(poly, ls, cfg.dt, contact_margin=min(margin, 0.25 * shortest), **kw)
+    else:
+        nlp = SDFPushNLP(o.sdf(), ls, cfg.dt, **kw)
+    if task.obstacles and cfg.obstacle_margin is not None:
+        nlp.set_obstacles(o.sdf(), [ob.sdf() for ob in task.obstacles], cfg.obstacle_margin)
+    return nlp
 
 
 class CRISPReference:
@@ -97,12 +115,21 @@ class CRISPReference:
     def __init__(self, task, cfg: CRISPPlanConfig, model):
         self.cfg, self.model = cfg, model
         self.nlp = object_nlp(task, cfg)
+        self.obstacle_poses = torch.tensor([ob.pose for ob in task.obstacles] if self.nlp.obstacles else [],
+                                           dtype=torch.float64).reshape(-1, 3)
         self.solver = CRISP(self.nlp, cfg.horizon, from_dict(CRISPConfig, dict(cfg.crisp), "planner", "crisp.crisp"))
         self.B = 0
         self.plans = 0
         self.last_status: list[str] = []
+        self._pending = None  # (future, idx, adopt context, control steps since asked)
+        self._executor = None
+        if cfg.replan_async and cfg.replan_delay < 1:
+            raise ValueError(f"crisp.replan_delay must be >= 1 control step, got {cfg.replan_delay}")
+        if cfg.replan_iterations is not None and cfg.replan_iterations < 1:
+            raise ValueError(f"crisp.replan_iterations must be >= 1 or null, got {cfg.replan_iterations}")
 
     def reset(self, B: int):
+        self._drop_pending()
         self.B = B
         N = self.cfg.horizon
         self.obj = torch.zeros(B, N + 1, 3, dtype=torch.float64)
@@ -123,6 +150,9 @@ class CRISPReference:
         self.ever_engaged = torch.zeros(B, dtype=torch.bool)
         self.blocked = torch.zeros(B, dtype=torch.bool)
         self.since = torch.zeros(B, dtype=torch.long)  # control steps since the plan was made
+        # engaged control steps since an asynchronous re-plan was asked for: the new plan's clock
+        # starts there when it is taken up (the object moved under the old plan meanwhile)
+        self.pending_age = torch.zeros(B, dtype=torch.long)
 
     def _at(self, t: torch.Tensor, rows=slice(None)):
         """Reference of the plans ``rows`` (all by default) at plan times ``t (b, M)`` s: object
@@ -152,13 +182,23 @@ class CRISPReference:
         e = st[:, :3] - ref_now[:, 0]
         drift = e[:, :2].norm(dim=-1)
         turn = wrap_angle(e[:, 2]).abs()
-        need = (self.age >= 10 ** 8) | (self.since >= cfg.replan_every) | (
+        first = self.age >= 10 ** 8
+        need = first | (self.since >= cfg.replan_every) | (
             (self.since >= cfg.replan_min) & ((drift > cfg.replan_distance) | (turn > cfg.replan_angle)))
+        if self._pending is not None:
+            need[self._pending[1]] = first[self._pending[1]]
         idx = need.nonzero().flatten().tolist()
+        if cfg.replan_async and idx:
+            later = [i for i in idx if not first[i]]
+            idx = [i for i in idx if first[i]]
+            if later and self._pending is None:
+                self._submit(later, st[later, :3], goal.detach().double().cpu()[later], t_now[later, 0])
         if idx:
             self._plan(idx, st[idx, :3], goal.detach().double().cpu()[idx], t_now[idx, 0])
             self.age[idx] = 0
             self.since[idx] = 0
+        if self._pending is not None and self._pending[3] >= cfg.replan_delay:
+            self._take_up()
         # The object-level plan does not know how long the pusher needs to reach its first contact
         # (around the object, say): its clock only runs while the pusher is engaged, i.e. near the
         # planned contact, or while the plan does not push.
@@ -189,6 +229,16 @@ class CRISPReference:
         return z0
 
     def _plan(self, idx, pose, goal, t0):
+        args, ctx = self._prepare(idx, pose, goal, t0)
+        self._adopt(idx, self._solve(args, self.age[idx] >= 10 ** 8), *ctx)
+
+    def _solve(self, args, first):
+        """CRISP on prepared ``args``; ``first (b,)`` bool: no previous plan (no iteration cap)."""
+        cap = None if bool(first.any()) else self.cfg.replan_iterations
+        return self.solver.solve(*args[:2], z0=args[2], penalties=args[3], max_iterations=cap)
+
+    def _prepare(self, idx, pose, goal, t0):
+        """The CRISP problem of a re-plan: ``(solve arguments, context for _adopt)``."""
         # solve in the object's current frame (x0 = 0), as the quasi-static model is invariant to it
         c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
         rel = rotate2d(goal[:, :2] - pose[:, :2], c, -s)
@@ -202,8 +252,49 @@ class CRISPReference:
         z0 = torch.where((first | idle)[:, None], self.nlp.initial_guess(g_rel, self.cfg.horizon), z0)
         # a re-plan starts from the penalties its previous plan ended with (reset() holds the base
         # penalty for a first plan): the penalty rounds that made that plan feasible are not repeated
-        pen = (self.mu_eq[idx], self.mu_in[idx])
-        res = self.solver.solve(torch.zeros(len(idx), 3, dtype=torch.float64), {"goal": g_rel}, z0=z0, penalties=pen)
+        pen = (self.mu_eq[idx].copy(), self.mu_in[idx].copy())
+        params = {"goal": g_rel}
+        if len(self.obstacle_poses):  # the obstacles in each plan's frame
+            o = self.obstacle_poses[None]
+            rel_o = rotate2d(o[..., :2] - pose[:, None, :2], c[:, None], -s[:, None])
+            params["obstacles"] = torch.cat((rel_o, wrap_angle(o[..., 2:] - pose[:, None, 2:])), -1)
+        return (torch.zeros(len(idx), 3, dtype=torch.float64), params, z0, pen), (pose, c, s)
+
+    def _submit(self, idx, pose, goal, t0):
+        from concurrent.futures import ThreadPoolExecutor
+
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="crisp-replan")
+        args, ctx = self._prepare(idx, pose, goal, t0)
+        # the control thread's compiled MPPI step takes the interpreter lock a few times per call and
+        # would wait up to the default 5 ms switch interval each time while CRISP's Python runs
+        self._switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch, 5e-4))
+        fut = self._executor.submit(self._solve, args, torch.zeros(len(idx), dtype=torch.bool))
+        self._pending = [fut, idx, ctx, 0]
+        self.pending_age[idx] = 0
+
+    def _take_up(self):
+        """Adopt the asynchronous re-plan (waiting for it if it is still running)."""
+        fut, idx, ctx, waited = self._pending
+        self._pending = None
+        try:
+            res = fut.result()
+        finally:
+            sys.setswitchinterval(self._switch)
+        self._adopt(idx, res, *ctx)
+        self.age[idx] = self.pending_age[idx]
+        self.since[idx] = waited
+
+    def _drop_pending(self):
+        if self._pending is not None:
+            try:
+                self._pending[0].result()  # let the thread finish before the arrays change shape
+            finally:
+                self._pending = None
+                sys.setswitchinterval(self._switch)
+
+    def _adopt(self, idx, res, pose, c, s):
         self.mu_eq[idx], self.mu_in[idx] = res.penalties
         self.plans += len(idx)
         self.last_status = res.status
@@ -243,8 +334,12 @@ class CRISPReference:
         """Advance the clocks of the engaged plans by one control step. ``engaged (B,)`` bool, if given,
         replaces :meth:`update`'s own test (crisp-ik's tracker knows where the pusher is in the
         object's current frame)."""
-        self.age += (self._engaged if engaged is None else engaged).long()
+        step = (self._engaged if engaged is None else engaged).long()
+        self.age += step
         self.since += 1
+        if self._pending is not None:
+            self._pending[3] += 1
+            self.pending_age += step
 
 
 class HybridObjective:

@@ -33,6 +33,10 @@ class GCSReference(CRISPReference):
         self.plans = 0
         self.last_status: list[str] = []
         self.failures = 0
+        self._pending = self._executor = None
+        if cfg.replan_async:
+            raise ValueError("crisp.replan_async is not supported by gcs-mppi (GCS re-plans one problem at a "
+                             "time, in the loop)")
 
     def reset(self, B: int):
         self.B = B

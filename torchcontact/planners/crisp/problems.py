@@ -43,6 +43,69 @@ class _PlanarPushNLP(TrajectoryNLP):
         self.max_force = None if max_force is None else float(max_force)
         self.w_goal, self.w_force = float(w_goal), float(w_force)
         self.w_theta = float(w_goal if w_goal_theta is None else w_goal_theta)
+        self.obstacles: list[SDF] = []
+
+    # --- obstacles ------------------------------------------------------------------------------
+    def set_obstacles(self, object_sdf: SDF, obstacles, margin: float = 0.01, samples: int = 8):
+        """Keep the object ``margin`` m clear of static obstacles (2D SDFs in their own frames) at every
+        knot. Their poses come per problem as ``params["obstacles"] (B, n_obs, 3)`` in the plan's
+        frame. Rows per knot: ``samples`` points on the object's boundary against each obstacle's SDF,
+        and ``samples`` points on each obstacle's boundary against the object's SDF (so neither a
+        corner of the object nor one of an obstacle gets inside the other)."""
+        obstacles = list(obstacles)
+        if any(o.dim != 2 for o in obstacles) or object_sdf.dim != 2:
+            raise ValueError("set_obstacles needs 2D SDFs for the object and every obstacle")
+        if margin < 0:
+            raise ValueError(f"obstacle margin must be >= 0 m, got {margin!r}")
+        base = self.n_ineq - self._n_obstacle_rows()
+        self.obstacles, self.obstacle_margin = obstacles, float(margin)
+        self._object_sdf = object_sdf
+        self._object_points = object_sdf.boundary_points(samples).to(torch.float64)
+        self._obstacle_points = [o.boundary_points(samples).to(torch.float64) for o in obstacles]
+        self.n_ineq = base + self._n_obstacle_rows()
+        if self.names_ineq:
+            self.names_ineq = tuple(self.names_ineq[:base]) + tuple(
+                [f"clear_object_{j + 1}_{i + 1}" for j in range(len(obstacles)) for i in range(len(self._object_points))]
+                + [f"clear_obstacle_{j + 1}_{i + 1}" for j, q in enumerate(self._obstacle_points) for i in range(len(q))])
+        return self
+
+    def _n_obstacle_rows(self) -> int:
+        if not self.obstacles:
+            return 0
+        return len(self.obstacles) * len(self._object_points) + sum(len(q) for q in self._obstacle_points)
+
+    def inequalities(self, s, params):
+        out = self._contact_inequalities(s, params)
+        if not self.obstacles:
+            return out
+        if "obstacles" not in params:
+            raise ValueError("this problem has obstacles: params needs 'obstacles' (B, n_obs, 3), their poses "
+                             "in the plan's frame")
+        _, _, x = self.split(s)                       # the knot after the step: (..., 3)
+        pose = params["obstacles"].to(x)              # (..., n_obs, 3), broadcast over the steps
+        if pose.shape[-2] != len(self.obstacles):
+            raise ValueError(f"params['obstacles'] must hold {len(self.obstacles)} poses, got {pose.shape[-2]}")
+        c, sn = torch.cos(x[..., 2]), torch.sin(x[..., 2])
+        p = self._object_points.to(x)                 # (P, 2) object frame
+        wx = x[..., None, 0] + c[..., None] * p[:, 0] - sn[..., None] * p[:, 1]  # (..., P) world
+        wy = x[..., None, 1] + sn[..., None] * p[:, 0] + c[..., None] * p[:, 1]
+        rows = []
+        for j, obs in enumerate(self.obstacles):
+            o = pose[..., j, :]
+            co, so = torch.cos(o[..., 2])[..., None], torch.sin(o[..., 2])[..., None]
+            dx, dy = wx - o[..., 0, None], wy - o[..., 1, None]
+            local = torch.stack((co * dx + so * dy, -so * dx + co * dy), dim=-1)
+            rows.append(obs(local) - self.obstacle_margin)
+        for j, q in enumerate(self._obstacle_points):
+            o = pose[..., j, :]
+            q = q.to(x)
+            co, so = torch.cos(o[..., 2])[..., None], torch.sin(o[..., 2])[..., None]
+            qx = o[..., 0, None] + co * q[:, 0] - so * q[:, 1]
+            qy = o[..., 1, None] + so * q[:, 0] + co * q[:, 1]
+            dx, dy = qx - x[..., None, 0], qy - x[..., None, 1]
+            body = torch.stack((c[..., None] * dx + sn[..., None] * dy, -sn[..., None] * dx + c[..., None] * dy), dim=-1)
+            rows.append(self._object_sdf(body) - self.obstacle_margin)
+        return torch.cat([out] + rows, dim=-1)
 
     def forces(self, u):
         """``u: (..., nu) -> body force (..., 2) N, torque (...) N m, force magnitudes (..., k)``."""
@@ -123,7 +186,7 @@ class PushBoxNLP(_PlanarPushNLP):
         u[torch.arange(len(face)), 2 + face] = self.sign.to(direction)[face] * self._seed_force()
         return u
 
-    def inequalities(self, s, params):
+    def _contact_inequalities(self, s, params):
         _, u, _ = self.split(s)
         cx, cy = u[..., 0], u[..., 1]
         mag = u[..., 2:] * self.sign.to(u)  # >= 0 when pushing
@@ -177,7 +240,7 @@ class PolygonFaceNLP(_PlanarPushNLP):
         fb = -(lam[..., :, None] * self.n_out.to(u)).sum(-2)
         return fb, c[..., 0] * fb[..., 1] - c[..., 1] * fb[..., 0], lam
 
-    def inequalities(self, s, params):
+    def _contact_inequalities(self, s, params):
         _, u, _ = self.split(s)
         c, lam = u[..., None, :2], u[..., 2:]
         rel = c - self.a0.to(u)
@@ -226,7 +289,7 @@ class SDFPushNLP(_PlanarPushNLP):
         fb = -n * lam
         return fb, c[..., 0] * fb[..., 1] - c[..., 1] * fb[..., 0], lam
 
-    def inequalities(self, s, params):
+    def _contact_inequalities(self, s, params):
         _, u, _ = self.split(s)
         d, _ = self._phi(u[..., :2])
         lam = u[..., 2]

@@ -150,14 +150,18 @@ class CRISP:
 
     # --- main loop ------------------------------------------------------------------------------
     def solve(self, x0: torch.Tensor, params: dict | None = None, z0: torch.Tensor | None = None,
-              progress: bool = False, penalties=None) -> CRISPResult:
+              progress: bool = False, penalties=None, max_iterations: int | None = None) -> CRISPResult:
         """``x0: (B, nx)``; ``z0: (B, n)`` initial guess (default all zeros, as in the paper);
         ``penalties``: ``(mu_eq (B, N nx), mu_in (B, N m))`` to start from (a previous result's
-        ``penalties`` when re-solving a similar problem), default ``penalty`` everywhere."""
+        ``penalties`` when re-solving a similar problem), default ``penalty`` everywhere;
+        ``max_iterations``: this solve's iteration limit instead of the config's."""
         from tqdm import tqdm
 
         cfg, nlp = self.cfg, self.nlp
         n, me, mi = self.dims
+        max_it = cfg.max_iterations if max_iterations is None else int(max_iterations)
+        if max_it < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
         x0 = torch.as_tensor(x0, dtype=torch.float64)
         if x0.dim() != 2 or x0.shape[1] != nlp.nx:
             raise ValueError(f"x0 must have shape (B, {nlp.nx}), got {tuple(x0.shape)}")
@@ -199,8 +203,8 @@ class CRISP:
         ev = evaluate(nlp, z, x0, params, derivatives=True)
         cur = dict(cost=ev.cost.copy(), c_eq=ev.c_eq.copy(), c_in=ev.c_in.copy(), grad=ev.grad.copy(),
                    jac_eq=ev.jac_eq.copy(), jac_in=ev.jac_in.copy(), hess=ev.hess.copy())
-        bar = tqdm(total=cfg.max_iterations, desc="crisp", disable=not progress)
-        for _ in range(cfg.max_iterations):
+        bar = tqdm(total=max_it, desc="crisp", disable=not progress)
+        for _ in range(max_it):
             act = [i for i in range(B) if status[i] == RUNNING]
             if not act:
                 break
@@ -270,7 +274,7 @@ class CRISP:
                 if ok[i]:
                     small = small or np.abs(steps[i]).max() < cfg.min_relative_step * max(1.0, float(z[i].abs().max()))
                 if not small:
-                    if iters[i] >= cfg.max_iterations:
+                    if iters[i] >= max_it:
                         status[i], t_done[i] = ITERATION_LIMIT, time.perf_counter() - t_start
                     continue
                 viol = _violation(cur["c_eq"][i:i + 1], cur["c_in"][i:i + 1])[0]
