@@ -473,3 +473,46 @@ def test_obstacle_rows_jacobian_matches_finite_differences():
         fd[:, j] = (a.c_in[0] - b.c_in[0]) / 2e-6
     assert nlp.n_ineq == 3 + 2 * 8 + 2 * 8
     assert np.allclose(Ain, fd, atol=1e-5)
+
+
+def test_crisp_reference_places_a_cube_pusher_by_its_reach():
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.geometry import rotate2d
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_cube_with_cube.yaml")
+    p = make_planner(task, load_planner_config("crisp-mppi", ["crisp.horizon=10", "crisp.dt=0.2", "mppi.num_samples=16",
+                                                             "mppi.iterations=1"]))
+    p.reset(1)
+    x = torch.tensor([[0.0, 0.0, 0.3, -0.1, 0.0]])
+    ref = p.reference
+    ref.update(x, torch.tensor([task.goal]), task.dt)
+    act = ref.active[0] > 0
+    assert act.any()
+    # the planned centre of the (unturning) cube pusher sits its support off the face, not its disks' radius
+    th = ref.obj[0, :-1, 2]
+    phi, n = p.model.sdf.distance_and_normal(ref.contact_body[0])
+    reach = p.model.pusher.support(-rotate2d(n, torch.cos(th), torch.sin(th)))
+    assert (phi[act] - reach[act]).abs().max() < 3e-3 and float(reach[act].min()) >= 0.02 - 1e-9
+    # the way to the planned contact passes 1.1 cm off a corner of the object: blocked for the cube
+    # (half its reach: 1.2 cm), clear for a disk of the cube's disks' radius (0.5 cm)
+    from torchcontact.dynamics import Pusher
+
+    away = torch.tensor([-0.04, -0.04], dtype=torch.float64) - 0.011 / math.sqrt(2.0)
+    along = torch.tensor([1.0, -1.0], dtype=torch.float64) / math.sqrt(2.0)
+    ref.obj.zero_()
+    ref.contact_body[0] = away + 0.05 * along
+    ref.active.fill_(1.0)
+    ref.age.zero_()
+    ref.since.zero_()
+    y = torch.zeros(1, 5)
+    y[0, 3:5] = (away - 0.05 * along).float()
+    ref.update(y, torch.tensor([task.goal]), task.dt)
+    assert bool(ref.blocked[0])
+    cube = p.model.pusher
+    try:
+        p.model.pusher = Pusher.disk(cube.radius)
+        ref.update(y, torch.tensor([task.goal]), task.dt)
+        assert not bool(ref.blocked[0])
+    finally:
+        p.model.pusher = cube

@@ -197,3 +197,15 @@ def test_bad_input():
     with pytest.raises(ValueError, match="2D SDF"):
         from torchcontact.sdf import Sphere
         PlanarPushing(Sphere(0.1), LS, Pusher.disk(0.01))
+
+
+def test_pusher_support_reaches_farther_towards_a_cube_corner():
+    from torchcontact.dynamics.pushing import Pusher
+
+    d = torch.tensor([[1.0, 0.0], [0.0, -1.0], [math.sqrt(0.5), math.sqrt(0.5)]], dtype=torch.float64)
+    assert torch.allclose(Pusher.disk(0.015).support(d), torch.full((3,), 0.015, dtype=torch.float64))
+    cube = Pusher.cube(0.02)
+    s = cube.support(d)
+    # a face's centre is half a side out; towards the corner the outer disks reach r + |offset| = 0.0241
+    assert torch.allclose(s[:2], torch.full((2,), 0.02, dtype=torch.float64))
+    assert abs(float(s[2]) - (0.01 + 0.01 * math.sqrt(2))) < 1e-12

@@ -68,6 +68,12 @@ class Pusher:
                 pts.add((round(p[0], 12), round(p[1], 12)))
         return Pusher(rho, tuple(sorted(pts)), "cube", h)
 
+    def support(self, direction: torch.Tensor) -> torch.Tensor:
+        """How far the pusher reaches from its centre along unit world ``direction (..., 2)`` -> ``(...)`` m
+        (its radius for a disk; for a cube, more towards a corner than towards a face)."""
+        o = torch.as_tensor(self.offsets, dtype=direction.dtype, device=direction.device)  # (J, 2)
+        return (direction @ o.T).amax(-1) + self.radius
+
 
 class PlanarPushing:
     """Quasi-static pusher-slider dynamics; see the module docstring for state and control."""

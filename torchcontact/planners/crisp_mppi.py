@@ -20,6 +20,7 @@ import torch
 from ..config import from_dict
 from ..dynamics.limit_surface import LimitSurface
 from ..geometry import body_to_world2d, rotate2d, world_to_body2d, wrap_angle
+from .contact_tracking import pusher_reach
 from .crisp import CRISP, CRISPConfig, PolygonFaceNLP, PushBoxNLP, SDFPushNLP
 
 
@@ -210,7 +211,8 @@ class CRISPReference:
         # the object stands between the pusher and the planned contact: the straight way is blocked
         seg = st[:, None, 3:5] + torch.linspace(0, 1, 9, dtype=st.dtype)[None, :, None] * (q[:, :1] - st[:, None, 3:5])
         body = world_to_body2d(seg, st[:, None, :3])
-        clear = self.model.sdf(body.to(torch.float64)) > self.model.pusher.radius * 0.5
+        # (half the pusher's reach: its radius for a disk; a cube's corners reach farther)
+        clear = self.model.sdf(body.to(torch.float64)) > 0.5 * pusher_reach(self.model.pusher)
         self.blocked = ~clear.all(dim=-1) & (act[:, 0] > 0)
 
     def _warm_start(self, idx, first, pose, c, s, t0):
@@ -304,9 +306,11 @@ class CRISPReference:
         u = res.controls
         cb = u[..., :2]
         _, n_out = self.model.sdf.distance_and_normal(cb.to(torch.float64))
-        r = self.model.pusher.radius
-        q_body = cb + r * n_out  # the pusher's centre touching the surface at c
         th = obj[:, :-1, 2]
+        # the pusher's centre touching the surface at c: its reach towards the object (the pusher does
+        # not turn, so a cube reaches farther towards a face it meets at an angle)
+        reach = self.model.pusher.support(-rotate2d(n_out, torch.cos(th), torch.sin(th)))
+        q_body = cb + reach[..., None] * n_out
         q = rotate2d(q_body, torch.cos(th), torch.sin(th)) + obj[:, :-1, :2]
         mag = self.nlp.forces(u)[2].abs().sum(-1)
         # a push: a force worth the name (1 % of the bound, or of the plan's largest) at a point on the
