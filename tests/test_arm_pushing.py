@@ -173,3 +173,27 @@ def test_resolved_rate_follows_tip_commands_and_stops_at_limits(task):
     qd = rr.joint_velocities(at_limit, cmd)
     assert float(qd[0, 2]) == 0.0 and rr.limit_stops == 1
     assert ((at_limit + task.dt * qd) <= kin.upper + 1e-12).all()
+
+
+def test_realtime_arm_config_is_the_crisp_mppi_config_compiled():
+    from torchcontact.planners.factory import load_planner_config
+
+    base = load_planner_config("configs/planners/xarm6-crisp-mppi.yaml")
+    rt = load_planner_config("configs/planners/xarm6-crisp-mppi-realtime.yaml")
+    assert rt.mppi.pop("compile") is True and "compile" not in base.mppi
+    assert rt.mppi == base.mppi and rt.crisp == base.crisp and rt.costs == base.costs and rt.name == base.name
+    assert rt.crisp["replan_async"] and rt.crisp["replan_iterations"] == 5
+
+
+def test_planner_config_extends_is_checked(tmp_path):
+    from torchcontact.config import ConfigError
+    from torchcontact.planners.factory import load_planner_config
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("extends: missing.yaml\nmppi: {compile: true}\n")
+    with pytest.raises(ConfigError, match="missing.yaml"):
+        load_planner_config(str(bad))
+    loop = tmp_path / "loop.yaml"
+    loop.write_text("extends: loop.yaml\n")
+    with pytest.raises(ConfigError, match="deep"):
+        load_planner_config(str(loop))

@@ -196,15 +196,34 @@ def load_planner_config(name_or_path: str = "mppi", overrides=()) -> PlannerConf
         elif not p.is_file():
             raise ConfigError(f"unknown planner '{name_or_path}': no {p}; expected one of {sorted(PLANNERS)} or a path")
         else:
-            data = load_yaml(p)
+            data = _extended(load_yaml(p), p)
     else:
-        data = load_yaml(p)
+        data = _extended(load_yaml(p), p)
     ov = [_route(o.split("planner.", 1)[1] if o.startswith("planner.") else o) for o in overrides]
     data = apply_overrides(data, ov, "--set")
     cfg = from_dict(PlannerConfig, data, str(p))
     if cfg.name not in PLANNERS:
         raise ConfigError(f"{p}: unknown planner name '{cfg.name}'; expected one of {sorted(PLANNERS)}")
     return cfg
+
+
+def _extended(data: dict, path: Path, depth: int = 0) -> dict:
+    """``extends: OTHER.yaml`` (relative to the file): OTHER's fields, with this file's on top (nested
+    sections merged key by key)."""
+    base = data.pop("extends", None) if isinstance(data, dict) else None
+    if base is None:
+        return data
+    if depth > 8:
+        raise ConfigError(f"{path}: 'extends' nests more than 8 files deep (a cycle?)")
+    bp = path.parent / str(base)
+    if not bp.is_file():
+        raise ConfigError(f"{path}: extends '{base}', but {bp} is not a file")
+
+    def merge(a, b):
+        return {**a, **{k: merge(a[k], v) if isinstance(v, dict) and isinstance(a.get(k), dict) else v
+                        for k, v in b.items()}}
+
+    return merge(_extended(load_yaml(bp), bp, depth + 1), data)
 
 
 def _route(item: str) -> str:
