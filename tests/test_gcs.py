@@ -259,3 +259,11 @@ def test_infeasible_relaxation_is_reported_not_planned():
         plan = box_planner(candidates=1).plan([0, 0, 0], [-0.2, 0.0], [0.3, 0.0, 0.0], finger_goal=[0.3, 0.0])
     assert not plan.success
     assert "Infeasible" in plan.status and plan.states is None and plan.modes == []
+
+
+def test_gcs_mppi_refuses_asynchronous_replans():
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    with pytest.raises(ValueError, match="replan_async"):
+        make_planner(load_task("configs/tasks/push_box.yaml"), load_planner_config("gcs-mppi", ["crisp.replan_async=true"]))

@@ -110,6 +110,17 @@ def object_nlp(task, cfg: CRISPPlanConfig):
     return nlp
 
 
+@dataclass
+class _PendingPlan:
+    """An asynchronous re-plan: its solve, the problems it is for, what adopting it needs, and the
+    control steps since it was asked for."""
+
+    future: object
+    idx: list
+    context: tuple
+    waited: int = 0
+
+
 class CRISPReference:
     """Batched CRISP plans in the world frame, re-planned per problem when needed."""
 
@@ -122,7 +133,7 @@ class CRISPReference:
         self.B = 0
         self.plans = 0
         self.last_status: list[str] = []
-        self._pending = None  # (future, idx, adopt context, control steps since asked)
+        self._pending: _PendingPlan | None = None
         self._executor = None
         if cfg.replan_async and cfg.replan_delay < 1:
             raise ValueError(f"crisp.replan_delay must be >= 1 control step, got {cfg.replan_delay}")
@@ -187,7 +198,7 @@ class CRISPReference:
         need = first | (self.since >= cfg.replan_every) | (
             (self.since >= cfg.replan_min) & ((drift > cfg.replan_distance) | (turn > cfg.replan_angle)))
         if self._pending is not None:
-            need[self._pending[1]] = first[self._pending[1]]
+            need[self._pending.idx] = first[self._pending.idx]
         idx = need.nonzero().flatten().tolist()
         if cfg.replan_async and idx:
             later = [i for i in idx if not first[i]]
@@ -198,7 +209,7 @@ class CRISPReference:
             self._plan(idx, st[idx, :3], goal.detach().double().cpu()[idx], t_now[idx, 0])
             self.age[idx] = 0
             self.since[idx] = 0
-        if self._pending is not None and self._pending[3] >= cfg.replan_delay:
+        if self._pending is not None and self._pending.waited >= cfg.replan_delay:
             self._take_up()
         # The object-level plan does not know how long the pusher needs to reach its first contact
         # (around the object, say): its clock only runs while the pusher is engaged, i.e. near the
@@ -258,8 +269,8 @@ class CRISPReference:
         params = {"goal": g_rel}
         if len(self.obstacle_poses):  # the obstacles in each plan's frame
             o = self.obstacle_poses[None]
-            rel_o = rotate2d(o[..., :2] - pose[:, None, :2], c[:, None], -s[:, None])
-            params["obstacles"] = torch.cat((rel_o, wrap_angle(o[..., 2:] - pose[:, None, 2:])), -1)
+            params["obstacles"] = torch.cat((world_to_body2d(o[..., :2], pose[:, None]),
+                                             wrap_angle(o[..., 2:] - pose[:, None, 2:])), -1)
         return (torch.zeros(len(idx), 3, dtype=torch.float64), params, z0, pen), (pose, c, s)
 
     def _submit(self, idx, pose, goal, t0):
@@ -273,25 +284,24 @@ class CRISPReference:
         self._switch = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch, 5e-4))
         fut = self._executor.submit(self._solve, args, torch.zeros(len(idx), dtype=torch.bool))
-        self._pending = [fut, idx, ctx, 0]
+        self._pending = _PendingPlan(fut, idx, ctx)
         self.pending_age[idx] = 0
 
     def _take_up(self):
         """Adopt the asynchronous re-plan (waiting for it if it is still running)."""
-        fut, idx, ctx, waited = self._pending
-        self._pending = None
+        job, self._pending = self._pending, None
         try:
-            res = fut.result()
+            res = job.future.result()
         finally:
             sys.setswitchinterval(self._switch)
-        self._adopt(idx, res, *ctx)
-        self.age[idx] = self.pending_age[idx]
-        self.since[idx] = waited
+        self._adopt(job.idx, res, *job.context)
+        self.age[job.idx] = self.pending_age[job.idx]
+        self.since[job.idx] = job.waited
 
     def _drop_pending(self):
         if self._pending is not None:
             try:
-                self._pending[0].result()  # let the thread finish before the arrays change shape
+                self._pending.future.result()  # let the thread finish before the arrays change shape
             finally:
                 self._pending = None
                 sys.setswitchinterval(self._switch)
@@ -342,7 +352,7 @@ class CRISPReference:
         self.age += step
         self.since += 1
         if self._pending is not None:
-            self._pending[3] += 1
+            self._pending.waited += 1
             self.pending_age += step
 
 

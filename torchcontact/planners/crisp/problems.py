@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ...dynamics.limit_surface import LimitSurface
+from ...geometry import body_to_world2d, world_to_body2d
 from ...dynamics.object_models import ROTATIONS, _euler  # the seed's explicit-Euler object model, shared with MPPI's tools
 from ...sdf.base import SDF
 from .nlp import TrajectoryNLP
@@ -81,30 +82,16 @@ class _PlanarPushNLP(TrajectoryNLP):
         if "obstacles" not in params:
             raise ValueError("this problem has obstacles: params needs 'obstacles' (B, n_obs, 3), their poses "
                              "in the plan's frame")
-        _, _, x = self.split(s)                       # the knot after the step: (..., 3)
+        _, _, x = self.split(s)
+        xo = x[..., None, :]                          # the knot after the step, over the points: (..., 1, 3)
         pose = params["obstacles"].to(x)              # (..., n_obs, 3), broadcast over the steps
         if pose.shape[-2] != len(self.obstacles):
             raise ValueError(f"params['obstacles'] must hold {len(self.obstacles)} poses, got {pose.shape[-2]}")
-        c, sn = torch.cos(x[..., 2]), torch.sin(x[..., 2])
-        p = self._object_points.to(x)                 # (P, 2) object frame
-        wx = x[..., None, 0] + c[..., None] * p[:, 0] - sn[..., None] * p[:, 1]  # (..., P) world
-        wy = x[..., None, 1] + sn[..., None] * p[:, 0] + c[..., None] * p[:, 1]
-        rows = []
-        for j, obs in enumerate(self.obstacles):
-            o = pose[..., j, :]
-            co, so = torch.cos(o[..., 2])[..., None], torch.sin(o[..., 2])[..., None]
-            dx, dy = wx - o[..., 0, None], wy - o[..., 1, None]
-            local = torch.stack((co * dx + so * dy, -so * dx + co * dy), dim=-1)
-            rows.append(obs(local) - self.obstacle_margin)
-        for j, q in enumerate(self._obstacle_points):
-            o = pose[..., j, :]
-            q = q.to(x)
-            co, so = torch.cos(o[..., 2])[..., None], torch.sin(o[..., 2])[..., None]
-            qx = o[..., 0, None] + co * q[:, 0] - so * q[:, 1]
-            qy = o[..., 1, None] + so * q[:, 0] + co * q[:, 1]
-            dx, dy = qx - x[..., None, 0], qy - x[..., None, 1]
-            body = torch.stack((c[..., None] * dx + sn[..., None] * dy, -sn[..., None] * dx + c[..., None] * dy), dim=-1)
-            rows.append(self._object_sdf(body) - self.obstacle_margin)
+        m = self.obstacle_margin
+        world = body_to_world2d(self._object_points.to(x), xo)  # (..., P, 2)
+        rows = [obs(world_to_body2d(world, pose[..., j, None, :])) - m for j, obs in enumerate(self.obstacles)]
+        rows += [self._object_sdf(world_to_body2d(body_to_world2d(q.to(x), pose[..., j, None, :]), xo)) - m
+                 for j, q in enumerate(self._obstacle_points)]
         return torch.cat([out] + rows, dim=-1)
 
     def forces(self, u):
