@@ -140,6 +140,20 @@ def test_noise_statistics_and_independence():
     assert abs(float(((z[0] ** 4).mean())) - 3.0) < 0.15
 
 
+def test_noise_hash_with_tensor_constants_matches_python_constants_and_compiles():
+    from torchcontact.planners.noise import hash_constants, splitmix64
+
+    x = torch.tensor([0, 1, -5, 2**62, -(2**63)], dtype=torch.int64)
+    assert torch.equal(splitmix64(x), splitmix64(x, hash_constants("cpu")))
+    assert splitmix64(torch.tensor(0)).item() == -2152535657050944081  # SplitMix64(seed 0)'s first output
+    seeds, counter = torch.tensor([3, 4]), torch.tensor(7)
+    # the compiled MPPI step draws its noise inside the graph; with tensor constants inductor
+    # compiles the hash in seconds (with Python int constants it took minutes)
+    fn = torch.compile(lambda s, c, k: gaussian(s, c, (64, 3), consts=k), dynamic=False)
+    z = fn(seeds, counter, hash_constants("cpu"))
+    assert torch.allclose(z, gaussian(seeds, 7, (64, 3)), atol=1e-5)
+
+
 @pytest.mark.parametrize("kw, match", [
     (dict(noise_sigma=0.0), "noise_sigma"),
     (dict(noise_sigma=[0.1, -1.0]), "noise_sigma"),
