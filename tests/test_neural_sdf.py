@@ -84,6 +84,40 @@ def test_bad_architectures_are_refused(tmp_path):
         NeuralSDF.load(tmp_path / "new.pt")
 
 
+def test_anisotropic_box_scales_each_axis_and_extrapolates_in_metres(tmp_path):
+    m = NeuralSDF(dim=3, hidden=8, layers=1, encoding="grid", levels=2, features=2, base_resolution=4,
+                  finest_resolution=8, activation="silu", scale=0.1, axis_scale=(1.0, 1.0, 0.25))
+    # the box is 0.1 m in x and y but 0.025 m in z: past it the value grows one metre per metre
+    d = m(torch.tensor([[0.0, 0.0, 0.025], [0.0, 0.0, 0.225], [0.1, 0.0, 0.0], [0.3, 0.0, 0.0]]))
+    assert abs(float(d[1] - d[0]) - 0.2) < 1e-6 and abs(float(d[3] - d[2]) - 0.2) < 1e-6
+    m.save(tmp_path / "a.pt")
+    assert torch.equal(NeuralSDF.load(tmp_path / "a.pt").axis_scale, m.axis_scale)
+    # a checkpoint written before axis_scale existed loads as the cube it was
+    blob = torch.load(tmp_path / "a.pt", weights_only=True)
+    del blob["state_dict"]["axis_scale"]
+    torch.save(blob, tmp_path / "old.pt")
+    assert torch.equal(NeuralSDF.load(tmp_path / "old.pt").axis_scale, torch.ones(3))
+    for bad in ((1.0, 0.0, 1.0), (1.0, 2.0, 1.0), (1.0, 1.0)):
+        with pytest.raises(ValueError, match="axis_scale must have 3 entries in"):
+            NeuralSDF(dim=3, encoding="grid", axis_scale=bad)
+
+
+def test_3d_training_box_follows_a_flat_shape():
+    import trimesh
+
+    from torchcontact.sdf import Box
+
+    gt = Box([0.1, 0.1, 0.02])
+    surface = torch.tensor(trimesh.sample.sample_surface(trimesh.creation.box((0.1, 0.1, 0.02)), 2000, seed=0)[0])
+    m = train(gt, surface, steps=2, batch=256, progress=False)
+    lo, hi = (torch.tensor(b) for b in m.meta["bounds"])
+    # bounds grown by a quarter of the largest extent (0.025 m) on every side, flat like the box
+    assert torch.allclose(hi - lo, torch.tensor([0.15, 0.15, 0.07], dtype=hi.dtype), atol=1e-6)
+    assert torch.allclose(m.axis_scale, torch.tensor([1.0, 1.0, 0.07 / 0.15]), atol=1e-6)
+    m2 = train(gt, surface, steps=2, batch=256, progress=False, anisotropic=False, pad=0.5)
+    assert torch.equal(m2.axis_scale, torch.ones(3))
+
+
 def test_far_field_stays_positive():
     m = NeuralSDF(dim=2, scale=0.1)
     far = torch.tensor([[1.0, 0.0], [0.0, -3.0]])
@@ -98,10 +132,10 @@ def test_shipped_checkpoints_match_their_meshes(name, dim):
     assert m.meta["mesh_hash"] == h and m.dim == dim
     assert ckpt.stat().st_size < 1_000_000
     acc = accuracy(m, gt, surface, n=40000)
-    # the targets; in 3D the sign accuracy of the shipped checkpoints is 99.65-99.91 %
-    # (BENCHMARKS.md), so 3D is held to 99.5 % here
+    # the targets; in 3D the sign accuracy of the shipped checkpoints is 99.87-99.94 %
+    # (BENCHMARKS.md, 200,000 points), so 3D is held to 99.8 % here
     assert acc["mae_near_mm"] < 0.5 and acc["normal_error_median_deg"] < 2.0
-    assert acc["sign_accuracy"] > (0.999 if dim == 2 else 0.995)
+    assert acc["sign_accuracy"] > (0.999 if dim == 2 else 0.998)
 
 
 def test_train_sdf_and_report_cli(tmp_path):

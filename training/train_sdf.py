@@ -19,13 +19,16 @@ from torchcontact.sdf.base import SDF
 from torchcontact.sdf.neural import NeuralSDF
 
 
-def _sampler(gt: SDF, surface: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, g: torch.Generator):
+def _sampler(gt: SDF, surface: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, g: torch.Generator,
+             noise: tuple[float, ...] = (0.001, 0.005)):
     def draw(n):
         k = n // 4
         idx = torch.randint(0, len(surface), (3 * k,), generator=g)
         s = surface[idx]
-        near = torch.cat((s[:k] + 0.001 * torch.randn(k, s.shape[1], generator=g, dtype=s.dtype),
-                          s[k:2 * k] + 0.005 * torch.randn(k, s.shape[1], generator=g, dtype=s.dtype)))
+        # the near half split evenly between the noise scales (m)
+        cuts = [2 * k * i // len(noise) for i in range(len(noise) + 1)]
+        near = torch.cat([s[a:b] + sd * torch.randn(b - a, s.shape[1], generator=g, dtype=s.dtype)
+                          for sd, a, b in zip(noise, cuts[:-1], cuts[1:])])
         on = s[2 * k:]
         uni = torch.rand(n - 3 * k, s.shape[1], generator=g, dtype=s.dtype) * (hi - lo) + lo
         return near, on, uni
@@ -45,25 +48,41 @@ def default_arch(dim: int) -> dict:
 
 
 DEFAULT_STEPS = {2: 800, 3: 1500}  # about 15 s and 55 s on 2 CPU cores for a 10 cm shape
+# A planar footprint keeps a wide box: MPPI reads its SDF far from the object (reach, approach).
+# A 3D SDF is judged near its surface: a tighter box shaped like the object puts the 48 cells of
+# the finest grid where the surface is (a flat prism's top and bottom edges held most sign errors).
+DEFAULT_BOX = {2: dict(pad=0.5, anisotropic=False), 3: dict(pad=0.25, anisotropic=True)}
 
 
 def train(gt: SDF, surface: torch.Tensor, steps: int | None = None, seed: int = 0, batch: int = 4096, lr: float = 1e-2,
-          delta: float = 0.05, eikonal: float = 0.05, normal: float = 0.05, progress: bool = True, **arch) -> NeuralSDF:
+          delta: float = 0.05, eikonal: float = 0.05, normal: float = 0.05, progress: bool = True,
+          pad: float | None = None, anisotropic: bool | None = None, noise: tuple[float, ...] = (0.001, 0.005),
+          surface_weight: float = 1.0, **arch) -> NeuralSDF:
     """``surface``: points on the ground truth's surface ``(N, dim)`` float64, m. ``steps`` defaults
-    to ``DEFAULT_STEPS[dim]``; ``arch`` overrides :func:`default_arch`."""
+    to ``DEFAULT_STEPS[dim]``; ``arch`` overrides :func:`default_arch`.
+
+    The network's box is the shape's bounds grown by ``pad`` times its largest extent on every side,
+    a cube, or with ``anisotropic`` a box of that shape (defaults: :data:`DEFAULT_BOX`). ``noise``:
+    standard deviations (m) of the near-surface samples; ``surface_weight`` scales the on-surface loss.
+    """
     steps = DEFAULT_STEPS[gt.dim] if steps is None else int(steps)
+    pad = DEFAULT_BOX[gt.dim]["pad"] if pad is None else float(pad)
+    anisotropic = DEFAULT_BOX[gt.dim]["anisotropic"] if anisotropic is None else bool(anisotropic)
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
     lo, hi = (torch.tensor(b, dtype=torch.float64) for b in gt.bounds())
-    pad = 0.5 * (hi - lo).max()
-    lo, hi = lo - pad, hi + pad
+    margin = pad * (hi - lo).max()
+    lo, hi = lo - margin, hi + margin
     centre = ((lo + hi) / 2).float()
     scale = float((hi - lo).max() / 2)
-    lo, hi = centre.double() - scale, centre.double() + scale  # sample the whole box the network sees
-    model = NeuralSDF(dim=gt.dim, centre=centre, scale=scale, seed=seed, **{**default_arch(gt.dim), **arch})
+    axis = ((hi - lo) / 2 / scale).float() if anisotropic else torch.ones(gt.dim)
+    half = scale * axis.double()
+    lo, hi = centre.double() - half, centre.double() + half  # sample the whole box the network sees
+    model = NeuralSDF(dim=gt.dim, centre=centre, scale=scale, axis_scale=axis, seed=seed,
+                      **{**default_arch(gt.dim), **arch})
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=lr * 0.02)
-    draw = _sampler(gt, surface, lo, hi, g)
+    draw = _sampler(gt, surface, lo, hi, g, tuple(noise))
     t0 = time.perf_counter()
     for _ in tqdm(range(steps), desc="train-sdf", disable=not progress):
         near, on, uni = draw(batch)
@@ -76,7 +95,7 @@ def train(gt: SDF, surface: torch.Tensor, steps: int | None = None, seed: int = 
         (grad,) = torch.autograd.grad(pred.sum(), xf, create_graph=True)
         m = len(x)
         loss = (pred[:m].clamp(-delta, delta) - target).abs().mean() / scale
-        loss = loss + pred[m:].abs().mean() / scale
+        loss = loss + surface_weight * pred[m:].abs().mean() / scale
         loss = loss + eikonal * ((grad.norm(dim=-1) - 1) ** 2).mean()
         loss = loss + normal * (1 - torch.nn.functional.cosine_similarity(grad[m:], n_on.float(), dim=-1)).mean()
         opt.zero_grad()
@@ -85,7 +104,8 @@ def train(gt: SDF, surface: torch.Tensor, steps: int | None = None, seed: int = 
         sched.step()
     model.meta.update(bounds=(lo.tolist(), hi.tolist()),
                       training=dict(steps=steps, seed=seed, batch=batch, lr=lr, delta=delta, eikonal=eikonal,
-                                    normal=normal, seconds=round(time.perf_counter() - t0, 2)))
+                                    normal=normal, pad=pad, anisotropic=anisotropic, noise=list(noise),
+                                    surface_weight=surface_weight, seconds=round(time.perf_counter() - t0, 2)))
     return model.eval()
 
 

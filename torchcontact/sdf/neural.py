@@ -36,7 +36,7 @@ def grid_resolutions(levels: int, base: int, finest: int) -> list[int]:
 
 
 class NeuralSDF(nn.Module, SDF):
-    """phi(x) = scale * MLP([x_n, encoding(x_n)]) with x_n = (x - centre) / scale in [-1, 1]^dim.
+    """phi(x) = scale * MLP([x_n, encoding(x_n)]) with x_n = (x - centre) / (scale * axis_scale) in [-1, 1]^dim.
 
     ``encoding="grid"`` (the default): ``levels`` dense grids of learned ``features``-vectors, from
     ``base_resolution`` to ``finest_resolution`` cells per axis, each read by bilinear / trilinear
@@ -44,14 +44,16 @@ class NeuralSDF(nn.Module, SDF):
     2D and moderate in 3D). The coarse levels carry the far field, the fine ones sharp corners, so the
     MLP after them can be small and fast. ``encoding="fourier"``: ``[sin, cos](2 pi B x_n)`` with a
     fixed Gaussian ``B`` (``frequencies`` rows, std ``sigma``) drawn from ``seed``.
-    The network sees the box ``centre +- scale``; outside it the value grows with the distance to it.
+    The network sees the box ``centre +- scale * axis_scale`` (``axis_scale (dim,)`` in (0, 1], ones by
+    default: a flat object's box is flat too, so its short axis gets the grids' cells at a finer
+    pitch); outside it the value grows with the distance to it.
     ``points: (..., dim) m -> (...) m``; gradients and normals by autograd.
     """
 
     def __init__(self, dim: int = 2, hidden: int = 64, layers: int = 3, frequencies: int = 32, sigma: float = 2.0,
                  centre=None, scale: float = 0.1, seed: int = 0, meta: dict | None = None, encoding: str = "fourier",
                  levels: int = 8, features: int = 2, base_resolution: int = 8, finest_resolution: int = 128,
-                 activation: str = "softplus"):
+                 activation: str = "softplus", axis_scale=None):
         nn.Module.__init__(self)
         if dim not in (2, 3):
             raise ValueError(f"dim must be 2 or 3, got {dim!r}")
@@ -66,6 +68,10 @@ class NeuralSDF(nn.Module, SDF):
         g = torch.Generator().manual_seed(int(seed))
         self.register_buffer("centre", torch.zeros(dim) if centre is None else torch.as_tensor(centre, dtype=torch.float32))
         self.register_buffer("scale", torch.tensor(float(scale)))
+        a = torch.ones(dim) if axis_scale is None else torch.as_tensor(axis_scale, dtype=torch.float32).flatten()
+        if a.numel() != dim or not ((a > 0) & (a <= 1)).all():
+            raise ValueError(f"axis_scale must have {dim} entries in (0, 1], got {a.tolist()}")
+        self.register_buffer("axis_scale", a)
         if encoding == "fourier":
             self.register_buffer("B", torch.randn(frequencies, dim, generator=g) * sigma)
             width = dim + 2 * frequencies
@@ -89,11 +95,11 @@ class NeuralSDF(nn.Module, SDF):
         self.meta = dict(meta or {})
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        x = (points.to(self.centre.dtype) - self.centre) / self.scale
+        x = (points.to(self.centre.dtype) - self.centre) / (self.scale * self.axis_scale)
         # Beyond the trained box [-1, 1]^d the network would extrapolate its Fourier features; use
         # phi(clamp(x)) + |x - clamp(x)| instead: positive, growing, never an underestimate.
         xc = x.clamp(-1.0, 1.0)
-        out = self.net(torch.cat((xc, self._encode(xc)), dim=-1)).squeeze(-1) + (x - xc).norm(dim=-1)
+        out = self.net(torch.cat((xc, self._encode(xc)), dim=-1)).squeeze(-1) + ((x - xc) * self.axis_scale).norm(dim=-1)
         return (out * self.scale).to(points.dtype)
 
     def _encode(self, xc: torch.Tensor) -> torch.Tensor:
@@ -162,6 +168,8 @@ class NeuralSDF(nn.Module, SDF):
         if missing:
             raise ValueError(f"checkpoint {path}: architecture lacks {missing}")
         sd = blob["state_dict"]
+        if isinstance(sd, dict) and "centre" in sd and "axis_scale" not in sd:  # written before axis_scale
+            sd = {**sd, "axis_scale": torch.ones_like(sd["centre"])}
         try:
             model = cls(**arch, centre=sd["centre"], scale=float(sd["scale"]), meta=blob.get("meta", {}))
         except (TypeError, ValueError) as e:
