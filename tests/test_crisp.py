@@ -170,8 +170,10 @@ def test_crisp_mppi_reference_alignment_and_planners():
     assert pose.max() < 1e-5 and abs(float(contact[0, 0]) - math.sqrt(2)) < 1e-5 and float(contact[0, 1]) == 0.0
 
     task = load_task("configs/tasks/push_box.yaml")
+    # synchronous, uncapped re-plans (the shipped config solves them in the background)
     cfg = load_planner_config("crisp-mppi", ["crisp.horizon=12", "crisp.dt=0.25", "crisp.replan_min=0", "mppi.num_samples=64",
-                                             "mppi.iterations=1"])
+                                             "mppi.iterations=1", "crisp.replan_async=false",
+                                             "crisp.replan_iterations=null"])
     planner = make_planner(task, cfg)
     planner.reset(2, [0, 1])
     state = torch.tensor([task.start_state()] * 2)
@@ -386,7 +388,7 @@ def test_crisp_mppi_asynchronous_replan_is_taken_up_after_its_delay():
     plans2, _, us2, _ = run(["crisp.replan_async=true", "crisp.replan_delay=3"])
     assert plans2 == plans and all(torch.equal(a, b) for a, b in zip(us, us2))
     # the synchronous loop re-plans at step 2 itself
-    plans_sync, _, _, _ = run([])
+    plans_sync, _, _, _ = run(["crisp.replan_async=false"])
     assert plans_sync[:3] == [2, 2, 4]
     ref.reset(2)  # nothing pending any more
     assert ref._pending is None
@@ -516,3 +518,41 @@ def test_crisp_reference_places_a_cube_pusher_by_its_reach():
         assert not bool(ref.blocked[0])
     finally:
         p.model.pusher = cube
+
+
+def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    base = ["crisp.horizon=8", "crisp.dt=0.25", "mppi.num_samples=16", "mppi.iterations=1"]
+    planner = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.stall_steps=3",
+                                                                          "crisp.stall_progress=0.01"]))
+    planner.reset(2, [0, 1])
+    goal = torch.tensor([task.goal] * 2)
+    x = torch.tensor([task.start_state()] * 2)
+    seen = []
+    for k in range(6):
+        if k >= 2:  # problem 1 keeps approaching its goal by 2 cm per step, problem 0 stands still
+            x[1, 0] += 0.02
+        planner._track_progress(x, goal)
+        seen.append(planner.stalled.tolist())
+    # the first call sets the best error; three calls without 1 cm of progress latch the handover
+    assert seen[2] == [False, False] and seen[3] == [True, False] and seen[5] == [True, False]
+    # a latched problem has J_CRISP switched off in the hybrid reward, the other keeps it
+    captured = {}
+    orig = planner.mppi.command
+
+    def spy(state, ctx, **kw):
+        captured.update(ctx)
+        return orig(state, ctx, **kw)
+
+    planner.mppi.command = spy
+    planner.act(x, goal)
+    assert captured["crisp_on"].tolist() == [0.0, 1.0]
+    # off (null): the planner never latches
+    plain = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.stall_steps=null"]))
+    plain.reset(1)
+    for _ in range(5):
+        plain._track_progress(x[:1], goal[:1])
+    assert not plain.stalled.any()

@@ -51,6 +51,12 @@ class CRISPPlanConfig:
     # bound) can hold the object just outside the tolerance: J_SDF alone finishes the push
     handover_distance: float = 0.03  # m
     handover_angle: float = 0.3      # rad
+    # A plan that stops bringing the object closer to its goal (a local optimum of CRISP, a contact
+    # the pusher cannot reach) would hold MPPI there: after ``stall_steps`` control steps in which the
+    # goal error (m, with orientation_scale) has not fallen ``stall_progress`` below its best, J_SDF
+    # alone takes over for the rest of the episode. None: never.
+    stall_steps: int | None = None
+    stall_progress: float = 0.01    # m
     # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan
     # that pushes from elsewhere the two pull apart. "always" (or true): on; "never" (or false): off
     # until the handover; "until_engaged": on until the pusher first reaches a plan's contact, then

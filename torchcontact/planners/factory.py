@@ -101,14 +101,39 @@ class CRISPMPPIPlanner(MPPIPlanner):
     def reset(self, batch_size: int, seeds=None):
         super().reset(batch_size, seeds)
         self.reference.reset(batch_size)
+        self._reset_progress(batch_size)
+
+    def _reset_progress(self, B: int):
+        self._best = torch.full((B,), float("inf"), dtype=torch.float64)
+        self._stalled_for = torch.zeros(B, dtype=torch.long)
+        self.stalled = torch.zeros(B, dtype=torch.bool)  # (B,): handed over to J_SDF for good
+
+    def _track_progress(self, state, goal):
+        """Count the control steps since each problem's goal error last fell ``stall_progress`` below
+        its best; latch the problems past ``stall_steps``. ``state (B, 5)``, ``goal (B, 3)``."""
+        c = self.plan_cfg
+        if c.stall_steps is None:
+            return
+        if not hasattr(self, "_best") or self._best.shape[0] != state.shape[0]:
+            self._reset_progress(state.shape[0])
+        s, g = state.detach().double().cpu(), goal.detach().double().cpu()
+        err = (s[:, :2] - g[:, :2]).norm(dim=-1) + c.orientation_scale * wrap_angle(s[:, 2] - g[:, 2]).abs()
+        better = err < self._best - c.stall_progress
+        self._best = torch.where(better, err, self._best)
+        self._stalled_for = torch.where(better, 0, self._stalled_for + 1)
+        self.stalled |= self._stalled_for >= c.stall_steps
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        self.reference.update(planar_state(self.model, state), goal, self.model.dt)
+        planar = planar_state(self.model, state)
+        self.reference.update(planar, goal, self.model.dt)
+        self._track_progress(planar, goal)
         ctx = {**self._context(state, goal),
                **self.reference.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device)}
         c = self.plan_cfg
         near = ((state[:, :2] - goal[:, :2]).norm(dim=-1) < c.handover_distance) & (
             wrap_angle(state[:, 2] - goal[:, 2]).abs() < c.handover_angle)
+        if c.stall_steps is not None:
+            near = near | self.stalled.to(near.device)
         ctx["crisp_on"] = (~near).to(state.dtype)
         # (B,): the pusher has reached a plan's contact while it pushed, this episode (from update())
         ctx["crisp_engaged"] = self.reference.ever_engaged.to(device=state.device, dtype=state.dtype)
