@@ -123,6 +123,12 @@ class MPPI:
             scale = torch.ones(n, H, dtype=torch.float64)
         self._sigma_sched = (scale[..., None] * self.sigma.double().cpu()).to(**kw)  # (iters, H, nu)
         self._rollout_kw = {"validate": False} if "validate" in inspect.signature(model.rollout).parameters else {}
+        if cfg.compile:
+            # every MPPI of another size compiles _update anew, and dynamo counts all of them against
+            # the one code object (8 by default, then it silently runs eager)
+            import torch._dynamo as dynamo
+
+            dynamo.config.recompile_limit = max(dynamo.config.recompile_limit, 64)
         self._update_fn = torch.compile(self._update, dynamic=False) if cfg.compile else self._update
         self._evaluate_fn = torch.compile(self._evaluate, dynamic=False) if cfg.compile else self._evaluate
         self.mean: torch.Tensor | None = None
