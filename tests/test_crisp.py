@@ -532,20 +532,14 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     goal = torch.tensor([task.goal] * 2)
     x = torch.tensor([task.start_state()] * 2)
     seen = []
-    for k in range(8):
+    for k in range(6):
         if k >= 2:  # problem 1 keeps approaching its goal by 2 cm per step, problem 0 stands still
             x[1, 0] += 0.02
         planner._track_progress(x, goal)
         seen.append(planner.stalled.tolist())
-    # the first call sets the best error; three calls without 1 cm of progress hand over to J_SDF;
-    # three more without progress under J_SDF bring the plan back
+    # the first call sets the best error; three calls without 1 cm of progress latch the handover
     assert seen[2] == [False, False] and seen[3] == [True, False] and seen[5] == [True, False]
-    assert seen[6] == [False, False] and planner.switches.tolist() == [2, 0]
-    for _ in range(2):
-        x[1, 0] += 0.02
-        planner._track_progress(x, goal)
-    x[1, 0] += 0.02
-    # a stalled problem has J_CRISP switched off in the hybrid reward, the other keeps it
+    # a latched problem has J_CRISP switched off in the hybrid reward, the other keeps it
     captured = {}
     orig = planner.mppi.command
 
@@ -556,7 +550,7 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     planner.mppi.command = spy
     planner.act(x, goal)
     assert captured["crisp_on"].tolist() == [0.0, 1.0]
-    # off (null): the planner never switches
+    # off (null): the planner never latches
     plain = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.stall_steps=null"]))
     plain.reset(1)
     for _ in range(5):

@@ -54,7 +54,7 @@ class CRISPPlanConfig:
     # A plan that stops bringing the object closer to its goal (a local optimum of CRISP, a contact
     # the pusher cannot reach) would hold MPPI there: after ``stall_steps`` control steps in which the
     # goal error (m, with orientation_scale) has not fallen ``stall_progress`` below its best, J_SDF
-    # alone takes over; if it stalls as long, the hybrid reward comes back, and so on. None: never.
+    # alone takes over for the rest of the episode. None: never.
     stall_steps: int | None = None
     stall_progress: float = 0.01    # m
     # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan

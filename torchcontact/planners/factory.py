@@ -106,14 +106,11 @@ class CRISPMPPIPlanner(MPPIPlanner):
     def _reset_progress(self, B: int):
         self._best = torch.full((B,), float("inf"), dtype=torch.float64)
         self._stalled_for = torch.zeros(B, dtype=torch.long)
-        self.stalled = torch.zeros(B, dtype=torch.bool)  # (B,): the plan stalled, J_SDF alone drives
-        self.switches = torch.zeros(B, dtype=torch.long)
+        self.stalled = torch.zeros(B, dtype=torch.bool)  # (B,): handed over to J_SDF for good
 
     def _track_progress(self, state, goal):
         """Count the control steps since each problem's goal error last fell ``stall_progress`` below
-        its best; past ``stall_steps`` switch the problem between the hybrid reward and J_SDF alone,
-        and give the other one a fresh window from the current error (J_SDF alone stalls too, short of
-        a Tee's goal say, where the plan can still finish). ``state (B, 5)``, ``goal (B, 3)``."""
+        its best; latch the problems past ``stall_steps``. ``state (B, 5)``, ``goal (B, 3)``."""
         c = self.plan_cfg
         if c.stall_steps is None:
             return
@@ -124,11 +121,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
         better = err < self._best - c.stall_progress
         self._best = torch.where(better, err, self._best)
         self._stalled_for = torch.where(better, 0, self._stalled_for + 1)
-        switch = self._stalled_for >= c.stall_steps
-        self.stalled ^= switch
-        self.switches += switch.long()
-        self._best = torch.where(switch, err, self._best)
-        self._stalled_for = torch.where(switch, 0, self._stalled_for)
+        self.stalled |= self._stalled_for >= c.stall_steps
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         planar = planar_state(self.model, state)
