@@ -91,8 +91,6 @@ def main(argv=None):
     p.add_argument("--compile-sizes", nargs="*", default=["1,1024,30", "16,1024,30", "1,4096,20"],
                    help="B,K,T triplets also timed compiled (inductor takes minutes per shape on 2 cores)")
     args = p.parse_args(argv)
-    # every size compiles MPPI._update anew; dynamo counts them against one code object (default 8)
-    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 4 * len(args.compile_sizes))
     sync = torch.cuda.synchronize if args.device.startswith("cuda") else None
     records = []
 

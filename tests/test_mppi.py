@@ -143,8 +143,18 @@ def test_noise_statistics_and_independence():
 def test_noise_hash_with_tensor_constants_matches_python_constants_and_compiles():
     from torchcontact.planners.noise import hash_constants, splitmix64
 
-    x = torch.tensor([0, 1, -5, 2**62, -(2**63)], dtype=torch.int64)
+    def reference(v):  # SplitMix64 on Python integers modulo 2^64, as int64
+        m = (1 << 64) - 1
+        z = (v + 0x9E3779B97F4A7C15) & m
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & m
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & m
+        z ^= z >> 31
+        return z - (1 << 64) if z >= 1 << 63 else z
+
+    vals = [0, 1, -5, 2**62, -(2**63)]
+    x = torch.tensor(vals, dtype=torch.int64)
     assert torch.equal(splitmix64(x), splitmix64(x, hash_constants("cpu")))
+    assert splitmix64(x).tolist() == [reference(v & ((1 << 64) - 1)) for v in vals]
     assert splitmix64(torch.tensor(0)).item() == -2152535657050944081  # SplitMix64(seed 0)'s first output
     seeds, counter = torch.tensor([3, 4]), torch.tensor(7)
     # the compiled MPPI step draws its noise inside the graph; with tensor constants inductor

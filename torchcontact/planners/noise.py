@@ -30,19 +30,15 @@ def hash_constants(device) -> dict[str, torch.Tensor]:
     return _CONSTS[key]
 
 
-def _srl(x: torch.Tensor, s: int, mask=None) -> torch.Tensor:
-    """Logical right shift of int64 (torch's >> is arithmetic); ``mask`` = 2**(64-s) - 1 if given."""
-    return (x >> s) & (((1 << (64 - s)) - 1) if mask is None else mask)
+def _srl(x: torch.Tensor, s: int, mask: torch.Tensor) -> torch.Tensor:
+    """Logical right shift of int64 (torch's >> is arithmetic); ``mask`` = 2**(64-s) - 1."""
+    return (x >> s) & mask
 
 
 def splitmix64(x: torch.Tensor, c: dict | None = None) -> torch.Tensor:
     """SplitMix64 finaliser on int64 tensors (wrap-around arithmetic). ``(...) -> (...)``;
-    ``c``: :func:`hash_constants` (default: Python constants)."""
-    if c is None:
-        x = x + _GAMMA
-        x = (x ^ _srl(x, 30)) * _M1
-        x = (x ^ _srl(x, 27)) * _M2
-        return x ^ _srl(x, 31)
+    ``c``: :func:`hash_constants` for ``x``'s device (looked up if not given)."""
+    c = hash_constants(x.device) if c is None else c
     x = x + c["gamma"]
     x = (x ^ _srl(x, 30, c["k30"])) * c["m1"]
     x = (x ^ _srl(x, 27, c["k27"])) * c["m2"]
