@@ -366,7 +366,9 @@ def test_crisp_mppi_asynchronous_replan_is_taken_up_after_its_delay():
         x[1, 1] += 0.01
         goal = torch.tensor([task.goal] * 2)
         plans, objs, us = [], [], []
-        for _ in range(10):
+        for k in range(10):
+            if k == 2:  # the object is knocked 5 mm before the re-plan is asked for: it must differ
+                x[:, 0] += 0.005
             u = planner.act(x, goal)
             us.append(u)
             plans.append(ref.plans)

@@ -209,3 +209,15 @@ def test_pusher_support_reaches_farther_towards_a_cube_corner():
     # a face's centre is half a side out; towards the corner the outer disks reach r + |offset| = 0.0241
     assert torch.allclose(s[:2], torch.full((2,), 0.02, dtype=torch.float64))
     assert abs(float(s[2]) - (0.01 + 0.01 * math.sqrt(2))) < 1e-12
+
+
+def test_rollout_is_stored_fields_first():
+    # (..., T+1, 5) as a view of (5, ..., T+1): every cost reads one field over the whole trajectory
+    m = model()
+    X = m.rollout(torch.zeros(3, 4, 5, dtype=D64) + torch.tensor([0, 0, 0, -0.07, 0.0], dtype=D64),
+                  torch.full((3, 4, 6, 2), 0.1, dtype=D64))
+    assert X.shape == (3, 4, 7, 5) and X.movedim(-1, 0).is_contiguous()
+    x = X[0, 0, 0]
+    for t in range(6):
+        x = m.step(x, torch.tensor([0.1, 0.1], dtype=D64))
+        assert torch.allclose(X[0, 0, t + 1], x, atol=1e-12)

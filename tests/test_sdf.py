@@ -281,3 +281,27 @@ def test_body_world_round_trip():
     pose = torch.tensor([0.2, -0.1, 2.5], dtype=D64)
     assert torch.allclose(body_to_world2d(world_to_body2d(p, pose), pose), p)
     assert torch.allclose(world_to_body2d(pose[:2], pose), torch.zeros(2, dtype=D64))
+
+
+@pytest.mark.parametrize("sdf", [Box2D([0.1, 0.06]), Circle(0.05)], ids=["box", "circle"])
+def test_coordinate_form_has_finite_gradients_everywhere(sdf):
+    # inside the box both clamped offsets are 0, and the circle's centre is a kink: neither may
+    # give NaN gradients to a rollout differentiated through them
+    p = torch.cat((random_points(500, 0.15), torch.zeros(1, 2, dtype=D64))).requires_grad_(True)
+    d, gx, gy = sdf.distance_and_gradient_xy(*p.unbind(-1))
+    (g,) = torch.autograd.grad((d + gx + gy).sum(), p)
+    assert torch.isfinite(g).all()
+    assert torch.allclose(d.detach(), sdf(p.detach()), atol=1e-14)
+
+
+def test_wrap_angle_range_and_exact_inside():
+    from torchcontact.geometry import wrap_angle
+
+    for dtype in (torch.float32, D64):
+        th = torch.linspace(-20.0, 20.0, 40001, dtype=dtype)
+        w = wrap_angle(th)
+        assert (w >= -math.pi).all() and (w < math.pi).all()
+        k = (th - w) / (2 * math.pi)  # a whole number of turns removed
+        assert (k - k.round()).abs().max() < 1e-4
+        inside = (th >= -math.pi) & (th < math.pi)
+        assert torch.equal(w[inside], th[inside])  # no rounding noise on angles already wrapped

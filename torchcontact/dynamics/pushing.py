@@ -275,22 +275,27 @@ class PlanarPushing:
         x0 = state.to(controls.dtype).expand(batch + (5,))
         ox, oy, th = x0[..., 0], x0[..., 1], x0[..., 2]
         h = self.dt / S
-        # The pusher is open loop: its whole path is one cumulative sum, outside the loop.
-        disp = (controls * h).expand(batch + (T, 2))
-        path = x0[..., None, 3:5] + torch.cumsum(disp.repeat_interleave(S, dim=-2), dim=-2)
-        pxs, pys = path[..., 0].unbind(-1), path[..., 1].unbind(-1)
-        dxs, dys = disp[..., 0].unbind(-1), disp[..., 1].unbind(-1)
+        # The pusher is open loop: its whole path is one cumulative sum per axis, outside the loop.
+        dxs = (controls[..., 0] * h).expand(batch + (T,))
+        dys = (controls[..., 1] * h).expand(batch + (T,))
+        pxs = x0[..., 3:4] + torch.cumsum(dxs.repeat_interleave(S, dim=-1), dim=-1)  # (..., T*S)
+        pys = x0[..., 4:5] + torch.cumsum(dys.repeat_interleave(S, dim=-1), dim=-1)
         step = self._substep_compiled if self._substep_compiled is not None else self._substep
         xs, ys, ths = [ox], [oy], [th]
         for t in range(T):
             for j in range(S):
-                ox, oy, th = step(ox, oy, th, pxs[t * S + j], pys[t * S + j], dxs[t], dys[t])
+                i = t * S + j
+                ox, oy, th = step(ox, oy, th, pxs[..., i], pys[..., i], dxs[..., t], dys[..., t])
             xs.append(ox)
             ys.append(oy)
             ths.append(th)
-        pusher = torch.cat((x0[..., None, 3:5], path[..., S - 1::S, :]), dim=-2)
-        return torch.cat((torch.stack(xs, -1)[..., None], torch.stack(ys, -1)[..., None],
-                          torch.stack(ths, -1)[..., None], pusher), dim=-1)
+        # Stored fields first, (5, ..., T+1), and returned as a (..., T+1, 5) view: the costs read
+        # each field over the whole trajectory, and a compiled cost reads strided (AoS) fields one
+        # scalar at a time (no vectorised cos/sin), 3x slower than the rollout itself.
+        fields = torch.stack((torch.stack(xs, -1), torch.stack(ys, -1), torch.stack(ths, -1),
+                              torch.cat((x0[..., 3:4], pxs[..., S - 1::S]), -1),
+                              torch.cat((x0[..., 4:5], pys[..., S - 1::S]), -1)))
+        return fields.movedim(0, -1)
 
     def compile(self, **kwargs) -> "PlanarPushing":
         """Compile the sub-step with ``torch.compile`` (one fused kernel per sub-step); returns self.

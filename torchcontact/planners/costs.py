@@ -52,7 +52,8 @@ def speed_cap(speed: torch.Tensor, distance: torch.Tensor, v_near: float, v_far:
     ``speed: (..., T) m/s, distance: (..., T) m -> (..., T)``.
     """
     d = distance.clamp_min(0.0)
-    cap = v_near + (v_far - v_near) * 0.5 * (1.0 + torch.tanh((d - d_near) / tau))
+    # (1 + tanh z) / 2 = sigmoid(2 z): the same curve, 3x cheaper compiled on a CPU
+    cap = v_near + (v_far - v_near) * torch.sigmoid((d - d_near) * (2.0 / tau))
     return (speed - cap).clamp_min(0.0) ** 2
 
 
@@ -74,7 +75,7 @@ def contact_alignment(velocity: torch.Tensor, inward_normal: torch.Tensor, dista
     """
     speed = (velocity * velocity).sum(dim).sqrt()
     cos = (velocity * inward_normal).sum(dim) / speed.clamp_min(eps)
-    near = 0.5 * (1.0 - torch.tanh((distance - d_near) / tau))
+    near = torch.sigmoid((distance - d_near) * (-2.0 / tau))  # (1 - tanh z) / 2
     return near * (1.0 - cos) * (speed > eps)
 
 

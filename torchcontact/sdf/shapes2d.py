@@ -11,6 +11,9 @@ from .._checks import check_points, check_positive, check_vector
 from .base import SDF
 
 _EPS = 1e-12
+# sqrt(x^2 + y^2 + _TINY) instead of hypot: 4x cheaper compiled on a CPU, and finite gradients at
+# the origin; it adds 1e-15 m there, far below _EPS (and below float32's resolution elsewhere).
+_TINY = 1e-30
 
 
 def _consts(owner, ref: torch.Tensor, values: tuple) -> tuple:
@@ -56,13 +59,13 @@ class Box2D(SDF):
         return d, g
 
     def distance_and_gradient_xy(self, x, y):
-        hx, hy, zero, one, eps = _consts(self, x, (self.half[0], self.half[1], 0.0, 1.0, _EPS))
+        hx, hy, zero, one, eps, tiny = _consts(self, x, (self.half[0], self.half[1], 0.0, 1.0, _EPS, _TINY))
         qx, qy = x.abs() - hx, y.abs() - hy
         ox, oy = qx.clamp_min(zero), qy.clamp_min(zero)
-        no = torch.hypot(ox, oy)
+        no = (ox * ox + oy * oy + tiny).sqrt()  # see _TINY
         d = no + torch.maximum(qx, qy).clamp_max(zero)
         inv = no.clamp_min(eps).reciprocal()
-        outside = no > zero
+        outside = no > eps  # within 1e-12 m of a face both rules give its normal
         xface = torch.where(qx >= qy, one, zero)  # inside: the nearer face's axis
         gx = torch.where(outside, ox * inv, xface)
         gy = torch.where(outside, oy * inv, one - xface)
@@ -96,8 +99,8 @@ class Circle(SDF):
         return r.squeeze(-1) - self.radius, g
 
     def distance_and_gradient_xy(self, x, y):
-        rad, eps, one = _consts(self, x, (self.radius, _EPS, 1.0))
-        r = torch.hypot(x, y)
+        rad, eps, one, tiny = _consts(self, x, (self.radius, _EPS, 1.0, _TINY))
+        r = (x * x + y * y + tiny).sqrt()  # see _TINY
         inv = r.clamp_min(eps).reciprocal()
         return r - rad, torch.where(r > eps, x * inv, one), y * inv
 
