@@ -103,3 +103,12 @@ def test_grid_sdf_accuracy_and_exact_interpolant_gradient(sdf, res, dim):
 def test_grid_sdf_bad_resolution():
     with pytest.raises(ValueError, match="resolution"):
         GridSDF(Tee(), 1)
+
+
+def test_grid_sdf_coordinate_form_matches_points_form():
+    g = GridSDF(Tee(), 64)
+    p = (torch.rand(3, 700, 2, dtype=D64) * 2 - 1) * 0.2  # inside and outside the grid
+    d, grad = g.distance_and_gradient(p)
+    d2, gx, gy = g.distance_and_gradient_xy(p[..., 0], p[..., 1])
+    assert torch.equal(d, d2) and torch.equal(torch.stack((gx, gy), -1), grad)
+    assert gx.is_contiguous() and gy.is_contiguous()
