@@ -27,10 +27,10 @@ GOAL = (0.3, 0.1, 0.5)
 X0 = (0.0, 0.0, 0.0, -0.08, 0.01)
 
 
-def ours(B, K, T, compiled, device):
+def ours(B, K, T, compiled, device, sample_chunk=None):
     model, objective = push_problem(device)
     cfg = MPPIConfig(num_samples=K, horizon=T, dt=model.dt, noise_sigma=0.1, u_min=-0.3, u_max=0.3,
-                     compile=compiled, device=device)
+                     compile=compiled, device=device, sample_chunk=sample_chunk)
     mppi = MPPI(model, objective, cfg)
     x = torch.tensor(X0, device=device).expand(B, 5).contiguous()
     goal = torch.tensor(GOAL, device=device).expand(B, 3)
@@ -90,6 +90,8 @@ def main(argv=None):
     p.add_argument("--T", type=int, nargs="*", default=[20, 30])
     p.add_argument("--compile-sizes", nargs="*", default=["1,1024,30", "16,1024,30", "1,4096,20"],
                    help="B,K,T triplets also timed compiled (inductor takes minutes per shape on 2 cores)")
+    p.add_argument("--sample-chunk", type=int, default=None,
+                   help="also time the compiled step with MPPIConfig(sample_chunk=N) where K > N")
     args = p.parse_args(argv)
     sync = torch.cuda.synchronize if args.device.startswith("cuda") else None
     records = []
@@ -100,7 +102,7 @@ def main(argv=None):
         r = dict(backend=backend, B=B, K=K, T=T, compiled=compiled, ms_per_iter=round(ms, 3),
                  sample_steps_per_s=round(B * K * T / ms * 1e3))
         if compiled:
-            r["compile_s"] = round(warmup_s[(B, K, T)], 1)
+            r["compile_s"] = round(warmup_s[("chunked", B, K, T) if "chunk" in backend else (B, K, T)], 1)
         records.append(r)
 
     sizes = list(itertools.product(args.B, args.K, args.T))
@@ -115,6 +117,12 @@ def main(argv=None):
                 fn()
                 warmup_s[(B, K, T)] = time.perf_counter() - t0
                 fns[("torchcontact", True)] = fn
+                if args.sample_chunk and K > args.sample_chunk:
+                    fn = ours(B, K, T, True, args.device, args.sample_chunk)[0]
+                    t0 = time.perf_counter()
+                    fn()
+                    warmup_s[("chunked", B, K, T)] = time.perf_counter() - t0
+                    fns[(f"torchcontact-chunk{args.sample_chunk}", True)] = fn
             for (name, compiled), ms in median_ms(fns, args.repeats, warmup=3, sync=sync).items():
                 rec(name, B, K, T, compiled, ms)
     print(f"\nmachine: {machine()}, device {args.device}, median of {args.repeats}")
@@ -127,6 +135,9 @@ def main(argv=None):
         fmt = lambda v: f"{v:.2f}" if v is not None else "-"  # noqa: E731
         print(f"{B:>3} {K:>5} {T:>3} | {fmt(e):>11} {fmt(c):>13} {fmt(cm):>9} {fmt(pm):>12} | "
               f"{pm / e:>13.2f}x {(pm / c if c else float('nan')):>8.2f}x")
+        ch = args.sample_chunk and get(f"torchcontact-chunk{args.sample_chunk}", True)
+        if ch:
+            print(f"{'':>13} compiled in chunks of {args.sample_chunk}: {ch:.2f} ms, {pm / ch:.2f}x")
     if args.json:
         write_json(args.json, records)
     return records

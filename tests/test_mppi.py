@@ -173,6 +173,7 @@ def test_noise_hash_with_tensor_constants_matches_python_constants_and_compiles(
     (dict(spline="bezier"), "spline"),
     (dict(spline="linear", num_knots=50), "num_knots"),
     (dict(u_min=1.0, u_max=-1.0), "u_min"),
+    (dict(sample_chunk=0), "sample_chunk"),
 ])
 def test_bad_config_raises(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -192,3 +193,14 @@ def test_command_without_diagnostics_gives_the_same_plan():
     b = make(num_samples=64, seed=1).command(x, diagnostics=False)
     assert torch.equal(a.plan, b.plan) and torch.equal(a.action, b.action)
     assert b.states is None and b.terms is None
+
+
+def test_samples_rolled_out_in_chunks_give_the_same_update():
+    # 100 samples in chunks of 32 (the last one 4): the same draws, costs and plans as all at once
+    xs = torch.tensor([[1.0, 0.0], [-0.5, 0.3]])
+    cfg = dict(num_samples=100, spline="linear", num_knots=5, iterations=2)
+    whole, chunked = make(cfg, seed=5), make(cfg, seed=5, sample_chunk=32)
+    for _ in range(3):
+        a, b = whole.command(xs), chunked.command(xs)
+        assert torch.equal(a.plan, b.plan) and torch.equal(a.ess, b.ess) and torch.equal(a.cost_min, b.cost_min)
+    assert torch.equal(whole._last[1], chunked._last[1])  # every sample's cost

@@ -41,8 +41,14 @@ class MPPIConfig:
     dtype: str = "float32"
     device: str = "cpu"
     compile: bool = False  # torch.compile the sample-rollout-score-update step (slow first call)
+    # Roll out and score the samples of every problem this many at a time (None: all K at once):
+    # once B x K x T states, noise and knots outgrow the CPU's cache, chunks that fit are faster.
+    sample_chunk: int | None = None
 
     def __post_init__(self):
+        if self.sample_chunk is not None and (not isinstance(self.sample_chunk, int) or isinstance(self.sample_chunk, bool)
+                                              or self.sample_chunk < 1):
+            raise ValueError(f"sample_chunk must be None or an integer >= 1, got {self.sample_chunk!r}")
         for name in ("num_samples", "horizon", "iterations"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
@@ -129,7 +135,15 @@ class MPPI:
             import torch._dynamo as dynamo
 
             dynamo.config.recompile_limit = max(dynamo.config.recompile_limit, 64)
-        self._update_fn = torch.compile(self._update, dynamic=False) if cfg.compile else self._update
+        chunked = cfg.sample_chunk is not None and cfg.sample_chunk < cfg.num_samples
+        wrap = (lambda f: torch.compile(f, dynamic=False)) if cfg.compile else (lambda f: f)  # noqa: E731
+        if chunked:
+            # compiled piecewise: one graph for a chunk's rollout and cost, called K / chunk times
+            # (compiling the whole loop would unroll it, and inductor already unrolls the T steps)
+            self._sample_fn, self._score_fn, self._reweight_fn = wrap(self._sample), wrap(self._score), wrap(self._reweight)
+            self._update_fn = self._update_chunked
+        else:
+            self._update_fn = wrap(self._update)
         self._evaluate_fn = torch.compile(self._evaluate, dynamic=False) if cfg.compile else self._evaluate
         self.mean: torch.Tensor | None = None
         self.seeds: torch.Tensor | None = None
@@ -203,15 +217,33 @@ class MPPI:
         """Draw noise, perturb, roll out, score, reweight: ``sigma (H, nu)``, ``seeds (B,)``, draw ``counter``
         ``-> (new mean (B, H, nu), weights (B, K), costs (B, K))``. Compiled, the noise fuses into one
         kernel (about 8x faster than eager at B=16, K=1024, T=30)."""
+        knots = self._sample(mean, ctx, sigma, seeds, counter, consts)
+        return self._reweight(knots, self._score(state, knots, ctx))
+
+    def _update_chunked(self, state, mean, ctx, sigma, seeds, counter, consts):
+        """:meth:`_update` with the samples rolled out ``sample_chunk`` at a time (the same draws and costs)."""
+        knots = self._sample_fn(mean, ctx, sigma, seeds, counter, consts)
+        c = self.cfg.sample_chunk
+        cost = torch.cat([self._score_fn(state, knots[:, i:i + c], ctx) for i in range(0, knots.shape[1], c)], dim=1)
+        return self._reweight_fn(knots, cost)
+
+    def _sample(self, mean, ctx, sigma, seeds, counter, consts):
+        """The perturbed, clamped knots ``(B, K, H, nu)`` of one iteration."""
         z = gaussian(seeds, counter, (self.cfg.num_samples, self.spline.H, self.nu), self.dtype, consts)
         eps = z * sigma
         if "noise_map" in ctx:  # (B, 1, nu, nu): correlated, or projected onto a subspace
             eps = torch.einsum("bkhu,bzvu->bkhv", eps, ctx["noise_map"])
         if self.cfg.include_nominal:
             eps = torch.cat((torch.zeros_like(eps[:, :1]), eps[:, 1:]), dim=1)
-        knots = self._clamp(mean[:, None] + eps)  # bounds applied, so the update sees the clamped noise
-        _, _, _, cost = self._evaluate(state, knots, ctx)
-        cost = torch.nan_to_num(cost, nan=float("inf"), posinf=float("inf"))
+        return self._clamp(mean[:, None] + eps)  # bounds applied, so the update sees the clamped noise
+
+    def _score(self, state, knots, ctx):
+        """Total cost ``(B, k)`` of knots ``(B, k, H, nu)``; NaN counts as infinitely expensive."""
+        cost = self._evaluate(state, knots, ctx)[3]
+        return torch.nan_to_num(cost, nan=float("inf"), posinf=float("inf"))
+
+    def _reweight(self, knots, cost):
+        """``knots (B, K, H, nu)``, ``cost (B, K) -> (new mean, weights, cost)``."""
         shifted = cost - cost.amin(-1, keepdim=True)
         if self.cfg.normalize_costs:
             # The mean excess over the best, of the finite costs: robust to a few huge outliers
