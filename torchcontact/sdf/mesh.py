@@ -227,44 +227,47 @@ class GridSDF(SDF):
         key = (ref.device, ref.dtype)
         if key not in self._cache:
             strides = torch.tensor([int(np.prod(self.res[a + 1:])) for a in range(self.dim)], device=ref.device)
-            self._cache[key] = (self.coef.to(ref), self.lo.to(ref), self.hi.to(ref), self.cell.to(ref),
-                                torch.tensor(self.res, device=ref.device) - 1, strides)
+            # coefficient-major (2^dim, cells): a query's gather gives one contiguous row per coefficient
+            self._cache[key] = (self.coef.T.contiguous().to(ref), self.lo.to(ref), self.hi.to(ref),
+                                (1.0 / self.cell).to(ref), (torch.tensor(self.res, device=ref.device) - 1).to(ref),
+                                strides)
         return self._cache[key]
 
     def _eval(self, cols, grad: bool):
         """``cols``: dim coordinate tensors ``(...)`` -> value, [gradient components]."""
-        coef, lo, hi, cell, last, strides = self._t(cols[0])
+        coef, lo, hi, inv_cell, last, strides = self._t(cols[0])
         f, flat, excess = [], 0, []
         for a, x in enumerate(cols):
             q = x.clamp(lo[a], hi[a])
             excess.append(x - q)
-            u = (q - lo[a]) / cell[a]
-            i = u.floor().clamp(max=last[a])
+            u = (q - lo[a]) * inv_cell[a]
+            i = u.floor().clamp_max(last[a])
             f.append(u - i)
             flat = flat + i.long() * strides[a]
-        c = coef[flat]  # one gather of the cell's polynomial coefficients, (..., 2^dim)
+        # one gather of the cell's polynomial coefficients: 2^dim contiguous rows (...)
+        c = coef.index_select(1, flat.reshape(-1)).reshape((coef.shape[0],) + flat.shape)
         s2 = sum(e * e for e in excess)
         outside = torch.where(s2 > 0, torch.sqrt(s2.clamp_min(1e-30)), 0.0)  # autograd-safe at 0
         if self.dim == 2:
             fx, fy = f
-            b_y = c[..., 1] + c[..., 3] * fy  # d(phi)/d(fx)
-            value = c[..., 0] + c[..., 2] * fy + fx * b_y + outside
+            b_y = c[1] + c[3] * fy  # d(phi)/d(fx)
+            value = c[0] + c[2] * fy + fx * b_y + outside
             if not grad:
                 return (value,)
-            partial = (b_y, c[..., 2] + c[..., 3] * fx)
+            partial = (b_y, c[2] + c[3] * fx)
         else:
             fx, fy, fz = f
             # phi = c0 + c1 fx + c2 fy + c3 fz + c4 fx fy + c5 fx fz + c6 fy fz + c7 fx fy fz
-            px = c[..., 1] + c[..., 4] * fy + c[..., 5] * fz + c[..., 7] * fy * fz
-            value = c[..., 0] + c[..., 2] * fy + c[..., 3] * fz + c[..., 6] * fy * fz + fx * px + outside
+            px = c[1] + c[4] * fy + c[5] * fz + c[7] * fy * fz
+            value = c[0] + c[2] * fy + c[3] * fz + c[6] * fy * fz + fx * px + outside
             if not grad:
                 return (value,)
-            partial = (px, c[..., 2] + c[..., 4] * fx + c[..., 6] * fz + c[..., 7] * fx * fz,
-                       c[..., 3] + c[..., 5] * fx + c[..., 6] * fy + c[..., 7] * fx * fy)
+            partial = (px, c[2] + c[4] * fx + c[6] * fz + c[7] * fx * fz,
+                       c[3] + c[5] * fx + c[6] * fy + c[7] * fx * fy)
         # outside the box the value is interp(clamp(p)) + |p - clamp(p)|: clamped axes lose the
         # interpolant's slope and gain the distance's
         inv = 1.0 / outside.clamp_min(1e-12)
-        grads = tuple(torch.where(e != 0, e * inv, g / cell[a]) for a, (g, e) in enumerate(zip(partial, excess)))
+        grads = tuple(torch.where(e != 0, e * inv, g * inv_cell[a]) for a, (g, e) in enumerate(zip(partial, excess)))
         return (value, *grads)
 
     def _distance(self, points):
