@@ -102,7 +102,7 @@ def main(argv=None):
         r = dict(backend=backend, B=B, K=K, T=T, compiled=compiled, ms_per_iter=round(ms, 3),
                  sample_steps_per_s=round(B * K * T / ms * 1e3))
         if compiled:
-            r["compile_s"] = round(warmup_s[("chunked", B, K, T) if "chunk" in backend else (B, K, T)], 1)
+            r["compile_s"] = round(warmup_s[(backend, B, K, T)], 1)
         records.append(r)
 
     sizes = list(itertools.product(args.B, args.K, args.T))
@@ -115,14 +115,15 @@ def main(argv=None):
                 fn = ours(B, K, T, True, args.device)[0]
                 t0 = time.perf_counter()
                 fn()
-                warmup_s[(B, K, T)] = time.perf_counter() - t0
+                warmup_s[("torchcontact", B, K, T)] = time.perf_counter() - t0
                 fns[("torchcontact", True)] = fn
                 if args.sample_chunk and K > args.sample_chunk:
                     fn = ours(B, K, T, True, args.device, args.sample_chunk)[0]
                     t0 = time.perf_counter()
                     fn()
-                    warmup_s[("chunked", B, K, T)] = time.perf_counter() - t0
-                    fns[(f"torchcontact-chunk{args.sample_chunk}", True)] = fn
+                    name = f"torchcontact-chunk{args.sample_chunk}"
+                    warmup_s[(name, B, K, T)] = time.perf_counter() - t0
+                    fns[(name, True)] = fn
             for (name, compiled), ms in median_ms(fns, args.repeats, warmup=3, sync=sync).items():
                 rec(name, B, K, T, compiled, ms)
     print(f"\nmachine: {machine()}, device {args.device}, median of {args.repeats}")

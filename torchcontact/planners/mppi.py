@@ -144,7 +144,7 @@ class MPPI:
             self._update_fn = self._update_chunked
         else:
             self._update_fn = wrap(self._update)
-        self._evaluate_fn = torch.compile(self._evaluate, dynamic=False) if cfg.compile else self._evaluate
+        self._evaluate_fn = wrap(self._evaluate)
         self.mean: torch.Tensor | None = None
         self.seeds: torch.Tensor | None = None
         self.u_prev: torch.Tensor | None = None

@@ -2,9 +2,9 @@
 with the end effector held vertical (the stick pointing down at the table)."""
 from __future__ import annotations
 
-import math
-
 import torch
+
+from ..geometry import wrap_angle
 
 READY = (0.0, 0.2, -1.0, 0.0, 0.8, 0.0)  # rad: elbow up, the flange above the table
 
@@ -40,7 +40,7 @@ def solve_ik(kin, target: torch.Tensor, q0: torch.Tensor | None = None, vertical
         q0 = torch.tensor(READY, dtype=kin.dtype).repeat(B, 1)
         d = target[:, :2] - torch.tensor(kin.base_pos[:2], dtype=kin.dtype)
         q0[:, 0] = torch.atan2(d[:, 1], d[:, 0]) - kin.base_yaw
-        q0[:, 0] = torch.remainder(q0[:, 0] + math.pi, 2 * math.pi) - math.pi
+        q0[:, 0] = wrap_angle(q0[:, 0])
     q = torch.as_tensor(q0, dtype=kin.dtype).clone()
     check_joint_targets(kin, q, "q0")
     down = torch.tensor([0.0, 0.0, -1.0], dtype=kin.dtype)
