@@ -4,12 +4,15 @@
 
 The Push-T block: analytic ``Tee`` (polygon), the trained ``data/sdf/tee_2d.pt`` and ``tee_3d.pt``, a 256^2
 ``GridSDF`` of it, and exact mesh distances of ``data/meshes/tee.obj`` (libigl, and trimesh's
-``signed_distance`` at 1e4 points when rtree is installed). Median of the repeats.
+``signed_distance`` at 1e4 points when rtree is installed). The neural and grid SDFs also through
+``sdf.compiled()`` (``torch.compile`` of the closed-form column query; compile time reported, not
+timed). Median of the repeats.
 """
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -32,7 +35,9 @@ def main(argv=None):
     neural3 = NeuralSDF.load(ROOT / "data" / "sdf" / "tee_3d.pt")
     grid = GridSDF(tee, 256)
     mesh = MeshSDF(ROOT / "data" / "meshes" / "tee.obj")
-    rows = []
+    compiled = {"neural 2D (compiled)": neural.compiled(), "neural 3D (compiled)": neural3.compiled(),
+                "grid 256^2 (compiled)": grid.compiled()}
+    rows, compile_s = [], {}
     for n in (10_000, 100_000, 1_000_000):
         g = torch.Generator().manual_seed(0)
         p2 = (torch.rand(n, 2, generator=g) * 2 - 1) * 0.1
@@ -44,6 +49,12 @@ def main(argv=None):
                "neural 3D (autograd)": lambda: neural3.distance_and_gradient(p3f),
                "grid 256^2": lambda: grid.distance_and_gradient(p2),
                "mesh (libigl, 3D)": lambda: mesh.distance_and_gradient(p3)}
+        for name, c in compiled.items():
+            q = p3f if "3D" in name else p2
+            t0 = time.perf_counter()
+            c.distance_and_gradient(q)  # compiles for this size (block sizes and the ragged tail)
+            compile_s.setdefault(name, []).append(round(time.perf_counter() - t0, 1))
+            fns[name] = (lambda c=c, q=q: c.distance_and_gradient(q))
         reps = max(1, a.repeats if n < 1_000_000 else 3)
         for name, ms in median_ms(fns, reps, warmup=1).items():
             rows.append(dict(sdf=name, points=n, ms=round(ms, 3), points_per_s=round(n / ms * 1e3)))
@@ -63,8 +74,9 @@ def main(argv=None):
     print(f"{'sdf':<34} {'points':>9} {'ms':>10} {'M points/s':>11}")
     for r in rows:
         print(f"{r['sdf']:<34} {r['points']:>9} {r['ms']:>10.2f} {r['points_per_s'] / 1e6:>11.3f}")
+    print("first-call (compile) seconds per size:", compile_s)
     if a.json:
-        write_json(a.json, rows)
+        write_json(a.json, dict(rows=rows, compile_seconds=compile_s))
     return rows
 
 

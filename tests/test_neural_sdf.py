@@ -70,6 +70,56 @@ def test_grid_encoding_round_trip_gradient_and_blocks(tmp_path):
     assert torch.allclose(d, d1) and torch.allclose(g, g1, atol=1e-6)
 
 
+@pytest.mark.parametrize("dim, encoding, activation", [(2, "grid", "silu"), (3, "grid", "silu"),
+                                                     (2, "fourier", "softplus"), (3, "fourier", "silu")])
+def test_closed_form_columns_match_autograd(dim, encoding, activation):
+    m = NeuralSDF(dim=dim, hidden=16, layers=2, encoding=encoding, levels=3, features=2, base_resolution=4,
+                  finest_resolution=12, frequencies=6, activation=activation, scale=0.1, seed=3,
+                  centre=[0.01] * dim, axis_scale=[1.0] * (dim - 1) + [0.5])
+    with torch.no_grad():
+        for G in getattr(m, "grids", []):
+            G.normal_(0, 0.2)
+    m = m.double()
+    g = torch.Generator().manual_seed(0)
+    # inside the box, past it on one axis, past it on several, and on the box's faces and corners
+    p = torch.cat(((torch.rand(500, dim, generator=g, dtype=torch.float64) * 2 - 1) * 0.2,
+                   torch.tensor([[0.11] + [0.01] * (dim - 1), [-0.09] * dim], dtype=torch.float64)))
+    d0, g0 = m.autograd_distance_and_gradient(p)
+    d1, *g1 = m.value_and_gradient_columns(p.unbind(-1))
+    assert torch.allclose(d1, d0, atol=1e-12) and torch.allclose(torch.stack(g1, -1), g0, atol=1e-9)
+    assert int(((p - 0.01).abs() / (0.1 * m.axis_scale) > 1).any(-1).sum()) > 50  # the outside branch is hit
+
+
+def test_compiled_neural_and_grid_sdfs_match_eager():
+    from torchcontact.sdf import GridSDF, Tee
+
+    m = NeuralSDF(dim=2, hidden=16, layers=2, encoding="grid", levels=3, features=2, base_resolution=4,
+                  finest_resolution=16, activation="silu", scale=0.1, seed=2).requires_grad_(False)
+    with torch.no_grad():
+        for G in m.grids:
+            G.normal_(0, 0.1)
+    c = m.compiled(block=700)  # three blocks, the last ragged
+    p = (torch.rand(4, 400, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1) * 0.15
+    d0, g0 = m.distance_and_gradient(p)
+    d1, g1 = c.distance_and_gradient(p)
+    assert d1.shape == d0.shape and g1.shape == g0.shape
+    assert torch.allclose(d1, d0, atol=1e-6) and torch.allclose(g1, g0, atol=1e-4)
+    assert torch.allclose(c(p), m(p), atol=1e-6)
+    # points that need a graph go through the eager path, differentiable again
+    q = p[0, :5].clone().requires_grad_(True)
+    _, gq = c.distance_and_gradient(q)
+    assert gq.requires_grad
+    grid = GridSDF(Tee(), 64).compiled()
+    x, y = p[..., 0], p[..., 1]
+    e = grid.sdf.distance_and_gradient_xy(x, y)
+    for a, b in zip(grid.distance_and_gradient_xy(x, y), e):
+        assert torch.allclose(a, b, atol=1e-6)
+    with pytest.raises(TypeError, match="wraps an SDF"):
+        from torchcontact.sdf import CompiledSDF
+
+        CompiledSDF(lambda p: p)
+
+
 def test_bad_architectures_are_refused(tmp_path):
     with pytest.raises(ValueError, match="encoding must be one of"):
         NeuralSDF(encoding="hash")

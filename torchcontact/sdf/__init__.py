@@ -4,8 +4,10 @@ from .shapes2d import Box2D, Circle, Ellipse, Polygon, Tee, tee_vertices
 from .shapes3d import Box, Capsule, Cylinder, Sphere, capsule_distance
 from .mesh import GridSDF, MeshSDF, load_mesh
 from .neural import NeuralSDF
+from .compiled import CompiledSDF
 
 __all__ = [
     "SDF", "Transformed", "Union", "Box2D", "Circle", "Ellipse", "Polygon", "Tee", "tee_vertices",
     "Box", "Sphere", "Cylinder", "Capsule", "capsule_distance", "MeshSDF", "GridSDF", "load_mesh", "NeuralSDF",
+    "CompiledSDF",
 ]

@@ -62,6 +62,19 @@ class SDF:
         d, g = self.distance_and_gradient(torch.stack((x, y), dim=-1))
         return d, g[..., 0], g[..., 1]
 
+    def value_and_gradient_columns(self, cols):
+        """The query on coordinate columns, for compiled code: ``dim`` tensors ``(...)`` m ->
+        ``(distance (...) m, dphi/dx_0 (...), ...)``. Subclasses with a fields-first closed form override it."""
+        d, g = self.distance_and_gradient(torch.stack(tuple(cols), dim=-1))
+        return (d, *g.unbind(-1))
+
+    def compiled(self, **kwargs) -> "SDF":
+        """This SDF with its value-and-gradient query compiled by ``torch.compile`` (a
+        :class:`~torchcontact.sdf.compiled.CompiledSDF`; ``block`` and ``torch.compile`` options as keywords)."""
+        from .compiled import CompiledSDF
+
+        return CompiledSDF(self, **kwargs)
+
     def distance_and_normal(self, points: torch.Tensor, eps: float = 1e-12) -> tuple[torch.Tensor, torch.Tensor]:
         """Distance and unit outward normal grad(phi)/|grad(phi)|. ``(..., dim) -> ((...), (..., dim))``."""
         d, g = self.distance_and_gradient(points)

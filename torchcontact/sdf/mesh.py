@@ -283,5 +283,8 @@ class GridSDF(SDF):
             raise ValueError(f"distance_and_gradient_xy needs a 2D SDF, this GridSDF is {self.dim}D")
         return self._eval((x, y), grad=True)
 
+    def value_and_gradient_columns(self, cols):
+        return self._eval(tuple(cols), grad=True)
+
     def bounds(self):
         return tuple(self.lo.tolist()), tuple(self.hi.tolist())

@@ -119,6 +119,94 @@ class NeuralSDF(nn.Module, SDF):
     def _distance(self, points):
         return self.forward(points)
 
+    # --- closed-form input gradient, for compiled code ------------------------------------------
+    def value_and_gradient_columns(self, cols):
+        """The same function and its input gradient in closed form, on coordinate columns.
+
+        ``cols``: ``dim`` tensors ``(...)`` m -> ``(distance (...) m, dphi/dx_0 (...), ..., dphi/dx_dim-1)``.
+        Fields first, so compiled code reads and writes contiguous vectors: under ``torch.compile`` it
+        fuses into a few kernels around the MLP's matmuls, where autograd's ``grid_sample`` backward
+        cannot be fused. Eager it is slower than autograd (one small gather per corner, feature and
+        level), so eager queries keep autograd; :class:`CompiledSDF` uses this. (Inlined into a
+        compiled MPPI rollout, once per time step, it made inductor's compile run past 10 minutes,
+        so ``distance_and_gradient`` does not switch to it under ``torch.compile``.)
+        The tests check it against autograd.
+        """
+        dt = self.centre.dtype
+        xs = [(c.to(dt) - self.centre[a]) / (self.scale * self.axis_scale[a]) for a, c in enumerate(cols)]
+        xcs = [x.clamp(-1.0, 1.0) for x in xs]
+        rows, jac = list(xcs), [[] for _ in xcs]  # jac[a][k]: d encoding_k / d xc_a
+        if self.encoding == "fourier":
+            zs = [2 * math.pi * sum(b[a] * xc for a, xc in enumerate(xcs)) for b in self.B]
+            sin, cos = [torch.sin(z) for z in zs], [torch.cos(z) for z in zs]
+            rows += sin + cos  # the order of _encode: every sine, then every cosine
+            for a in range(self.dim):
+                jac[a] += [2 * math.pi * b[a] * c for b, c in zip(self.B, cos)]
+                jac[a] += [-2 * math.pi * b[a] * s for b, s in zip(self.B, sin)]
+        else:
+            for G in self.grids:
+                r = G.shape[-1] - 1
+                flat = G.reshape(G.shape[1], -1).to(dt)
+                # grid_sample's order: x indexes the last grid axis, y the one before[, z the third-last]
+                strides = [1, r + 1, (r + 1) ** 2][:self.dim]
+                f, idx = [], 0
+                for xc, st in zip(xcs, strides):
+                    u = (xc + 1) * (0.5 * r)
+                    i = u.floor().clamp_max(r - 1)
+                    f.append(u - i)
+                    idx = idx + i.long() * st
+                for feat in flat:
+                    if self.dim == 2:
+                        v00, v10, v01, v11 = (feat[idx + o] for o in (0, 1, r + 1, r + 2))
+                        fx, fy = f
+                        c1, c2, c3 = v10 - v00, v01 - v00, v11 - v10 - v01 + v00
+                        rows.append(v00 + fx * (c1 + c3 * fy) + c2 * fy)
+                        jac[0].append((c1 + c3 * fy) * (0.5 * r))
+                        jac[1].append((c2 + c3 * fx) * (0.5 * r))
+                    else:
+                        sy, sz = strides[1], strides[2]
+                        v = {(a, b, c): feat[idx + a + b * sy + c * sz] for a in (0, 1) for b in (0, 1) for c in (0, 1)}
+                        fx, fy, fz = f
+                        c0 = v[0, 0, 0]
+                        c1, c2, c3 = v[1, 0, 0] - c0, v[0, 1, 0] - c0, v[0, 0, 1] - c0
+                        c4 = v[1, 1, 0] - v[1, 0, 0] - v[0, 1, 0] + c0
+                        c5 = v[1, 0, 1] - v[1, 0, 0] - v[0, 0, 1] + c0
+                        c6 = v[0, 1, 1] - v[0, 1, 0] - v[0, 0, 1] + c0
+                        c7 = (v[1, 1, 1] - v[1, 1, 0] - v[1, 0, 1] - v[0, 1, 1] + v[1, 0, 0] + v[0, 1, 0]
+                              + v[0, 0, 1] - c0)
+                        px = c1 + c4 * fy + c5 * fz + c7 * fy * fz
+                        rows.append(c0 + c2 * fy + c3 * fz + c6 * fy * fz + fx * px)
+                        jac[0].append(px * (0.5 * r))
+                        jac[1].append((c2 + c4 * fx + c6 * fz + c7 * fx * fz) * (0.5 * r))
+                        jac[2].append((c3 + c5 * fx + c6 * fy + c7 * fx * fy) * (0.5 * r))
+        h = torch.stack(rows, dim=-1)
+        lins = [m for m in self.net if isinstance(m, nn.Linear)]
+        zs = []
+        for lin in lins[:-1]:
+            z = torch.nn.functional.linear(h, lin.weight, lin.bias)
+            zs.append(z)
+            h = self.net[1](z)
+        out = torch.nn.functional.linear(h, lins[-1].weight, lins[-1].bias).squeeze(-1)
+        g = lins[-1].weight[0]
+        beta = getattr(self.net[1], "beta", None)
+        for lin, z in zip(reversed(lins[:-1]), reversed(zs)):
+            if beta is None:  # SiLU: d/dz z sigmoid(z) = s (1 + z (1 - s))
+                s = torch.sigmoid(z)
+                g = (g * (s * (1 + z * (1 - s)))) @ lin.weight
+            else:  # Softplus(beta) with torch's threshold of 20: slope 1 above it
+                g = (g * torch.where(z * beta > 20, 1.0, torch.sigmoid(z * beta))) @ lin.weight
+        g = g.movedim(-1, 0)  # (width, ...): fields first
+        enc_g = g[self.dim:]
+        res = [(x - xc) * a for x, xc, a in zip(xs, xcs, self.axis_scale)]
+        rn = torch.sqrt(sum(e * e for e in res) + 1e-30)
+        grads = []
+        for a, (x, e) in enumerate(zip(xs, res)):
+            gxc = g[a] + (enc_g * torch.stack(jac[a])).sum(0)
+            # clamp passes the slope where |x| <= 1 (as autograd's clamp does); outside, |r| adds its own
+            grads.append(((x.abs() <= 1) * gxc + e * self.axis_scale[a] / rn) / self.axis_scale[a])
+        odt = cols[0].dtype
+        return ((out + rn) * self.scale).to(odt), *(gr.to(odt) for gr in grads)
+
     def distance_and_gradient(self, points):
         """``points: (..., dim) m -> (distance (...) m, gradient (..., dim))``, by autograd.
 
