@@ -100,7 +100,9 @@ def check_same_nlp(nlp, N, x0, goal):
     zz = np.random.default_rng(0).uniform(-0.3, 0.3, z.shape[0])
     cv, gv = (np.asarray(v).ravel() for v in f(zz))
     ev = evaluate(nlp, torch.tensor(zz)[None], torch.tensor(x0, dtype=torch.float64)[None],
-                  {"goal": torch.tensor(goal, dtype=torch.float64)[None]}, derivatives=False)
+                  {"goal": torch.tensor(goal, dtype=torch.float64)[None]}, derivatives=True)
+    # (with derivatives: torch's first batched backward imports sympy, about 0.5 s once per process,
+    # which would otherwise land in the first timed solve)
     ours = np.concatenate([np.concatenate((ev.c_eq[0].reshape(N, -1)[k], ev.c_in[0].reshape(N, -1)[k]))
                            for k in range(N)])
     assert abs(cv[0] - ev.cost[0]) < 1e-9 * max(1, abs(cv[0])) and np.abs(gv - ours).max() < 1e-9, "NLPs differ"
