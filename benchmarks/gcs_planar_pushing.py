@@ -47,17 +47,22 @@ def main(argv=None):
     ap.add_argument("--task", default="configs/tasks/push_box.yaml")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candidates", type=int, default=3)
+    ap.add_argument("--mode-copies", type=int, default=1, help="GCSConfig.mode_copies: layers of the mode graph")
+    ap.add_argument("--only", default=None, help="comma-separated pair indices to run (of the --pairs drawn)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
+    only = None if a.only is None else {int(v) for v in a.only.split(",")}
     task = load_task(a.task)
     try:
-        planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates))
+        planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies))
     except ValueError as exc:
         print(f"{task.name}: not planned: {exc}")
         return []
     rows = []
     warnings.simplefilter("ignore")  # cvxpy's notes on gcsopt's expressions
     for i, (start, finger, goal) in enumerate(tqdm(pairs(a.pairs, planner.geom.radius, a.seed), desc=task.name)):
+        if only is not None and i not in only:
+            continue
         try:
             plan = planner.plan(start, finger, goal)
         except ValueError as exc:

@@ -147,6 +147,31 @@ def test_direct_clarabel_assembly_matches_cvxpy():
         assert vals["clarabel"][1][name] == pytest.approx(y, abs=1e-3)
 
 
+def test_mode_copies_layer_the_graph():
+    """Two layers: every mode twice, a push leads into the next layer's non-collision mode of the
+    same face, never back; one layer is the published graph (contact_i -> free_i)."""
+    tri = 0.2 * np.array([[math.cos(a), math.sin(a)] for a in (-math.pi / 2, math.pi / 6, 5 * math.pi / 6)])
+    args = (np.zeros(3), np.array([0.0, -0.25]), np.array([0.0, 0.1, 0.1]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        G1, *_ = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(contact_knots=2)).build(*args)
+        p2 = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(contact_knots=2, mode_copies=2))
+        G2, _, _, modes, *_ = p2.build(*args)
+    names1 = {v.name for v in G1.vertices}
+    assert names1 == {"source", "target"} | {f"{m}_{i}" for m in ("contact", "free") for i in range(3)}
+    assert {v.name for v in G2.vertices} == {"source", "target"} | {
+        f"{m}_{i}#{c}" for m in ("contact", "free") for i in range(3) for c in (0, 1)}
+    e1 = {(e.tail.name, e.head.name) for e in G1.edges}
+    e2 = {(e.tail.name, e.head.name) for e in G2.edges}
+    assert ("contact_0", "free_0") in e1
+    assert ("contact_0#0", "free_0#1") in e2 and ("contact_0#1", "free_0#1") in e2
+    assert not any(t.endswith("#1") and h.endswith("#0") for t, h in e2)
+    assert not any(t == "source" and h.endswith("#1") for t, h in e2)
+    assert len(e2) == 2 * len(e1) - sum(t == "source" for t, _ in e1)
+    with pytest.raises(ValueError, match="mode_copies"):
+        GCSConfig(mode_copies=0)
+
+
 def test_bad_input_is_refused():
     p = box_planner()
     with pytest.raises(ValueError, match="finger_start"):

@@ -36,6 +36,9 @@ class GCSConfig:
     workspace_margin: float = 1.0      # m around start and goal for the object's position bounds
     force_max: float | None = None     # N bound on c_n; None: 10 f_max
     candidates: int = 5                # paths drawn from the relaxation and rounded
+    # layers of the mode graph: with 2, a plan may push on one face, go round and push on another
+    # (contact_i -> free_i of the next layer); each layer adds every mode again (the relaxation grows)
+    mode_copies: int = 1
     cycle_cuts: bool = True            # the two-cycle cuts (relaxation.py): without them the bound collapses
     # "clarabel": the relaxation assembled straight into Clarabel's conic form; "cvxpy": the same
     # problem through cvxpy (15 s of compilation for the box), kept to cross-check the assembly
@@ -48,6 +51,8 @@ class GCSConfig:
     crisp: dict = field(default_factory=lambda: {"max_iterations": 300})
 
     def __post_init__(self):
+        if int(self.mode_copies) < 1:
+            raise ValueError(f"mode_copies must be >= 1, got {self.mode_copies!r}")
         if self.contact_knots < 2 or self.free_knots < 2:
             raise ValueError(f"contact_knots and free_knots must be >= 2, got {self.contact_knots}, {self.free_knots}")
         for k in ("contact_time", "free_time", "finger_weight", "solver_tol"):
@@ -191,12 +196,15 @@ class GCSPlanner:
             cons.append(zt[4:] == Rg.T @ (np.asarray(finger_goal, dtype=np.float64) - goal[:2]))
         tgt.add_constraints(cons)
         modes, vert, handle = {}, {}, {}
-        for i in range(g.faces):
-            for m in (ContactMode(g, i, k, cfg.contact_knots, cfg.contact_time),
-                      FreeMode(g, i, k, cfg.free_knots, cfg.free_time)):
-                v = G.add_vertex(m.name)
-                handle[m.name] = m.add_to(v)
-                modes[m.name], vert[m.name] = m, v
+        layers = int(cfg.mode_copies)
+        tag = (lambda c: "") if layers == 1 else (lambda c: f"#{c}")  # noqa: E731
+        for c in range(layers):
+            for i in range(g.faces):
+                for m in (ContactMode(g, i, k, cfg.contact_knots, cfg.contact_time, name=f"contact_{i}{tag(c)}"),
+                          FreeMode(g, i, k, cfg.free_knots, cfg.free_time, name=f"free_{i}{tag(c)}")):
+                    v = G.add_vertex(m.name)
+                    handle[m.name] = m.add_to(v)
+                    modes[m.name], vert[m.name] = m, v
 
         def bnd(name, which):
             return modes[name].boundary(handle[name], which)
@@ -208,15 +216,19 @@ class GCSPlanner:
             e.add_constraint(ua == ub)
 
         for j in regions:
-            edge("source", f"free_{j}")
-        for i in range(g.faces):
-            edge(f"free_{i}", f"contact_{i}")
-            edge(f"contact_{i}", f"free_{i}")
-            edge(f"contact_{i}", "target")
-            edge(f"free_{i}", "target")
-            for j in range(g.faces):
-                if j != i and self._regions_meet(i, j, k):
-                    edge(f"free_{i}", f"free_{j}")
+            edge("source", f"free_{j}{tag(0)}")
+        for c in range(layers):
+            for i in range(g.faces):
+                fi, ci = f"free_{i}{tag(c)}", f"contact_{i}{tag(c)}"
+                edge(fi, ci)
+                # after a push the finger leaves the face: in the same layer (one layer: the graph as
+                # published) or into the next, where it may go round and push again
+                edge(ci, f"free_{i}{tag(c + 1)}" if c + 1 < layers else fi)
+                edge(ci, "target")
+                edge(fi, "target")
+                for j in range(g.faces):
+                    if j != i and self._regions_meet(i, j, k):
+                        edge(fi, f"free_{j}{tag(c)}")
         return G, src, tgt, modes, handle, k
 
     # --- planning -------------------------------------------------------------------------------
