@@ -70,10 +70,11 @@ def test_grid_encoding_round_trip_gradient_and_blocks(tmp_path):
     assert torch.allclose(d, d1) and torch.allclose(g, g1, atol=1e-6)
 
 
-@pytest.mark.parametrize("dim, encoding, activation", [(2, "grid", "silu"), (3, "grid", "silu"),
-                                                     (2, "fourier", "softplus"), (3, "fourier", "silu")])
-def test_closed_form_columns_match_autograd(dim, encoding, activation):
-    m = NeuralSDF(dim=dim, hidden=16, layers=2, encoding=encoding, levels=3, features=2, base_resolution=4,
+@pytest.mark.parametrize("dim, encoding, activation, layers", [(2, "grid", "silu", 2), (3, "grid", "silu", 2),
+                                                             (2, "fourier", "softplus", 2), (3, "fourier", "silu", 1),
+                                                             (2, "grid", "silu", 0)])
+def test_closed_form_columns_match_autograd(dim, encoding, activation, layers):
+    m = NeuralSDF(dim=dim, hidden=16, layers=layers, encoding=encoding, levels=3, features=2, base_resolution=4,
                   finest_resolution=12, frequencies=6, activation=activation, scale=0.1, seed=3,
                   centre=[0.01] * dim, axis_scale=[1.0] * (dim - 1) + [0.5])
     with torch.no_grad():

@@ -187,8 +187,8 @@ class NeuralSDF(nn.Module, SDF):
             zs.append(z)
             h = self.net[1](z)
         out = torch.nn.functional.linear(h, lins[-1].weight, lins[-1].bias).squeeze(-1)
-        g = lins[-1].weight[0]
-        beta = getattr(self.net[1], "beta", None)
+        g = lins[-1].weight[0].expand(*out.shape, -1)  # (..., width): also with no hidden layer
+        beta = getattr(self.net[1], "beta", None) if len(self.net) > 1 else None  # layers=0: no activation
         for lin, z in zip(reversed(lins[:-1]), reversed(zs)):
             if beta is None:  # SiLU: d/dz z sigmoid(z) = s (1 + z (1 - s))
                 s = torch.sigmoid(z)
