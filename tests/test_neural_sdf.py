@@ -115,6 +115,13 @@ def test_compiled_neural_and_grid_sdfs_match_eager():
     e = grid.sdf.distance_and_gradient_xy(x, y)
     for a, b in zip(grid.distance_and_gradient_xy(x, y), e):
         assert torch.allclose(a, b, atol=1e-6)
+    # every SDF has the column form: planar ones through their closed-form x, y query
+    from torchcontact.sdf import Box2D, Sphere
+
+    for sdf, q in ((Box2D([0.1, 0.06]), p), (Sphere(0.05), torch.cat((p, p[..., :1]), -1))):
+        dq, gq = sdf.distance_and_gradient(q)
+        dc, *gc = sdf.value_and_gradient_columns(q.unbind(-1))
+        assert torch.allclose(dc, dq, atol=1e-7) and torch.allclose(torch.stack(gc, -1), gq, atol=1e-6)
     with pytest.raises(TypeError, match="wraps an SDF"):
         from torchcontact.sdf import CompiledSDF
 

@@ -64,7 +64,10 @@ class SDF:
 
     def value_and_gradient_columns(self, cols):
         """The query on coordinate columns, for compiled code: ``dim`` tensors ``(...)`` m ->
-        ``(distance (...) m, dphi/dx_0 (...), ...)``. Subclasses with a fields-first closed form override it."""
+        ``(distance (...) m, dphi/dx_0 (...), ...)``. Planar SDFs take their ``distance_and_gradient_xy``
+        (the closed forms of ``Box2D``, ``Circle``, ``GridSDF``); others with a fields-first closed form override it."""
+        if self.dim == 2:
+            return self.distance_and_gradient_xy(*cols)
         d, g = self.distance_and_gradient(torch.stack(tuple(cols), dim=-1))
         return (d, *g.unbind(-1))
 

@@ -281,7 +281,7 @@ class GridSDF(SDF):
     def distance_and_gradient_xy(self, x, y):
         if self.dim != 2:
             raise ValueError(f"distance_and_gradient_xy needs a 2D SDF, this GridSDF is {self.dim}D")
-        return self._eval((x, y), grad=True)
+        return self.value_and_gradient_columns((x, y))
 
     def value_and_gradient_columns(self, cols):
         return self._eval(tuple(cols), grad=True)
