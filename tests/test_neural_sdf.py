@@ -128,6 +128,21 @@ def test_compiled_neural_and_grid_sdfs_match_eager():
         CompiledSDF(lambda p: p)
 
 
+def test_every_compiled_sdf_compiles_its_own_graph():
+    """Dynamo's recompile budget is per code object; CompiledSDFs of one class must not share it."""
+    from torch._dynamo.testing import CompileCounter
+
+    counter = CompileCounter()
+    nets = [NeuralSDF(dim=2, hidden=h, layers=1, encoding="grid", levels=2, base_resolution=4, finest_resolution=8,
+                      activation="silu").requires_grad_(False) for h in (4, 6, 8)]
+    p = torch.rand(50, 2, generator=torch.Generator().manual_seed(0)) * 0.1
+    with torch._dynamo.config.patch(recompile_limit=1):
+        for m in nets:
+            d, g = m.compiled(backend=counter).distance_and_gradient(p)
+            assert torch.allclose(d, m(p), atol=1e-6)
+    assert counter.frame_count == 3  # shared, the second and third would have run eager
+
+
 def test_bad_architectures_are_refused(tmp_path):
     with pytest.raises(ValueError, match="encoding must be one of"):
         NeuralSDF(encoding="hash")

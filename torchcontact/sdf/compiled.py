@@ -6,6 +6,8 @@ Large queries run in blocks that stay in cache.
 """
 from __future__ import annotations
 
+import types
+
 import torch
 
 from .._checks import check_points
@@ -37,8 +39,8 @@ class CompiledSDF(SDF):
         self.block = int(block)
         # torch.compile's default shapes: the first size specialised, a second size (the ragged last
         # block, say) compiles once more with dynamic shapes, which then serve every size
-        self._columns = torch.compile(sdf.value_and_gradient_columns, **compile_kwargs)
-        self._value = torch.compile(sdf._distance, **compile_kwargs)
+        self._columns = torch.compile(_own_code(sdf.value_and_gradient_columns), **compile_kwargs)
+        self._value = torch.compile(_own_code(sdf._distance), **compile_kwargs)
 
     def _distance(self, points):
         if points.requires_grad and torch.is_grad_enabled():
@@ -74,3 +76,13 @@ class CompiledSDF(SDF):
 
     def boundary_points(self, n):
         return self.sdf.boundary_points(n)
+
+
+def _own_code(method):
+    """``method`` rebound to a copy of its code object. Dynamo keeps compiled graphs, and its limit of
+    8 recompiles, per code object: without the copy every CompiledSDF of one class shares them, and
+    the ninth (network width, block size) in a process silently ran eager."""
+    f = method.__func__
+    g = types.FunctionType(f.__code__.replace(), f.__globals__, f.__name__, f.__defaults__, f.__closure__)
+    g.__kwdefaults__ = f.__kwdefaults__
+    return types.MethodType(g, method.__self__)
