@@ -63,6 +63,8 @@ def test_bad_meshes_are_refused(tmp_path):
     flat = trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0]], faces=[[0, 1, 2]])
     with pytest.raises(ValueError, match="degenerate"):
         load_mesh(flat)
+    with pytest.warns(UserWarning, match="100 m across.*millimetres"):
+        load_mesh(trimesh.creation.box((100.0, 60.0, 50.0)))  # a 10 cm part exported in mm
 
 
 def test_footprint_of_an_extruded_tee_is_the_tee():

@@ -20,6 +20,10 @@ from .base import SDF
 from .shapes2d import Polygon
 
 
+# Larger than any object a tabletop pusher or an xArm6 manipulates: the file is likely not in metres.
+MAX_PLAUSIBLE_EXTENT = 5.0
+
+
 def load_mesh(mesh, repair: bool = True):
     """A trimesh mesh from a path or a mesh, checked: empty, degenerate or unreadable meshes are
     refused; a mesh that is not watertight is repaired (merged vertices, filled holes, fixed
@@ -41,6 +45,11 @@ def load_mesh(mesh, repair: bool = True):
     if float(mesh.area) <= 1e-12 or float(np.ptp(mesh.vertices, axis=0).min()) <= 1e-9:
         raise ValueError(f"mesh {src} is degenerate: area {float(mesh.area):.3g} m^2, extents "
                          f"{np.ptp(mesh.vertices, axis=0).tolist()} m")
+    ext = float(np.ptp(mesh.vertices, axis=0).max())
+    if ext > MAX_PLAUSIBLE_EXTENT:
+        # CAD exports are often in millimetres; a 10 cm part read as 100 m plans and simulates nonsense
+        warnings.warn(f"mesh {src} is {ext:.4g} m across; torchcontact works in metres: if the file is in "
+                      f"millimetres, scale it by 0.001 first (trimesh: mesh.apply_scale(0.001))", stacklevel=2)
     if not mesh.is_watertight and repair:
         done = []
         n0 = len(mesh.vertices)
