@@ -182,6 +182,7 @@ def test_crisp_mppi_reference_alignment_and_planners():
     u = planner.act(state, goal)
     ref = planner.reference
     assert u.shape == (2, 2) and torch.isfinite(u).all() and ref.last_status == ["converged", "converged"]
+    assert ref.planned.all()  # CRISP always gives a reference (the planner keeps J_CRISP on)
     # the plan starts at the current pose, ends near the goal, and is time-aligned: the window starts one step on
     assert torch.allclose(ref.obj[:, 0], state[:, :3].double(), atol=1e-9)
     # (from 0.32 m away; CRISP finds local optima, 1-5 cm short or past the goal here)

@@ -286,6 +286,38 @@ def test_infeasible_relaxation_is_reported_not_planned():
     assert "Infeasible" in plan.status and plan.states is None and plan.modes == []
 
 
+def test_gcs_mppi_hands_a_problem_without_a_plan_to_j_sdf():
+    """A GCS plan that fails (rounding failed, or the finger too far) leaves its problem to J_SDF
+    alone: tracking the resting reference would hold the object where the planner gave up."""
+    import torch
+
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.planners.gcs.planner import _failed
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    planner = make_planner(task, load_planner_config("gcs-mppi", ["mppi.num_samples=16", "mppi.iterations=1"]))
+    calls = []
+
+    def plan(start, finger, goal):
+        calls.append(1)
+        if len(calls) == 1:
+            raise ValueError("the finger is too far from the object")
+        return _failed("rounding_failed", 0.0)
+
+    planner.reference.planner.plan = plan
+    seen = {}
+    command = planner.mppi.command
+    planner.mppi.command = lambda state, ctx, **kw: (seen.update(ctx), command(state, ctx, **kw))[1]
+    planner.reset(2)
+    state = torch.tensor([task.start_state()] * 2)
+    goal = torch.tensor([task.goal] * 2)
+    u = planner.act(state, goal)
+    assert len(calls) == 2 and planner.reference.failures == 2 and torch.isfinite(u).all()
+    assert not planner.reference.planned.any()
+    assert (seen["crisp_on"] == 0).all()
+
+
 def test_gcs_mppi_refuses_asynchronous_replans():
     from torchcontact.planners.factory import load_planner_config, make_planner
     from torchcontact.tasks import load_task

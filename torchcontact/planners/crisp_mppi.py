@@ -164,6 +164,8 @@ class CRISPReference:
     def _reset_clocks(self, B: int):
         self.age = torch.full((B,), 10 ** 9, dtype=torch.long)  # control steps since the plan; huge: none yet
         self._engaged = torch.ones(B, dtype=torch.bool)
+        # whether each problem's reference is a plan (CRISP always returns one; a GCS plan can fail)
+        self.planned = torch.zeros(B, dtype=torch.bool)
         # whether the pusher has reached a plan's contact while it pushes, ever in this episode
         self.ever_engaged = torch.zeros(B, dtype=torch.bool)
         self.blocked = torch.zeros(B, dtype=torch.bool)
@@ -335,6 +337,7 @@ class CRISPReference:
         on_surface = self.model.sdf(cb.to(torch.float64)).abs() < 2e-3
         active = ((mag > 1e-2 * scale) & on_surface).double()
         self.obj[idx], self.contact[idx], self.active[idx], self.u[idx] = obj, q, active, u
+        self.planned[idx] = True
         self.contact_body[idx] = q_body
 
     def current_contact_body(self) -> torch.Tensor:

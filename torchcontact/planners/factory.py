@@ -134,7 +134,9 @@ class CRISPMPPIPlanner(MPPIPlanner):
             wrap_angle(state[:, 2] - goal[:, 2]).abs() < c.handover_angle)
         if c.stall_steps is not None:
             near = near | self.stalled.to(near.device)
-        ctx["crisp_on"] = (~near).to(state.dtype)
+        # a problem without a plan (a GCS plan that failed) is J_SDF's alone: tracking its resting
+        # reference would hold the object where the planner gave up
+        ctx["crisp_on"] = (~near & self.reference.planned.to(near.device)).to(state.dtype)
         # (B,): the pusher has reached a plan's contact while it pushed, this episode (from update())
         ctx["crisp_engaged"] = self.reference.ever_engaged.to(device=state.device, dtype=state.dtype)
         # (B,): the object between the pusher and the plan's contact now (from update())

@@ -82,10 +82,13 @@ class GCSReference(CRISPReference):
             self.plans += 1
             if plan is None or not plan.success:
                 self.failures += 1
-                # no plan: rest at the current pose with no push, so J_SDF drives
+                # no plan: J_SDF alone drives this problem until a re-plan succeeds (the planner
+                # hands it over); the reference rests at the current pose, so drift still re-plans
                 self.obj[i] = torch.as_tensor(p).expand(N + 1, 3)
                 self.active[i] = 0.0
+                self.planned[i] = False
                 continue
+            self.planned[i] = True
             t = np.arange(N + 1) * dt
             obj, _ = plan.sample(t)
             # finger (object frame) and whether the plan pushes, per reference step
