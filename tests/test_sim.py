@@ -14,7 +14,9 @@ from torchcontact.sim.decompose import convex_pieces
 from torchcontact.sdf import tee_vertices
 from torchcontact.tasks import load_task
 
-TASKS = sorted((Path(__file__).resolve().parents[1] / "configs" / "tasks").glob("*.yaml"))
+ROOT = Path(__file__).resolve().parents[1]
+# the shipped tasks and the unseen ones of benchmarks/unseen_tasks (a polygon, an ellipse, a mesh)
+TASKS = sorted((ROOT / "configs" / "tasks").glob("*.yaml")) + sorted((ROOT / "benchmarks" / "unseen_tasks").glob("*.yaml"))
 
 
 def _area(p):
