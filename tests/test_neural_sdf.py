@@ -184,9 +184,9 @@ def test_3d_training_box_follows_a_flat_shape():
     surface = torch.tensor(trimesh.sample.sample_surface(trimesh.creation.box((0.1, 0.1, 0.02)), 2000, seed=0)[0])
     m = train(gt, surface, steps=2, batch=256, progress=False)
     lo, hi = (torch.tensor(b) for b in m.meta["bounds"])
-    # bounds grown by a quarter of the largest extent (0.025 m) on every side, flat like the box
-    assert torch.allclose(hi - lo, torch.tensor([0.15, 0.15, 0.07], dtype=hi.dtype), atol=1e-6)
-    assert torch.allclose(m.axis_scale, torch.tensor([1.0, 1.0, 0.07 / 0.15]), atol=1e-6)
+    # bounds grown by a tenth of the largest extent (0.01 m) on every side, flat like the box
+    assert torch.allclose(hi - lo, torch.tensor([0.12, 0.12, 0.04], dtype=hi.dtype), atol=1e-6)
+    assert torch.allclose(m.axis_scale, torch.tensor([1.0, 1.0, 0.04 / 0.12]), atol=1e-6)
     m2 = train(gt, surface, steps=2, batch=256, progress=False, anisotropic=False, pad=0.5)
     assert torch.equal(m2.axis_scale, torch.ones(3))
 
@@ -205,7 +205,7 @@ def test_shipped_checkpoints_match_their_meshes(name, dim):
     assert m.meta["mesh_hash"] == h and m.dim == dim
     assert ckpt.stat().st_size < 1_000_000
     acc = accuracy(m, gt, surface, n=40000)
-    # the targets; in 3D the sign accuracy of the shipped checkpoints is 99.87-99.94 %
+    # the targets; in 3D the sign accuracy of the shipped checkpoints is 99.88-99.97 %
     # (BENCHMARKS.md, 200,000 points), so 3D is held to 99.8 % here
     assert acc["mae_near_mm"] < 0.5 and acc["normal_error_median_deg"] < 2.0
     assert acc["sign_accuracy"] > (0.999 if dim == 2 else 0.998)

@@ -49,9 +49,11 @@ def default_arch(dim: int) -> dict:
 
 DEFAULT_STEPS = {2: 800, 3: 1500}  # about 15 s and 55 s on 2 CPU cores for a 10 cm shape
 # A planar footprint keeps a wide box: MPPI reads its SDF far from the object (reach, approach).
-# A 3D SDF is judged near its surface: a tighter box shaped like the object puts the 48 cells of
-# the finest grid where the surface is (a flat prism's top and bottom edges held most sign errors).
-DEFAULT_BOX = {2: dict(pad=0.5, anisotropic=False), 3: dict(pad=0.25, anisotropic=True)}
+# A 3D SDF is judged near its surface: a tight box shaped like the object puts the 48 cells of the
+# finest grid where the surface is (a flat prism's top and bottom edges held most sign errors; a
+# pad of 0.1 instead of 0.25 took the Tee from 99.897 to 99.942 % and the L-bracket from 99.896 to
+# 99.942 %). Outside the box the value is extrapolated (NeuralSDF.forward), so signs stay right.
+DEFAULT_BOX = {2: dict(pad=0.5, anisotropic=False), 3: dict(pad=0.1, anisotropic=True)}
 
 
 def train(gt: SDF, surface: torch.Tensor, steps: int | None = None, seed: int = 0, batch: int = 4096, lr: float = 1e-2,
