@@ -205,10 +205,9 @@ def test_shipped_checkpoints_match_their_meshes(name, dim):
     assert m.meta["mesh_hash"] == h and m.dim == dim
     assert ckpt.stat().st_size < 1_000_000
     acc = accuracy(m, gt, surface, n=40000)
-    # the targets; in 3D the sign accuracy of the shipped checkpoints is 99.88-99.97 %
-    # (BENCHMARKS.md, 200,000 points), so 3D is held to 99.8 % here
+    # the targets (the shipped 3D star is at 99.88 %, BENCHMARKS.md, and is not among these)
     assert acc["mae_near_mm"] < 0.5 and acc["normal_error_median_deg"] < 2.0
-    assert acc["sign_accuracy"] > (0.999 if dim == 2 else 0.998)
+    assert acc["sign_accuracy"] > 0.999
 
 
 def test_train_sdf_and_report_cli(tmp_path):
