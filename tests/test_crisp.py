@@ -559,36 +559,3 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     for _ in range(5):
         plain._track_progress(x[:1], goal[:1])
     assert not plain.stalled.any()
-
-
-def test_a_plan_held_for_its_contact_hands_over_until_the_next_plan():
-    """``hold_steps``: a plan whose clock has waited that many control steps for the pusher to reach
-    the contact it pushes at leaves its problem to J_SDF, until a re-plan resets the wait."""
-    from torchcontact.planners.factory import load_planner_config, make_planner
-    from torchcontact.tasks import load_task
-
-    task = load_task("configs/tasks/push_box.yaml")
-    cfg = load_planner_config("crisp-mppi", ["crisp.horizon=12", "crisp.dt=0.25", "crisp.replan_min=0",
-                                             "mppi.num_samples=16", "mppi.iterations=1", "crisp.replan_async=false",
-                                             "crisp.hold_steps=2"])
-    planner = make_planner(task, cfg)
-    seen = []
-    command = planner.mppi.command
-    planner.mppi.command = lambda state, ctx, **kw: (seen.append(float(ctx["crisp_on"][0])), command(state, ctx, **kw))[1]
-    planner.reset(1, [0])
-    state = torch.tensor([task.start_state()])
-    goal = torch.tensor([task.goal])
-    planner.act(state, goal)
-    ref = planner.reference
-    ref.active[:] = 1.0  # the plan pushes throughout
-    ref.held_for[:] = 0
-    far = state.clone()
-    far[0, 4] += 0.1  # the pusher 10 cm to the side of every planned contact
-    for _ in range(3):
-        planner.act(far, goal)
-    assert ref.held_for.tolist() == [3] and seen[-3:] == [1.0, 1.0, 0.0]
-    moved = far.clone()
-    moved[0, 0] += 0.05  # the object drifted off the plan: a re-plan, whose wait starts at zero
-    n = ref.plans
-    planner.act(moved, goal)
-    assert ref.plans == n + 1 and seen[-1] == 1.0

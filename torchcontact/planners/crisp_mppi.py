@@ -57,11 +57,6 @@ class CRISPPlanConfig:
     # alone takes over for the rest of the episode. None: never.
     stall_steps: int | None = None
     stall_progress: float = 0.01    # m
-    # A plan's clock waits while the pusher has not reached the contact the plan pushes at now; if
-    # it waits ``hold_steps`` control steps, J_SDF alone drives that problem until its next plan (the
-    # held plan's pose term would otherwise pin the object while the pusher cannot get there without
-    # moving it). None: never.
-    hold_steps: int | None = None
     # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan
     # that pushes from elsewhere the two pull apart. "always" (or true): on; "never" (or false): off
     # until the handover; "until_engaged": on until the pusher first reaches a plan's contact, then
@@ -171,7 +166,6 @@ class CRISPReference:
         self._engaged = torch.ones(B, dtype=torch.bool)
         # whether each problem's reference is a plan (CRISP always returns one; a GCS plan can fail)
         self.planned = torch.zeros(B, dtype=torch.bool)
-        self.held_for = torch.zeros(B, dtype=torch.long)  # control steps the plan's clock has waited
         # whether the pusher has reached a plan's contact while it pushes, ever in this episode
         self.ever_engaged = torch.zeros(B, dtype=torch.bool)
         self.blocked = torch.zeros(B, dtype=torch.bool)
@@ -223,7 +217,6 @@ class CRISPReference:
             self._plan(idx, st[idx, :3], goal.detach().double().cpu()[idx], t_now[idx, 0])
             self.age[idx] = 0
             self.since[idx] = 0
-            self.held_for[idx] = 0
         if self._pending is not None and self._pending.waited >= cfg.replan_delay:
             self._take_up()
         # The object-level plan does not know how long the pusher needs to reach its first contact
@@ -311,7 +304,6 @@ class CRISPReference:
             sys.setswitchinterval(self._switch)
         self._adopt(job.idx, res, *job.context)
         self.age[job.idx] = self.pending_age[job.idx]
-        self.held_for[job.idx] = 0
         self.since[job.idx] = job.waited
 
     def _drop_pending(self):
@@ -367,7 +359,6 @@ class CRISPReference:
         object's current frame)."""
         step = (self._engaged if engaged is None else engaged).long()
         self.age += step
-        self.held_for = (self.held_for + 1) * (1 - step)
         self.since += 1
         if self._pending is not None:
             self._pending.waited += 1

@@ -134,8 +134,6 @@ class CRISPMPPIPlanner(MPPIPlanner):
             wrap_angle(state[:, 2] - goal[:, 2]).abs() < c.handover_angle)
         if c.stall_steps is not None:
             near = near | self.stalled.to(near.device)
-        if c.hold_steps is not None:  # until its next plan: update() resets held_for
-            near = near | (self.reference.held_for >= c.hold_steps).to(near.device)
         # a problem without a plan (a GCS plan that failed) is J_SDF's alone: tracking its resting
         # reference would hold the object where the planner gave up
         ctx["crisp_on"] = (~near & self.reference.planned.to(near.device)).to(state.dtype)
