@@ -42,13 +42,12 @@ def load_mesh(mesh, repair: bool = True):
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"mesh {src} is empty: it has no triangles")
     mesh = mesh.copy()
-    if float(mesh.area) <= 1e-12 or float(np.ptp(mesh.vertices, axis=0).min()) <= 1e-9:
-        raise ValueError(f"mesh {src} is degenerate: area {float(mesh.area):.3g} m^2, extents "
-                         f"{np.ptp(mesh.vertices, axis=0).tolist()} m")
-    ext = float(np.ptp(mesh.vertices, axis=0).max())
-    if ext > MAX_PLAUSIBLE_EXTENT:
+    extents = np.ptp(mesh.vertices, axis=0)
+    if float(mesh.area) <= 1e-12 or float(extents.min()) <= 1e-9:
+        raise ValueError(f"mesh {src} is degenerate: area {float(mesh.area):.3g} m^2, extents {extents.tolist()} m")
+    if float(extents.max()) > MAX_PLAUSIBLE_EXTENT:
         # CAD exports are often in millimetres; a 10 cm part read as 100 m plans and simulates nonsense
-        warnings.warn(f"mesh {src} is {ext:.4g} m across; torchcontact works in metres: if the file is in "
+        warnings.warn(f"mesh {src} is {float(extents.max()):.4g} m across; torchcontact works in metres: if the file is in "
                       f"millimetres, scale it by 0.001 first (trimesh: mesh.apply_scale(0.001))", stacklevel=2)
     if not mesh.is_watertight and repair:
         done = []
