@@ -60,7 +60,7 @@ def shapes() -> dict[str, trimesh.Trimesh]:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--dims", default="2,3", help="which checkpoints to train: 2, 3 or 2,3")
-    p.add_argument("--steps", type=int, default=None, help="default: 800 in 2D, 1500 in 3D")
+    p.add_argument("--steps", type=int, default=None, help="default: 800 in 2D, 1300 in 3D")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--meshes-only", action="store_true")
     a = p.parse_args(argv)

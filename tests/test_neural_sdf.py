@@ -50,13 +50,16 @@ def test_grid_encoding_round_trip_gradient_and_blocks(tmp_path):
     from torchcontact.sdf import neural
 
     m = NeuralSDF(dim=3, hidden=16, layers=2, encoding="grid", levels=3, features=2, base_resolution=4,
-                  finest_resolution=16, activation="silu", scale=0.1, seed=2)
+                  finest_resolution=16, activation="silu", scale=0.1, seed=2, planes=[24])
     with torch.no_grad():  # non-trivial features, so float16 storage is exercised
-        for G in m.grids:
+        for G in [*m.grids, *m.planes]:
             G.normal_(0, 0.1)
     m.save(tmp_path / "g.pt")
     m2 = NeuralSDF.load(tmp_path / "g.pt")
-    assert m2.arch == m.arch and m2.grids[0].dtype == torch.float32
+    assert m2.arch == m.arch and m2.grids[0].dtype == torch.float32 and len(m2.planes) == 3
+    assert torch.load(tmp_path / "g.pt", weights_only=True)["state_dict"]["planes.0"].dtype == torch.float16
+    with pytest.raises(ValueError, match="planes .* need dim 3"):
+        NeuralSDF(dim=2, encoding="grid", planes=[16])
     p = torch.randn(3000, 3) * 0.08
     assert torch.allclose(m(p), m2(p), atol=1e-4 * 0.1)  # float16 features, scale 0.1 m
     # the gradient through the grid encoding is the true derivative of the model
@@ -70,15 +73,15 @@ def test_grid_encoding_round_trip_gradient_and_blocks(tmp_path):
     assert torch.allclose(d, d1) and torch.allclose(g, g1, atol=1e-6)
 
 
-@pytest.mark.parametrize("dim, encoding, activation, layers", [(2, "grid", "silu", 2), (3, "grid", "silu", 2),
-                                                             (2, "fourier", "softplus", 2), (3, "fourier", "silu", 1),
-                                                             (2, "grid", "silu", 0)])
-def test_closed_form_columns_match_autograd(dim, encoding, activation, layers):
+@pytest.mark.parametrize("dim, encoding, activation, layers, planes",
+                         [(2, "grid", "silu", 2, ()), (3, "grid", "silu", 2, ()), (3, "grid", "silu", 2, (20, 9)),
+                          (2, "fourier", "softplus", 2, ()), (3, "fourier", "silu", 1, ()), (2, "grid", "silu", 0, ())])
+def test_closed_form_columns_match_autograd(dim, encoding, activation, layers, planes):
     m = NeuralSDF(dim=dim, hidden=16, layers=layers, encoding=encoding, levels=3, features=2, base_resolution=4,
                   finest_resolution=12, frequencies=6, activation=activation, scale=0.1, seed=3,
-                  centre=[0.01] * dim, axis_scale=[1.0] * (dim - 1) + [0.5])
+                  centre=[0.01] * dim, axis_scale=[1.0] * (dim - 1) + [0.5], planes=planes)
     with torch.no_grad():
-        for G in getattr(m, "grids", []):
+        for G in [*getattr(m, "grids", []), *getattr(m, "planes", [])]:
             G.normal_(0, 0.2)
     m = m.double()
     g = torch.Generator().manual_seed(0)

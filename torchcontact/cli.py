@@ -188,7 +188,7 @@ def main(argv=None) -> int:
     ts.add_argument("mesh")
     ts.add_argument("--out", required=True)
     ts.add_argument("--dim", type=int, default=2, choices=(2, 3))
-    ts.add_argument("--steps", type=int, default=None, help="default: 800 in 2D, 1500 in 3D")
+    ts.add_argument("--steps", type=int, default=None, help="default: 800 in 2D, 1300 in 3D")
     ts.add_argument("--seed", type=int, default=0)
     ts.set_defaults(fn=cmd_train_sdf)
     sr = sub.add_parser("sdf-report", help="accuracy of a neural SDF against its mesh: JSON and slice PNG")

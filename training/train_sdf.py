@@ -38,16 +38,18 @@ def _sampler(gt: SDF, surface: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
 def default_arch(dim: int) -> dict:
     """The architecture ``train`` uses unless told otherwise: a multiresolution grid and a 2 x 32 MLP.
 
-    3D grids stop at 48 cells per axis so a checkpoint (grids stored as float16) stays under 1 MB.
+    3D grids stop at 48 cells per axis and add tri-planes of 128 cells (xy, xz, yz), so a checkpoint
+    (grids stored as float16) stays under 1 MB: a dense 128^3 level would take 27 MB, the planes take
+    0.2 MB and give the flat faces and rims of prisms, the common pushing objects, the finer pitch.
     """
     if dim == 2:
         return dict(encoding="grid", hidden=32, layers=2, levels=8, features=2, base_resolution=8, finest_resolution=128,
                     activation="silu")
     return dict(encoding="grid", hidden=32, layers=2, levels=7, features=2, base_resolution=6, finest_resolution=48,
-                activation="silu")
+                activation="silu", planes=[128])
 
 
-DEFAULT_STEPS = {2: 800, 3: 1500}  # about 15 s and 55 s on 2 CPU cores for a 10 cm shape
+DEFAULT_STEPS = {2: 800, 3: 1300}  # about 15 s and 55 s on 2 CPU cores for a 10 cm shape
 # A planar footprint keeps a wide box: MPPI reads its SDF far from the object (reach, approach).
 # A 3D SDF is judged near its surface: a tight box shaped like the object puts the 48 cells of the
 # finest grid where the surface is (a flat prism's top and bottom edges held most sign errors; a
@@ -130,7 +132,7 @@ def main(argv=None):
     p.add_argument("mesh")
     p.add_argument("--out", required=True)
     p.add_argument("--dim", type=int, default=2, choices=(2, 3))
-    p.add_argument("--steps", type=int, default=None, help="default: 800 in 2D, 1500 in 3D")
+    p.add_argument("--steps", type=int, default=None, help="default: 800 in 2D, 1300 in 3D")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     torch.set_num_threads(max(1, torch.get_num_threads()))

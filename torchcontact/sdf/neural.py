@@ -25,6 +25,7 @@ ACTIVATIONS = {"softplus": lambda: nn.Softplus(beta=100), "silu": nn.SiLU}
 # Value-and-gradient queries run in blocks of this many points: the activations of a block stay in
 # cache, which on a CPU is 2-3x faster at 1e6 points than one pass through main memory.
 QUERY_BLOCK = 1 << 16
+PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 
 
 def grid_resolutions(levels: int, base: int, finest: int) -> list[int]:
@@ -53,7 +54,7 @@ class NeuralSDF(nn.Module, SDF):
     def __init__(self, dim: int = 2, hidden: int = 64, layers: int = 3, frequencies: int = 32, sigma: float = 2.0,
                  centre=None, scale: float = 0.1, seed: int = 0, meta: dict | None = None, encoding: str = "fourier",
                  levels: int = 8, features: int = 2, base_resolution: int = 8, finest_resolution: int = 128,
-                 activation: str = "softplus", axis_scale=None):
+                 activation: str = "softplus", axis_scale=None, planes=()):
         nn.Module.__init__(self)
         if dim not in (2, 3):
             raise ValueError(f"dim must be 2 or 3, got {dim!r}")
@@ -86,6 +87,16 @@ class NeuralSDF(nn.Module, SDF):
                 nn.Parameter((torch.rand(1, features, *(r + 1,) * dim, generator=g) * 2 - 1) * 1e-4)
                 for r in grid_resolutions(levels, base_resolution, finest_resolution))
             width = dim + levels * features
+            planes = [int(r) for r in planes]
+            if planes and (dim != 3 or min(planes) < 1):
+                raise ValueError(f"planes (tri-plane levels) need dim 3 and resolutions >= 1, got dim {dim}, {planes}")
+            if planes:
+                self.arch.update(planes=planes)
+                # three axis-aligned planes per resolution (xy, xz, yz): fine pitches at 2D memory cost
+                self.planes = nn.ParameterList(
+                    nn.Parameter((torch.rand(1, features, r + 1, r + 1, generator=g) * 2 - 1) * 1e-4)
+                    for r in planes for _ in PLANE_AXES)
+                width += 3 * len(planes) * features
         mods: list[nn.Module] = []
         for _ in range(layers):
             mods += [nn.Linear(width, hidden), ACTIVATIONS[activation]()]
@@ -114,6 +125,11 @@ class NeuralSDF(nn.Module, SDF):
         g = xc.reshape((1, 1, n, self.dim) if self.dim == 2 else (1, 1, 1, n, self.dim))
         feats = [torch.nn.functional.grid_sample(G, g, mode="bilinear", padding_mode="border", align_corners=True)
                  .reshape(G.shape[1], n) for G in self.grids]
+        if hasattr(self, "planes"):
+            pair = [xc.reshape(1, 1, n, 3)[..., list(ax)] for ax in PLANE_AXES]
+            feats += [torch.nn.functional.grid_sample(P, pair[i % 3], mode="bilinear", padding_mode="border",
+                                                      align_corners=True).reshape(P.shape[1], n)
+                      for i, P in enumerate(self.planes)]
         return torch.cat(feats, dim=0).T.reshape(*lead, -1)
 
     def _distance(self, points):
@@ -135,7 +151,7 @@ class NeuralSDF(nn.Module, SDF):
         dt = self.centre.dtype
         xs = [(c.to(dt) - self.centre[a]) / (self.scale * self.axis_scale[a]) for a, c in enumerate(cols)]
         xcs = [x.clamp(-1.0, 1.0) for x in xs]
-        rows, jac = list(xcs), [[] for _ in xcs]  # jac[a][k]: d encoding_k / d xc_a
+        rows, jac = list(xcs), [[] for _ in xcs]  # jac[a][k]: d encoding_k / d xc_a (None: zero)
         if self.encoding == "fourier":
             zs = [2 * math.pi * sum(b[a] * xc for a, xc in enumerate(xcs)) for b in self.B]
             sin, cos = [torch.sin(z) for z in zs], [torch.cos(z) for z in zs]
@@ -144,25 +160,32 @@ class NeuralSDF(nn.Module, SDF):
                 jac[a] += [2 * math.pi * b[a] * c for b, c in zip(self.B, cos)]
                 jac[a] += [-2 * math.pi * b[a] * s for b, s in zip(self.B, sin)]
         else:
-            for G in self.grids:
+            # (grid, the axes it reads): the dim-D levels, then each tri-plane on its pair of axes
+            levels = [(G, tuple(range(self.dim))) for G in self.grids]
+            if hasattr(self, "planes"):
+                levels += [(P, PLANE_AXES[i % 3]) for i, P in enumerate(self.planes)]
+            for G, axes in levels:
                 r = G.shape[-1] - 1
                 flat = G.reshape(G.shape[1], -1).to(dt)
                 # grid_sample's order: x indexes the last grid axis, y the one before[, z the third-last]
-                strides = [1, r + 1, (r + 1) ** 2][:self.dim]
+                strides = [1, r + 1, (r + 1) ** 2][:len(axes)]
                 f, idx = [], 0
-                for xc, st in zip(xcs, strides):
-                    u = (xc + 1) * (0.5 * r)
+                for a, st in zip(axes, strides):
+                    u = (xcs[a] + 1) * (0.5 * r)
                     i = u.floor().clamp_max(r - 1)
                     f.append(u - i)
                     idx = idx + i.long() * st
                 for feat in flat:
-                    if self.dim == 2:
+                    for a in range(self.dim):
+                        if a not in axes:
+                            jac[a].append(None)  # a plane does not read this axis
+                    if len(axes) == 2:
                         v00, v10, v01, v11 = (feat[idx + o] for o in (0, 1, r + 1, r + 2))
                         fx, fy = f
                         c1, c2, c3 = v10 - v00, v01 - v00, v11 - v10 - v01 + v00
                         rows.append(v00 + fx * (c1 + c3 * fy) + c2 * fy)
-                        jac[0].append((c1 + c3 * fy) * (0.5 * r))
-                        jac[1].append((c2 + c3 * fx) * (0.5 * r))
+                        jac[axes[0]].append((c1 + c3 * fy) * (0.5 * r))
+                        jac[axes[1]].append((c2 + c3 * fx) * (0.5 * r))
                     else:
                         sy, sz = strides[1], strides[2]
                         v = {(a, b, c): feat[idx + a + b * sy + c * sz] for a in (0, 1) for b in (0, 1) for c in (0, 1)}
@@ -201,7 +224,7 @@ class NeuralSDF(nn.Module, SDF):
         rn = torch.sqrt(sum(e * e for e in res) + 1e-30)
         grads = []
         for a, (x, e) in enumerate(zip(xs, res)):
-            gxc = g[a] + (enc_g * torch.stack(jac[a])).sum(0)
+            gxc = g[a] + sum(enc_g[k] * j for k, j in enumerate(jac[a]) if j is not None)
             # clamp passes the slope where |x| <= 1 (as autograd's clamp does); outside, |r| adds its own
             grads.append(((x.abs() <= 1) * gxc + e * self.axis_scale[a] / rn) / self.axis_scale[a])
         odt = cols[0].dtype
@@ -231,7 +254,7 @@ class NeuralSDF(nn.Module, SDF):
         path.parent.mkdir(parents=True, exist_ok=True)
         # grid features are stored as float16 (a 3D grid would not fit in 1 MB otherwise; the
         # rounding changes distances by well under a micrometre on the shipped shapes)
-        sd = {k: (v.detach().cpu().half() if k.startswith("grids.") else v.detach().cpu())
+        sd = {k: (v.detach().cpu().half() if k.startswith(("grids.", "planes.")) else v.detach().cpu())
               for k, v in self.state_dict().items()}
         blob = {"format": FORMAT, "arch": self.arch, "meta": self.meta, "state_dict": sd}
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
