@@ -200,7 +200,7 @@ def test_far_field_stays_positive():
     assert (m(far) > 0.5).all()
 
 
-@pytest.mark.parametrize("name, dim", [("tee", 2), ("star", 2), ("l_bracket", 2), ("tee", 3), ("mug", 3)])
+@pytest.mark.parametrize("name, dim", [("tee", 2), ("star", 2), ("l_bracket", 2), ("tee", 3), ("mug", 3), ("star", 3)])
 def test_shipped_checkpoints_match_their_meshes(name, dim):
     ckpt = ROOT / "data" / "sdf" / f"{name}_{dim}d.pt"
     m = NeuralSDF.load(ckpt)
@@ -208,7 +208,7 @@ def test_shipped_checkpoints_match_their_meshes(name, dim):
     assert m.meta["mesh_hash"] == h and m.dim == dim
     assert ckpt.stat().st_size < 1_000_000
     acc = accuracy(m, gt, surface, n=40000)
-    # the targets (the shipped 3D star is at 99.88 %, BENCHMARKS.md, and is not among these)
+    # the targets (the star, 3D, is the closest: 99.922 % on 200,000 points, BENCHMARKS.md)
     assert acc["mae_near_mm"] < 0.5 and acc["normal_error_median_deg"] < 2.0
     assert acc["sign_accuracy"] > 0.999
 
