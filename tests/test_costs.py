@@ -96,3 +96,35 @@ def test_approach_prefers_the_side_opposite_the_goal():
     w = obj.cfg.approach * torch.tanh(torch.tensor(0.3 / obj.cfg.approach_fade))
     assert float(a) == pytest.approx(float(w) * (0.08 - 0.025), rel=1e-4)
     assert float(b) == pytest.approx(float(w) * (0.08 + 0.025), rel=1e-4)
+
+
+def test_around_distance_pays_for_every_radian_round_the_object():
+    from torchcontact.planners.costs import around_distance
+
+    t = torch.tensor([-0.05, 0.0], dtype=torch.float64)
+    ang = torch.linspace(0, math.pi, 50, dtype=torch.float64)
+    p = 0.05 * torch.stack((-torch.cos(ang), torch.sin(ang)))  # from t, round to its antipode
+    d = around_distance(p[0], p[1], t[0], t[1])
+    assert torch.allclose(d, 0.05 * ang, atol=1e-12)  # linear in the angle; the chord is flat at pi
+    chord = (p - t[:, None]).norm(dim=0)
+    assert float(chord[-1] - chord[-2]) < 0.1 * float(d[-1] - d[-2])
+    # near t it is the Euclidean distance to first order
+    q = t + torch.tensor([1e-4, 2e-4], dtype=torch.float64)
+    assert float(around_distance(q[0], q[1], t[0], t[1])) == pytest.approx(float((q - t).norm()), rel=1e-3)
+    # through the objective: the pusher on the goal side, a little round, costs less than at the antipode
+    m = _model(Tee())
+    goal = torch.tensor([[[0.3, 0.0, 0.0]]])
+    z = torch.zeros(1, 1, 3, 2)
+    ctx = {"goal": goal, "u_prev": torch.zeros(1, 1, 2)}
+    gain = {}
+    for path in ("straight", "around"):
+        obj = PushingObjective(m, PushingCostConfig(approach_path=path))
+        front = obj(m.rollout(torch.tensor([[[0.0, 0.0, 0.0, 0.08, 0.0]]]), z), z, ctx)["approach"]
+        side = obj(m.rollout(torch.tensor([[[0.0, 0.0, 0.0, 0.08 * math.cos(0.3), 0.08 * math.sin(0.3)]]]), z), z,
+                   ctx)["approach"]
+        gain[path] = float(front - side)
+    w = obj.cfg.approach * torch.tanh(torch.tensor(0.3 / obj.cfg.approach_fade))
+    assert float(front) == pytest.approx(float(w) * math.hypot(0.08 - 0.025, 0.025 * math.pi), rel=1e-4)
+    assert gain["around"] > 3 * gain["straight"] > 0
+    with pytest.raises(ValueError, match="approach_path must be one of"):
+        PushingCostConfig(approach_path="detour")

@@ -92,6 +92,19 @@ def support_distance(sdf: SDF, directions: torch.Tensor, radius: float, iteratio
 
 
 
+APPROACH_PATHS = ("straight", "around")
+
+
+def around_distance(px, py, tx, ty):
+    """Distance from ``p`` to ``t`` (both relative to a centre, m) measured in polar coordinates about
+    it: ``sqrt((|p| - |t|)^2 + (|t| dangle)^2)``, the chord's length to first order near ``t`` and
+    growing linearly with the angle to go round. ``(...)`` m each -> ``(...)`` m."""
+    ang = torch.atan2(tx * py - ty * px, tx * px + ty * py)
+    rt = (tx * tx + ty * ty).sqrt()
+    dr = (px * px + py * py).sqrt() - rt
+    return (dr * dr + (rt * ang) ** 2).sqrt()
+
+
 @dataclass
 class PushingCostConfig:
     """Weights and shape parameters of the pushing objective (lengths m, speeds m/s)."""
@@ -109,14 +122,22 @@ class PushingCostConfig:
     reach: float = 1.0  # pusher-object gap, draws the pusher to the object
     approach: float = 5.0  # pusher to the point behind the object, opposite the goal direction
     approach_fade: float = 0.05  # m: the approach term fades out within this distance of the goal
+    # "straight": the Euclidean distance to the pushing point; "around": a distance in polar
+    # coordinates about the object's centre, so a pusher on the wrong side is paid for every radian
+    # it circles round (the straight distance is flat to second order at the far side: a pusher
+    # between the object and its goal sat there, BENCHMARKS.md)
+    approach_path: str = "straight"
     alignment: float = 0.01
     clearance: float = 100.0
     d_safe: float = 0.02
     penetration: float = 1000.0
 
     def __post_init__(self):
+        if self.approach_path not in APPROACH_PATHS:
+            raise ValueError(f"approach_path must be one of {APPROACH_PATHS}, got {self.approach_path!r}")
         for k, v in self.__dict__.items():
-            check_positive(k, v, allow_zero=k not in ("tau", "v_far"))
+            if k != "approach_path":
+                check_positive(k, v, allow_zero=k not in ("tau", "v_far"))
 
 
 @dataclass
@@ -215,8 +236,12 @@ class PushingObjective:
             off = (e * reach[..., None])[..., None, :]  # (B, 1, 1, 2)
         else:
             off = -rotate2d(point, torch.cos(th), torch.sin(th))[..., None, :]
-        dx = S[3, ..., 1:] - S[0, ..., 1:] + off[..., 0]
-        dy = S[4, ..., 1:] - S[1, ..., 1:] + off[..., 1]
-        d = (dx * dx + dy * dy).sqrt().mean(-1)
+        if self.cfg.approach_path == "around":
+            d = around_distance(S[3, ..., 1:] - S[0, ..., 1:], S[4, ..., 1:] - S[1, ..., 1:],
+                                -off[..., 0], -off[..., 1]).mean(-1)
+        else:
+            dx = S[3, ..., 1:] - S[0, ..., 1:] + off[..., 0]
+            dy = S[4, ..., 1:] - S[1, ..., 1:] + off[..., 1]
+            d = (dx * dx + dy * dy).sqrt().mean(-1)
         fade = torch.tanh(dist[..., 0] / self.cfg.approach_fade)
         return d * fade
