@@ -10,7 +10,8 @@ mppi:
   iterations: 3
   anneal: true
   seed: 0
-costs: {}
+costs:
+  approach_path: around  # circle round the object to the pushing point (push_tee 17/20 -> 20/20, BENCHMARKS.md)
 crisp:
   horizon: 30            # CRISP knots of 0.1 s: a 3 s object plan
   dt: 0.1

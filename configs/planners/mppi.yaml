@@ -10,4 +10,5 @@ mppi:
   iterations: 3
   anneal: true          # DIAL-MPC noise schedule: fine moves near the goal need it
   seed: 0
-costs: {}               # PushingCostConfig defaults; e.g. costs: {approach: 5.0, goal_terminal: 20.0}
+costs:                 # PushingCostConfig defaults otherwise; e.g. {approach: 5.0, goal_terminal: 20.0}
+  approach_path: around  # circle round the object to the pushing point (push_tee 15/20 -> 20/20, BENCHMARKS.md)
