@@ -60,6 +60,8 @@ def test_grid_encoding_round_trip_gradient_and_blocks(tmp_path):
     assert torch.load(tmp_path / "g.pt", weights_only=True)["state_dict"]["planes.0"].dtype == torch.float16
     with pytest.raises(ValueError, match="planes .* need dim 3"):
         NeuralSDF(dim=2, encoding="grid", planes=[16])
+    with pytest.raises(ValueError, match="planes .* the grid encoding"):  # not silently dropped
+        NeuralSDF(dim=3, encoding="fourier", planes=[16])
     p = torch.randn(3000, 3) * 0.08
     assert torch.allclose(m(p), m2(p), atol=1e-4 * 0.1)  # float16 features, scale 0.1 m
     # the gradient through the grid encoding is the true derivative of the model

@@ -60,6 +60,10 @@ class NeuralSDF(nn.Module, SDF):
             raise ValueError(f"dim must be 2 or 3, got {dim!r}")
         if encoding not in ENCODINGS:
             raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
+        planes = [int(r) for r in planes]
+        if planes and (dim != 3 or encoding != "grid" or min(planes) < 1):
+            raise ValueError(f"planes (tri-plane levels) need dim 3, the grid encoding and resolutions >= 1, "
+                             f"got dim {dim}, encoding {encoding!r}, planes {planes}")
         if activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {tuple(ACTIVATIONS)}, got {activation!r}")
         self.dim = dim
@@ -87,9 +91,6 @@ class NeuralSDF(nn.Module, SDF):
                 nn.Parameter((torch.rand(1, features, *(r + 1,) * dim, generator=g) * 2 - 1) * 1e-4)
                 for r in grid_resolutions(levels, base_resolution, finest_resolution))
             width = dim + levels * features
-            planes = [int(r) for r in planes]
-            if planes and (dim != 3 or min(planes) < 1):
-                raise ValueError(f"planes (tri-plane levels) need dim 3 and resolutions >= 1, got dim {dim}, {planes}")
             if planes:
                 self.arch.update(planes=planes)
                 # three axis-aligned planes per resolution (xy, xz, yz): fine pitches at 2D memory cost
