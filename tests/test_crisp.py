@@ -559,3 +559,89 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     for _ in range(5):
         plain._track_progress(x[:1], goal[:1])
     assert not plain.stalled.any()
+
+
+# --- structural sparsity, deferred derivatives, constant Hessians ---------------------------------------------
+_SPARSE_NLPS = [_box_nlp, lambda: SDFPushNLP(Circle(0.1), LimitSurface(1.0, 0.5, 0.1), 0.05),
+                lambda: PolygonFaceNLP([[0, 0], [0.2, 0], [0.2, 0.1], [0, 0.1]], LimitSurface(1.0, 0.5, 0.11), 0.05)]
+
+
+@pytest.mark.parametrize("make,exact", zip(_SPARSE_NLPS, (True, False, True)))
+def test_probed_pattern_drops_only_structural_zeros(make, exact):
+    """At a fresh random point the probed pattern's matrices equal the dense blocks' matrices, with
+    far fewer stored entries (the QP solvers factorise those). The disk's torque c x n is zero but
+    for round-off, which the probes may miss: CRISP then grows the pattern, as here."""
+    nlp, N = make(), 5
+    dense = SparsePattern(N, nlp.nx, nlp.nu, nlp.n_ineq)
+    params = {"goal": torch.tensor([[0.3, 0.1, 0.5]], dtype=D64)}
+    x0 = torch.tensor([[0.01, -0.02, 0.1]], dtype=D64)
+    probed = SparsePattern.probed(nlp, N, x0, params, probes=4, seed=1)
+    g = torch.Generator().manual_seed(7)
+    z = torch.randn(1, dense.n, generator=g, dtype=D64)
+    ev = evaluate(nlp, z, x0, params, derivatives=True)
+    assert probed.covers(ev) or not exact
+    probed = probed if probed.covers(ev) else probed.grown(ev)
+    for key, blocks in (("eq", ev.jac_eq[0]), ("inq", ev.jac_in[0]), ("hess", ev.hess[0])):
+        a = SparsePattern.assemble(getattr(dense, key), blocks).toarray()
+        b = SparsePattern.assemble(getattr(probed, key), blocks).toarray()
+        assert np.array_equal(a, b), key
+    assert probed.inq["nnz"] < 0.6 * dense.inq["nnz"] and probed.hess["nnz"] < 0.5 * dense.hess["nnz"]
+
+
+def test_pattern_grows_when_an_evaluation_leaves_it():
+    nlp, N = _box_nlp(), 3
+    pat = SparsePattern(N, nlp.nx, nlp.nu, nlp.n_ineq, masks={"inq": np.zeros((nlp.n_ineq, 2 * nlp.nx + nlp.nu), bool)})
+    z = torch.randn(1, pat.n, generator=torch.Generator().manual_seed(0), dtype=D64)
+    ev = evaluate(nlp, z, torch.zeros(1, 3, dtype=D64), {"goal": torch.zeros(1, 3, dtype=D64)}, derivatives=True)
+    assert not pat.covers(ev)  # the inequality Jacobian is not all zero
+    big = pat.grown(ev)
+    assert big.covers(ev) and big.inq["nnz"] > 0
+    dense = SparsePattern(N, nlp.nx, nlp.nu, nlp.n_ineq)
+    assert np.array_equal(SparsePattern.assemble(big.inq, ev.jac_in[0]).toarray(),
+                          SparsePattern.assemble(dense.inq, ev.jac_in[0]).toarray())
+
+
+def test_deferred_derivatives_equal_immediate_ones():
+    nlp, N = _box_nlp(), 4
+    z = torch.randn(2, N * (nlp.nx + nlp.nu), generator=torch.Generator().manual_seed(3), dtype=D64)
+    x0 = torch.zeros(2, 3, dtype=D64)
+    params = {"goal": torch.tensor([[0.3, 0.1, 0.5], [-0.2, 0.4, 1.0]], dtype=D64)}
+    now = evaluate(nlp, z, x0, params, derivatives=True)
+    later = evaluate(nlp, z, x0, params, derivatives="deferred")
+    assert later.jac_eq is None and np.array_equal(later.cost, now.cost)
+    later.derived()
+    for key in ("grad", "jac_eq", "jac_in", "hess"):
+        assert np.allclose(getattr(later, key), getattr(now, key), rtol=0, atol=1e-12), key
+    fixed = evaluate(nlp, z, x0, params, derivatives=True, hessian=now.hess[0])
+    assert np.allclose(fixed.grad, now.grad, atol=1e-12) and np.array_equal(fixed.hess, now.hess)
+    with pytest.raises(ValueError, match="keeps no graph"):
+        evaluate(nlp, z, x0, params, derivatives=False).derived()
+
+
+def test_constant_hessian_is_checked_at_the_probes():
+    class NotQuadratic(Integrator):
+        constant_hessian = True
+
+        def stage_cost(self, s, p):
+            return (self.split(s)[1] ** 4).sum(-1)
+
+    nlp = NotQuadratic()
+    with pytest.raises(ValueError, match="constant_hessian"):
+        CRISP(nlp, 5).solve(torch.zeros(1, 1, dtype=D64), {"goal": torch.ones(1, 1, dtype=D64)})
+
+
+@pytest.mark.parametrize("qp_solver", ["clarabel", "piqp"])
+def test_sparse_qps_take_the_same_steps_as_dense_blocks(qp_solver):
+    """Leaving structural zeros out changes the QP solver's work, not the QPs: the SQP paths agree
+    (for the first iterations: later the penalties' degenerate LP parts let the two factorisations
+    pick different minimisers of the same QP, and the paths part)."""
+    nlp = _box_nlp(0.05)
+    x0 = torch.zeros(1, 3, dtype=D64)
+    params = {"goal": torch.tensor([[2.0, 0.5, 1.0]], dtype=D64)}
+    runs = [CRISP(nlp, 20, CRISPConfig(qp_solver=qp_solver, sparsity_probes=k, max_iterations=8)).solve(x0, params)
+            for k in (0, 4)]
+    assert len(runs[0].merit_history[0]) == len(runs[1].merit_history[0]) == 8
+    assert np.allclose(runs[0].merit_history[0], runs[1].merit_history[0], rtol=1e-6)
+    assert runs[0].merit_history[0][1] < runs[0].merit_history[0][0]  # the steps moved
+    # and the end state (the path to it is not unique: the LP parts are degenerate along it)
+    assert torch.allclose(runs[0].states[:, -1], runs[1].states[:, -1], atol=1e-4)

@@ -15,7 +15,8 @@ the Jacobians are banded and assembled sparse from per-step blocks (no dense Jac
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -29,6 +30,9 @@ class TrajectoryNLP:
     nu: int
     n_ineq: int
     names_ineq: tuple[str, ...] = ()
+    # a quadratic objective (with weights that are not params): its Hessian blocks are the same at every
+    # z and for every problem, so CRISP computes them once (checked at its first solve's probes)
+    constant_hessian: bool = False
 
     def defect(self, s: torch.Tensor, params: dict) -> torch.Tensor:
         raise NotImplementedError
@@ -76,6 +80,16 @@ class Evaluation:
     jac_eq: np.ndarray | None = None   # (B, N, nx, ns) per-step blocks
     jac_in: np.ndarray | None = None   # (B, N, m, ns)
     hess: np.ndarray | None = None     # (B, N, ns, ns) objective blocks (the terminal cost in the last)
+    _derive: Callable | None = field(default=None, repr=False)
+
+    def derived(self) -> "Evaluation":
+        """This evaluation with its derivatives (computed now from the kept graph if they were
+        deferred)."""
+        if self.jac_eq is None:
+            if self._derive is None:
+                raise ValueError("this evaluation was made with derivatives=False and keeps no graph")
+            self._derive()
+        return self
 
 
 def _batched_jacobian(out: torch.Tensor, inp: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
@@ -88,12 +102,18 @@ def _batched_jacobian(out: torch.Tensor, inp: torch.Tensor, create_graph: bool =
     return g.permute(1, 2, 0, 3)
 
 
-def evaluate(nlp: TrajectoryNLP, z: torch.Tensor, x0: torch.Tensor, params: dict, derivatives: bool) -> Evaluation:
+def evaluate(nlp: TrajectoryNLP, z: torch.Tensor, x0: torch.Tensor, params: dict, derivatives: bool | str,
+             hessian: np.ndarray | None = None) -> Evaluation:
     """Cost and constraints at ``z (B, n)`` (float64), and with ``derivatives`` the gradient, the per-step
-    constraint Jacobian blocks and the objective's Hessian blocks (the only Hessian CRISP uses)."""
+    constraint Jacobian blocks and the objective's Hessian blocks (the only Hessian CRISP uses).
+    ``derivatives="deferred"``: values now, the graph kept, the derivatives when :meth:`Evaluation.derived`
+    asks for them (CRISP's trial points: a rejected one never needs them). ``hessian (N, ns, ns)``: the
+    objective's Hessian blocks when they are known to be constant (not computed then)."""
+    if derivatives not in (True, False, "deferred"):
+        raise ValueError(f"derivatives must be True, False or 'deferred', got {derivatives!r}")
     bparams = {k: (v[:, None] if torch.is_tensor(v) and v.dim() >= 1 else v) for k, v in params.items()}
     with torch.enable_grad():
-        s = nlp.steps(z.detach(), x0).requires_grad_(derivatives)
+        s = nlp.steps(z.detach(), x0).requires_grad_(bool(derivatives))
         B, N, ns = s.shape
         xT = s[:, -1, nlp.nx + nlp.nu:]
         ceq = nlp.defect(s, bparams)
@@ -101,20 +121,32 @@ def evaluate(nlp: TrajectoryNLP, z: torch.Tensor, x0: torch.Tensor, params: dict
         stage = nlp.stage_cost(s, bparams)
         term = nlp.terminal_cost(xT, params)
         cost = stage.sum(-1) + term
-        ev = Evaluation(cost=cost.detach().numpy(), c_eq=ceq.detach().reshape(B, -1).numpy(),
-                        c_in=cin.detach().reshape(B, -1).numpy())
-        if not derivatives:
-            return ev
-        jac_eq = _batched_jacobian(ceq, s)
-        jac_in = _batched_jacobian(cin, s)
-        (gs,) = torch.autograd.grad(cost.sum(), s, create_graph=True)
-        hess = _batched_jacobian(gs, s)  # (B, N, ns, ns); the terminal part sits in the last block
-    ev.jac_eq, ev.jac_in, ev.hess = (t.detach().numpy() for t in (jac_eq, jac_in, hess))
-    g = gs.detach()
-    # gradient in z: the u_k, x_{k+1} parts of s_k plus the x_k part of s_{k+1}
-    gz = g[..., nlp.nx:].clone()
-    gz[:, :-1, nlp.nu:] += g[:, 1:, :nlp.nx]
-    ev.grad = gz.reshape(B, -1).numpy()
+    ev = Evaluation(cost=cost.detach().numpy(), c_eq=ceq.detach().reshape(B, -1).numpy(),
+                    c_in=cin.detach().reshape(B, -1).numpy())
+    if not derivatives:
+        return ev
+
+    def derive():
+        with torch.enable_grad():
+            jac_eq = _batched_jacobian(ceq, s)
+            jac_in = _batched_jacobian(cin, s)
+            (gs,) = torch.autograd.grad(cost.sum(), s, create_graph=hessian is None)
+            # (B, N, ns, ns); the terminal part sits in the last block
+            hess = _batched_jacobian(gs, s).detach().numpy() if hessian is None else \
+                np.broadcast_to(hessian, (B, N, ns, ns))
+        ev.jac_eq, ev.jac_in = (t.detach().numpy() for t in (jac_eq, jac_in))
+        ev.hess = hess
+        g = gs.detach()
+        # gradient in z: the u_k, x_{k+1} parts of s_k plus the x_k part of s_{k+1}
+        gz = g[..., nlp.nx:].clone()
+        gz[:, :-1, nlp.nu:] += g[:, 1:, :nlp.nx]
+        ev.grad = gz.reshape(B, -1).numpy()
+        ev._derive = None  # drop the graph
+
+    if derivatives == "deferred":
+        ev._derive = derive
+        return ev
+    derive()
     return ev
 
 
@@ -125,23 +157,33 @@ class SparsePattern:
     u_k -> block k's control part, x_{k+1} -> block k's state part.
     """
 
-    def __init__(self, N: int, nx: int, nu: int, m: int):
+    def __init__(self, N: int, nx: int, nu: int, m: int, masks: dict | None = None):
+        """``masks``: optional structural sparsity of the blocks, boolean arrays broadcastable to
+        ``eq (N, nx, ns)``, ``inq (N, m, ns)``, ``hess (N, ns, ns)`` (``ns = 2 nx + nu``); entries
+        outside them are left out of the matrices (they must be zero), the rest are kept even where
+        their value is zero, so the sparsity of the assembled matrices does not change between
+        iterations. Default: every block dense."""
         self.N, self.nx, self.nu, self.m = N, nx, nu, m
         w = nx + nu
+        ns = 2 * nx + nu
         self.n = N * w
-        cols = np.empty((N, 2 * nx + nu), dtype=np.int64)
+        cols = np.empty((N, ns), dtype=np.int64)
         k = np.arange(N)[:, None]
         cols[:, :nx] = (k - 1) * w + nu + np.arange(nx)
         cols[0, :nx] = -1
         cols[:, nx:nx + nu] = k * w + np.arange(nu)
         cols[:, nx + nu:] = k * w + nu + np.arange(nx)
         self.cols = cols
-        self.eq = self._block_pattern(nx, N * nx)
-        self.inq = self._block_pattern(m, N * m)
-        self.hess = self._hess_pattern()
+        masks = masks or {}
+        self.masks = {key: np.broadcast_to(np.asarray(masks[key], dtype=bool), (N, r, ns)).copy()
+                      if key in masks else np.ones((N, r, ns), dtype=bool)
+                      for key, r in (("eq", nx), ("inq", m), ("hess", ns))}
+        self.eq = self._block_pattern(nx, N * nx, self.masks["eq"])
+        self.inq = self._block_pattern(m, N * m, self.masks["inq"])
+        self.hess = self._hess_pattern(self.masks["hess"])
 
-    def _csc(self, rows, cols, shape):
-        keep = cols >= 0
+    def _csc(self, rows, cols, shape, mask):
+        keep = (cols >= 0) & mask.ravel()
         key = cols[keep] * shape[0] + rows[keep]
         uniq, slot = np.unique(key, return_inverse=True)
         r, c = uniq % shape[0], uniq // shape[0]
@@ -149,22 +191,61 @@ class SparsePattern:
         return dict(keep=keep, slot=slot, indices=r.astype(np.int32), indptr=indptr.astype(np.int32),
                     nnz=len(uniq), shape=shape)
 
-    def _block_pattern(self, m, n_rows):
+    def _block_pattern(self, m, n_rows, mask):
         N, ns = self.N, self.cols.shape[1]
         rows = (np.arange(N)[:, None, None] * m + np.arange(m)[None, :, None]) * np.ones((1, 1, ns), np.int64)
         cols = np.broadcast_to(self.cols[:, None, :], (N, m, ns))
-        return self._csc(rows.ravel(), np.ascontiguousarray(cols).ravel(), (n_rows, self.n))
+        return self._csc(rows.ravel(), np.ascontiguousarray(cols).ravel(), (n_rows, self.n), mask)
 
-    def _hess_pattern(self):
+    def _hess_pattern(self, mask):
         N, ns = self.cols.shape
         rows = np.broadcast_to(self.cols[:, :, None], (N, ns, ns)).ravel()
         cols = np.broadcast_to(self.cols[:, None, :], (N, ns, ns)).ravel()
         rows = np.where(cols < 0, -1, rows)
         cols = np.where(rows < 0, -1, cols)
-        return self._csc(rows, cols, (self.n, self.n))
+        # symmetric, so H's upper triangle keeps the structure of the full matrix
+        return self._csc(rows, cols, (self.n, self.n), mask | mask.transpose(0, 2, 1))
+
+    def covers(self, ev: "Evaluation") -> bool:
+        """Whether every nonzero (or NaN) derivative entry of ``ev`` lies inside the masks."""
+        return all(not np.any((blocks != 0) & ~self.masks[key])
+                   for key, blocks in (("eq", ev.jac_eq), ("inq", ev.jac_in), ("hess", ev.hess)))
+
+    def grown(self, ev: "Evaluation") -> "SparsePattern":
+        """A pattern whose masks also hold the nonzeros of ``ev`` (any problem of its batch)."""
+        masks = {key: self.masks[key] | np.any(blocks != 0, axis=0)
+                 for key, blocks in (("eq", ev.jac_eq), ("inq", ev.jac_in), ("hess", ev.hess))}
+        return SparsePattern(self.N, self.nx, self.nu, self.m, masks)
+
+    @classmethod
+    def probed(cls, nlp: TrajectoryNLP, N: int, x0: torch.Tensor, params: dict, probes: int = 4,
+               seed: int = 0) -> "SparsePattern":
+        """The structural sparsity of ``nlp``'s blocks, read from its derivatives at ``probes`` random
+        points per problem (``z``, ``x0`` standard normal; ``params`` as given, leading ``(B,)``). An
+        entry that is zero at every probe is taken as structurally zero; CRISP checks every later
+        evaluation against the masks and grows them when one is not (:meth:`grown`)."""
+        g = torch.Generator().manual_seed(int(seed))
+        B = x0.shape[0]
+        rep = {k: (v.repeat_interleave(probes, 0) if torch.is_tensor(v) and v.dim() >= 1 else v)
+               for k, v in params.items()}
+        n = N * (nlp.nx + nlp.nu)
+        z = torch.randn(B * probes, n, generator=g, dtype=torch.float64)
+        xs = torch.randn(B * probes, nlp.nx, generator=g, dtype=torch.float64)
+        ev = evaluate(nlp, z, xs, rep, derivatives=True)
+        if nlp.constant_hessian and not np.array_equal(ev.hess, np.broadcast_to(ev.hess[:1], ev.hess.shape)):
+            raise ValueError(f"{type(nlp).__name__} sets constant_hessian, but its objective's Hessian differs "
+                             f"between random points: it is not quadratic with constant weights")
+        masks = {key: np.any(blocks != 0, axis=0)
+                 for key, blocks in (("eq", ev.jac_eq), ("inq", ev.jac_in), ("hess", ev.hess))}
+        return cls(N, nlp.nx, nlp.nu, nlp.n_ineq, masks)
+
+    @staticmethod
+    def assemble_data(pat, blocks: np.ndarray) -> np.ndarray:
+        """``blocks`` in the pattern's COO order (flattened) -> the CSC matrix's data (duplicates summed)."""
+        return np.bincount(pat["slot"], weights=blocks.ravel()[pat["keep"]], minlength=pat["nnz"])
 
     @staticmethod
     def assemble(pat, blocks: np.ndarray) -> sp.csc_matrix:
         """``blocks`` in the pattern's COO order (flattened) -> CSC matrix (duplicates summed)."""
-        data = np.bincount(pat["slot"], weights=blocks.ravel()[pat["keep"]], minlength=pat["nnz"])
-        return sp.csc_matrix((data, pat["indices"], pat["indptr"]), shape=pat["shape"])
+        return sp.csc_matrix((SparsePattern.assemble_data(pat, blocks), pat["indices"], pat["indptr"]),
+                             shape=pat["shape"])

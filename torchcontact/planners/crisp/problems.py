@@ -24,6 +24,7 @@ from .nlp import TrajectoryNLP
 
 
 class _PlanarPushNLP(TrajectoryNLP):
+    constant_hessian = True  # w_goal |x_N - x*|^2 + w_force sum lambda^2, lambda a part of u
     nx = 3
 
     def __init__(self, ls: LimitSurface, dt: float, w_goal: float = 100.0, w_force: float = 1e-3,

@@ -67,9 +67,15 @@ class CRISPConfig:
     # Clarabel's iterative refinement of each KKT solve: off, a push-box QP took 17 ms instead of 29
     qp_refinement: bool = True
     threads: int | None = None          # ProxSuite's parallel solve; None: its default
+    # random points at which the derivatives are probed for the blocks' structural sparsity (0: dense
+    # blocks). Most of a dense block is structurally zero (push box: 80 % of the inequality Jacobian,
+    # 94 % of the Hessian), and the QP solvers' factorisations pay for every stored entry
+    sparsity_probes: int = 4
     time_limit: float | None = None     # s, for the whole batch
 
     def __post_init__(self):
+        if self.sparsity_probes < 0:
+            raise ValueError(f"sparsity_probes must be >= 0, got {self.sparsity_probes}")
         for k in ("trust_radius", "trust_radius_max", "penalty", "penalty_max", "tolerance", "min_trust_radius",
                   "min_relative_step", "qp_eps_abs"):
             check_positive(k, getattr(self, k))
@@ -125,28 +131,53 @@ class CRISP:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.nlp, self.N = nlp, int(horizon)
         self.cfg = config or CRISPConfig()
+        # dense blocks until the first solve probes the structure (it needs that solve's params)
         self.pattern = SparsePattern(self.N, nlp.nx, nlp.nu, nlp.n_ineq)
+        self._probed = self.cfg.sparsity_probes == 0
         n, me, mi = self.pattern.n, self.N * nlp.nx, self.N * nlp.n_ineq
         self.dims = (n, me, mi)
-        ny = n + 2 * me + mi
-        # constant parts of the slack QP
-        I_me = sp.identity(me, format="csc")
-        self._slack_eq = sp.hstack((-I_me, I_me, sp.csc_matrix((me, mi)))).tocsc()
-        self._slack_in = sp.hstack((sp.csc_matrix((mi, 2 * me)), sp.identity(mi, format="csc"))).tocsc()
-        self._eye = sp.identity(ny, format="csc")
-        self._hpad = sp.csc_matrix((ny - n, ny - n))
 
     # --- QP -------------------------------------------------------------------------------------
-    def _qp_matrices(self, hess, jac_eq, jac_in):
-        """One problem's per-step blocks -> H, A_eq, A_in over z and the slack QP's H, A, C."""
+    def _layout(self):
+        """The slack QP's matrices for the current sparsity pattern, with each stored entry's source
+        (built once per pattern by assembling labels instead of values): every iteration then fills
+        the same structures by one gather instead of rebuilding them with scipy."""
         pat = self.pattern
-        H = SparsePattern.assemble(pat.hess, hess)
-        Aeq = SparsePattern.assemble(pat.eq, jac_eq)
-        Ain = SparsePattern.assemble(pat.inq, jac_in)
-        Hq = sp.block_diag((sp.triu(H), self._hpad), format="csc")
-        A = sp.hstack((Aeq, self._slack_eq), format="csc")
-        C = sp.vstack((sp.hstack((Ain, self._slack_in)), self._eye), format="csc")
-        return H, Aeq, Ain, Hq, A, C
+        if getattr(self, "_lay", None) is not None and self._lay["pattern"] is pat:
+            return self._lay
+        n, me, mi = self.dims
+        ny = n + 2 * me + mi
+        nh, ne, ni = pat.hess["nnz"], pat.eq["nnz"], pat.inq["nnz"]
+        minus, plus = nh + ne + ni, nh + ne + ni + 1   # labels of the constants -1 and +1
+
+        def lab(pt, start):  # the pattern's matrix with entry j labelled start + j + 1 (never 0)
+            return sp.csc_matrix((np.arange(start + 1, start + pt["nnz"] + 1, dtype=np.float64), pt["indices"],
+                                  pt["indptr"]), shape=pt["shape"])
+
+        def eye(m, label):
+            return sp.identity(m, format="csc") * float(label + 1)
+
+        H, Aeq, Ain = lab(pat.hess, 0), lab(pat.eq, nh), lab(pat.inq, nh + ne)
+        Hq = sp.block_diag((sp.triu(H), sp.csc_matrix((ny - n, ny - n))), format="csc")
+        A = sp.hstack((Aeq, eye(me, minus), eye(me, plus), sp.csc_matrix((me, mi))), format="csc")
+        G = sp.hstack((Ain, sp.csc_matrix((mi, 2 * me)), eye(mi, plus)), format="csc")
+        C = sp.vstack((G, eye(ny, plus)), format="csc")
+        self._lay = dict(pattern=pat, mats={k: (M, M.data.astype(np.int64) - 1) for k, M in
+                                            dict(H=H, Aeq=Aeq, Ain=Ain, Hq=Hq, A=A, G=G, C=C).items()})
+        return self._lay
+
+    def _qp_matrices(self, hess, jac_eq, jac_in):
+        """One problem's per-step blocks -> H, A_eq, A_in over z and the slack QP's H (upper triangle),
+        A, C and G (C's rows of the linearised inequalities)."""
+        pat, lay = self.pattern, self._layout()
+        vals = np.concatenate((SparsePattern.assemble_data(pat.hess, hess), SparsePattern.assemble_data(pat.eq, jac_eq),
+                               SparsePattern.assemble_data(pat.inq, jac_in), (-1.0, 1.0)))
+        out = {}
+        for k, (M, src) in lay["mats"].items():
+            m = sp.csc_matrix(M.shape)
+            m.data, m.indices, m.indptr = vals[src], M.indices, M.indptr
+            out[k] = m
+        return out["H"], out["Aeq"], out["Ain"], out["Hq"], out["A"], out["C"], out["G"]
 
     # --- main loop ------------------------------------------------------------------------------
     def solve(self, x0: torch.Tensor, params: dict | None = None, z0: torch.Tensor | None = None,
@@ -200,7 +231,11 @@ class CRISP:
         def sub(i_list):
             return {k: (v[i_list] if torch.is_tensor(v) else v) for k, v in params.items()}
 
-        ev = evaluate(nlp, z, x0, params, derivatives=True)
+        if not self._probed:
+            self.pattern = SparsePattern.probed(nlp, self.N, x0, params, cfg.sparsity_probes)
+            self._probed = True
+        ev = self._covered(evaluate(nlp, z, x0, params, derivatives=True))
+        hess = ev.hess[0].copy() if nlp.constant_hessian else None
         cur = dict(cost=ev.cost.copy(), c_eq=ev.c_eq.copy(), c_in=ev.c_in.copy(), grad=ev.grad.copy(),
                    jac_eq=ev.jac_eq.copy(), jac_in=ev.jac_in.copy(), hess=ev.hess.copy())
         bar = tqdm(total=max_it, desc="crisp", disable=not progress)
@@ -216,12 +251,12 @@ class CRISP:
             # build and solve the QPs of the active problems
             mats, steps, ok = {}, {}, {}
             for i in act:
-                H, Aeq, Ain, Hq, A, C = self._qp_matrices(cur["hess"][i], cur["jac_eq"][i], cur["jac_in"][i])
+                H, Aeq, Ain, Hq, A, C, G = self._qp_matrices(cur["hess"][i], cur["jac_eq"][i], cur["jac_in"][i])
                 g = np.concatenate((cur["grad"][i], mu_eq[i], mu_eq[i], mu_in[i]))
                 b = -cur["c_eq"][i]
                 lo = np.concatenate((-cur["c_in"][i], np.full(n, -delta[i]), np.zeros(2 * me + mi)))
                 hi = np.concatenate((np.full(mi, INF), np.full(n, delta[i]), np.full(2 * me + mi, INF)))
-                mats[i] = (H, Aeq, Ain, Hq, g, A, b, C, lo, hi)
+                mats[i] = (H, Aeq, Ain, Hq, g, A, b, C, lo, hi, G)
             self._solve_qps(qps, mats, act, steps, ok, failures)
             # trial points
             good = [i for i in act if ok[i]]
@@ -232,7 +267,7 @@ class CRISP:
             if good:
                 P = torch.from_numpy(np.stack([steps[i] for i in good]))
                 zt = z[good] + P
-                evt = evaluate(nlp, zt, x0[good], sub(good), derivatives=True)
+                evt = evaluate(nlp, zt, x0[good], sub(good), derivatives="deferred", hessian=hess)
                 for j, i in enumerate(good):
                     p = steps[i]
                     H, Aeq, Ain = mats[i][:3]
@@ -248,7 +283,7 @@ class CRISP:
                         soc = self._second_order_correction(qps, i, mats[i], p, evt.c_eq[j], evt.c_in[j], failures)
                         if soc is not None:
                             zs = z[i:i + 1] + torch.from_numpy(soc)[None]
-                            evs = evaluate(nlp, zs, x0[i:i + 1], sub([i]), derivatives=True)
+                            evs = evaluate(nlp, zs, x0[i:i + 1], sub([i]), derivatives="deferred", hessian=hess)
                             phis = _merit(evs.cost[0], evs.c_eq[0], evs.c_in[0], mu_eq[i], mu_in[i])
                             if phis < phit:
                                 ared, p, take = phi0 - phis, soc, (zs[0], evs, 0)
@@ -263,6 +298,7 @@ class CRISP:
                         delta[i] = min(2 * delta[i], cfg.trust_radius_max)
                     if accept:
                         zi, e, k = take
+                        e = self._covered(e.derived())
                         z[i] = zi
                         for key in cur:
                             cur[key][i] = getattr(e, key)[k]
@@ -309,18 +345,25 @@ class CRISP:
                            cost=cur["cost"].tolist(), time=t_done, qp_failures=failures,
                            penalties=(mu_eq, mu_in))
 
+    def _covered(self, ev):
+        """``ev``, after growing the sparsity pattern if one of its derivatives lies outside it (the
+        QP solvers then set up anew: the number of stored entries changed)."""
+        if not self.pattern.covers(ev):
+            self.pattern = self.pattern.grown(ev)
+        return ev
+
     def _solve_qps(self, qps, mats, act, steps, ok, failures):
         n = self.dims[0]
         if self.cfg.qp_solver == "clarabel":
-            results = {i: self._clarabel(*mats[i][3:]) for i in act}
+            results = {i: self._clarabel(*mats[i][3:10]) for i in act}
         elif self.cfg.qp_solver == "piqp":
-            results = {i: self._piqp(qps, i, *mats[i][3:]) for i in act}
+            results = {i: self._piqp(qps, i, *mats[i][3:]) for i in act}  # with G
             for i in act:  # PIQP stalls now and then on the high-penalty QPs: Clarabel takes those
                 if results[i][0] is None:
-                    x, msg = self._clarabel(*mats[i][3:])
+                    x, msg = self._clarabel(*mats[i][3:10])
                     results[i] = (x, "") if x is not None else (None, results[i][1] + "; then " + msg)
         elif self.cfg.qp_solver == "osqp":
-            results = {i: self._osqp(qps, i, *mats[i][3:]) for i in act}
+            results = {i: self._osqp(qps, i, *mats[i][3:10]) for i in act}
         else:
             results = self._proxsuite(qps, mats, act)
         for i in act:
@@ -345,20 +388,20 @@ class CRISP:
         st.tol_feas = self.cfg.qp_eps_abs
         st.max_iter = 200
         st.iterative_refinement_enable = self.cfg.qp_refinement
-        r = clarabel.DefaultSolver(sp.triu(Hq, format="csc"), g, M, rhs, cones, st).solve()
+        r = clarabel.DefaultSolver(Hq, g, M, rhs, cones, st).solve()  # Hq: upper triangle already
         x = np.asarray(r.x)
         if str(r.status) not in ("Solved", "AlmostSolved") or not np.all(np.isfinite(x)):
             return None, f"Clarabel status {r.status} after {r.iterations} iterations"
         return x, ""
 
-    def _piqp(self, qps, i, Hq, g, A, b, C, lo, hi):
+    def _piqp(self, qps, i, Hq, g, A, b, C, lo, hi, G):
         """PIQP (proximal interior point) with the trust region and the slacks' signs as variable bounds,
         so only the linearised inequalities are constraint rows. The solver of problem ``i`` is kept and
         updated in place (same sparsity: no new symbolic factorisation)."""
         import piqp
 
         mi = self.dims[2]
-        P, G = sp.triu(Hq, format="csc"), C[:mi].tocsc()
+        P = Hq  # the upper triangle already
         h_u = np.full(mi, np.inf)
         x_u = np.where(hi[mi:] >= INF / 2, np.inf, hi[mi:])
         key = (P.nnz, A.nnz, G.nnz)
@@ -403,7 +446,7 @@ class CRISP:
         if len(act) > 1 and (self.cfg.threads is None or self.cfg.threads > 1):
             batch = proxsuite.proxqp.sparse.BatchQP()
             for i in act:
-                Hq, g, A, b, C, lo, hi = mats[i][3:]
+                Hq, g, A, b, C, lo, hi = mats[i][3:10]
                 q = batch.init_qp_in_place(Hq.shape[0], A.shape[0], C.shape[0])
                 self._settings(q)
                 q.init(Hq, g, A, b, C, lo, hi)
@@ -415,7 +458,7 @@ class CRISP:
         else:
             res = {}
             for i in act:
-                Hq, g, A, b, C, lo, hi = mats[i][3:]
+                Hq, g, A, b, C, lo, hi = mats[i][3:10]
                 if qps[i] is None:
                     qps[i] = proxsuite.proxqp.sparse.QP(Hq.shape[0], A.shape[0], C.shape[0])
                     self._settings(qps[i])
@@ -440,12 +483,12 @@ class CRISP:
 
     def _second_order_correction(self, qps, i, mat, p, c_eq_t, c_in_t, failures):
         """The QP again with the constraint values at z + p, linearised back to z: rhs -(c(z + p) - J p)."""
-        H, Aeq, Ain, Hq, g, A, b, C, lo, hi = mat
+        H, Aeq, Ain, Hq, g, A, b, C, lo, hi, G = mat
         n, me, mi = self.dims
         b2 = -(c_eq_t - Aeq @ p)
         lo2 = lo.copy()
         lo2[:mi] = -(c_in_t - Ain @ p)
-        mats = {i: (H, Aeq, Ain, Hq, g, A, b2, C, lo2, hi)}
+        mats = {i: (H, Aeq, Ain, Hq, g, A, b2, C, lo2, hi, G)}
         steps, ok, fail = {}, {}, {i: []}
         self._solve_qps(qps, mats, [i], steps, ok, fail)
         if not ok[i]:
