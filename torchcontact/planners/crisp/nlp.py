@@ -128,12 +128,18 @@ def evaluate(nlp: TrajectoryNLP, z: torch.Tensor, x0: torch.Tensor, params: dict
 
     def derive():
         with torch.enable_grad():
-            jac_eq = _batched_jacobian(ceq, s)
-            jac_in = _batched_jacobian(cin, s)
-            (gs,) = torch.autograd.grad(cost.sum(), s, create_graph=hessian is None)
-            # (B, N, ns, ns); the terminal part sits in the last block
-            hess = _batched_jacobian(gs, s).detach().numpy() if hessian is None else \
-                np.broadcast_to(hessian, (B, N, ns, ns))
+            if hessian is None:
+                jac_eq = _batched_jacobian(ceq, s)
+                jac_in = _batched_jacobian(cin, s)
+                (gs,) = torch.autograd.grad(cost.sum(), s, create_graph=True)
+                hess = _batched_jacobian(gs, s).detach().numpy()  # (B, N, ns, ns); the terminal part in the last
+            else:
+                # one vectorised backward for every row: the constraints and each step's share of the cost
+                # (the terminal cost in the last step's)
+                step_cost = torch.cat((stage[:, :-1], (stage[:, -1] + term)[:, None]), dim=1)
+                J = _batched_jacobian(torch.cat((ceq, cin, step_cost[..., None]), dim=-1), s)
+                jac_eq, jac_in, gs = J[:, :, :nlp.nx], J[:, :, nlp.nx:-1], J[:, :, -1]
+                hess = np.broadcast_to(hessian, (B, N, ns, ns))
         ev.jac_eq, ev.jac_in = (t.detach().numpy() for t in (jac_eq, jac_in))
         ev.hess = hess
         g = gs.detach()
