@@ -5,12 +5,16 @@ For B problems at once. Each iteration linearises the constraints at z, solves t
     min_{p, v, w, t}  1/2 p'Hp + grad J'p + sum mu_eq (v + w) + sum mu_in t
     s.t.  A_eq p - v + w = -c_eq,  A_in p + t >= -c_in,  v, w, t >= 0,  |p|_inf <= Delta
 
-with ProxSuite (sparse backend, warm-started, B QPs in parallel), with H the objective's Hessian only,
-and accepts or rejects the step on the ratio of actual to predicted decrease of the merit
+with the config's QP solver (Clarabel by default; PIQP, OSQP, or ProxSuite's sparse backend with B QPs
+in parallel), with H the objective's Hessian only, and accepts or rejects the step on the ratio of actual to predicted decrease of the merit
 phi = J + sum mu_eq |c_eq| + sum mu_in max(0, -c_in), one penalty per constraint. A rejected step
 first gets a second-order correction (the QP again with the constraint values at z + p). When the
 trust region or the step gets small the problem has converged if it is feasible; otherwise the
 penalties of the violated constraints grow tenfold, up to ``penalty_max``.
+
+The QP matrices store only the structural nonzeros of the per-step blocks, read from the derivatives
+at random points at the first solve (and grown if a later derivative falls outside them): most of a
+dense block is zero, and the solvers' factorisations pay for every stored entry.
 """
 from __future__ import annotations
 
