@@ -48,13 +48,16 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candidates", type=int, default=3)
     ap.add_argument("--mode-copies", type=int, default=1, help="GCSConfig.mode_copies: layers of the mode graph")
+    ap.add_argument("--no-restriction", action="store_true",
+                    help="round from the whole graph's relaxed values, not from each path's convex restriction")
     ap.add_argument("--only", default=None, help="comma-separated pair indices to run (of the --pairs drawn)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     only = None if a.only is None else {int(v) for v in a.only.split(",")}
     task = load_task(a.task)
     try:
-        planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies))
+        planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
+                                                            restriction=not a.no_restriction))
     except ValueError as exc:
         print(f"{task.name}: not planned: {exc}")
         return []
@@ -72,6 +75,8 @@ def main(argv=None):
                          success=plan.success, modes=plan.modes, relaxed_cost=plan.relaxed_cost,
                          rounded_cost=plan.rounded_cost, gap=plan.gap, relaxation_time=plan.relaxation_time,
                          rounding_time=plan.rounding_time, candidates=len(plan.candidates),
+                         restricted_cost=next((c.get("restricted_cost") for c in plan.candidates
+                                               if c.get("path") == plan.modes), None),
                          solver_status=plan.solver_status))
     ok = [r for r in rows if r["success"]]
     relaxed = [r for r in rows if "relaxation_time" in r]

@@ -326,3 +326,22 @@ def test_gcs_mppi_refuses_asynchronous_replans():
 
     with pytest.raises(ValueError, match="replan_async"):
         make_planner(load_task("configs/tasks/push_box.yaml"), load_planner_config("gcs-mppi", ["crisp.replan_async=true"]))
+
+
+def test_convex_restriction_bounds_its_path_between_relaxation_and_rounding():
+    """The relaxation of one path alone lies between the whole graph's bound and that path's rounded
+    cost; a path that is not a chain of the graph's modes is refused."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        p = box_planner(candidates=2, restriction=True)
+        plan = p.plan([0, 0, 0], [-0.2, 0.0], [0.3, 0.1, 0.5])
+    assert plan.success
+    for c in plan.candidates:
+        assert c["restricted_cost"] is not None
+        # 1 %: the whole graph's solve stops at Clarabel's tolerance 1e-6 about 0.5 % above its optimum
+        # here (at 1e-8 the two bounds agree to 3e-4)
+        assert c["restricted_cost"] >= plan.relaxed_cost * (1 - 1e-2)
+        if c["success"]:
+            assert c["cost"] >= c["restricted_cost"] * (1 - 1e-4) - 1e-7
+    with pytest.raises(ValueError, match="distinct modes"):
+        p.build(np.array([0.0, 0, 0]), np.array([-0.2, 0.0]), np.array([0.3, 0.1, 0.5]), path=["free_0", "free_9"])

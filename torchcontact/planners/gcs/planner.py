@@ -36,6 +36,10 @@ class GCSConfig:
     workspace_margin: float = 1.0      # m around start and goal for the object's position bounds
     force_max: float | None = None     # N bound on c_n; None: 10 f_max
     candidates: int = 5                # paths drawn from the relaxation and rounded
+    # round each candidate from its convex restriction (the relaxation of that path alone, the paper's
+    # step before the local solve) instead of from the whole graph's relaxed values, which mix the
+    # paths wherever the flow splits; False: from the whole graph's values
+    restriction: bool = False
     # layers of the mode graph: with 2, a plan may push on one face, go round and push on another
     # (contact_i -> free_i of the next layer); each layer adds every mode again (the relaxation grows)
     mode_copies: int = 1
@@ -166,8 +170,10 @@ class GCSPlanner:
         r = linprog(np.zeros(2), A_ub=A, b_ub=b, bounds=[(-k.finger_bound, k.finger_bound)] * 2, method="highs")
         return r.status == 0
 
-    def build(self, start, finger_start, goal, finger_goal=None):
-        """The gcsopt graph for one problem; returns ``(graph, source, target, modes by name, handles)``."""
+    def build(self, start, finger_start, goal, finger_goal=None, path=None):
+        """The gcsopt graph for one problem; returns ``(graph, source, target, modes by name, handles)``.
+        ``path``: mode names; the graph then holds only those modes, chained source -> path -> target
+        (the convex restriction to that mode sequence)."""
         import cvxpy as cp
         import gcsopt
 
@@ -198,10 +204,13 @@ class GCSPlanner:
         modes, vert, handle = {}, {}, {}
         layers = int(cfg.mode_copies)
         tag = (lambda c: "") if layers == 1 else (lambda c: f"#{c}")  # noqa: E731
+        keep = None if path is None else set(path)
         for c in range(layers):
             for i in range(g.faces):
                 for m in (ContactMode(g, i, k, cfg.contact_knots, cfg.contact_time, name=f"contact_{i}{tag(c)}"),
                           FreeMode(g, i, k, cfg.free_knots, cfg.free_time, name=f"free_{i}{tag(c)}")):
+                    if keep is not None and m.name not in keep:
+                        continue
                     v = G.add_vertex(m.name)
                     handle[m.name] = m.add_to(v)
                     modes[m.name], vert[m.name] = m, v
@@ -215,6 +224,14 @@ class GCSPlanner:
             ub = zt if b == "target" else bnd(b, "in")
             e.add_constraint(ua == ub)
 
+        if path is not None:
+            unknown = [n for n in path if n not in modes]
+            if unknown or len(set(path)) != len(path):
+                raise ValueError(f"path must name distinct modes of this graph, got {list(path)}")
+            chain = ["source", *path, "target"]
+            for a, b in zip(chain[:-1], chain[1:]):
+                edge(a, b)
+            return G, src, tgt, modes, handle, k
         for j in regions:
             edge("source", f"free_{j}{tag(0)}")
         for c in range(layers):
@@ -261,17 +278,18 @@ class GCSPlanner:
         t1 = time.perf_counter()
         results, best = [], None
         for path in paths:
-            ms = [modes[n] for n in path[1:-1]]
-            vals = []
-            for m in ms:
-                if m.kind == "contact":
-                    mom = handle[m.name]
-                    vals.append(m.values(mom) if mom.X[0].value is not None else None)
-                else:
-                    pose, f = handle[m.name]
-                    vals.append(None if pose.value is None else {"pose": pose.value, "f": f.value})
-            r = self.round(ms, vals, start, finger_start, goal, finger_goal, k)
+            ms, hd, restricted = [modes[n] for n in path[1:-1]], handle, None
+            if cfg.restriction:
+                G2, s2, t2, modes2, handle2, _ = self.build(start, finger_start, goal, finger_goal, path=path[1:-1])
+                try:
+                    info2 = shortest_path_relaxation(G2, s2, t2, cycle_cuts=False, backend=cfg.backend, **kw)
+                except Exception:  # noqa: BLE001 - a failed restriction falls back to the graph's values
+                    info2 = {"status": "error", "value": None}
+                if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
+                    ms, hd, restricted = [modes2[n] for n in path[1:-1]], handle2, float(info2["value"])
+            r = self.round(ms, _relaxed_values(ms, hd), start, finger_start, goal, finger_goal, k)
             r["path"] = path[1:-1]
+            r["restricted_cost"] = restricted
             results.append(r)
             if r["success"] and (best is None or r["cost"] < best["cost"]):
                 best = r
@@ -347,6 +365,19 @@ def candidate_paths(flows: dict, source: str, target: str, count: int, rng) -> l
         if p:
             out.setdefault(tuple(p), p)
     return list(out.values())
+
+
+def _relaxed_values(ms, handle) -> list:
+    """Each mode's values in a solved relaxation (None where the mode carried no flow)."""
+    vals = []
+    for m in ms:
+        if m.kind == "contact":
+            mom = handle[m.name]
+            vals.append(m.values(mom) if mom.X[0].value is not None else None)
+        else:
+            pose, f = handle[m.name]
+            vals.append(None if pose.value is None else {"pose": pose.value, "f": f.value})
+    return vals
 
 
 def _failed(msg, t, status="error") -> GCSPlan:
