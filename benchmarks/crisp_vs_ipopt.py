@@ -126,9 +126,14 @@ def ipopt(nlp, N, x0, goal, max_iter=3000):
 
 
 def crisp(nlp, N, x0, goal, qp_solver="clarabel"):
-    solver = CRISP(nlp, N, CRISPConfig(qp_solver=qp_solver))
+    """``qp_solver``: a CRISPConfig.qp_solver, or one with ``-dense`` appended: the QPs then store the
+    per-step blocks dense (``sparsity_probes=0``, as before the structural sparsity)."""
+    name = "crisp" if qp_solver == "clarabel" else f"crisp-{qp_solver}"
+    dense = qp_solver.endswith("-dense")
+    qp_solver = qp_solver.removesuffix("-dense")
+    solver = CRISP(nlp, N, CRISPConfig(qp_solver=qp_solver, sparsity_probes=0 if dense else 4))
     res = solver.solve(torch.tensor(x0)[None], {"goal": torch.tensor(goal)[None]})
-    return dict(solver="crisp" if qp_solver == "clarabel" else f"crisp-{qp_solver}", success=res.status[0] == "converged", status=res.status[0],
+    return dict(solver=name, success=res.status[0] == "converged", status=res.status[0],
                 iterations=res.iterations[0], time_s=res.time[0], max_violation=res.max_violation[0],
                 cost=res.cost[0])
 
@@ -138,7 +143,8 @@ def main(argv=None):
     ap.add_argument("--goals", type=int, default=18)
     ap.add_argument("--tee", action="store_true", help="also push T")
     ap.add_argument("--no-ipopt", action="store_true")
-    ap.add_argument("--qp-solvers", default="clarabel,piqp", help="CRISP's QP solvers to run, comma-separated")
+    ap.add_argument("--qp-solvers", default="clarabel,piqp",
+                    help="CRISP's QP solvers to run, comma-separated; NAME-dense: with dense per-step blocks")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     problems = []
