@@ -645,3 +645,26 @@ def test_sparse_qps_take_the_same_steps_as_dense_blocks(qp_solver):
     assert runs[0].merit_history[0][1] < runs[0].merit_history[0][0]  # the steps moved
     # and the end state (the path to it is not unique: the LP parts are degenerate along it)
     assert torch.allclose(runs[0].states[:, -1], runs[1].states[:, -1], atol=1e-4)
+
+
+@pytest.mark.parametrize("qp_solver", ["piqp", "proxsuite"])
+def test_pattern_growth_mid_solve_keeps_the_sqp_path(qp_solver):
+    """A pattern read at the all-zero start misses entries that appear once forces act; the solve grows
+    it after its QP solvers were set up (they start anew on the new structure) and takes the same
+    steps as with the probed pattern."""
+    nlp, N = _box_nlp(0.05), 10
+    x0 = torch.zeros(1, 3, dtype=D64)
+    params = {"goal": torch.tensor([[0.8, 0.3, 0.5]], dtype=D64)}
+    cfg = CRISPConfig(qp_solver=qp_solver, max_iterations=6)
+    probed = CRISP(nlp, N, cfg)
+    ref = probed.solve(x0, params)
+    narrow = CRISP(nlp, N, cfg)
+    at_zero = evaluate(nlp, torch.zeros(1, narrow.dims[0], dtype=D64), x0, params, derivatives=True)
+    narrow.pattern = SparsePattern(N, nlp.nx, nlp.nu, nlp.n_ineq, masks={
+        key: np.any(b != 0, axis=0) for key, b in (("eq", at_zero.jac_eq), ("inq", at_zero.jac_in), ("hess", at_zero.hess))})
+    narrow._probed = True
+    start_nnz = narrow.pattern.inq["nnz"]
+    res = narrow.solve(x0, params)
+    assert narrow.pattern.inq["nnz"] > start_nnz  # it grew during the solve
+    assert res.qp_failures == [[]]
+    assert np.allclose(res.merit_history[0], ref.merit_history[0], rtol=1e-6)

@@ -6,11 +6,12 @@ For B problems at once. Each iteration linearises the constraints at z, solves t
     s.t.  A_eq p - v + w = -c_eq,  A_in p + t >= -c_in,  v, w, t >= 0,  |p|_inf <= Delta
 
 with the config's QP solver (Clarabel by default; PIQP, OSQP, or ProxSuite's sparse backend with B QPs
-in parallel), with H the objective's Hessian only, and accepts or rejects the step on the ratio of actual to predicted decrease of the merit
-phi = J + sum mu_eq |c_eq| + sum mu_in max(0, -c_in), one penalty per constraint. A rejected step
-first gets a second-order correction (the QP again with the constraint values at z + p). When the
-trust region or the step gets small the problem has converged if it is feasible; otherwise the
-penalties of the violated constraints grow tenfold, up to ``penalty_max``.
+in parallel), with H the objective's Hessian only, and accepts or rejects the step on the ratio of
+actual to predicted decrease of the merit phi = J + sum mu_eq |c_eq| + sum mu_in max(0, -c_in), one
+penalty per constraint. A rejected step first gets a second-order correction (the QP again with the
+constraint values at z + p). When the trust region or the step gets small the problem has converged
+if it is feasible; otherwise the penalties of the violated constraints grow tenfold, up to
+``penalty_max``.
 
 The QP matrices store only the structural nonzeros of the per-step blocks, read from the derivatives
 at random points at the first solve (and grown if a later derivative falls outside them): most of a
@@ -72,7 +73,7 @@ class CRISPConfig:
     qp_refinement: bool = True
     threads: int | None = None          # ProxSuite's parallel solve; None: its default
     # random points at which the derivatives are probed for the blocks' structural sparsity (0: dense
-    # blocks). Most of a dense block is structurally zero (push box: 80 % of the inequality Jacobian,
+    # blocks). Most of a dense block is structurally zero (push box: 87 % of the inequality Jacobian,
     # 94 % of the Hessian), and the QP solvers' factorisations pay for every stored entry
     sparsity_probes: int = 4
     time_limit: float | None = None     # s, for the whole batch
@@ -138,6 +139,7 @@ class CRISP:
         # dense blocks until the first solve probes the structure (it needs that solve's params)
         self.pattern = SparsePattern(self.N, nlp.nx, nlp.nu, nlp.n_ineq)
         self._probed = self.cfg.sparsity_probes == 0
+        self._grew = False
         n, me, mi = self.pattern.n, self.N * nlp.nx, self.N * nlp.n_ineq
         self.dims = (n, me, mi)
 
@@ -252,6 +254,8 @@ class CRISP:
                     status[i], t_done[i] = TIME_LIMIT, time.perf_counter() - t_start
                 break
             bar.update(1)
+            if self._grew:  # the matrices' structure changed: the solvers kept for updates start anew
+                qps, self._grew = [None] * B, False
             # build and solve the QPs of the active problems
             mats, steps, ok = {}, {}, {}
             for i in act:
@@ -354,6 +358,7 @@ class CRISP:
         QP solvers then set up anew: the number of stored entries changed)."""
         if not self.pattern.covers(ev):
             self.pattern = self.pattern.grown(ev)
+            self._grew = True
         return ev
 
     def _solve_qps(self, qps, mats, act, steps, ok, failures):
