@@ -25,6 +25,7 @@ class ModeSequenceNLP(TrajectoryNLP):
     ``(p_x, p_y, c, s)``, or ``{"goal": (B, 6)}`` to fix the finger's final position too)."""
 
     nx, nu = NX, NU
+    constant_hessian = True  # the kinetic energy: quadratic, with per-step weights that do not depend on z
 
     def __init__(self, geom: PolygonGeometry, k: ModeConstants, modes: list, finger_goal: bool = False):
         if not modes:
