@@ -668,3 +668,25 @@ def test_pattern_growth_mid_solve_keeps_the_sqp_path(qp_solver):
     assert narrow.pattern.inq["nnz"] > start_nnz  # it grew during the solve
     assert res.qp_failures == [[]]
     assert np.allclose(res.merit_history[0], ref.merit_history[0], rtol=1e-6)
+
+
+def test_clarabel_rows_from_the_layout_equal_the_stacked_ones():
+    import scipy.sparse as sp
+
+    nlp, N = _box_nlp(0.05), 6
+    solver = CRISP(nlp, N)
+    x0 = torch.zeros(1, 3, dtype=D64)
+    params = {"goal": torch.tensor([[0.3, 0.1, 0.2]], dtype=D64)}
+    solver.solve(x0, params, max_iterations=1)  # probes the pattern
+    z = torch.randn(1, solver.dims[0], generator=torch.Generator().manual_seed(2), dtype=D64)
+    ev = evaluate(nlp, z, x0, params, derivatives=True)
+    H, Aeq, Ain, Hq, A, C, G = solver._qp_matrices(ev.hess[0], ev.jac_eq[0], ev.jac_in[0])
+    n, me, mi = solver.dims
+    lo = np.concatenate((-ev.c_in[0], np.full(n, -0.5), np.zeros(2 * me + mi)))
+    hi = np.concatenate((np.full(mi, 1e20), np.full(n, 0.5), np.full(2 * me + mi, 1e20)))
+    Ml, src, sign, fhi, _, _ = solver._layout()["clarabel"]
+    fast = sp.csc_matrix((np.concatenate((A.data, C.data))[src] * sign, Ml.indices, Ml.indptr), shape=Ml.shape)
+    stacked = sp.vstack((A, -C[lo > -1e19], C[hi < 1e19]), format="csc")
+    assert np.array_equal(fhi, hi < 1e19)
+    assert np.array_equal(fast.toarray(), stacked.toarray())
+    assert np.array_equal(G.toarray(), C[:mi].toarray()) and np.array_equal(Hq[:n, :n].toarray(), sp.triu(H).toarray())

@@ -19,7 +19,9 @@ dense block is zero, and the solvers' factorisations pay for every stored entry.
 """
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,7 +73,10 @@ class CRISPConfig:
     qp_max_iter: int = 4000
     # Clarabel's iterative refinement of each KKT solve: off, a push-box QP took 17 ms instead of 29
     qp_refinement: bool = True
-    threads: int | None = None          # ProxSuite's parallel solve; None: its default
+    # the B problems' QPs solved in parallel: ProxSuite's parallel solve, or Clarabel's in this many
+    # threads (it releases the GIL: 16 push-box QPs took 0.31 s on 2 threads against 0.56 s; PIQP holds
+    # it, so its QPs stay sequential); None: ProxSuite's default, the CPU count for Clarabel; 1: sequential
+    threads: int | None = None
     # random points at which the derivatives are probed for the blocks' structural sparsity (0: dense
     # blocks). Most of a dense block is structurally zero (push box: 87 % of the inequality Jacobian,
     # 94 % of the Hessian), and the QP solvers' factorisations pay for every stored entry
@@ -79,6 +84,8 @@ class CRISPConfig:
     time_limit: float | None = None     # s, for the whole batch
 
     def __post_init__(self):
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be None or >= 1, got {self.threads}")
         if self.sparsity_probes < 0:
             raise ValueError(f"sparsity_probes must be >= 0, got {self.sparsity_probes}")
         for k in ("trust_radius", "trust_radius_max", "penalty", "penalty_max", "tolerance", "min_trust_radius",
@@ -168,8 +175,21 @@ class CRISP:
         A = sp.hstack((Aeq, eye(me, minus), eye(me, plus), sp.csc_matrix((me, mi))), format="csc")
         G = sp.hstack((Ain, sp.csc_matrix((mi, 2 * me)), eye(mi, plus)), format="csc")
         C = sp.vstack((G, eye(ny, plus)), format="csc")
+        # Clarabel's rows [A; -C; C over the trust region] (every lower side is finite, only the trust
+        # region's upper sides are): entries labelled by their position in [A.data, C.data], with signs
+        na = A.nnz
+        Al = sp.csc_matrix((np.arange(1, na + 1, dtype=np.float64), A.indices, A.indptr), shape=A.shape)
+        Cl = sp.csc_matrix((np.arange(na + 1, na + C.nnz + 1, dtype=np.float64), C.indices, C.indptr), shape=C.shape)
+        top = slice(mi, mi + n)
+        Ml = sp.vstack((Al, Cl, Cl[top]), format="csc")
+        one = lambda M, v: sp.csc_matrix((np.full(M.nnz, v), M.indices, M.indptr), shape=M.shape)  # noqa: E731
+        sign = sp.vstack((one(A, 1.0), one(C, -1.0), one(C, 1.0)[top]), format="csc")
+        assert np.array_equal(sign.indices, Ml.indices) and np.array_equal(sign.indptr, Ml.indptr)
+        fhi = np.zeros(C.shape[0], dtype=bool)
+        fhi[top] = True
         self._lay = dict(pattern=pat, mats={k: (M, M.data.astype(np.int64) - 1) for k, M in
-                                            dict(H=H, Aeq=Aeq, Ain=Ain, Hq=Hq, A=A, G=G, C=C).items()})
+                                            dict(H=H, Aeq=Aeq, Ain=Ain, Hq=Hq, A=A, G=G, C=C).items()},
+                         clarabel=(Ml, Ml.data.astype(np.int64) - 1, sign.data, fhi, A.nnz, C.nnz))
         return self._lay
 
     def _qp_matrices(self, hess, jac_eq, jac_in):
@@ -364,7 +384,12 @@ class CRISP:
     def _solve_qps(self, qps, mats, act, steps, ok, failures):
         n = self.dims[0]
         if self.cfg.qp_solver == "clarabel":
-            results = {i: self._clarabel(*mats[i][3:10]) for i in act}
+            workers = min(len(act), self.cfg.threads or os.cpu_count() or 1)
+            if workers > 1:
+                with ThreadPoolExecutor(workers) as pool:
+                    results = dict(zip(act, pool.map(lambda i: self._clarabel(*mats[i][3:10]), act)))
+            else:
+                results = {i: self._clarabel(*mats[i][3:10]) for i in act}
         elif self.cfg.qp_solver == "piqp":
             results = {i: self._piqp(qps, i, *mats[i][3:]) for i in act}  # with G
             for i in act:  # PIQP stalls now and then on the high-penalty QPs: Clarabel takes those
@@ -388,7 +413,13 @@ class CRISP:
         import clarabel
 
         flo, fhi = lo > -INF / 2, hi < INF / 2
-        M = sp.vstack((A, -C[flo], C[fhi]), format="csc")
+        Ml, src, sign, lay_fhi, na, nc = self._layout()["clarabel"]
+        if flo.all() and np.array_equal(fhi, lay_fhi) and A.nnz == na and C.nnz == nc:
+            # the layout's rows: filled from A's and C's data, no scipy stacking
+            M = sp.csc_matrix(Ml.shape)
+            M.data, M.indices, M.indptr = np.concatenate((A.data, C.data))[src] * sign, Ml.indices, Ml.indptr
+        else:
+            M = sp.vstack((A, -C[flo], C[fhi]), format="csc")
         rhs = np.concatenate((b, -lo[flo], hi[fhi]))
         cones = [clarabel.ZeroConeT(A.shape[0]), clarabel.NonnegativeConeT(int(flo.sum() + fhi.sum()))]
         st = clarabel.DefaultSettings()
