@@ -660,8 +660,7 @@ def test_pattern_growth_mid_solve_keeps_the_sqp_path(qp_solver):
     ref = probed.solve(x0, params)
     narrow = CRISP(nlp, N, cfg)
     at_zero = evaluate(nlp, torch.zeros(1, narrow.dims[0], dtype=D64), x0, params, derivatives=True)
-    narrow.pattern = SparsePattern(N, nlp.nx, nlp.nu, nlp.n_ineq, masks={
-        key: np.any(b != 0, axis=0) for key, b in (("eq", at_zero.jac_eq), ("inq", at_zero.jac_in), ("hess", at_zero.hess))})
+    narrow.pattern = SparsePattern(N, nlp.nx, nlp.nu, nlp.n_ineq, masks=SparsePattern.nonzeros(at_zero))
     narrow._probed = True
     start_nnz = narrow.pattern.inq["nnz"]
     res = narrow.solve(x0, params)

@@ -212,15 +212,20 @@ class SparsePattern:
         # symmetric, so H's upper triangle keeps the structure of the full matrix
         return self._csc(rows, cols, (self.n, self.n), mask | mask.transpose(0, 2, 1))
 
+    @staticmethod
+    def nonzeros(ev: "Evaluation") -> dict:
+        """Where ``ev``'s derivative blocks are nonzero (or NaN) in any problem of its batch:
+        ``{"eq": (N, nx, ns), "inq": (N, m, ns), "hess": (N, ns, ns)}`` bool, the masks' layout."""
+        return {key: np.any(blocks != 0, axis=0)
+                for key, blocks in (("eq", ev.jac_eq), ("inq", ev.jac_in), ("hess", ev.hess))}
+
     def covers(self, ev: "Evaluation") -> bool:
         """Whether every nonzero (or NaN) derivative entry of ``ev`` lies inside the masks."""
-        return all(not np.any((blocks != 0) & ~self.masks[key])
-                   for key, blocks in (("eq", ev.jac_eq), ("inq", ev.jac_in), ("hess", ev.hess)))
+        return all(not np.any(nz & ~self.masks[key]) for key, nz in self.nonzeros(ev).items())
 
     def grown(self, ev: "Evaluation") -> "SparsePattern":
         """A pattern whose masks also hold the nonzeros of ``ev`` (any problem of its batch)."""
-        masks = {key: self.masks[key] | np.any(blocks != 0, axis=0)
-                 for key, blocks in (("eq", ev.jac_eq), ("inq", ev.jac_in), ("hess", ev.hess))}
+        masks = {key: self.masks[key] | nz for key, nz in self.nonzeros(ev).items()}
         return SparsePattern(self.N, self.nx, self.nu, self.m, masks)
 
     @classmethod
@@ -241,9 +246,7 @@ class SparsePattern:
         if nlp.constant_hessian and not np.array_equal(ev.hess, np.broadcast_to(ev.hess[:1], ev.hess.shape)):
             raise ValueError(f"{type(nlp).__name__} sets constant_hessian, but its objective's Hessian differs "
                              f"between random points: it is not quadratic with constant weights")
-        masks = {key: np.any(blocks != 0, axis=0)
-                 for key, blocks in (("eq", ev.jac_eq), ("inq", ev.jac_in), ("hess", ev.hess))}
-        return cls(N, nlp.nx, nlp.nu, nlp.n_ineq, masks)
+        return cls(N, nlp.nx, nlp.nu, nlp.n_ineq, cls.nonzeros(ev))
 
     @staticmethod
     def assemble_data(pat, blocks: np.ndarray) -> np.ndarray:

@@ -391,7 +391,7 @@ class CRISP:
             else:
                 results = {i: self._clarabel(*mats[i][3:10]) for i in act}
         elif self.cfg.qp_solver == "piqp":
-            results = {i: self._piqp(qps, i, *mats[i][3:]) for i in act}  # with G
+            results = {i: self._piqp(qps, i, *mats[i][3:]) for i in act}  # PIQP also takes G, the last entry
             for i in act:  # PIQP stalls now and then on the high-penalty QPs: Clarabel takes those
                 if results[i][0] is None:
                     x, msg = self._clarabel(*mats[i][3:10])
