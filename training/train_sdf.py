@@ -36,14 +36,19 @@ def _sampler(gt: SDF, surface: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
 
 
 def default_arch(dim: int) -> dict:
-    """The architecture ``train`` uses unless told otherwise: a multiresolution grid and a 2 x 32 MLP.
+    """The architecture ``train`` uses unless told otherwise: a multiresolution grid and a small MLP.
+
+    2D: 6 levels from 8 to 128 cells and a 2 x 16 MLP. Against 8 levels and 2 x 32 it is as accurate on
+    every shape of ``data/`` (sign accuracy and near-surface MAE within noise) and its queries take
+    about half the time, which MPPI pays for every sample and step (BENCHMARKS.md); 5 levels lose
+    accuracy (97 % signs on the Tee).
 
     3D grids stop at 48 cells per axis and add tri-planes of 128 cells (xy, xz, yz), so a checkpoint
     (grids stored as float16) stays under 1 MB: a dense 128^3 level would take 27 MB, the planes take
     0.2 MB and give the flat faces and rims of prisms, the common pushing objects, the finer pitch.
     """
     if dim == 2:
-        return dict(encoding="grid", hidden=32, layers=2, levels=8, features=2, base_resolution=8, finest_resolution=128,
+        return dict(encoding="grid", hidden=16, layers=2, levels=6, features=2, base_resolution=8, finest_resolution=128,
                     activation="silu")
     return dict(encoding="grid", hidden=32, layers=2, levels=7, features=2, base_resolution=6, finest_resolution=48,
                 activation="silu", planes=[128])
