@@ -345,3 +345,54 @@ def test_convex_restriction_bounds_its_path_between_relaxation_and_rounding():
             assert c["cost"] >= c["restricted_cost"] * (1 - 1e-4) - 1e-7
     with pytest.raises(ValueError, match="distinct modes"):
         p.build(np.array([0.0, 0, 0]), np.array([-0.2, 0.0]), np.array([0.3, 0.1, 0.5]), path=["free_0", "free_9"])
+
+
+def test_guess_interpolates_mixed_rotations_and_keeps_clear_ones():
+    """Where the relaxation's rotation is near the origin (opposite turns mixed), the rounding's guess
+    takes its angle between the nearest clear knots; with min_norm = 0 it is only normalised."""
+    from torchcontact.planners.gcs.rounding import guess_from_relaxation
+
+    k = _mode_constants()
+    m = ContactMode(PolygonGeometry(BOX), 0, k, knots=4)
+    # the relaxed rotations of a 1.43 rad turn of the box seen in the benchmark (pair 27)
+    c = np.array([math.cos(0.08), 0.001, -0.181, math.cos(1.51)])
+    s = np.array([math.sin(0.08), -0.002, 0.088, math.sin(1.51)])
+    vals = dict(c=c, s=s, lam=np.full(4, 0.5), px=np.zeros(4), py=np.zeros(4), cn=np.ones(3), cf=np.zeros(3))
+    st, co = guess_from_relaxation([m], [vals], min_norm=0.5)
+    ang = np.arctan2(st[:, 3], st[:, 2])
+    np.testing.assert_allclose(ang, np.linspace(0.08, 1.51, 4), atol=1e-9)
+    np.testing.assert_allclose(np.hypot(st[:, 2], st[:, 3]), 1.0, atol=1e-12)
+    plain, _ = guess_from_relaxation([m], [vals])
+    np.testing.assert_allclose(plain[[0, 3]], st[[0, 3]])
+    assert abs(np.arctan2(plain[2, 3], plain[2, 2]) - 1.0333) > 1.5  # the normalised mixture points elsewhere
+    assert co.shape == (3, 2)
+
+
+def test_rounding_retries_perturbed_starts_only_when_the_relaxed_guesses_fail(box_plan):
+    p, plan = box_plan
+    for c in plan.candidates:
+        if c["success"]:
+            assert not c["retried"]  # converged from the relaxed values: no retries paid for
+    start, finger, goal = np.array([0.0, 0, 0]), np.array([-0.2, 0.0]), np.array([0.3, 0.1, 0.5])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        G, s, t, modes, handle, k = p.build(start, finger, goal, path=plan.modes)
+        shortest_path_relaxation(G, s, t, cycle_cuts=False)
+    from torchcontact.planners.gcs.planner import _relaxed_values
+
+    ms = [modes[n] for n in plan.modes]
+    vals = _relaxed_values(ms, handle)
+    starved = box_planner(crisp={"max_iterations": 2}, rounding_retries=3)
+    r = starved.round(ms, vals, start, finger, goal, None, k)
+    assert not r["success"] and r["retried"] and r["status"] == "iteration_limit"
+    r0 = box_planner(crisp={"max_iterations": 2}, rounding_retries=0).round(ms, vals, start, finger, goal, None, k)
+    assert not r0["success"] and not r0["retried"]
+    # the perturbed starts: seeded, first knot kept, rotations on the circle
+    x0 = np.array([0, 0, 1, 0, -0.2, 0.0])
+    g = starved._guesses(ms, vals, x0)[-1]
+    a, b = starved._perturbed(g, 3), starved._perturbed(g, 3)
+    for (sa, ca), (sb, cb) in zip(a, b):
+        np.testing.assert_array_equal(sa, sb)
+        np.testing.assert_array_equal(sa[0], x0)
+        np.testing.assert_allclose(np.hypot(sa[:, 2], sa[:, 3]), 1.0, atol=1e-12)
+        assert not np.allclose(sa, g[0])

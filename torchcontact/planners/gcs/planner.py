@@ -36,6 +36,12 @@ class GCSConfig:
     workspace_margin: float = 1.0      # m around start and goal for the object's position bounds
     force_max: float | None = None     # N bound on c_n; None: 10 f_max
     candidates: int = 5                # paths drawn from the relaxation and rounded
+    # A candidate is rounded from the relaxed values as they are and, in the same CRISP batch, with the
+    # angles of knots whose relaxed rotation is mixed (|(c, s)| < rotation_min_norm) interpolated.
+    # Where neither converges, rounding_retries seeded perturbations of the second are tried: from the
+    # relaxed values alone CRISP often stops at penalty_maxed on paths that other starts round.
+    rounding_retries: int = 4
+    rotation_min_norm: float = 0.5
     # round each candidate from its convex restriction (the relaxation of that path alone, the paper's
     # step before the local solve) instead of from the whole graph's relaxed values, which mix the
     # paths wherever the flow splits; False: from the whole graph's values
@@ -66,6 +72,10 @@ class GCSConfig:
             raise ValueError(f"backend must be 'clarabel' or 'cvxpy', got {self.backend!r}")
         if self.candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
+        if int(self.rounding_retries) < 0:
+            raise ValueError(f"rounding_retries must be >= 0, got {self.rounding_retries!r}")
+        if not 0 <= self.rotation_min_norm < 1:
+            raise ValueError(f"rotation_min_norm must be in [0, 1), got {self.rotation_min_norm!r}")
 
 
 @dataclass
@@ -307,27 +317,67 @@ class GCSPlanner:
                        [n for n, _ in steps])
 
     def round(self, ms, vals, start, finger_start, goal, finger_goal, k) -> dict:
-        """CRISP on the fixed mode sequence ``ms`` from the relaxed values ``vals``."""
+        """CRISP on the fixed mode sequence ``ms`` from the relaxed values ``vals`` (see
+        ``GCSConfig.rounding_retries`` for the starts); the cheapest converged start wins."""
+        cfg = self.cfg
         nlp = ModeSequenceNLP(self.geom, k, ms, finger_goal=finger_goal is not None)
         R0 = np.array([[math.cos(start[2]), -math.sin(start[2])], [math.sin(start[2]), math.cos(start[2])]])
         x0 = np.concatenate((start[:2], [math.cos(start[2]), math.sin(start[2])],
                              R0.T @ (finger_start - start[:2])))
         if any(v is None for v in vals):
             return dict(success=False, status="no relaxed values on the path", cost=float("nan"), iterations=0)
-        states, controls = guess_from_relaxation(ms, vals)
-        states[0] = x0
         goal_vec = [goal[0], goal[1], math.cos(goal[2]), math.sin(goal[2])]
         if finger_goal is not None:
             Rg = np.array([[math.cos(goal[2]), -math.sin(goal[2])], [math.sin(goal[2]), math.cos(goal[2])]])
             goal_vec += list(Rg.T @ (finger_goal - goal[:2]))
-        solver = CRISP(nlp, nlp.N, CRISPConfig(**self.cfg.crisp))
-        z0 = nlp.pack(torch.from_numpy(states)[None], torch.from_numpy(controls)[None])
-        res = solver.solve(torch.from_numpy(x0)[None], {"goal": torch.tensor([goal_vec], dtype=torch.float64)}, z0=z0)
-        st = res.states[0].numpy()
-        ok = res.status[0] == "converged"
-        return dict(success=ok, status=res.status[0], cost=nlp.cost(st) if ok else float("nan"),
-                    iterations=res.iterations[0], max_violation=res.max_violation[0], time=res.time[0],
-                    states=st, controls=res.controls[0].numpy())
+        solver = CRISP(nlp, nlp.N, CRISPConfig(**cfg.crisp))
+
+        def solve(guesses):
+            S = len(guesses)
+            z0 = nlp.pack(torch.from_numpy(np.stack([g[0] for g in guesses])),
+                          torch.from_numpy(np.stack([g[1] for g in guesses])))
+            res = solver.solve(torch.from_numpy(x0)[None].repeat(S, 1),
+                               {"goal": torch.tensor([goal_vec] * S, dtype=torch.float64)}, z0=z0)
+            costs = [nlp.cost(res.states[b].numpy()) if res.status[b] == "converged" else math.inf for b in range(S)]
+            return res, costs
+
+        guesses = self._guesses(ms, vals, x0)
+        res, costs = solve(guesses)
+        t, retried = max(res.time), False
+        if not any(math.isfinite(c) for c in costs) and cfg.rounding_retries > 0:
+            res, costs = solve(self._perturbed(guesses[-1], cfg.rounding_retries))
+            t, retried = t + max(res.time), True
+        b = int(np.argmin(costs))
+        ok = res.status[b] == "converged"
+        return dict(success=ok, status=res.status[b], cost=costs[b] if ok else float("nan"),
+                    iterations=res.iterations[b], max_violation=res.max_violation[b], time=t,
+                    retried=retried, start=b,
+                    states=res.states[b].numpy(), controls=res.controls[b].numpy())
+
+    def _guesses(self, ms, vals, x0) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``[(states (N + 1, 6), controls (N, 2)), ...]``: the relaxed values, and the same with mixed
+        rotations interpolated where there are any."""
+        out = []
+        for min_norm in (0.0, self.cfg.rotation_min_norm):
+            st, co = guess_from_relaxation(ms, vals, min_norm=min_norm)
+            st[0] = x0
+            if not out or not np.allclose(st, out[-1][0]):
+                out.append((st, co))
+        return out
+
+    def _perturbed(self, guess, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``count`` seeded perturbations of ``guess`` (positions by a fifth of the object's radius,
+        angles by 0.3 rad, forces by a quarter of f_max), the first knot kept."""
+        rng = np.random.default_rng(self.cfg.seed)
+        scale = 0.2 * self.geom.radius
+        out = []
+        for _ in range(count):
+            st, co = guess[0].copy(), guess[1].copy()
+            st[1:, [0, 1, 4, 5]] += rng.normal(0.0, scale, (len(st) - 1, 4))
+            th = np.arctan2(st[1:, 3], st[1:, 2]) + rng.normal(0.0, 0.3, len(st) - 1)
+            st[1:, 2], st[1:, 3] = np.cos(th), np.sin(th)
+            out.append((st, co + rng.normal(0.0, 0.25 * self.f_max, co.shape)))
+        return out
 
 
 def candidate_paths(flows: dict, source: str, target: str, count: int, rng) -> list[list[str]]:

@@ -126,17 +126,21 @@ class ModeSequenceNLP(TrajectoryNLP):
                       + self.kf.numpy() * (d[:, 4:] ** 2).sum(1)).sum())
 
 
-def guess_from_relaxation(modes: list, values: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+def guess_from_relaxation(modes: list, values: list[dict], min_norm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """States ``(N + 1, 6)`` and controls ``(N, 2)`` from the relaxed solution of each mode on the path.
 
     ``values[i]``: for a contact mode its :meth:`ContactMode.values`, for a free mode ``{"pose": (4,),
     "f": (knots, 2)}``. Rotations are normalised to the unit circle (the relaxation's (c, s) may lie
-    inside it)."""
-    states, controls = [], []
+    inside it). With ``min_norm > 0``, a knot whose relaxed ``|(c, s)|`` is below it takes its angle
+    by interpolation (in knot index, the shorter way round) between the nearest knots above it: where
+    the relaxation mixes rotations of opposite sense, its mean rotation nears the origin and its
+    direction says nothing about the plan (a 1.4 rad turn of the box relaxed to |(c, s)| = 0.002)."""
+    states, controls, norms = [], [], []
     for m, val in zip(modes, values):
         if isinstance(m, ContactMode):
             r = np.stack((val["c"], val["s"]), 1)
-            r = r / np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-9)
+            nr = np.linalg.norm(r, axis=1)
+            r = r / np.maximum(nr[:, None], 1e-9)
             lo, hi = m.geom.lam_bounds(m.k.finger_radius)
             lam = np.clip(val["lam"], lo[m.face], hi[m.face])
             f = m.geom.finger_on_face(m.face, lam, m.k.finger_radius)
@@ -144,12 +148,31 @@ def guess_from_relaxation(modes: list, values: list[dict]) -> tuple[np.ndarray, 
             us = np.stack((val["cn"], val["cf"]), 1)
         else:
             pose = np.asarray(val["pose"], dtype=np.float64).copy()
-            pose[2:] /= max(np.linalg.norm(pose[2:]), 1e-9)
+            nr = np.full(m.knots, np.linalg.norm(pose[2:]))
+            pose[2:] /= max(nr[0], 1e-9)
             xs = np.concatenate((np.broadcast_to(pose, (m.knots, 4)), val["f"]), 1)
             us = np.zeros((m.knots - 1, 2))
         states.append(xs if not states else xs[1:])
+        norms.append(nr if len(norms) == 0 else nr[1:])
         controls.append(us)
-    return np.concatenate(states), np.concatenate(controls)
+    states, norms = np.concatenate(states), np.concatenate(norms)
+    if min_norm > 0:
+        states[:, 2:4] = _interpolate_weak_rotations(states[:, 2:4], norms, min_norm)
+    return states, np.concatenate(controls)
+
+
+def _interpolate_weak_rotations(r: np.ndarray, norms: np.ndarray, min_norm: float) -> np.ndarray:
+    """``r (K, 2)`` unit rotations; those with ``norms < min_norm`` re-angled between reliable knots."""
+    good = norms >= min_norm
+    if good.all() or not good.any():
+        return r
+    th = np.arctan2(r[:, 1], r[:, 0])
+    idx = np.nonzero(good)[0]
+    # unwrap the reliable angles along the path, each step the shorter way round
+    tg = np.unwrap(th[idx])
+    out = np.interp(np.arange(len(r)), idx, tg)
+    out[idx] = tg
+    return np.stack((np.cos(out), np.sin(out)), 1)
 
 
 def mode_of_step(modes: list) -> list:
