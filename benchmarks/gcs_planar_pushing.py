@@ -48,8 +48,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candidates", type=int, default=3)
     ap.add_argument("--mode-copies", type=int, default=1, help="GCSConfig.mode_copies: layers of the mode graph")
-    ap.add_argument("--no-restriction", action="store_true",
-                    help="round from the whole graph's relaxed values, not from each path's convex restriction")
+    ap.add_argument("--restriction", action="store_true",
+                    help="GCSConfig.restriction: round each path from its convex restriction, not from the whole "
+                         "graph's relaxed values (off by default, as in GCSConfig)")
     ap.add_argument("--only", default=None, help="comma-separated pair indices to run (of the --pairs drawn)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
@@ -57,7 +58,7 @@ def main(argv=None):
     task = load_task(a.task)
     try:
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
-                                                            restriction=not a.no_restriction))
+                                                       restriction=a.restriction))
     except ValueError as exc:
         print(f"{task.name}: not planned: {exc}")
         return []
