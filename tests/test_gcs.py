@@ -182,6 +182,10 @@ def test_bad_input_is_refused():
         p.plan([0, 0, 0], [-0.2, 0.0], [0.3, float("nan"), 0.0])
     with pytest.raises(ValueError, match="contact_knots"):
         GCSConfig(contact_knots=1)
+    with pytest.raises(ValueError, match="rounding_retries"):
+        GCSConfig(rounding_retries=-1)
+    with pytest.raises(ValueError, match="rotation_min_norm"):
+        GCSConfig(rotation_min_norm=1.5)
     with pytest.raises(ValueError, match="mass"):
         GCSPlanner(BOX, -1.0, F_MAX, TAU_MAX, 0.01, 0.5)
 

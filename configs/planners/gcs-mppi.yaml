@@ -31,3 +31,7 @@ gcs:
   free_knots: 2
   free_time: 1.0
   candidates: 3
+  # one start per candidate, as validated in MuJoCo: the extra starts and retries lowered the offline
+  # benchmark's gap (27.2 -> 24.9 % mean) at about 2.4x the rounding time, which a re-plan pays in the loop
+  rounding_retries: 0
+  rotation_min_norm: 0.0
