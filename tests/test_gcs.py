@@ -397,6 +397,7 @@ def test_rounding_retries_perturbed_starts_only_when_the_relaxed_guesses_fail(bo
     a, b = starved._perturbed(g, 3), starved._perturbed(g, 3)
     for (sa, ca), (sb, cb) in zip(a, b):
         np.testing.assert_array_equal(sa, sb)
+        np.testing.assert_array_equal(ca, cb)
         np.testing.assert_array_equal(sa[0], x0)
         np.testing.assert_allclose(np.hypot(sa[:, 2], sa[:, 3]), 1.0, atol=1e-12)
         assert not np.allclose(sa, g[0])

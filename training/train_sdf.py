@@ -39,8 +39,8 @@ def default_arch(dim: int) -> dict:
     """The architecture ``train`` uses unless told otherwise: a multiresolution grid and a small MLP.
 
     2D: 6 levels from 8 to 128 cells and a 2 x 16 MLP. Against 8 levels and 2 x 32 it is as accurate on
-    every shape of ``data/`` (sign accuracy and near-surface MAE within noise) and its queries take
-    about half the time, which MPPI pays for every sample and step (BENCHMARKS.md); 5 levels lose
+    every shape of ``data/`` (sign accuracy and near-surface MAE within noise) and its queries are
+    1.5-1.9x faster, which MPPI gains on every sample and step (BENCHMARKS.md); 5 levels lose
     accuracy (97 % signs on the Tee).
 
     3D grids stop at 48 cells per axis and add tri-planes of 128 cells (xy, xz, yz), so a checkpoint

@@ -166,13 +166,10 @@ def _interpolate_weak_rotations(r: np.ndarray, norms: np.ndarray, min_norm: floa
     good = norms >= min_norm
     if good.all() or not good.any():
         return r
-    th = np.arctan2(r[:, 1], r[:, 0])
     idx = np.nonzero(good)[0]
-    # unwrap the reliable angles along the path, each step the shorter way round
-    tg = np.unwrap(th[idx])
-    out = np.interp(np.arange(len(r)), idx, tg)
-    out[idx] = tg
-    return np.stack((np.cos(out), np.sin(out)), 1)
+    # the reliable angles unwrapped along the path (each step the shorter way round), linear between
+    th = np.interp(np.arange(len(r)), idx, np.unwrap(np.arctan2(r[idx, 1], r[idx, 0])))
+    return np.stack((np.cos(th), np.sin(th)), 1)
 
 
 def mode_of_step(modes: list) -> list:
