@@ -48,6 +48,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candidates", type=int, default=3)
     ap.add_argument("--mode-copies", type=int, default=1, help="GCSConfig.mode_copies: layers of the mode graph")
+    ap.add_argument("--fallback-copies", type=int, default=None,
+                    help="GCSConfig.fallback_copies: layers of the graph tried when no candidate rounds (0: none; "
+                         "default: GCSConfig's)")
     ap.add_argument("--restriction", action="store_true",
                     help="GCSConfig.restriction: round each path from its convex restriction, not from the whole "
                          "graph's relaxed values (off by default, as in GCSConfig)")
@@ -57,8 +60,9 @@ def main(argv=None):
     only = None if a.only is None else {int(v) for v in a.only.split(",")}
     task = load_task(a.task)
     try:
+        extra = {} if a.fallback_copies is None else {"fallback_copies": a.fallback_copies}
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
-                                                       restriction=a.restriction))
+                                                       restriction=a.restriction, **extra))
     except ValueError as exc:
         print(f"{task.name}: not planned: {exc}")
         return []
@@ -75,7 +79,7 @@ def main(argv=None):
         rows.append(dict(pair=i, start=start.tolist(), finger=finger.tolist(), goal=goal.tolist(), status=plan.status,
                          success=plan.success, modes=plan.modes, relaxed_cost=plan.relaxed_cost,
                          rounded_cost=plan.rounded_cost, gap=plan.gap, relaxation_time=plan.relaxation_time,
-                         rounding_time=plan.rounding_time, candidates=len(plan.candidates),
+                         rounding_time=plan.rounding_time, candidates=len(plan.candidates), layers=plan.layers,
                          restricted_cost=next((c.get("restricted_cost") for c in plan.candidates
                                                if c.get("path") == plan.modes), None),
                          solver_status=plan.solver_status))
@@ -92,6 +96,9 @@ def main(argv=None):
         print(f"  gap              mean {g.mean():6.1f} %  median {np.median(g):6.1f} %  max {g.max():6.1f} %")
         modes = np.array([sum(m.startswith("contact") for m in r["modes"]) for r in ok])
         print(f"  contact modes per plan: {np.bincount(modes).tolist()} (count of plans with 0, 1, 2, ... modes)")
+        deeper = sum(r["layers"] > a.mode_copies for r in ok)
+        if deeper:
+            print(f"  plans from the fallback graph ({planner.cfg.fallback_copies} layers): {deeper}")
     if a.json:
         write_json(a.json, dict(task=task.name, machine=machine(), rows=rows))
     return rows

@@ -401,3 +401,25 @@ def test_rounding_retries_perturbed_starts_only_when_the_relaxed_guesses_fail(bo
         np.testing.assert_array_equal(sa[0], x0)
         np.testing.assert_allclose(np.hypot(sa[:, 2], sa[:, 3]), 1.0, atol=1e-12)
         assert not np.allclose(sa, g[0])
+
+
+def test_fallback_graph_is_tried_once_when_no_candidate_rounds():
+    """With CRISP starved (2 iterations) nothing rounds: the one-layer graph's candidates fail, the
+    two-layer graph is planned once (its candidates appended, the times summed); fallback_copies=0
+    stops after the first graph."""
+    tri = 0.2 * np.array([[math.cos(a), math.sin(a)] for a in (-math.pi / 2, math.pi / 6, 5 * math.pi / 6)])
+    args = (np.zeros(3), np.array([0.0, -0.25]), np.array([0.0, 0.1, 0.1]))
+    base = dict(contact_knots=2, candidates=1, rounding_retries=0, crisp={"max_iterations": 2})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        once = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(fallback_copies=0, **base)).plan(*args)
+        twice = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(**base)).plan(*args)
+    assert once.status == twice.status == "rounding_failed"
+    assert once.layers == 1 and [c["layers"] for c in once.candidates] == [1]
+    assert twice.layers == 2 and [c["layers"] for c in twice.candidates] == [1, 2]
+    assert all("#" in m for m in twice.candidates[1]["path"])  # the layered graph's mode names
+    assert twice.relaxation_time > once.relaxation_time * 0.5
+    # the deeper graph's bound is its own (lower: it holds every one-layer path)
+    assert twice.relaxed_cost <= once.relaxed_cost * (1 + 1e-3)
+    with pytest.raises(ValueError, match="fallback_copies"):
+        GCSConfig(fallback_copies=-1)

@@ -34,4 +34,7 @@ gcs:
   # one start per candidate, as validated in MuJoCo: the extra starts and retries lowered the offline
   # benchmark's gap (27.2 -> 24.9 % mean) at about 2.4x the rounding time, which a re-plan pays in the loop
   rounding_retries: 0
+  # no second, two-layer graph when a re-plan's candidates fail to round: J_SDF drives until the next
+  # re-plan, as validated in MuJoCo (the deeper relaxation would stall that re-plan by about 30 s)
+  fallback_copies: 0
   rotation_min_norm: 0.0

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -49,6 +49,10 @@ class GCSConfig:
     # layers of the mode graph: with 2, a plan may push on one face, go round and push on another
     # (contact_i -> free_i of the next layer); each layer adds every mode again (the relaxation grows)
     mode_copies: int = 1
+    # when no candidate of the mode_copies graph rounds, plan again once on a graph of this many layers
+    # (the Tee's failures were single-push paths the nonconvex problem cannot follow; two pushes round
+    # them); the plan then reports that graph's bound, times and layers. 0 (or <= mode_copies): no retry
+    fallback_copies: int = 2
     cycle_cuts: bool = True            # the two-cycle cuts (relaxation.py): without them the bound collapses
     # "clarabel": the relaxation assembled straight into Clarabel's conic form; "cvxpy": the same
     # problem through cvxpy (15 s of compilation for the box), kept to cross-check the assembly
@@ -63,6 +67,8 @@ class GCSConfig:
     def __post_init__(self):
         if int(self.mode_copies) < 1:
             raise ValueError(f"mode_copies must be >= 1, got {self.mode_copies!r}")
+        if int(self.fallback_copies) < 0:
+            raise ValueError(f"fallback_copies must be >= 0 (0: no fallback graph), got {self.fallback_copies!r}")
         if self.contact_knots < 2 or self.free_knots < 2:
             raise ValueError(f"contact_knots and free_knots must be >= 2, got {self.contact_knots}, {self.free_knots}")
         for k in ("contact_time", "free_time", "finger_weight", "solver_tol"):
@@ -97,6 +103,7 @@ class GCSPlan:
     candidates: list[dict]
     solver_status: str
     step_modes: list[str] = field(default_factory=list)  # the mode of each of the N steps
+    layers: int = 1  # mode_copies of the graph this plan (and its bound) came from
 
     @property
     def success(self) -> bool:
@@ -261,7 +268,22 @@ class GCSPlanner:
     # --- planning -------------------------------------------------------------------------------
     def plan(self, start, finger_start, goal, finger_goal=None, progress: bool = False) -> GCSPlan:
         """``start``, ``goal``: object poses (x, y, theta) m, rad; ``finger_start`` (and optionally
-        ``finger_goal``): finger centre (x, y) m in the world."""
+        ``finger_goal``): finger centre (x, y) m in the world. If no candidate rounds, the graph of
+        ``GCSConfig.fallback_copies`` layers is tried once (``GCSPlan.layers`` says which gave the plan;
+        its times include the first graph's, its candidates both graphs')."""
+        plan = self._plan(start, finger_start, goal, finger_goal)
+        cfg = self.cfg
+        if plan.status != "rounding_failed" or int(cfg.fallback_copies) <= int(cfg.mode_copies):
+            return plan
+        deeper = GCSPlanner(self.geom.vertices, self.mass, self.f_max, self.tau_max, self.finger_radius,
+                            self.finger_friction, replace(cfg, mode_copies=int(cfg.fallback_copies), fallback_copies=0))
+        second = deeper._plan(start, finger_start, goal, finger_goal)
+        second.relaxation_time += plan.relaxation_time
+        second.rounding_time += plan.rounding_time
+        second.candidates = plan.candidates + second.candidates
+        return second
+
+    def _plan(self, start, finger_start, goal, finger_goal=None) -> GCSPlan:
         start = _pose("start", start)
         goal = _pose("goal", goal)
         finger_start = _point("finger_start", finger_start)
@@ -300,6 +322,7 @@ class GCSPlanner:
             r = self.round(ms, _relaxed_values(ms, hd), start, finger_start, goal, finger_goal, k)
             r["path"] = path[1:-1]
             r["restricted_cost"] = restricted
+            r["layers"] = int(cfg.mode_copies)
             results.append(r)
             if r["success"] and (best is None or r["cost"] < best["cost"]):
                 best = r
@@ -307,14 +330,15 @@ class GCSPlanner:
         if best is None:
             return GCSPlan("rounding_failed", paths[0][1:-1] if paths else [], None, None, None, relaxed,
                            float("nan"), float("nan"), t_relax, t_round,
-                           [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status)
+                           [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
+                           layers=int(cfg.mode_copies))
         gap = (best["cost"] - relaxed) / max(relaxed, 1e-12)
         steps = [(n, modes[n].h) for n in best["path"] for _ in range(modes[n].knots - 1)]
         times = np.concatenate(([0.0], np.cumsum([h for _, h in steps])))
         return GCSPlan("ok", best["path"], best["states"], best["controls"], times, relaxed, best["cost"], gap,
                        t_relax, t_round,
                        [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
-                       [n for n, _ in steps])
+                       [n for n, _ in steps], layers=int(cfg.mode_copies))
 
     def round(self, ms, vals, start, finger_start, goal, finger_goal, k) -> dict:
         """CRISP on the fixed mode sequence ``ms`` from the relaxed values ``vals`` (see
