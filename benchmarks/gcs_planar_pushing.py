@@ -47,6 +47,7 @@ def main(argv=None):
     ap.add_argument("--task", default="configs/tasks/push_box.yaml")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candidates", type=int, default=3)
+    ap.add_argument("--contact-knots", type=int, default=None, help="GCSConfig.contact_knots (default: GCSConfig's)")
     ap.add_argument("--mode-copies", type=int, default=1, help="GCSConfig.mode_copies: layers of the mode graph")
     ap.add_argument("--fallback-copies", type=int, default=None,
                     help="GCSConfig.fallback_copies: layers of the graph tried when no candidate rounds (0: none; "
@@ -61,6 +62,8 @@ def main(argv=None):
     task = load_task(a.task)
     try:
         extra = {} if a.fallback_copies is None else {"fallback_copies": a.fallback_copies}
+        if a.contact_knots is not None:
+            extra["contact_knots"] = a.contact_knots
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
                                                        restriction=a.restriction, **extra))
     except ValueError as exc:
