@@ -48,6 +48,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candidates", type=int, default=3)
     ap.add_argument("--contact-knots", type=int, default=None, help="GCSConfig.contact_knots (default: GCSConfig's)")
+    ap.add_argument("--solver-tol", type=float, default=None, help="GCSConfig.solver_tol (default: GCSConfig's)")
     ap.add_argument("--mode-copies", type=int, default=1, help="GCSConfig.mode_copies: layers of the mode graph")
     ap.add_argument("--fallback-copies", type=int, default=None,
                     help="GCSConfig.fallback_copies: layers of the graph tried when no candidate rounds (0: none; "
@@ -64,6 +65,8 @@ def main(argv=None):
         extra = {} if a.fallback_copies is None else {"fallback_copies": a.fallback_copies}
         if a.contact_knots is not None:
             extra["contact_knots"] = a.contact_knots
+        if a.solver_tol is not None:
+            extra["solver_tol"] = a.solver_tol
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
                                                        restriction=a.restriction, **extra))
     except ValueError as exc:

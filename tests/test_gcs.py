@@ -342,9 +342,9 @@ def test_convex_restriction_bounds_its_path_between_relaxation_and_rounding():
     assert plan.success
     for c in plan.candidates:
         assert c["restricted_cost"] is not None
-        # 1 %: the whole graph's solve stops at Clarabel's tolerance 1e-6 about 0.5 % above its optimum
-        # here (at 1e-8 the two bounds agree to 3e-4)
-        assert c["restricted_cost"] >= plan.relaxed_cost * (1 - 1e-2)
+        # 0.2 %: at Clarabel's tolerance 1e-6 the whole graph's solve stopped about 0.5 % above its
+        # optimum here (so above the path's own relaxation); at the default 1e-7 within 0.2 %
+        assert c["restricted_cost"] >= plan.relaxed_cost * (1 - 2e-3)
         if c["success"]:
             assert c["cost"] >= c["restricted_cost"] * (1 - 1e-4) - 1e-7
     with pytest.raises(ValueError, match="distinct modes"):

@@ -60,7 +60,10 @@ class GCSConfig:
     # Clarabel's KKT factorisation: "qdldl" took 3.3 s where its default "faer" took 6.4 s on the
     # push-box relaxation here (2 cores, both busy); "faer" is multithreaded and may win on more cores
     linear_solver: str = "qdldl"
-    solver_tol: float = 1e-6
+    # Clarabel's gap and feasibility tolerances. At 1e-6 it stopped with primal and dual objectives agreeing
+    # to 3e-5 but 0.5-2 % above the relaxation's optimum (a bound above a feasible path's cost, gaps
+    # below zero with 8 knots); 1e-7 lands within 0.2 % of it for 5-10 % more time
+    solver_tol: float = 1e-7
     seed: int = 0
     crisp: dict = field(default_factory=lambda: {"max_iterations": 300})
 
