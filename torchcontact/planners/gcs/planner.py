@@ -28,7 +28,9 @@ from .rounding import ModeSequenceNLP, guess_from_relaxation
 class GCSConfig:
     """Knots and durations per mode, the kinetic-energy weights' ingredients, solver settings."""
 
-    contact_knots: int = 4
+    # knots per contact mode: with 6 instead of 4 the box's gap fell from 25.8 to 13.3 % mean (pairs 0-49
+    # of the benchmark) and its plans cost 3 % less, at about 2x the relaxation time (BENCHMARKS.md)
+    contact_knots: int = 6
     contact_time: float = 2.0          # s per contact mode
     free_knots: int = 2
     free_time: float = 1.0             # s per non-collision mode
