@@ -27,13 +27,8 @@ crisp:
   replan_async: true
   replan_delay: 10
   alpha: 0.5
-  # m and rad from the goal: J_SDF alone finishes the push. The arm's J_SDF alone stalls 2-3.5 cm short
-  # of the Tee's goal, so the plan guides to 1 cm / 0.1 rad, and after 2 s (40 steps) without 1 cm of
-  # progress J_SDF takes over (xArm6 Tee 14/20 against 12/20 with 3 cm / 0.3 rad: BENCHMARKS.md)
-  handover_distance: 0.01
-  handover_angle: 0.1
-  stall_steps: 40
-  stall_progress: 0.01
+  handover_distance: 0.03  # m and rad from the goal: J_SDF alone finishes the push
+  handover_angle: 0.3
   approach_under_plan: always  # as measured for the arm (19/20)
   track: 10.0
   contact: 5.0
