@@ -11,7 +11,10 @@ mppi:
   iterations: 3
   anneal: true
   seed: 0
-costs: {}
+costs:
+  # the approach to the pushing point measured round the object (as mppi and crisp-mppi): with the
+  # stall handover below, J_SDF no longer stalls on the Tee's far side
+  approach_path: around
 crisp:                   # the reference grid and re-planning (CRISPPlanConfig fields)
   horizon: 80            # 8 s of 0.1 s knots
   dt: 0.1
@@ -23,6 +26,10 @@ crisp:                   # the reference grid and re-planning (CRISPPlanConfig f
   handover_distance: 0.03
   handover_angle: 0.3
   approach_under_plan: when_blocked
+  # after 2 s (40 steps) without 1 cm of progress J_SDF alone drives that problem: a held plan whose first
+  # contact the pusher does not reach stalled every unseen-pentagon trial (0/3; now 3/3, box and Tee 20/20)
+  stall_steps: 40
+  stall_progress: 0.01
   track: 10.0
   contact: 5.0
 gcs:
