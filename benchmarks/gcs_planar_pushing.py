@@ -62,11 +62,9 @@ def main(argv=None):
     only = None if a.only is None else {int(v) for v in a.only.split(",")}
     task = load_task(a.task)
     try:
-        extra = {} if a.fallback_copies is None else {"fallback_copies": a.fallback_copies}
-        if a.contact_knots is not None:
-            extra["contact_knots"] = a.contact_knots
-        if a.solver_tol is not None:
-            extra["solver_tol"] = a.solver_tol
+        # options left unset keep GCSConfig's defaults
+        extra = {k: v for k, v in (("contact_knots", a.contact_knots), ("solver_tol", a.solver_tol),
+                                   ("fallback_copies", a.fallback_copies)) if v is not None}
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
                                                        restriction=a.restriction, **extra))
     except ValueError as exc:

@@ -418,6 +418,7 @@ def test_fallback_graph_is_tried_once_when_no_candidate_rounds():
     assert once.layers == 1 and [c["layers"] for c in once.candidates] == [1]
     assert twice.layers == 2 and [c["layers"] for c in twice.candidates] == [1, 2]
     assert all("#" in m for m in twice.candidates[1]["path"])  # the layered graph's mode names
+    assert twice.candidates[0]["path"] == once.candidates[0]["path"]  # the first graph's attempt, carried over
     assert twice.relaxation_time > once.relaxation_time * 0.5
     # the deeper graph's bound is its own (lower: it holds every one-layer path)
     assert twice.relaxed_cost <= once.relaxed_cost * (1 + 1e-3)

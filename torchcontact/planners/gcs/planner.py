@@ -11,6 +11,7 @@ solution. The best feasible rounding is the plan.
 """
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -280,8 +281,8 @@ class GCSPlanner:
         cfg = self.cfg
         if plan.status != "rounding_failed" or int(cfg.fallback_copies) <= int(cfg.mode_copies):
             return plan
-        deeper = GCSPlanner(self.geom.vertices, self.mass, self.f_max, self.tau_max, self.finger_radius,
-                            self.finger_friction, replace(cfg, mode_copies=int(cfg.fallback_copies), fallback_copies=0))
+        deeper = copy.copy(self)  # the same object and finger; only the graph's layers change
+        deeper.cfg = replace(cfg, mode_copies=int(cfg.fallback_copies), fallback_copies=0)
         second = deeper._plan(start, finger_start, goal, finger_goal)
         second.relaxation_time += plan.relaxation_time
         second.rounding_time += plan.rounding_time
