@@ -149,9 +149,50 @@ def test_direct_clarabel_assembly_matches_cvxpy():
         assert vals["clarabel"][1][name] == pytest.approx(y, abs=1e-3)
 
 
+def test_pruned_graph_and_implied_copies_keep_the_bound(monkeypatch):
+    """The relaxation as solved (contact_i -> free_i left out, the edge copies that the other copies
+    imply dropped) has the same bound and flows as the published graph with every copy enforced, and
+    a smaller conic problem."""
+    from torchcontact.planners.gcs import relaxation
+
+    p = box_planner(contact_knots=3)
+    args = (np.zeros(3), np.array([-0.2, 0.0]), np.array([0.2, 0.1, 0.6]))
+    kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7)
+    sizes = {}
+    real_solve = relaxation._Conic.solve
+
+    def solve(self, cost, settings):
+        sizes[mode] = (self.m, sum(s * (s + 1) // 2 for k, s in self.cones if k == "psd"))
+        return real_solve(self, cost, settings)
+
+    monkeypatch.setattr(relaxation._Conic, "solve", solve)
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for mode in ("as solved", "published"):
+            G, src, tgt, modes, handle, _ = p.build(*args)
+            if mode == "published":
+                monkeypatch.setattr(relaxation, "_implied_copies", lambda *a: set())
+                for i in range(4):
+                    ci, fi = f"contact_{i}", f"free_{i}"
+                    e = G.add_edge(G.get_vertex(ci), G.get_vertex(fi))
+                    e.add_constraint(modes[ci].boundary(handle[ci], "out") == modes[fi].boundary(handle[fi], "in"))
+            info = shortest_path_relaxation(G, src, tgt, **kw)
+            assert info["status"] in ("optimal", "optimal_inaccurate")
+            out[mode] = (info["value"], {e.name: e.binary_variable.value for e in G.edges})
+    # the same optimum; Clarabel stops within 3e-4 of it here (at 1e-9 both read 0.021650-0.021651)
+    assert out["as solved"][0] == pytest.approx(out["published"][0], rel=1e-3)
+    for name, y in out["as solved"][1].items():
+        assert out["published"][1][name] == pytest.approx(y, abs=1e-2)  # 2e-3 apart at this tolerance
+    for i in range(4):  # the left-out edge carried no flow: the two-cycle cut already held it at zero
+        assert out["published"][1][(f"contact_{i}", f"free_{i}")] == pytest.approx(0.0, abs=1e-5)
+    rows, psd = sizes["as solved"], sizes["published"]
+    assert rows[0] < 0.6 * psd[0] and rows[1] < 0.5 * psd[1]
+
+
 def test_mode_copies_layer_the_graph():
     """Two layers: every mode twice, a push leads into the next layer's non-collision mode of the
-    same face, never back; one layer is the published graph (contact_i -> free_i)."""
+    same face, never back; one layer is the published graph less its unusable contact_i -> free_i."""
     tri = 0.2 * np.array([[math.cos(a), math.sin(a)] for a in (-math.pi / 2, math.pi / 6, 5 * math.pi / 6)])
     args = (np.zeros(3), np.array([0.0, -0.25]), np.array([0.0, 0.1, 0.1]))
     with warnings.catch_warnings():
@@ -165,11 +206,12 @@ def test_mode_copies_layer_the_graph():
         f"{m}_{i}#{c}" for m in ("contact", "free") for i in range(3) for c in (0, 1)}
     e1 = {(e.tail.name, e.head.name) for e in G1.edges}
     e2 = {(e.tail.name, e.head.name) for e in G2.edges}
-    assert ("contact_0", "free_0") in e1
-    assert ("contact_0#0", "free_0#1") in e2 and ("contact_0#1", "free_0#1") in e2
+    # a path reaches contact_i only from free_i, so contact_i -> free_i of the same layer is never built
+    assert ("free_0", "contact_0") in e1 and ("contact_0", "free_0") not in e1
+    assert ("contact_0#0", "free_0#1") in e2 and ("contact_0#1", "free_0#1") not in e2
     assert not any(t.endswith("#1") and h.endswith("#0") for t, h in e2)
     assert not any(t == "source" and h.endswith("#1") for t, h in e2)
-    assert len(e2) == 2 * len(e1) - sum(t == "source" for t, _ in e1)
+    assert len(e2) == 2 * len(e1) - sum(t == "source" for t, _ in e1) + 3  # the three pushes into layer 1
     with pytest.raises(ValueError, match="mode_copies"):
         GCSConfig(mode_copies=0)
 

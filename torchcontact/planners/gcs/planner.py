@@ -2,9 +2,10 @@
 
 The graph (Graesdal et al., RSS 2024; ANCHORS section 2): a source and a target singleton, one
 face-contact mode and one non-collision mode per face. Edges: source -> the non-collision modes that
-hold the finger's start, non-collision i <-> contact i, non-collision i <-> non-collision j where their
+hold the finger's start, non-collision i -> contact i, non-collision i <-> non-collision j where their
 half-planes meet, and every mode -> target. Each edge equates the boundary (pose and finger) of its
-two modes. The shortest path's convex relaxation (gcsopt, cvxpy with Clarabel) gives a lower bound on
+two modes (contact i -> non-collision i is dropped: a path enters contact i only from non-collision i,
+so it could never take that edge). The shortest path's convex relaxation (gcsopt, cvxpy with Clarabel) gives a lower bound on
 the cost and edge flows; candidate paths are drawn from the flows (the greedy path plus randomised
 depth-first searches), and each is rounded by CRISP on its fixed mode sequence from the relaxed
 solution. The best feasible rounding is the plan.
@@ -261,9 +262,13 @@ class GCSPlanner:
             for i in range(g.faces):
                 fi, ci = f"free_{i}{tag(c)}", f"contact_{i}{tag(c)}"
                 edge(fi, ci)
-                # after a push the finger leaves the face: in the same layer (one layer: the graph as
-                # published) or into the next, where it may go round and push again
-                edge(ci, f"free_{i}{tag(c + 1)}" if c + 1 < layers else fi)
+                # after a push the finger leaves the face into the next layer, where it may go round and
+                # push again. The published graph's contact_i -> free_i of the same layer is left out: the
+                # only way into contact_i is from free_i, so no path (each mode at most once) can use it,
+                # the two-cycle cut already holds its flow at zero, and its copy of the contact mode's
+                # semidefinite blocks (and the cut's) cost the solver as much as the mode itself
+                if c + 1 < layers:
+                    edge(ci, f"free_{i}{tag(c + 1)}")
                 edge(ci, "target")
                 edge(fi, "target")
                 for j in range(g.faces):

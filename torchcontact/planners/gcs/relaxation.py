@@ -172,6 +172,34 @@ class _Conic:
         return r, time.perf_counter() - t
 
 
+def _implied_copies(V, E, terminals) -> set:
+    """Edge copies of a vertex's program that the other copies already imply: ``{(edge index, "tail" |
+    "head")}``.
+
+    Flow conservation makes a vertex's point the sum of its incoming copies and also of its outgoing
+    ones, each copy in the perspective cone of the vertex's set, and a sum of points of a convex cone
+    stays in it. With a single incoming edge that copy *is* the vertex's point (and flow), so the
+    outgoing copies imply it; with a single outgoing edge, likewise. Dropping it leaves the feasible
+    set, and the bound, unchanged, and removes a whole copy of the mode's semidefinite blocks (a
+    contact mode of the published graph has one edge in).
+    """
+    inc = {id(v): [] for v in V}
+    out = {id(v): [] for v in V}
+    for k, e in enumerate(E):
+        out[id(e.tail)].append(k)
+        inc[id(e.head)].append(k)
+    skip = set()
+    for v in V:
+        if any(v is t for t in terminals):
+            continue
+        i, o = inc[id(v)], out[id(v)]
+        if len(i) == 1 and o:
+            skip.add((i[0], "head"))
+        elif len(o) == 1 and i:
+            skip.add((o[0], "tail"))
+    return skip
+
+
 def _clarabel_relaxation(conic, src, tgt, cycle_cuts, **settings):
     settings.pop("solver", None)
     P = _Conic()
@@ -192,14 +220,17 @@ def _clarabel_relaxation(conic, src, tgt, cycle_cuts, **settings):
     def cols(start, size):
         return np.arange(start, start + size)
 
+    implied = _implied_copies(V, E, (src, tgt))
     for k, e in enumerate(E):
         x_cols = np.concatenate((cols(zt[k], e.tail.size), cols(zh[k], e.head.size), cols(zs[k], e.slack_size)))
         for j, v in zip(x_cols, e.c):
             add_cost(int(j), v)
         add_cost(ye + k, e.d)
         P.add_program(e, x_cols, ye + k)
-        P.add_program(e.tail, cols(zt[k], e.tail.size), ye + k)
-        P.add_program(e.head, cols(zh[k], e.head.size), ye + k)
+        if (k, "tail") not in implied:
+            P.add_program(e.tail, cols(zt[k], e.tail.size), ye + k)
+        if (k, "head") not in implied:
+            P.add_program(e.head, cols(zh[k], e.head.size), ye + k)
     P.add(("nonneg", len(E)), len(E), [(ye, np.eye(len(E)))])
     vidx = {id(v): i for i, v in enumerate(V)}
     for i, v in enumerate(V):
