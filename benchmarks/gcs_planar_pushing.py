@@ -49,6 +49,8 @@ def main(argv=None):
     ap.add_argument("--candidates", type=int, default=3)
     ap.add_argument("--contact-knots", type=int, default=None, help="GCSConfig.contact_knots (default: GCSConfig's)")
     ap.add_argument("--solver-tol", type=float, default=None, help="GCSConfig.solver_tol (default: GCSConfig's)")
+    ap.add_argument("--rounding-starts", type=int, default=None,
+                    help="GCSConfig.rounding_starts: perturbed starts added to every rounding (default: GCSConfig's)")
     ap.add_argument("--mode-copies", type=int, default=1, help="GCSConfig.mode_copies: layers of the mode graph")
     ap.add_argument("--fallback-copies", type=int, default=None,
                     help="GCSConfig.fallback_copies: layers of the graph tried when no candidate rounds (0: none; "
@@ -64,7 +66,8 @@ def main(argv=None):
     try:
         # options left unset keep GCSConfig's defaults
         extra = {k: v for k, v in (("contact_knots", a.contact_knots), ("solver_tol", a.solver_tol),
-                                   ("fallback_copies", a.fallback_copies)) if v is not None}
+                                   ("fallback_copies", a.fallback_copies),
+                                   ("rounding_starts", a.rounding_starts)) if v is not None}
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
                                                        restriction=a.restriction, **extra))
     except ValueError as exc:

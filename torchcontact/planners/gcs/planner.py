@@ -46,6 +46,10 @@ class GCSConfig:
     # relaxed values alone CRISP often stops at penalty_maxed on paths that other starts round.
     rounding_retries: int = 4
     rotation_min_norm: float = 0.5
+    # seeded perturbations of the relaxed start added to every candidate's CRISP batch, whether or not the
+    # relaxed starts converge, at scales spread from 1x to 3x the retries' (a converged start is only
+    # a local optimum of the nonconvex problem; the cheapest one is kept)
+    rounding_starts: int = 0
     # round each candidate from its convex restriction (the relaxation of that path alone, the paper's
     # step before the local solve) instead of from the whole graph's relaxed values, which mix the
     # paths wherever the flow splits; False: from the whole graph's values
@@ -85,8 +89,9 @@ class GCSConfig:
             raise ValueError(f"backend must be 'clarabel' or 'cvxpy', got {self.backend!r}")
         if self.candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
-        if int(self.rounding_retries) < 0:
-            raise ValueError(f"rounding_retries must be >= 0, got {self.rounding_retries!r}")
+        for k in ("rounding_retries", "rounding_starts"):
+            if int(getattr(self, k)) < 0:
+                raise ValueError(f"{k} must be >= 0, got {getattr(self, k)!r}")
         if not 0 <= self.rotation_min_norm < 1:
             raise ValueError(f"rotation_min_norm must be in [0, 1), got {self.rotation_min_norm!r}")
 
@@ -377,6 +382,8 @@ class GCSPlanner:
             return res, costs
 
         guesses = self._guesses(ms, vals, x0)
+        if cfg.rounding_starts > 0:
+            guesses += self._perturbed(guesses[-1], cfg.rounding_starts, spread=3.0, seed_offset=1)
         res, costs = solve(guesses)
         t, retried = max(res.time), False
         if not any(math.isfinite(c) for c in costs) and cfg.rounding_retries > 0:
@@ -400,18 +407,19 @@ class GCSPlanner:
                 out.append((st, co))
         return out
 
-    def _perturbed(self, guess, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    def _perturbed(self, guess, count: int, spread: float = 1.0, seed_offset: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
         """``count`` seeded perturbations of ``guess`` (positions by a fifth of the object's radius,
-        angles by 0.3 rad, forces by a quarter of f_max), the first knot kept."""
-        rng = np.random.default_rng(self.cfg.seed)
-        scale = 0.2 * self.geom.radius
+        angles by 0.3 rad, forces by a quarter of f_max, each times a factor spread evenly from 1 to
+        ``spread``), the first knot kept."""
+        rng = np.random.default_rng(self.cfg.seed + seed_offset)
         out = []
-        for _ in range(count):
+        for j in range(count):
+            m = 1.0 + (spread - 1.0) * j / max(count - 1, 1)
             st, co = guess[0].copy(), guess[1].copy()
-            st[1:, [0, 1, 4, 5]] += rng.normal(0.0, scale, (len(st) - 1, 4))
-            th = np.arctan2(st[1:, 3], st[1:, 2]) + rng.normal(0.0, 0.3, len(st) - 1)
+            st[1:, [0, 1, 4, 5]] += rng.normal(0.0, m * 0.2 * self.geom.radius, (len(st) - 1, 4))
+            th = np.arctan2(st[1:, 3], st[1:, 2]) + rng.normal(0.0, m * 0.3, len(st) - 1)
             st[1:, 2], st[1:, 3] = np.cos(th), np.sin(th)
-            out.append((st, co + rng.normal(0.0, 0.25 * self.f_max, co.shape)))
+            out.append((st, co + rng.normal(0.0, m * 0.25 * self.f_max, co.shape)))
         return out
 
 
