@@ -30,9 +30,10 @@ from .rounding import ModeSequenceNLP, guess_from_relaxation
 class GCSConfig:
     """Knots and durations per mode, the kinetic-energy weights' ingredients, solver settings."""
 
-    # knots per contact mode: with 6 instead of 4 the box's gap fell from 25.8 to 13.3 % mean (pairs 0-49
-    # of the benchmark) and its plans cost 3 % less, at about 2x the relaxation time (BENCHMARKS.md)
-    contact_knots: int = 6
+    # knots per contact mode: few intervals cannot follow a cheap turning push, so the nonconvex optimum
+    # sits far above the relaxation. The box's 100 pairs: mean gap 25 % with 4 knots, 14.3 % with 6,
+    # 12.3 % with 8, 11.6 % with 10, at a relaxation of 3.3 s with 10 (BENCHMARKS.md)
+    contact_knots: int = 10
     contact_time: float = 2.0          # s per contact mode
     free_knots: int = 2
     free_time: float = 1.0             # s per non-collision mode
@@ -61,7 +62,7 @@ class GCSConfig:
     # (the Tee's failures were single-push paths the nonconvex problem cannot follow; two pushes round
     # them); the plan then reports that graph's bound, times and layers. 0 (or <= mode_copies): no retry
     fallback_copies: int = 2
-    cycle_cuts: bool = True            # the two-cycle cuts (relaxation.py): without them the bound collapses
+    cycle_cuts: bool = True            # the two-cycle cuts (relaxation.py): without them the bound falls 12-30 %
     # "clarabel": the relaxation assembled straight into Clarabel's conic form; "cvxpy": the same
     # problem through cvxpy (15 s of compilation for the box), kept to cross-check the assembly
     backend: str = "clarabel"

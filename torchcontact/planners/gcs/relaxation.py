@@ -1,10 +1,11 @@
 """The shortest-path convex relaxation of a gcsopt graph, with the two-cycle cuts.
 
 gcsopt's ``solve_shortest_path(binary=False)`` is the plain perspective formulation (flow conservation,
-vertex flow <= 1). The graph of contact modes is full of two-cycles (free_i <-> contact_i, free_i <->
-free_j), and in the plain relaxation flow circulates around them: a vertex's edge copies then hold
-different points whose flow-weighted mean is the vertex's, and the bound collapses (a 324 % gap on a
-single push of the box). The two-cycle cuts of Marcucci et al. (2023, "Shortest paths in graphs of
+vertex flow <= 1). The graph of contact modes is full of two-cycles (free_i <-> free_j; the published
+graph's free_i <-> contact_i too), and in the plain relaxation flow circulates around them: a vertex's
+edge copies then hold different points whose flow-weighted mean is the vertex's, and the bound
+collapses (a 324 % gap on a single push of the box through free_i <-> contact_i; with that edge left
+out, the free-mode cycles alone still lower the box's bound by 12-30 %). The two-cycle cuts of Marcucci et al. (2023, "Shortest paths in graphs of
 convex sets", section 5.3) remove that: for edges e = (u, v) and e' = (v, u),
 
     y_e + y_e' <= y_v,   z_v - z^v_e - z^v_e'  in  (y_v - y_e - y_e') X_v   (the perspective of v's set),
