@@ -216,60 +216,104 @@ class SparseMoments:
 
     def constraints(self, one=1.0, products: bool = True):
         """The relaxation's constraints; linear equalities of the QCQP act on the first moments, and with
-        ``products`` they and the linear inequalities are also multiplied within their clique."""
+        ``products`` they and the linear inequalities are also multiplied within their clique.
+
+        Every constraint but the blocks' PSD cones is a row of one sparse equality and one sparse
+        inequality system over the blocks' stacked entries: cvxpy (and gcsopt's conic form, which runs
+        cvxpy per mode) then canonicalises two matrix products instead of thousands of small traces."""
+        (Aeq, beq), (Ain, _) = self._systems(products)
+        cons = [Xk >> 0 for Xk in self.X]
+        x = self._stacked()
+        cons.append(Aeq @ x == beq * one)
+        if Ain.shape[0]:
+            cons.append(Ain @ x >= 0)
+        return cons
+
+    def _stacked(self):
         import cvxpy as cp
 
-        q, X = self.q, self.X
-        cons = []
-        for k, Xk in enumerate(X):
-            cons += [Xk >> 0, Xk[0, 0] == one]
-        # equal overlaps: the shared rows and columns of consecutive (or any) cliques
-        for a in range(len(X)):
-            for b in range(a + 1, len(X)):
+        return cp.hstack([cp.vec(Xk, order="F") for Xk in self.X])
+
+    def _systems(self, products: bool):
+        """``((A_eq, b_eq), (A_in, 0))`` sparse, over the blocks' entries stacked column-major: block k's
+        entry (i, j) is column ``offset_k + j n_k + i``. Equalities: each block's X[0, 0] (= b_eq = 1, or
+        the perspective scale), the shared entries of overlapping blocks (upper triangles), the QCQP's
+        quadratic equalities and its linear equalities (times every clique variable with ``products``);
+        inequalities: the quadratic ones, the linear ones on the first moments and, with ``products``,
+        every pair of linear inequalities that shares a clique."""
+        q = self.q
+        sizes = [len(c) for c in self.cliques]
+        off = np.concatenate(([0], np.cumsum([n * n for n in sizes])))
+        eq, ineq = _Rows(), _Rows()
+
+        def idx(k, i, j):
+            return off[k] + j * sizes[k] + i
+
+        for k in range(len(sizes)):
+            eq.add({idx(k, 0, 0): 1.0}, 1.0)
+        for a in range(len(sizes)):
+            for b in range(a + 1, len(sizes)):
                 shared = [g for g in self.cliques[a] if g in self.pos[b]]
-                if len(shared) > 1:
-                    ia = [self.pos[a][g] for g in shared]
-                    ib = [self.pos[b][g] for g in shared]
-                    cons.append(X[a][np.ix_(ia, ia)] == X[b][np.ix_(ib, ib)])
-        for group, sense in ((q.eqs, "eq"), (q.ineqs, "ineq")):
-            for _, t in group:
-                k = self._place_quadratic(t)
-                e = cp.trace(self._local_matrix(k, t) @ X[k])
-                cons.append(e == 0 if sense == "eq" else e >= 0)
+                if len(shared) < 2:
+                    continue
+                for u, gu in enumerate(shared):
+                    for gv in shared[u:]:
+                        eq.add({idx(a, self.pos[a][gu], self.pos[a][gv]): 1.0,
+                                idx(b, self.pos[b][gu], self.pos[b][gv]): -1.0})
+
+        def quadratic(k, terms):
+            M = self._local_matrix(k, terms)
+            r, c = np.nonzero(M)
+            return {idx(k, i, j): M[i, j] for i, j in zip(r, c)}
+
+        for _, t in q.eqs:
+            eq.add(quadratic(self._place_quadratic(t), t))
+        for _, t in q.ineqs:
+            ineq.add(quadratic(self._place_quadratic(t), t))
         for _, t in q.lin_eqs:
             k = self._home({i for i in t if i != 0})
             a = self._local_vector(k, t)
-            cons.append((a @ X[k][:, 0] == 0) if not products else (a @ X[k] == 0))
-        lins = [(kind, t, {i for i in t if i != 0}) for kind, t in q.lins]
-        per_clique: dict[int, list] = {}
-        for kind, t, sup in lins:
-            k = self._home(sup)
-            per_clique.setdefault(k, []).append(self._local_vector(k, t))
-        for k, rows in per_clique.items():
-            cons.append(np.stack(rows) @ X[k][:, 0] >= 0)
-        # products of pairs of linear inequalities whose variables share a clique
-        pairs: dict[int, tuple[list, list]] = {}
+            for col in (range(sizes[k]) if products else (0,)):
+                eq.add({idx(k, i, col): a[i] for i in np.nonzero(a)[0]})
+        lins = [(t, {i for i in t if i != 0}) for _, t in q.lins]
+        # the cliques holding each inequality's variables: a pair's home is the first clique in both
+        holds = [frozenset(k for k, p in enumerate(self.pos) if all(i in p for i in sup)) for _, sup in lins]
+        for (t, sup), h in zip(lins, holds):
+            k = min(h)
+            a = self._local_vector(k, t)
+            ineq.add({idx(k, i, 0): a[i] for i in np.nonzero(a)[0]})
+        local: dict = {}
+
+        def vec(n, k):
+            if (n, k) not in local:
+                g = self._local_vector(k, lins[n][0])
+                local[n, k] = (g, np.nonzero(g)[0])
+            return local[n, k]
+
         for a in range(len(lins) if products else 0):
             for b in range(a + 1, len(lins)):
-                k = self._home(lins[a][2] | lins[b][2])
-                if k is None:
+                both = holds[a] & holds[b]
+                if not both:
                     continue
-                ga, gb = pairs.setdefault(k, ([], []))
-                ga.append(self._local_vector(k, lins[a][1]))
-                gb.append(self._local_vector(k, lins[b][1]))
-        for k, (ga, gb) in pairs.items():
-            A, B = np.stack(ga), np.stack(gb)
-            cons.append(cp.sum(cp.multiply(A @ X[k], B), axis=1) >= 0)
-        return cons
+                k = min(both)
+                # (g_a' x)(g_b' x) >= 0  ->  g_a' X g_b >= 0
+                (ga, ia), (gb, ib) = vec(a, k), vec(b, k)
+                row: dict = {}
+                for i in ia:
+                    for j in ib:
+                        key = idx(k, i, j)
+                        row[key] = row.get(key, 0.0) + ga[i] * gb[j]
+                ineq.add(row)
+        n = int(off[-1])
+        return eq.matrix(n), ineq.matrix(n)
 
     def cost(self):
-        import cvxpy as cp
-
-        total = 0
+        c = np.zeros(int(sum(len(cq) ** 2 for cq in self.cliques)))
+        off = np.concatenate(([0], np.cumsum([len(cq) ** 2 for cq in self.cliques])))
         for t in self.q.cost_terms:
             k = self._place_quadratic(t)
-            total = total + cp.trace(self._local_matrix(k, t) @ self.X[k])
-        return total
+            c[off[k]:off[k + 1]] += self._local_matrix(k, t).reshape(-1, order="F")
+        return c @ self._stacked()
 
     def first(self, g: int):
         """The first moment (the relaxed value) of variable ``g``: an entry of a block's first column."""
@@ -291,3 +335,25 @@ class SparseMoments:
     def rank_ratio(self) -> float:
         """Largest second-over-first eigenvalue ratio over the blocks."""
         return max(rank_one_ratio(Xk.value) for Xk in self.X)
+
+
+class _Rows:
+    """Sparse rows ``{column: coefficient}`` and right-hand sides, collected then stacked."""
+
+    def __init__(self):
+        self.r, self.c, self.v, self.b = [], [], [], []
+
+    def add(self, row: dict, rhs: float = 0.0):
+        i = len(self.b)
+        for col, val in row.items():
+            if val:
+                self.r.append(i)
+                self.c.append(int(col))
+                self.v.append(float(val))
+        self.b.append(float(rhs))
+
+    def matrix(self, n: int):
+        import scipy.sparse as sp
+
+        A = sp.csr_matrix((self.v, (self.r, self.c)), shape=(len(self.b), n))
+        return A, np.array(self.b)
