@@ -186,8 +186,8 @@ def test_pruned_graph_and_implied_copies_keep_the_bound(monkeypatch):
         assert out["published"][1][name] == pytest.approx(y, abs=1e-2)  # 2e-3 apart at this tolerance
     for i in range(4):  # the left-out edge carried no flow: the two-cycle cut already held it at zero
         assert out["published"][1][(f"contact_{i}", f"free_{i}")] == pytest.approx(0.0, abs=1e-5)
-    rows, psd = sizes["as solved"], sizes["published"]
-    assert rows[0] < 0.6 * psd[0] and rows[1] < 0.5 * psd[1]
+    solved, published = sizes["as solved"], sizes["published"]  # (conic rows, PSD-cone entries)
+    assert solved[0] < 0.6 * published[0] and solved[1] < 0.5 * published[1]
 
 
 def test_mode_copies_layer_the_graph():
@@ -443,6 +443,32 @@ def test_rounding_retries_perturbed_starts_only_when_the_relaxed_guesses_fail(bo
         np.testing.assert_array_equal(sa[0], x0)
         np.testing.assert_allclose(np.hypot(sa[:, 2], sa[:, 3]), 1.0, atol=1e-12)
         assert not np.allclose(sa, g[0])
+
+
+def test_rounding_starts_join_the_batch_and_never_cost_more(box_plan):
+    """Extra perturbed starts run in the same CRISP batch as the relaxed ones, whose results they leave
+    as they are, so the kept rounding costs at most what the relaxed starts alone reach; the starts
+    spread from the retries' scale to three times it."""
+    p, plan = box_plan
+    start, finger, goal = np.array([0.0, 0, 0]), np.array([-0.2, 0.0]), np.array([0.3, 0.1, 0.5])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        G, s, t, modes, handle, k = p.build(start, finger, goal, path=plan.modes)
+        shortest_path_relaxation(G, s, t, cycle_cuts=False)
+    from torchcontact.planners.gcs.planner import _relaxed_values
+
+    ms = [modes[n] for n in plan.modes]
+    vals = _relaxed_values(ms, handle)
+    plain = box_planner(candidates=2).round(ms, vals, start, finger, goal, None, k)
+    extra = box_planner(candidates=2, rounding_starts=3).round(ms, vals, start, finger, goal, None, k)
+    assert plain["success"] and extra["success"]
+    assert extra["cost"] <= plain["cost"] * (1 + 1e-9)
+    x0 = np.array([0, 0, 1, 0, -0.2, 0.0])
+    g = p._guesses(ms, vals, x0)[-1]
+    near, far = (np.abs(st[1:, [0, 1]] - g[0][1:, [0, 1]]).std() for st, _ in p._perturbed(g, 2, spread=3.0))
+    assert far > 1.5 * near  # the last start is drawn at three times the first one's scale
+    with pytest.raises(ValueError, match="rounding_starts"):
+        GCSConfig(rounding_starts=-1)
 
 
 def test_fallback_graph_is_tried_once_when_no_candidate_rounds():

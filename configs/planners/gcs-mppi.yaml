@@ -42,7 +42,7 @@ gcs:
   # benchmark's gap (27.2 -> 24.9 % mean) at about 2.4x the rounding time, which a re-plan pays in the loop
   rounding_retries: 0
   # no second, two-layer graph when a re-plan's candidates fail to round: J_SDF drives until the next
-  # re-plan, as validated in MuJoCo (the deeper relaxation would stall that re-plan by about 30 s)
+  # re-plan, as validated in MuJoCo (the deeper graph's relaxation and rounding would stall that re-plan)
   fallback_copies: 0
   solver_tol: 1.0e-6     # as validated in MuJoCo (the default 1e-7 gives truer bounds, not other plans' execution)
   rotation_min_norm: 0.0

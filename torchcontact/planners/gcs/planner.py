@@ -5,10 +5,10 @@ face-contact mode and one non-collision mode per face. Edges: source -> the non-
 hold the finger's start, non-collision i -> contact i, non-collision i <-> non-collision j where their
 half-planes meet, and every mode -> target. Each edge equates the boundary (pose and finger) of its
 two modes (contact i -> non-collision i is dropped: a path enters contact i only from non-collision i,
-so it could never take that edge). The shortest path's convex relaxation (gcsopt, cvxpy with Clarabel) gives a lower bound on
-the cost and edge flows; candidate paths are drawn from the flows (the greedy path plus randomised
-depth-first searches), and each is rounded by CRISP on its fixed mode sequence from the relaxed
-solution. The best feasible rounding is the plan.
+so it could never take that edge). The shortest path's convex relaxation (gcsopt, cvxpy with
+Clarabel) gives a lower bound on the cost and edge flows; candidate paths are drawn from the flows
+(the greedy path plus randomised depth-first searches), and each is rounded by CRISP on its fixed
+mode sequence from the relaxed solution. The best feasible rounding is the plan.
 """
 from __future__ import annotations
 
@@ -408,7 +408,8 @@ class GCSPlanner:
                 out.append((st, co))
         return out
 
-    def _perturbed(self, guess, count: int, spread: float = 1.0, seed_offset: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    def _perturbed(self, guess, count: int, spread: float = 1.0,
+                   seed_offset: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
         """``count`` seeded perturbations of ``guess`` (positions by a fifth of the object's radius,
         angles by 0.3 rad, forces by a quarter of f_max, each times a factor spread evenly from 1 to
         ``spread``), the first knot kept."""

@@ -243,7 +243,7 @@ class SparseMoments:
         every pair of linear inequalities that shares a clique."""
         q = self.q
         sizes = [len(c) for c in self.cliques]
-        off = np.concatenate(([0], np.cumsum([n * n for n in sizes])))
+        off = self._offsets()
         eq, ineq = _Rows(), _Rows()
 
         def idx(k, i, j):
@@ -307,9 +307,13 @@ class SparseMoments:
         n = int(off[-1])
         return eq.matrix(n), ineq.matrix(n)
 
+    def _offsets(self) -> np.ndarray:
+        """Where each block's entries start in the stacked vector (and, last, its length)."""
+        return np.concatenate(([0], np.cumsum([len(c) ** 2 for c in self.cliques])))
+
     def cost(self):
-        c = np.zeros(int(sum(len(cq) ** 2 for cq in self.cliques)))
-        off = np.concatenate(([0], np.cumsum([len(cq) ** 2 for cq in self.cliques])))
+        off = self._offsets()
+        c = np.zeros(int(off[-1]))
         for t in self.q.cost_terms:
             k = self._place_quadratic(t)
             c[off[k]:off[k + 1]] += self._local_matrix(k, t).reshape(-1, order="F")

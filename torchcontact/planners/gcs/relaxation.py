@@ -5,8 +5,9 @@ vertex flow <= 1). The graph of contact modes is full of two-cycles (free_i <-> 
 graph's free_i <-> contact_i too), and in the plain relaxation flow circulates around them: a vertex's
 edge copies then hold different points whose flow-weighted mean is the vertex's, and the bound
 collapses (a 324 % gap on a single push of the box through free_i <-> contact_i; with that edge left
-out, the free-mode cycles alone still lower the box's bound by 12-30 %). The two-cycle cuts of Marcucci et al. (2023, "Shortest paths in graphs of
-convex sets", section 5.3) remove that: for edges e = (u, v) and e' = (v, u),
+out, the free-mode cycles alone still lower the box's bound by 12-30 %). The two-cycle cuts of
+Marcucci et al. (2023, "Shortest paths in graphs of convex sets", section 5.3) remove that: for
+edges e = (u, v) and e' = (v, u),
 
     y_e + y_e' <= y_v,   z_v - z^v_e - z^v_e'  in  (y_v - y_e - y_e') X_v   (the perspective of v's set),
 
