@@ -689,3 +689,50 @@ def test_clarabel_rows_from_the_layout_equal_the_stacked_ones():
     assert np.array_equal(fhi, hi < 1e19)
     assert np.array_equal(fast.toarray(), stacked.toarray())
     assert np.array_equal(G.toarray(), C[:mi].toarray()) and np.array_equal(Hq[:n, :n].toarray(), sp.triu(H).toarray())
+
+
+def test_proxsuite_rows_in_time_step_order_give_the_same_qp():
+    """ProxSuite gets [A; C] as one block of rows sorted by time step: every row then touches only its
+    own step's and the previous step's variables, and the reordered QP has Clarabel's optimum (two
+    problems, so ProxSuite's parallel batch runs)."""
+    nlp, N = _box_nlp(0.05), 6
+    solver = CRISP(nlp, N)
+    x0 = torch.zeros(2, 3, dtype=D64)
+    params = {"goal": torch.tensor([[0.3, 0.1, 0.2], [-0.2, 0.3, -0.4]], dtype=D64)}
+    solver.solve(x0, params, max_iterations=1)  # probes the pattern
+    n, me, mi = solver.dims
+    z = 0.1 * torch.randn(2, n, generator=torch.Generator().manual_seed(3), dtype=D64)
+    ev = evaluate(nlp, z, x0, params, derivatives=True)
+    mats = {}
+    for i in range(2):
+        H, Aeq, Ain, Hq, A, C, G = solver._qp_matrices(ev.hess[i], ev.jac_eq[i], ev.jac_in[i])
+        g = np.concatenate((ev.grad[i], np.full(2 * me + mi, 10.0)))
+        lo = np.concatenate((-ev.c_in[i], np.full(n, -0.5), np.zeros(2 * me + mi)))
+        hi = np.concatenate((np.full(mi, 1e20), np.full(n, 0.5), np.full(2 * me + mi, 1e20)))
+        mats[i] = (H, Aeq, Ain, Hq, g, A, -ev.c_eq[i], C, lo, hi, G)
+    _, _, E, _, M, l, u = solver._proxsuite_qp(*mats[0][3:10])
+    assert E.shape[0] == 0 and M.shape[0] == me + mats[0][7].shape[0]
+    col_step = np.concatenate([np.arange(n) // (n // N), np.arange(me) // nlp.nx, np.arange(me) // nlp.nx,
+                               np.arange(mi) // nlp.n_ineq])
+    R = M.tocsr()
+    row_step = np.array([col_step[R.indices[R.indptr[r]:R.indptr[r + 1]]].max() for r in range(R.shape[0])])
+    lowest = np.array([col_step[R.indices[R.indptr[r]:R.indptr[r + 1]]].min() for r in range(R.shape[0])])
+    assert np.all(np.diff(row_step) >= 0) and np.all(row_step - lowest <= 1)
+    assert np.array_equal(l[u == l], u[u == l]) and (u == l).sum() >= me  # the equalities
+    steps = {}
+    for qp in ("clarabel", "proxsuite"):
+        solver.cfg = CRISPConfig(qp_solver=qp)
+        out, ok, fail = {}, {}, {0: [], 1: []}
+        solver._solve_qps([None, None], mats, [0, 1], out, ok, fail)
+        assert ok == {0: True, 1: True}, fail
+        assert all(np.abs(out[i]).max() <= 0.5 + 1e-5 for i in range(2))  # inside the trust region
+        steps[qp] = out
+    # the steps' linear-model merits agree (the QP's minimiser need not be unique)
+    for i in range(2):
+        H, Aeq, Ain = mats[i][:3]
+        merit = {}
+        for qp, out in steps.items():
+            p = out[i]
+            merit[qp] = (ev.grad[i] @ p + 0.5 * p @ (H @ p) + 10.0 * np.abs(ev.c_eq[i] + Aeq @ p).sum()
+                         + 10.0 * np.maximum(0.0, -(ev.c_in[i] + Ain @ p)).sum())
+        assert merit["proxsuite"] == pytest.approx(merit["clarabel"], rel=1e-4, abs=1e-6)

@@ -66,7 +66,8 @@ class CRISPConfig:
     # interior point with the trust region as variable bounds: 2.5x faster on CRISP's push box, but
     # it stalls on some high-penalty QPs, where Clarabel takes over, and its SQP paths ended farther
     # from the goal on closed-loop re-plans), "osqp" (ADMM: fast while the penalties are small, stalls
-    # once they grow), "proxsuite" (its sparse backend took 4-100 s per push-box QP here);
+    # once they grow), "proxsuite" (its sparse backend: about 1.5 s per push-box QP with the rows in time-step
+    # order, 6-14 s before; an augmented-Lagrangian method, slow on this QP's LP-like slack part);
     # BENCHMARKS.md has the measurements
     qp_solver: str = "clarabel"
     qp_eps_abs: float = 1e-6
@@ -481,12 +482,35 @@ class CRISP:
         qps[i] = (r.x, r.y)
         return r.x, ""
 
+    def _stage_order(self):
+        """The rows of ``[A; C]`` sorted by time step (stable: a step's rows keep their kinds' order).
+        ProxSuite's KKT puts every row after the variables in the order given, without a fill-reducing
+        permutation across them: the push-box QP took 73 s with A and C apart, 106 s in the natural
+        order in one block, and 1.5 s with each step's rows together (BENCHMARKS.md)."""
+        n, me, mi = self.dims
+        N = self.N
+        key = (n, me, mi)
+        if getattr(self, "_rows_by_step", (None,))[0] != key:
+            step = lambda m: np.repeat(np.arange(N), m // N)  # noqa: E731  (every block is step-major)
+            rows = np.concatenate((step(me), step(mi), step(n), step(me), step(me), step(mi)))
+            self._rows_by_step = (key, np.argsort(rows, kind="stable"))
+        return self._rows_by_step[1]
+
+    def _proxsuite_qp(self, Hq, g, A, b, C, lo, hi):
+        """The slack QP for ProxSuite: the equalities as rows with equal sides, in one block with the
+        inequalities, every row in time-step order (:meth:`_stage_order`)."""
+        order = self._stage_order()
+        M = sp.vstack((A, C), format="csr")[order].tocsc()
+        l = np.concatenate((b, lo))[order]
+        u = np.concatenate((b, hi))[order]
+        return Hq, g, sp.csc_matrix((0, Hq.shape[0])), np.zeros(0), M, l, u
+
     def _proxsuite(self, qps, mats, act):
         results = {}
         if len(act) > 1 and (self.cfg.threads is None or self.cfg.threads > 1):
             batch = proxsuite.proxqp.sparse.BatchQP()
             for i in act:
-                Hq, g, A, b, C, lo, hi = mats[i][3:10]
+                Hq, g, A, b, C, lo, hi = self._proxsuite_qp(*mats[i][3:10])
                 q = batch.init_qp_in_place(Hq.shape[0], A.shape[0], C.shape[0])
                 self._settings(q)
                 q.init(Hq, g, A, b, C, lo, hi)
@@ -498,7 +522,7 @@ class CRISP:
         else:
             res = {}
             for i in act:
-                Hq, g, A, b, C, lo, hi = mats[i][3:10]
+                Hq, g, A, b, C, lo, hi = self._proxsuite_qp(*mats[i][3:10])
                 if qps[i] is None:
                     qps[i] = proxsuite.proxqp.sparse.QP(Hq.shape[0], A.shape[0], C.shape[0])
                     self._settings(qps[i])
