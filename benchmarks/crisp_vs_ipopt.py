@@ -1,11 +1,12 @@
 """CRISP against IPOPT on the same contact-implicit NLP, from the all-zero initial guess.
 
-    python benchmarks/crisp_vs_ipopt.py [--goals 18] [--tee] [--json out.json]
+    python benchmarks/crisp_vs_ipopt.py [--goals 18] [--tee [--tee-goals 6]] [--json out.json]
 
 Push box (CRISP's example): box 1.0 x 0.5 m, m = 1 kg, mu = 0.5, g = 9.8, c = 0.4, N = 100,
 dt = 0.02, goal 3 m away with a 240 deg turn, plus ``--goals`` more goals 3 m away in directions
 spread around the circle (same turn). Push T (``--tee``): the Push-T block (8 faces) at 1 px = 1 mm,
-m = 1 kg, N = 50, dt = 0.05, goal 0.2 m away with a 90 deg turn. IPOPT (casadi 3.x, MUMPS) solves
+m = 1 kg, N = 50, dt = 0.05, goal (0.2, 0.1) m away with a 90 deg turn, plus ``--tee-goals`` more at
+that distance in directions around the circle. Starts and goals are float64 for both solvers. IPOPT (casadi 3.x, MUMPS) solves
 the identical NLP: the casadi functions are checked against the torch ones at a random point before
 any timing. Success = converged with max violation <= 1e-6 (both), IPOPT's "Solve_Succeeded".
 """
@@ -122,29 +123,43 @@ def ipopt(nlp, N, x0, goal, max_iter=3000):
     gv = np.asarray(sol["g"]).ravel()
     viol = float(np.maximum(np.maximum(np.array(lbg) - gv, gv - np.array(ubg)), 0).max())
     return dict(solver="ipopt", success=bool(st["success"]) and viol <= 1e-6, status=st["return_status"],
-                iterations=int(st["iter_count"]), time_s=dt, max_violation=viol, cost=float(sol["f"]))
+                iterations=int(st["iter_count"]), time_s=dt, max_violation=viol, cost=float(sol["f"]),
+                **goal_error(np.asarray(sol["x"]).ravel()[-nlp.nx:], goal))
 
 
-def crisp(nlp, N, x0, goal, qp_solver="clarabel"):
+def goal_error(x_end, goal):
+    """The plan's end state against the goal: position (m) and orientation (rad) errors. A converged
+    solve may still end far from the goal (a local optimum of the cost 100 |x_N - x*|^2)."""
+    x_end, goal = np.asarray(x_end, dtype=np.float64), np.asarray(goal, dtype=np.float64)
+    return dict(goal_position_error=float(np.linalg.norm(x_end[:2] - goal[:2])),
+                goal_angle_error=float(abs(x_end[2] - goal[2])))
+
+
+def crisp(nlp, N, x0, goal, qp_solver="clarabel", qp_eps=None):
     """``qp_solver``: a CRISPConfig.qp_solver, or one with ``-dense`` appended: the QPs then store the
     per-step blocks dense (``sparsity_probes=0``, as before the structural sparsity)."""
     name = "crisp" if qp_solver == "clarabel" else f"crisp-{qp_solver}"
     dense = qp_solver.endswith("-dense")
     qp_solver = qp_solver.removesuffix("-dense")
-    solver = CRISP(nlp, N, CRISPConfig(qp_solver=qp_solver, sparsity_probes=0 if dense else 4))
-    res = solver.solve(torch.tensor(x0)[None], {"goal": torch.tensor(goal)[None]})
+    extra = {} if qp_eps is None else {"qp_eps_abs": qp_eps}
+    solver = CRISP(nlp, N, CRISPConfig(qp_solver=qp_solver, sparsity_probes=0 if dense else 4, **extra))
+    res = solver.solve(torch.tensor([x0], dtype=torch.float64), {"goal": torch.tensor([goal], dtype=torch.float64)})
     return dict(solver=name, success=res.status[0] == "converged", status=res.status[0],
                 iterations=res.iterations[0], time_s=res.time[0], max_violation=res.max_violation[0],
-                cost=res.cost[0])
+                cost=res.cost[0], **goal_error(res.states[0, -1].numpy(), goal))
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--goals", type=int, default=18)
     ap.add_argument("--tee", action="store_true", help="also push T")
+    ap.add_argument("--tee-goals", type=int, default=0,
+                    help="push T: this many more goals at the same distance in directions around the circle")
     ap.add_argument("--no-ipopt", action="store_true")
     ap.add_argument("--qp-solvers", default="clarabel,piqp",
                     help="CRISP's QP solvers to run, comma-separated; NAME-dense: with dense per-step blocks")
+    ap.add_argument("--qp-eps", type=float, default=None,
+                    help="CRISPConfig.qp_eps_abs, the QPs' absolute tolerance (default: the config's)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     problems = []
@@ -158,27 +173,36 @@ def main(argv=None):
     if a.tee:
         v = np.asarray(tee_vertices())
         ls_t = LimitSurface(mass=1.0, friction=0.5, radius=float(np.linalg.norm(v, axis=1).max()), c=0.4, gravity=9.8)
-        problems.append(("push_t", PolygonFaceNLP(v, ls_t, 0.05), 50, [0.2, 0.1, math.pi / 2]))
+        tee = PolygonFaceNLP(v, ls_t, 0.05)
+        problems.append(("push_t", tee, 50, [0.2, 0.1, math.pi / 2]))
+        r = math.hypot(0.2, 0.1)
+        for k in range(a.tee_goals):
+            ang = math.atan2(0.1, 0.2) + 2 * math.pi * (k + 1) / (a.tee_goals + 1)
+            problems.append((f"push_t_{k}", tee, 50, [r * math.cos(ang), r * math.sin(ang), math.pi / 2]))
     rows = []
     for name, nlp, N, goal in problems:
         x0 = [0.0, 0.0, 0.0]
         check_same_nlp(nlp, N, x0, goal)
-        runs = [crisp(nlp, N, x0, goal, q) for q in a.qp_solvers.split(",")]
+        runs = [crisp(nlp, N, x0, goal, q, a.qp_eps) for q in a.qp_solvers.split(",")]
         runs += [] if a.no_ipopt else [ipopt(nlp, N, x0, goal)]
         for r in runs:
             r.update(problem=name, N=N, goal=goal)
             rows.append(r)
             print(f"{name:12s} {r['solver']:14s} {r['status']:22s} it {r['iterations']:4d}  {r['time_s']:7.2f} s  "
-                  f"viol {r['max_violation']:.1e}  cost {r['cost']:.4f}", flush=True)
+                  f"viol {r['max_violation']:.1e}  cost {r['cost']:.4f}  end {100 * r['goal_position_error']:.1f} cm "
+                  f"{r['goal_angle_error']:.2f} rad from the goal", flush=True)
     print(f"machine: {machine()}")
     for solver in sorted({r["solver"] for r in rows}):
         for group in ("push_box", "push_t"):
-            rs = [r for r in rows if r["solver"] == solver and (r["problem"] == "push_t") == (group == "push_t")]
+            rs = [r for r in rows if r["solver"] == solver and r["problem"].startswith("push_t") == (group == "push_t")]
             if rs:
                 ok = [r for r in rs if r["success"]]
                 print(f"{solver:6s} {group:9s} success {len(ok)}/{len(rs)}  median time "
                       f"{np.median([r['time_s'] for r in rs]):.2f} s  median iterations "
-                      f"{np.median([r['iterations'] for r in rs]):.0f}")
+                      f"{np.median([r['iterations'] for r in rs]):.0f}  end from the goal: median "
+                      f"{100 * np.median([r['goal_position_error'] for r in rs]):.1f} cm, worst "
+                      f"{100 * max(r['goal_position_error'] for r in rs):.1f} cm and "
+                      f"{max(r['goal_angle_error'] for r in rs):.2f} rad")
     if a.json:
         write_json(a.json, rows)
     return rows

@@ -736,3 +736,15 @@ def test_proxsuite_rows_in_time_step_order_give_the_same_qp():
             merit[qp] = (ev.grad[i] @ p + 0.5 * p @ (H @ p) + 10.0 * np.abs(ev.c_eq[i] + Aeq @ p).sum()
                          + 10.0 * np.maximum(0.0, -(ev.c_in[i] + Ain @ p)).sum())
         assert merit["proxsuite"] == pytest.approx(merit["clarabel"], rel=1e-4, abs=1e-6)
+
+
+def test_qp_tolerance_default_follows_the_solver():
+    """PIQP's steps are only as exact as its residuals: its default QP tolerance is a hundredth of the
+    NLP's, so a converged SQP's violation is not set by the QPs; the others keep 1e-6; an explicit
+    value wins, and a non-positive one is refused."""
+    assert CRISPConfig(qp_solver="piqp").qp_eps_abs == pytest.approx(1e-8)
+    assert CRISPConfig(qp_solver="piqp", tolerance=1e-4).qp_eps_abs == pytest.approx(1e-6)
+    assert CRISPConfig().qp_eps_abs == 1e-6 and CRISPConfig(qp_solver="proxsuite").qp_eps_abs == 1e-6
+    assert CRISPConfig(qp_solver="piqp", qp_eps_abs=1e-5).qp_eps_abs == 1e-5
+    with pytest.raises(ValueError, match="qp_eps_abs"):
+        CRISPConfig(qp_eps_abs=0.0)

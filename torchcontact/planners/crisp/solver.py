@@ -70,7 +70,11 @@ class CRISPConfig:
     # order, 6-14 s before; an augmented-Lagrangian method, slow on this QP's LP-like slack part);
     # BENCHMARKS.md has the measurements
     qp_solver: str = "clarabel"
-    qp_eps_abs: float = 1e-6
+    # the QPs' absolute tolerance. None: 1e-6, and for PIQP a hundredth of ``tolerance``: PIQP's steps
+    # are only as exact as its residuals, and at 1e-6 push T from zeros ended penalty_maxed at violations
+    # of 1e-5-1e-4 on 2 of 7 goals (7/7 converged at 1e-8, median 3.0 s); Clarabel at 1e-8 was slower
+    # on push box with no gain on push T (BENCHMARKS.md)
+    qp_eps_abs: float | None = None
     qp_max_iter: int = 4000
     # Clarabel's iterative refinement of each KKT solve: off, a push-box QP took 17 ms instead of 29
     qp_refinement: bool = True
@@ -90,12 +94,16 @@ class CRISPConfig:
         if self.sparsity_probes < 0:
             raise ValueError(f"sparsity_probes must be >= 0, got {self.sparsity_probes}")
         for k in ("trust_radius", "trust_radius_max", "penalty", "penalty_max", "tolerance", "min_trust_radius",
-                  "min_relative_step", "qp_eps_abs"):
+                  "min_relative_step"):
             check_positive(k, getattr(self, k))
+        if self.qp_eps_abs is not None:
+            check_positive("qp_eps_abs", self.qp_eps_abs)
         if self.penalty_update not in ("kind", "constraint"):
             raise ValueError(f"penalty_update must be 'kind' or 'constraint', got {self.penalty_update!r}")
         if self.qp_solver not in QP_SOLVERS:
             raise ValueError(f"qp_solver must be one of {QP_SOLVERS}, got {self.qp_solver!r}")
+        if self.qp_eps_abs is None:
+            self.qp_eps_abs = 1e-2 * self.tolerance if self.qp_solver == "piqp" else 1e-6
         if self.max_iterations < 1:
             raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
 
