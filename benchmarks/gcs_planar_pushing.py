@@ -58,6 +58,9 @@ def main(argv=None):
     ap.add_argument("--restriction", action="store_true",
                     help="GCSConfig.restriction: round each path from its convex restriction, not from the whole "
                          "graph's relaxed values (off by default, as in GCSConfig)")
+    ap.add_argument("--restriction-starts", action="store_true",
+                    help="GCSConfig.restriction_starts: round each path from the graph's values and from its convex "
+                         "restriction's, in one CRISP batch")
     ap.add_argument("--only", default=None, help="comma-separated pair indices to run (of the --pairs drawn)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
@@ -69,7 +72,8 @@ def main(argv=None):
                                    ("fallback_copies", a.fallback_copies),
                                    ("rounding_starts", a.rounding_starts)) if v is not None}
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
-                                                       restriction=a.restriction, **extra))
+                                                       restriction=a.restriction,
+                                                       restriction_starts=a.restriction_starts, **extra))
     except ValueError as exc:
         print(f"{task.name}: not planned: {exc}")
         return []

@@ -492,3 +492,28 @@ def test_fallback_graph_is_tried_once_when_no_candidate_rounds():
     assert twice.relaxed_cost <= once.relaxed_cost * (1 + 1e-3)
     with pytest.raises(ValueError, match="fallback_copies"):
         GCSConfig(fallback_copies=-1)
+
+
+def test_restriction_starts_round_from_both_relaxations():
+    """With ``restriction_starts`` every candidate is rounded from the graph's values and from its
+    restriction's in one CRISP batch (each start solved as alone), so no candidate costs more than
+    from either set of starts alone."""
+    problem = ([0, 0, 0], [-0.2, 0.0], [0.25, -0.1, -0.9])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plans = {name: box_planner(candidates=2, **cfg).plan(*problem)
+                 for name, cfg in (("graph", {}), ("restriction", {"restriction": True}),
+                                   ("both", {"restriction_starts": True}))}
+    assert all(p.success for p in plans.values())
+    paths = {name: [c["path"] for c in p.candidates] for name, p in plans.items()}
+    assert paths["both"] == paths["graph"] == paths["restriction"]
+    for i, c in enumerate(plans["both"].candidates):
+        assert c["restricted_cost"] == pytest.approx(plans["restriction"].candidates[i]["restricted_cost"], rel=1e-6)
+        alone = [plans[n].candidates[i]["cost"] for n in ("graph", "restriction") if plans[n].candidates[i]["success"]]
+        if alone:
+            assert c["success"] and c["cost"] <= min(alone) * (1 + 1e-6) + 1e-9
+    assert plans["both"].rounded_cost <= min(plans["graph"].rounded_cost, plans["restriction"].rounded_cost) * (1 + 1e-6)
+    assert not any(c["from_restriction"] for c in plans["graph"].candidates)
+    for c_both, c_graph in zip(plans["both"].candidates, plans["graph"].candidates):
+        if c_both["from_restriction"]:  # then the restriction's start was the cheaper one
+            assert not c_graph["success"] or c_both["cost"] <= c_graph["cost"] * (1 + 1e-6) + 1e-9

@@ -55,6 +55,10 @@ class GCSConfig:
     # step before the local solve) instead of from the whole graph's relaxed values, which mix the
     # paths wherever the flow splits; False: from the whole graph's values
     restriction: bool = False
+    # round each candidate from the graph's relaxed values and, in the same CRISP batch, from its convex
+    # restriction's (the cheapest converged start wins; ignored when ``restriction`` is set). On the
+    # Tee the two often lead CRISP to different local optima
+    restriction_starts: bool = False
     # layers of the mode graph: with 2, a plan may push on one face, go round and push on another
     # (contact_i -> free_i of the next layer); each layer adds every mode again (the relaxation grows)
     mode_copies: int = 1
@@ -327,16 +331,20 @@ class GCSPlanner:
         t1 = time.perf_counter()
         results, best = [], None
         for path in paths:
-            ms, hd, restricted = [modes[n] for n in path[1:-1]], handle, None
-            if cfg.restriction:
+            ms, hd, restricted, extra = [modes[n] for n in path[1:-1]], handle, None, None
+            if cfg.restriction or cfg.restriction_starts:
                 G2, s2, t2, modes2, handle2, _ = self.build(start, finger_start, goal, finger_goal, path=path[1:-1])
                 try:
                     info2 = shortest_path_relaxation(G2, s2, t2, cycle_cuts=False, backend=cfg.backend, **kw)
                 except Exception:  # noqa: BLE001 - a failed restriction falls back to the graph's values
                     info2 = {"status": "error", "value": None}
                 if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
-                    ms, hd, restricted = [modes2[n] for n in path[1:-1]], handle2, float(info2["value"])
-            r = self.round(ms, _relaxed_values(ms, hd), start, finger_start, goal, finger_goal, k)
+                    ms2, restricted = [modes2[n] for n in path[1:-1]], float(info2["value"])
+                    if cfg.restriction:
+                        ms, hd = ms2, handle2
+                    else:
+                        extra = (ms2, _relaxed_values(ms2, handle2))
+            r = self.round(ms, _relaxed_values(ms, hd), start, finger_start, goal, finger_goal, k, extra)
             r["path"] = path[1:-1]
             r["restricted_cost"] = restricted
             r["layers"] = int(cfg.mode_copies)
@@ -357,9 +365,11 @@ class GCSPlanner:
                        [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
                        [n for n, _ in steps], layers=int(cfg.mode_copies))
 
-    def round(self, ms, vals, start, finger_start, goal, finger_goal, k) -> dict:
+    def round(self, ms, vals, start, finger_start, goal, finger_goal, k, extra=None) -> dict:
         """CRISP on the fixed mode sequence ``ms`` from the relaxed values ``vals`` (see
-        ``GCSConfig.rounding_retries`` for the starts); the cheapest converged start wins."""
+        ``GCSConfig.rounding_retries`` for the starts) and, if given, ``extra = (ms2, vals2)``: the same
+        path's modes and values from another relaxation (its restriction), in the same batch; the
+        cheapest converged start wins."""
         cfg = self.cfg
         nlp = ModeSequenceNLP(self.geom, k, ms, finger_goal=finger_goal is not None)
         R0 = np.array([[math.cos(start[2]), -math.sin(start[2])], [math.sin(start[2]), math.cos(start[2])]])
@@ -382,7 +392,10 @@ class GCSPlanner:
             costs = [nlp.cost(res.states[b].numpy()) if res.status[b] == "converged" else math.inf for b in range(S)]
             return res, costs
 
-        guesses = self._guesses(ms, vals, x0)
+        guesses, n_extra = self._guesses(ms, vals, x0), 0
+        if extra is not None and not any(v is None for v in extra[1]):
+            first = self._guesses(*extra, x0)
+            guesses, n_extra = first + guesses, len(first)  # the last stays the graph's (perturbed below)
         if cfg.rounding_starts > 0:
             guesses += self._perturbed(guesses[-1], cfg.rounding_starts, spread=3.0, seed_offset=1)
         res, costs = solve(guesses)
@@ -394,7 +407,7 @@ class GCSPlanner:
         ok = res.status[b] == "converged"
         return dict(success=ok, status=res.status[b], cost=costs[b] if ok else float("nan"),
                     iterations=res.iterations[b], max_violation=res.max_violation[b], time=t,
-                    retried=retried, start=b,
+                    retried=retried, start=b, from_restriction=bool(not retried and b < n_extra),
                     states=res.states[b].numpy(), controls=res.controls[b].numpy())
 
     def _guesses(self, ms, vals, x0) -> list[tuple[np.ndarray, np.ndarray]]:
