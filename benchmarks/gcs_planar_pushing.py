@@ -58,9 +58,9 @@ def main(argv=None):
     ap.add_argument("--restriction", action="store_true",
                     help="GCSConfig.restriction: round each path from its convex restriction, not from the whole "
                          "graph's relaxed values (off by default, as in GCSConfig)")
-    ap.add_argument("--restriction-starts", action="store_true",
+    ap.add_argument("--restriction-starts", action=argparse.BooleanOptionalAction, default=None,
                     help="GCSConfig.restriction_starts: round each path from the graph's values and from its convex "
-                         "restriction's, in one CRISP batch")
+                         "restriction's, in one CRISP batch (default: GCSConfig's, on)")
     ap.add_argument("--only", default=None, help="comma-separated pair indices to run (of the --pairs drawn)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
@@ -70,10 +70,10 @@ def main(argv=None):
         # options left unset keep GCSConfig's defaults
         extra = {k: v for k, v in (("contact_knots", a.contact_knots), ("solver_tol", a.solver_tol),
                                    ("fallback_copies", a.fallback_copies),
-                                   ("rounding_starts", a.rounding_starts)) if v is not None}
+                                   ("rounding_starts", a.rounding_starts),
+                                   ("restriction_starts", a.restriction_starts)) if v is not None}
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
-                                                       restriction=a.restriction,
-                                                       restriction_starts=a.restriction_starts, **extra))
+                                                       restriction=a.restriction, **extra))
     except ValueError as exc:
         print(f"{task.name}: not planned: {exc}")
         return []

@@ -472,12 +472,13 @@ def test_rounding_starts_join_the_batch_and_never_cost_more(box_plan):
 
 
 def test_fallback_graph_is_tried_once_when_no_candidate_rounds():
-    """With CRISP starved (2 iterations) nothing rounds: the one-layer graph's candidates fail, the
-    two-layer graph is planned once (its candidates appended, the times summed); fallback_copies=0
-    stops after the first graph."""
+    """With CRISP starved (2 iterations) and rounding from the graph's values alone (the restriction's
+    start of this small problem is nearly feasible and converges in 2) nothing rounds: the one-layer
+    graph's candidates fail, the two-layer graph is planned once (its candidates appended, the times
+    summed); fallback_copies=0 stops after the first graph."""
     tri = 0.2 * np.array([[math.cos(a), math.sin(a)] for a in (-math.pi / 2, math.pi / 6, 5 * math.pi / 6)])
     args = (np.zeros(3), np.array([0.0, -0.25]), np.array([0.0, 0.1, 0.1]))
-    base = dict(contact_knots=2, candidates=1, rounding_retries=0, crisp={"max_iterations": 2})
+    base = dict(contact_knots=2, candidates=1, rounding_retries=0, restriction_starts=False, crisp={"max_iterations": 2})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         once = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(fallback_copies=0, **base)).plan(*args)
@@ -502,7 +503,7 @@ def test_restriction_starts_round_from_both_relaxations():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         plans = {name: box_planner(candidates=2, **cfg).plan(*problem)
-                 for name, cfg in (("graph", {}), ("restriction", {"restriction": True}),
+                 for name, cfg in (("graph", {"restriction_starts": False}), ("restriction", {"restriction": True}),
                                    ("both", {"restriction_starts": True}))}
     assert all(p.success for p in plans.values())
     paths = {name: [c["path"] for c in p.candidates] for name, p in plans.items()}

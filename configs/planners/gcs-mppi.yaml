@@ -38,6 +38,9 @@ gcs:
   free_knots: 2
   free_time: 1.0
   candidates: 3
+  # rounding from the graph's values alone, as validated in MuJoCo (the restriction's starts cost one
+  # more SDP per candidate at every re-plan)
+  restriction_starts: false
   # one start per candidate, as validated in MuJoCo: the extra starts and retries lowered the offline
   # benchmark's gap (27.2 -> 24.9 % mean) at about 2.4x the rounding time, which a re-plan pays in the loop
   rounding_retries: 0
