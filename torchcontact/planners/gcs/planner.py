@@ -57,8 +57,8 @@ class GCSConfig:
     restriction: bool = False
     # round each candidate from the graph's relaxed values and, in the same CRISP batch, from its convex
     # restriction's (the cheapest converged start wins; ignored when ``restriction`` is set). The two
-    # often lead CRISP to different local optima: the Tee's 10 worst pairs of 100 fell from a 713 % mean
-    # gap to 442 %, the box's 100 from 11.3 % to 10.9 % (never worse), for one more SDP per candidate
+    # often lead CRISP to different local optima: on 100 pairs the Tee's mean gap fell from 118 % to 94 %,
+    # the box's from 11.3 % to 10.9 %, no plan dearer, for one more SDP per candidate (BENCHMARKS.md)
     restriction_starts: bool = True
     # layers of the mode graph: with 2, a plan may push on one face, go round and push on another
     # (contact_i -> free_i of the next layer); each layer adds every mode again (the relaxation grows)
