@@ -66,13 +66,13 @@ class CRISPConfig:
     # interior point with the trust region as variable bounds: 2.5x faster on CRISP's push box, but
     # it stalls on some high-penalty QPs, where Clarabel takes over, and its SQP paths ended farther
     # from the goal on closed-loop re-plans), "osqp" (ADMM: fast while the penalties are small, stalls
-    # once they grow), "proxsuite" (its sparse backend: about 1.5 s per push-box QP with the rows in time-step
-    # order, 6-14 s before; an augmented-Lagrangian method, slow on this QP's LP-like slack part);
+    # once they grow), "proxsuite" (its sparse backend: 1.5-3.5 s per push-box QP with the rows in time-step
+    # order, 4.7-22 s before; an augmented-Lagrangian method, slow on this QP's LP-like slack part);
     # BENCHMARKS.md has the measurements
     qp_solver: str = "clarabel"
     # the QPs' absolute tolerance. None: 1e-6, and for PIQP a hundredth of ``tolerance``: PIQP's steps
     # are only as exact as its residuals, and at 1e-6 push T from zeros ended penalty_maxed at violations
-    # of 1e-5-1e-4 on 2 of 7 goals (7/7 converged at 1e-8, median 3.0 s); Clarabel at 1e-8 was slower
+    # of 1e-5-1e-4 on 2 of 7 goals (7/7 converged at 1e-8, median 2.9 s); Clarabel at 1e-8 was slower
     # on push box with no gain on push T (BENCHMARKS.md)
     qp_eps_abs: float | None = None
     qp_max_iter: int = 4000
