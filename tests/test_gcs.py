@@ -97,12 +97,16 @@ def test_sparse_blocks_match_the_full_moment_matrix():
     assert bounds[True] >= bounds[False] * (1 - 1e-4) - 1e-7  # to the same tolerance
 
 
+# start pose, finger start, goal pose of the box_plan fixture
+BOX_PLAN_PROBLEM = (np.array([0.0, 0, 0]), np.array([-0.2, 0.0]), np.array([0.3, 0.1, 0.5]))
+
+
 @pytest.fixture(scope="module")
 def box_plan():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         p = box_planner(candidates=2)
-        return p, p.plan([0, 0, 0], [-0.2, 0.0], [0.3, 0.1, 0.5])
+        return p, p.plan(*BOX_PLAN_PROBLEM)
 
 
 def test_box_plan_reaches_the_goal_with_a_valid_gap(box_plan):
@@ -414,20 +418,27 @@ def test_guess_interpolates_mixed_rotations_and_keeps_clear_ones():
     assert co.shape == (3, 2)
 
 
+
+def _restricted_values(p, plan):
+    """``plan``'s modes, their relaxed values from its path's convex restriction, and the mode constants
+    (the box_plan problem)."""
+    from torchcontact.planners.gcs.planner import _relaxed_values
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        G, s, t, modes, handle, k = p.build(*BOX_PLAN_PROBLEM, path=plan.modes)
+        shortest_path_relaxation(G, s, t, cycle_cuts=False)
+    ms = [modes[n] for n in plan.modes]
+    return ms, _relaxed_values(ms, handle), k
+
+
 def test_rounding_retries_perturbed_starts_only_when_the_relaxed_guesses_fail(box_plan):
     p, plan = box_plan
     for c in plan.candidates:
         if c["success"]:
             assert not c["retried"]  # converged from the relaxed values: no retries paid for
-    start, finger, goal = np.array([0.0, 0, 0]), np.array([-0.2, 0.0]), np.array([0.3, 0.1, 0.5])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        G, s, t, modes, handle, k = p.build(start, finger, goal, path=plan.modes)
-        shortest_path_relaxation(G, s, t, cycle_cuts=False)
-    from torchcontact.planners.gcs.planner import _relaxed_values
-
-    ms = [modes[n] for n in plan.modes]
-    vals = _relaxed_values(ms, handle)
+    start, finger, goal = BOX_PLAN_PROBLEM
+    ms, vals, k = _restricted_values(p, plan)
     starved = box_planner(crisp={"max_iterations": 2}, rounding_retries=3)
     r = starved.round(ms, vals, start, finger, goal, None, k)
     assert not r["success"] and r["retried"] and r["status"] == "iteration_limit"
@@ -450,15 +461,8 @@ def test_rounding_starts_join_the_batch_and_never_cost_more(box_plan):
     as they are, so the kept rounding costs at most what the relaxed starts alone reach; the starts
     spread from the retries' scale to three times it."""
     p, plan = box_plan
-    start, finger, goal = np.array([0.0, 0, 0]), np.array([-0.2, 0.0]), np.array([0.3, 0.1, 0.5])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        G, s, t, modes, handle, k = p.build(start, finger, goal, path=plan.modes)
-        shortest_path_relaxation(G, s, t, cycle_cuts=False)
-    from torchcontact.planners.gcs.planner import _relaxed_values
-
-    ms = [modes[n] for n in plan.modes]
-    vals = _relaxed_values(ms, handle)
+    start, finger, goal = BOX_PLAN_PROBLEM
+    ms, vals, k = _restricted_values(p, plan)
     plain = box_planner(candidates=2).round(ms, vals, start, finger, goal, None, k)
     extra = box_planner(candidates=2, rounding_starts=3).round(ms, vals, start, finger, goal, None, k)
     assert plain["success"] and extra["success"]

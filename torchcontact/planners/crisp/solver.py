@@ -23,6 +23,7 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import proxsuite
@@ -490,24 +491,21 @@ class CRISP:
         qps[i] = (r.x, r.y)
         return r.x, ""
 
-    def _stage_order(self):
+    @cached_property
+    def _stage_order(self) -> np.ndarray:
         """The rows of ``[A; C]`` sorted by time step (stable: a step's rows keep their kinds' order).
         ProxSuite's KKT puts every row after the variables in the order given, without a fill-reducing
         permutation across them: the push-box QP took 73 s with A and C apart, 106 s in the natural
-        order in one block, and 1.5 s with each step's rows together (BENCHMARKS.md)."""
+        order in one block, and 1.5 s with each step's rows together (BENCHMARKS.md). The dimensions
+        are fixed per solver (a grown sparsity pattern keeps them)."""
         n, me, mi = self.dims
-        N = self.N
-        key = (n, me, mi)
-        if getattr(self, "_rows_by_step", (None,))[0] != key:
-            step = lambda m: np.repeat(np.arange(N), m // N)  # noqa: E731  (every block is step-major)
-            rows = np.concatenate((step(me), step(mi), step(n), step(me), step(me), step(mi)))
-            self._rows_by_step = (key, np.argsort(rows, kind="stable"))
-        return self._rows_by_step[1]
+        step = lambda m: np.repeat(np.arange(self.N), m // self.N)  # noqa: E731  (every block is step-major)
+        return np.argsort(np.concatenate((step(me), step(mi), step(n), step(me), step(me), step(mi))), kind="stable")
 
     def _proxsuite_qp(self, Hq, g, A, b, C, lo, hi):
         """The slack QP for ProxSuite: the equalities as rows with equal sides, in one block with the
-        inequalities, every row in time-step order (:meth:`_stage_order`)."""
-        order = self._stage_order()
+        inequalities, every row in time-step order (:attr:`_stage_order`)."""
+        order = self._stage_order
         M = sp.vstack((A, C), format="csr")[order].tocsc()
         l = np.concatenate((b, lo))[order]
         u = np.concatenate((b, hi))[order]
