@@ -6,7 +6,8 @@ The Push-T block: analytic ``Tee`` (polygon), the trained ``data/sdf/tee_2d.pt``
 ``GridSDF`` of it, and exact mesh distances of ``data/meshes/tee.obj`` (libigl, and trimesh's
 ``signed_distance`` at 1e4 points when rtree is installed). The neural and grid SDFs also through
 ``sdf.compiled()`` (``torch.compile`` of the closed-form column query; compile time reported, not
-timed). Median of the repeats.
+timed) and ``sdf.native()`` (the generated C kernel; its build is not timed either). Median of the
+repeats; the last column is each SDF's throughput over trimesh's at 1e4 points in the same run.
 """
 from __future__ import annotations
 
@@ -37,6 +38,8 @@ def main(argv=None):
     mesh = MeshSDF(ROOT / "data" / "meshes" / "tee.obj")
     compiled = {"neural 2D (compiled)": neural.compiled(), "neural 3D (compiled)": neural3.compiled(),
                 "grid 256^2 (compiled)": grid.compiled()}
+    native = {"neural 2D (native)": neural.native(), "neural 3D (native)": neural3.native(),
+              "grid 256^2 (native)": grid.native()}
     rows, compile_s = [], {}
     for n in (10_000, 100_000, 1_000_000):
         g = torch.Generator().manual_seed(0)
@@ -55,6 +58,9 @@ def main(argv=None):
             c.distance_and_gradient(q)  # compiles for this size (block sizes and the ragged tail)
             compile_s.setdefault(name, []).append(round(time.perf_counter() - t0, 1))
             fns[name] = (lambda c=c, q=q: c.distance_and_gradient(q))
+        for name, c in native.items():
+            q = p3f if "3D" in name else p2
+            fns[name] = (lambda c=c, q=q: c.distance_and_gradient(q))
         reps = max(1, a.repeats if n < 1_000_000 else 3)
         for name, ms in median_ms(fns, reps, warmup=1).items():
             rows.append(dict(sdf=name, points=n, ms=round(ms, 3), points_per_s=round(n / ms * 1e3)))
@@ -65,15 +71,19 @@ def main(argv=None):
 
                 tm = mesh.mesh
                 pts = p3.numpy()
-                ms = median_ms({"t": lambda: trimesh.proximity.signed_distance(tm, pts)}, 1, warmup=0)["t"]
+                ms = median_ms({"t": lambda: trimesh.proximity.signed_distance(tm, pts)}, 3, warmup=0)["t"]
                 rows.append(dict(sdf="mesh (trimesh, 3D, value only)", points=n, ms=round(ms, 1),
                                  points_per_s=round(n / ms * 1e3)))
             except ImportError:
                 pass
     print(f"machine: {machine()}")
-    print(f"{'sdf':<34} {'points':>9} {'ms':>10} {'M points/s':>11}")
+    ref = next((r["points_per_s"] for r in rows if r["sdf"].startswith("mesh (trimesh")), None)
+    print(f"{'sdf':<34} {'points':>9} {'ms':>10} {'M points/s':>11} {'x trimesh':>10}")
     for r in rows:
-        print(f"{r['sdf']:<34} {r['points']:>9} {r['ms']:>10.2f} {r['points_per_s'] / 1e6:>11.3f}")
+        if ref:
+            r["x_trimesh"] = round(r["points_per_s"] / ref, 1)
+        x = f"{r['x_trimesh']:>9.0f}x" if ref else ""
+        print(f"{r['sdf']:<34} {r['points']:>9} {r['ms']:>10.2f} {r['points_per_s'] / 1e6:>11.3f} {x}")
     print("first-call (compile) seconds per size:", compile_s)
     if a.json:
         write_json(a.json, dict(rows=rows, compile_seconds=compile_s))

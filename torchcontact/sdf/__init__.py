@@ -5,9 +5,10 @@ from .shapes3d import Box, Capsule, Cylinder, Sphere, capsule_distance
 from .mesh import GridSDF, MeshSDF, load_mesh
 from .neural import NeuralSDF
 from .compiled import CompiledSDF
+from .native import NativeSDF
 
 __all__ = [
     "SDF", "Transformed", "Union", "Box2D", "Circle", "Ellipse", "Polygon", "Tee", "tee_vertices",
     "Box", "Sphere", "Cylinder", "Capsule", "capsule_distance", "MeshSDF", "GridSDF", "load_mesh", "NeuralSDF",
-    "CompiledSDF",
+    "CompiledSDF", "NativeSDF",
 ]

@@ -78,6 +78,13 @@ class SDF:
 
         return CompiledSDF(self, **kwargs)
 
+    def native(self, **kwargs) -> "SDF":
+        """This SDF's value-and-gradient query as generated C (a :class:`~torchcontact.sdf.native.NativeSDF`,
+        the fastest CPU queries; a :class:`NeuralSDF` or :class:`GridSDF` only, ``threads`` as keyword)."""
+        from .native import NativeSDF
+
+        return NativeSDF(self, **kwargs)
+
     def distance_and_normal(self, points: torch.Tensor, eps: float = 1e-12) -> tuple[torch.Tensor, torch.Tensor]:
         """Distance and unit outward normal grad(phi)/|grad(phi)|. ``(..., dim) -> ((...), (..., dim))``."""
         d, g = self.distance_and_gradient(points)
