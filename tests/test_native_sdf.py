@@ -142,3 +142,19 @@ def test_builds_are_cached_and_bad_input_is_refused(tmp_path, monkeypatch):
     monkeypatch.setenv("CC", "/nonexistent/cc")
     with pytest.raises(RuntimeError, match="needs a C compiler.*nonexistent"):
         NativeSDF(_model(2, hidden=11))
+
+
+def test_native_sdf_runs_inside_torch_compile_as_one_op():
+    nat = NativeSDF(_model(2))
+
+    def f(x, y):
+        d, gx, gy = nat.distance_and_gradient_xy(x * 1.0, y)
+        return d * 2.0 + gx - gy
+
+    x, y = _points(2, torch.float32, n=300).unbind(-1)
+    compiled = torch.compile(f, fullgraph=True)  # fullgraph: no graph break at the kernel
+    d, gx, gy = nat.distance_and_gradient_xy(x, y)
+    assert torch.allclose(compiled(x, y), d * 2.0 + gx - gy, atol=1e-6)
+    p = torch.stack((x, y), -1)
+    dp, gp = torch.compile(lambda q: nat.distance_and_gradient(q), fullgraph=True)(p)
+    assert torch.allclose(dp, d) and torch.allclose(gp, torch.stack((gx, gy), -1))

@@ -18,7 +18,9 @@ import platform
 import shutil
 import subprocess
 import tempfile
+import itertools
 import threading
+import weakref
 from pathlib import Path
 
 import torch
@@ -32,7 +34,7 @@ from .neural import PLANE_AXES, NeuralSDF
 BLOCK = 16  # points per vector block: two AVX registers of float32; 8 and 32 measured slower
 # below this many points one thread: starting a second costs about what it saves
 PARALLEL_MIN = 4096
-FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-pthread", "-fopenmp-simd")
+FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-fopenmp")
 _REAL = {torch.float32: "float", torch.float64: "double"}
 _LIBS: dict[str, ctypes.CDLL] = {}
 _LOCK = threading.Lock()
@@ -44,7 +46,6 @@ _PRELUDE = r"""
 #include <tgmath.h>
 #include <stdint.h>
 #include <string.h>
-#include <pthread.h>
 typedef REAL real;
 /* 32-byte vectors (AVX; two NEON registers elsewhere): the register-blocked matrix products */
 typedef real vec __attribute__((vector_size(32)));
@@ -72,34 +73,16 @@ static inline int32_t cell(real u, int last) { real i = floor(u); return (int32_
 """
 
 _DRIVER = r"""
-typedef struct { int64_t lo, hi, sx, sy; const real* const* cols; real* const* outs; const real* P; } job_t;
-static void* run_job(void* arg) {
-  job_t* j = (job_t*)arg;
-  for (int64_t p = j->lo; p < j->hi; p += B) {
-    int nb = (int)(j->hi - p < B ? j->hi - p : B);
-    block(p, nb, j->cols, j->sx, j->outs, j->sy, j->P);
-  }
-  return 0;
-}
-/* point p's coordinate a at cols[a][p * sx]; its value at outs[0][p], gradient a at outs[1 + a][p * sy] */
+/* point p's coordinate a at cols[a][p * sx]; its value at outs[0][p], gradient a at outs[1 + a][p * sy].
+   OpenMP: the kernel's threads are torch's own (the same libgomp.so.1, loaded once), so it does not
+   compete for the cores with torch's pool, which spins for a while after each parallel op. */
 void query(int64_t n, const real* const* cols, int64_t sx, real* const* outs, int64_t sy, const real* P, int threads) {
-  if (threads < 1) threads = 1;
-  if (threads > 64) threads = 64;
   int64_t nblk = (n + B - 1) / B;
-  if (threads > nblk) threads = (int)(nblk > 0 ? nblk : 1);
-  job_t jobs[64]; pthread_t tid[64];
-  for (int t = 0; t < threads; ++t) {
-    jobs[t].lo = nblk * t / threads * B; jobs[t].hi = nblk * (t + 1) / threads * B;
-    if (jobs[t].hi > n) jobs[t].hi = n;
-    jobs[t].cols = cols; jobs[t].outs = outs; jobs[t].P = P; jobs[t].sx = sx; jobs[t].sy = sy;
+  #pragma omp parallel for num_threads(threads) schedule(static) if(threads > 1)
+  for (int64_t k = 0; k < nblk; ++k) {
+    int64_t p = k * B;
+    block(p, (int)(n - p < B ? n - p : B), cols, sx, outs, sy, P);
   }
-  int started = 1;
-  for (int t = 1; t < threads; ++t, ++started)
-    if (pthread_create(&tid[t], 0, run_job, &jobs[t]) != 0) break;
-  /* a thread that could not start: its share runs here */
-  for (int t = started; t < threads; ++t) run_job(&jobs[t]);
-  run_job(&jobs[0]);
-  for (int t = 1; t < started; ++t) pthread_join(tid[t], 0);
 }
 """
 
@@ -381,6 +364,23 @@ def build(source: str) -> ctypes.CDLL:
         return lib
 
 
+# torch.compile cannot trace a ctypes call: inside compiled code the kernel runs as this custom op,
+# which finds its NativeSDF by handle (and outside it, directly: the dispatcher costs microseconds)
+_INSTANCES: "weakref.WeakValueDictionary[int, NativeSDF]" = weakref.WeakValueDictionary()
+_HANDLES = itertools.count()
+
+
+@torch.library.custom_op("torchcontact::native_sdf_columns", mutates_args=())
+def _columns_op(handle: int, cols: list[torch.Tensor]) -> list[torch.Tensor]:
+    return list(_INSTANCES[handle]._columns(tuple(cols)))
+
+
+@_columns_op.register_fake
+def _(handle, cols):
+    shape = torch.broadcast_shapes(*(c.shape for c in cols))
+    return [cols[0].new_empty(shape) for _ in range(len(cols) + 1)]
+
+
 class NativeSDF(SDF):
     """``sdf`` (a :class:`NeuralSDF` or :class:`GridSDF`) with its value-and-gradient query as generated C.
 
@@ -412,6 +412,8 @@ class NativeSDF(SDF):
         if self._params[torch.float32].numel() >= 2 ** 31:
             raise ValueError(f"NativeSDF: {self._params[torch.float32].numel()} parameters, more than its 32-bit offsets reach")
         self._libs: dict = {}
+        self._handle = next(_HANDLES)
+        _INSTANCES[self._handle] = self
         self._lib(torch.float32)  # build now: a missing compiler shows here, not in a planning loop
 
     def _lib(self, dtype):
@@ -434,9 +436,14 @@ class NativeSDF(SDF):
 
     def value_and_gradient_columns(self, cols):
         cols = tuple(cols)
-        ref = cols[0]
-        if not self._native_ok(ref) or any(c.requires_grad and torch.is_grad_enabled() for c in cols):
+        if not self._native_ok(cols[0]) or any(c.requires_grad and torch.is_grad_enabled() for c in cols):
             return self.sdf.value_and_gradient_columns(cols)
+        if torch.compiler.is_compiling():
+            return tuple(_columns_op(self._handle, [c.to(cols[0].dtype) for c in cols]))
+        return self._columns(cols)
+
+    def _columns(self, cols):
+        ref = cols[0]
         shape = ref.shape
         if any(c.shape != shape for c in cols):
             shape = torch.broadcast_shapes(*(c.shape for c in cols))
@@ -453,6 +460,9 @@ class NativeSDF(SDF):
         check_points("points", points, self.dim)
         if not self._native_ok(points):
             return self.sdf.distance_and_gradient(points)
+        if torch.compiler.is_compiling():
+            value, *grads = self.value_and_gradient_columns(points.unbind(-1))
+            return value, torch.stack(grads, dim=-1)
         # points read and the gradient written in place, (n, dim) row-major: no column copies
         pts = points.detach().reshape(-1, self.dim).contiguous()
         n = pts.shape[0]
