@@ -158,3 +158,13 @@ def test_native_sdf_runs_inside_torch_compile_as_one_op():
     p = torch.stack((x, y), -1)
     dp, gp = torch.compile(lambda q: nat.distance_and_gradient(q), fullgraph=True)(p)
     assert torch.allclose(dp, d) and torch.allclose(gp, torch.stack((gx, gy), -1))
+
+
+def test_torch_func_transforms_take_the_wrapped_path():
+    nat = NativeSDF(_model(2))
+    # (not the box's faces, where grid_sample's autograd takes a zero slope at the border)
+    p = _points(2, torch.float32, n=40)[:40]
+    d = torch.func.vmap(nat)(p[:, None]).squeeze(-1)
+    assert torch.allclose(d, nat(p), atol=1e-6)
+    g = torch.func.vmap(torch.func.grad(lambda q: nat(q)))(p)
+    assert torch.allclose(g, nat.distance_and_gradient(p)[1], atol=1e-4)

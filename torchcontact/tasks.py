@@ -6,6 +6,7 @@ re-centred at their centroid when loaded.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -17,6 +18,16 @@ from .config import from_dict, load_yaml
 from .dynamics import LimitSurface, PlanarPushing, Pusher
 from .sdf import SDF, Box2D, Circle, Ellipse, Polygon, Tee
 
+def _native(sdf: SDF) -> SDF:
+    """``sdf.native()``: the same function, 3-10x faster on a CPU (BENCHMARKS.md); CUDA tensors and
+    points that need a graph still take ``sdf``'s own path. Without a C compiler, ``sdf`` with a warning."""
+    try:
+        return sdf.native()
+    except RuntimeError as e:
+        warnings.warn(f"{e}; planning with the torch query instead", RuntimeWarning, stacklevel=3)
+        return sdf
+
+
 SHAPES = ("box", "circle", "ellipse", "polygon", "tee", "mesh")
 ROBOTS = ("pusher", "cube_pusher", "xarm6")
 
@@ -27,7 +38,9 @@ class ShapeSpec:
     ``radii`` (semi-axes); ``polygon``: ``vertices`` (counter-clockwise, m, may be non-convex);
     ``tee``: ``scale`` (m per Push-T pixel, default 0.001); ``mesh``: ``path`` to a mesh file whose
     footprint at the table is the outline, with ``sdf``: ``exact`` (the footprint polygon), ``grid``
-    (a cached grid of it) or ``neural`` (a trained ``checkpoint``, see ``torchcontact train-sdf``)."""
+    (a cached grid of it) or ``neural`` (a trained ``checkpoint``, see ``torchcontact train-sdf``); grid and
+    neural SDFs answer through their generated C kernel (:class:`~torchcontact.sdf.NativeSDF`) where a C
+    compiler is available."""
 
     shape: str
     size: Optional[list[float]] = None
@@ -104,14 +117,14 @@ class ShapeSpec:
             if kind == "grid":
                 from .sdf.mesh import GridSDF
 
-                return GridSDF(Polygon(self.polygon()), 256)
+                return _native(GridSDF(Polygon(self.polygon()), 256))
             from .sdf import Transformed
             from .sdf.neural import NeuralSDF
 
             model = NeuralSDF.load(self.checkpoint)
             if model.dim != 2:
                 raise ValueError(f"checkpoint {self.checkpoint} is a {model.dim}D SDF; planar pushing needs a 2D one")
-            return Transformed(model, [-c[0], -c[1], 0.0])
+            return Transformed(_native(model), [-c[0], -c[1], 0.0])
         raise ValueError(f"no SDF for shape {self.shape!r}")
 
     def exact_sdf(self) -> SDF:

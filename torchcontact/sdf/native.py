@@ -154,12 +154,14 @@ def _neural_kernel(m: NeuralSDF, vl: int) -> tuple[str, _Packer]:
     D = m.dim
     pk = _Packer()
     o_c = pk.add(m.centre)
-    o_inv = pk.add(1.0 / (m.scale.double() * m.axis_scale.double()))
+    # the box's half-sides as torch computes them, in the model's dtype, and a division as in
+    # forward(): on the box's faces the gradient jumps, and a different rounding would pick the other side
+    o_den = pk.add(m.scale * m.axis_scale)
     o_ax = pk.add(m.axis_scale)
     o_s = pk.add(m.scale)
     lines = [f"  real x[{D}][B], h[W0][B], jac[{D}][W0][B];"]
     for a in range(D):
-        lines.append(_simd(f"int q = b < nb ? b : nb - 1; x[{a}][b] = (X{a}[(p0 + q) * SX] - P[{o_c + a}]) * P[{o_inv + a}];"
+        lines.append(_simd(f"int q = b < nb ? b : nb - 1; x[{a}][b] = (X{a}[(p0 + q) * SX] - P[{o_c + a}]) / P[{o_den + a}];"
                            f" h[{a}][b] = clamp1(x[{a}][b]);"))
     k = D  # the next encoding row
     if m.encoding == "fourier":
@@ -424,8 +426,10 @@ class NativeSDF(SDF):
         return self._libs[dtype]
 
     def _native_ok(self, points) -> bool:
-        return (points.device.type == "cpu" and points.dtype in _REAL
-                and not (points.requires_grad and torch.is_grad_enabled()))
+        if points.device.type != "cpu" or points.dtype not in _REAL or (points.requires_grad and torch.is_grad_enabled()):
+            return False
+        # under torch.func (vmap, grad) the tensors are wrappers without a buffer of their own
+        return torch.compiler.is_compiling() or not torch._C._functorch.is_functorch_wrapped_tensor(points)
 
     def _query(self, n, cols, sx, value, grads, sy, dtype):
         """The kernel on raw buffers: coordinate ``a`` of point ``p`` at ``cols[a] + p * sx``."""
