@@ -41,17 +41,20 @@ CASES = [(2, "grid", "silu", 2, 16, ()), (3, "grid", "silu", 2, 16, ()), (3, "gr
 @pytest.mark.parametrize("dim, encoding, activation, layers, hidden, planes", CASES)
 def test_native_neural_sdf_matches_autograd(dim, encoding, activation, layers, hidden, planes):
     m = _model(dim, encoding, activation, layers, hidden, planes)
-    nat = NativeSDF(m)
     m64 = copy.deepcopy(m).double()
     p64 = _points(dim, torch.float64)
     d0, g0 = m64.autograd_distance_and_gradient(p64)
-    # float64: the same function to rounding
-    d1, g1 = nat.distance_and_gradient(p64)
+    # a float64 network: the same function to rounding
+    d1, g1 = NativeSDF(m64).distance_and_gradient(p64)
     assert d1.dtype == torch.float64 and torch.allclose(d1, d0, atol=1e-12) and torch.allclose(g1, g0, atol=1e-9)
-    # float32: float32 rounding of the same function
-    d2, g2 = nat.distance_and_gradient(p64.float())
-    assert d2.dtype == torch.float32
-    assert torch.allclose(d2.double(), d0, atol=1e-6) and torch.allclose(g2.double(), g0, atol=2e-4)
+    # a float32 network computes in float32 whatever the points' dtype, as its forward() does
+    nat = NativeSDF(m)
+    for p in (p64, p64.float()):
+        d2, g2 = nat.distance_and_gradient(p)
+        assert d2.dtype == p.dtype and g2.dtype == p.dtype
+        assert torch.allclose(d2.double(), d0, atol=1e-6) and torch.allclose(g2.double(), g0, atol=2e-4)
+    dw, gw = m.distance_and_gradient(p64)
+    assert torch.allclose(nat.distance_and_gradient(p64)[0], dw, atol=1e-6)
     assert int(((p64 - 0.01).abs() / (0.1 * m64.axis_scale) > 1).any(-1).sum()) > 50  # the outside branch is hit
 
 

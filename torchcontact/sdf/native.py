@@ -386,7 +386,8 @@ def _(handle, cols):
 class NativeSDF(SDF):
     """``sdf`` (a :class:`NeuralSDF` or :class:`GridSDF`) with its value-and-gradient query as generated C.
 
-    CPU only, float32 or float64 points (each its own build, on first use: about a second with gcc).
+    CPU only, float32 or float64 points (each its own build, on first use: about a second with gcc),
+    computed as the wrapped SDF computes them: a NeuralSDF in its weights' dtype, a GridSDF in the points'.
     Points that require grad (a caller differentiating through the gradient) and CUDA tensors take
     the wrapped SDF's own path. ``threads``: worker threads per query (default ``torch.get_num_threads()``;
     queries under 4,096 points run on the calling thread). The weights are copied at construction:
@@ -414,6 +415,7 @@ class NativeSDF(SDF):
         if self._params[torch.float32].numel() >= 2 ** 31:
             raise ValueError(f"NativeSDF: {self._params[torch.float32].numel()} parameters, more than its 32-bit offsets reach")
         self._libs: dict = {}
+        self._model_dtype = sdf.centre.dtype if isinstance(sdf, NeuralSDF) and sdf.centre.dtype in _REAL else None
         self._handle = next(_HANDLES)
         _INSTANCES[self._handle] = self
         self._lib(torch.float32)  # build now: a missing compiler shows here, not in a planning loop
@@ -446,19 +448,25 @@ class NativeSDF(SDF):
             return tuple(_columns_op(self._handle, [c.to(cols[0].dtype) for c in cols]))
         return self._columns(cols)
 
+    def _compute_dtype(self, dtype):
+        # a NeuralSDF computes in its weights' dtype whatever the points' (forward() casts them),
+        # and so does its kernel: CRISP's float64 merits then agree with its autograd Jacobians
+        return self._model_dtype or dtype
+
     def _columns(self, cols):
         ref = cols[0]
+        dt = self._compute_dtype(ref.dtype)
         shape = ref.shape
         if any(c.shape != shape for c in cols):
             shape = torch.broadcast_shapes(*(c.shape for c in cols))
         # (the per-call Python cost, a few microseconds a tensor op, matters at 1e4 points: copy
         # only columns that need it)
-        flat = [c if c.dtype == ref.dtype and c.shape == shape and c.is_contiguous()
-                else c.detach().to(ref.dtype).expand(shape).contiguous() for c in cols]
-        outs = [torch.empty(shape, dtype=ref.dtype) for _ in range(self.dim + 1)]
+        flat = [c if c.dtype == dt and c.shape == shape and c.is_contiguous()
+                else c.detach().to(dt).expand(shape).contiguous() for c in cols]
+        outs = [torch.empty(shape, dtype=dt) for _ in range(self.dim + 1)]
         self._query(outs[0].numel(), [c.data_ptr() for c in flat], 1,
-                    outs[0].data_ptr(), [o.data_ptr() for o in outs[1:]], 1, ref.dtype)
-        return tuple(outs)
+                    outs[0].data_ptr(), [o.data_ptr() for o in outs[1:]], 1, dt)
+        return tuple(o.to(ref.dtype) for o in outs)
 
     def distance_and_gradient(self, points):
         check_points("points", points, self.dim)
@@ -468,15 +476,16 @@ class NativeSDF(SDF):
             value, *grads = self.value_and_gradient_columns(points.unbind(-1))
             return value, torch.stack(grads, dim=-1)
         # points read and the gradient written in place, (n, dim) row-major: no column copies
-        pts = points.detach().reshape(-1, self.dim).contiguous()
+        dt = self._compute_dtype(points.dtype)
+        pts = points.detach().reshape(-1, self.dim).to(dt).contiguous()
         n = pts.shape[0]
-        value = torch.empty(n, dtype=pts.dtype)
-        grad = torch.empty(n, self.dim, dtype=pts.dtype)
+        value = torch.empty(n, dtype=dt)
+        grad = torch.empty(n, self.dim, dtype=dt)
         size = pts.element_size()
         p0, g0 = pts.data_ptr(), grad.data_ptr()
         self._query(n, [p0 + a * size for a in range(self.dim)], self.dim, value.data_ptr(),
-                    [g0 + a * size for a in range(self.dim)], self.dim, pts.dtype)
-        return value.reshape(points.shape[:-1]), grad.reshape(points.shape)
+                    [g0 + a * size for a in range(self.dim)], self.dim, dt)
+        return value.reshape(points.shape[:-1]).to(points.dtype), grad.reshape(points.shape).to(points.dtype)
 
     def distance_and_gradient_xy(self, x, y):
         if self.dim != 2:
