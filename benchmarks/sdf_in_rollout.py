@@ -60,7 +60,8 @@ def main(argv=None):
     for r in rows:
         print(f"{r['sdf']:<34} {r['ms']:>9.1f} ms")
     if a.json:
-        write_json(a.json, dict(task=a.task, rows=rows))
+        task_path = Path(a.task).resolve()
+        write_json(a.json, dict(task=str(task_path.relative_to(ROOT) if task_path.is_relative_to(ROOT) else task_path), rows=rows))
     return rows
 
 

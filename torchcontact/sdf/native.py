@@ -6,19 +6,19 @@ the system C compiler (cached under ``$TORCHCONTACT_CACHE`` or ``~/.cache/torchc
 it through ``ctypes``. The kernel evaluates 16 points at a time with every loop over those points
 innermost, so the compiler vectorises the whole network, and keeps a point's activations in
 registers and L1 instead of writing each layer out as ``torch.compile``'s matmuls do: on the 2-core
-CPU it is 2-4x the compiled query (BENCHMARKS.md). Sizes are compile-time constants and the weights
+CPU it is 2.3-3.9x the compiled query and 5-7x autograd (BENCHMARKS.md). Sizes are compile-time constants and the weights
 are read at run time, so one build serves every checkpoint of an architecture.
 """
 from __future__ import annotations
 
 import ctypes
 import hashlib
+import itertools
 import os
 import platform
 import shutil
 import subprocess
 import tempfile
-import itertools
 import threading
 import weakref
 from pathlib import Path
@@ -42,6 +42,7 @@ _LOCK = threading.Lock()
 # exp without libm, so that loops calling it vectorise without -ffast-math (which would also let
 # the compiler assume no NaN, and a NaN input must stay NaN): 2^n * p(r), |r| <= ln2 / 2, with a
 # degree-6 (float) or degree-11 (double) Taylor polynomial by Horner's rule, relative error about 1e-7 / 1e-15.
+# The argument is clamped to +-80: past it sigmoid and softplus are within 1e-34 of 0 (or of z) anyway.
 _PRELUDE = r"""
 #include <tgmath.h>
 #include <stdint.h>
