@@ -51,6 +51,8 @@ def main(argv=None):
     ap.add_argument("--solver-tol", type=float, default=None, help="GCSConfig.solver_tol (default: GCSConfig's)")
     ap.add_argument("--rounding-starts", type=int, default=None,
                     help="GCSConfig.rounding_starts: perturbed starts added to every rounding (default: GCSConfig's)")
+    ap.add_argument("--polish-starts", type=int, default=None,
+                    help="GCSConfig.polish_starts: perturbations of the best plan where its gap exceeds polish_gap")
     ap.add_argument("--mode-copies", type=int, default=1, help="GCSConfig.mode_copies: layers of the mode graph")
     ap.add_argument("--fallback-copies", type=int, default=None,
                     help="GCSConfig.fallback_copies: layers of the graph tried when no candidate rounds (0: none; "
@@ -70,7 +72,7 @@ def main(argv=None):
         # options left unset keep GCSConfig's defaults
         extra = {k: v for k, v in (("contact_knots", a.contact_knots), ("solver_tol", a.solver_tol),
                                    ("fallback_copies", a.fallback_copies),
-                                   ("rounding_starts", a.rounding_starts),
+                                   ("rounding_starts", a.rounding_starts), ("polish_starts", a.polish_starts),
                                    ("restriction_starts", a.restriction_starts)) if v is not None}
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
                                                        restriction=a.restriction, **extra))

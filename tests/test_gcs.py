@@ -475,6 +475,27 @@ def test_rounding_starts_join_the_batch_and_never_cost_more(box_plan):
         GCSConfig(rounding_starts=-1)
 
 
+def test_polishing_rounds_the_best_path_again_only_past_the_gap_and_never_costs_more(box_plan):
+    """``polish_starts`` perturbations of the best plan, on its path, only where the gap exceeds
+    ``polish_gap``; the plan kept is the cheaper one and still reaches the goal."""
+    p, plan = box_plan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        polished = box_planner(candidates=2, polish_starts=3, polish_gap=0.0).plan(*BOX_PLAN_PROBLEM)
+        skipped = box_planner(candidates=2, polish_starts=3, polish_gap=1e6).plan(*BOX_PLAN_PROBLEM)
+    assert polished.success and polished.modes == plan.modes
+    assert polished.relaxed_cost == pytest.approx(plan.relaxed_cost, rel=1e-9)
+    assert polished.rounded_cost <= plan.rounded_cost * (1 + 1e-9)
+    best = next(c for c in polished.candidates if c["path"] == polished.modes)
+    assert "polished" in best
+    np.testing.assert_allclose(polished.object_poses()[-1], [0.3, 0.1, 0.5], atol=1e-5)
+    assert not any("polished" in c for c in skipped.candidates)  # within polish_gap: nothing spent
+    assert skipped.rounded_cost == pytest.approx(plan.rounded_cost, rel=1e-12)
+    for bad in ({"polish_starts": -1}, {"polish_gap": -0.1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            GCSConfig(**bad)
+
+
 def test_fallback_graph_is_tried_once_when_no_candidate_rounds():
     """With CRISP starved (2 iterations) and rounding from the graph's values alone (the restriction's
     start of this small problem is nearly feasible and converges in 2) nothing rounds: the one-layer

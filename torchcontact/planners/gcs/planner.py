@@ -51,6 +51,11 @@ class GCSConfig:
     # relaxed starts converge, at scales spread from 1x to 3x the retries' (a converged start is only
     # a local optimum of the nonconvex problem; the cheapest one is kept)
     rounding_starts: int = 0
+    # when the best rounded plan costs more than (1 + polish_gap) times the relaxation's bound, its path
+    # is rounded once more from polish_starts seeded perturbations of that plan (basin hopping from the
+    # local optimum; the cheaper plan is kept): the extra solves go only to the pairs with large gaps
+    polish_starts: int = 0
+    polish_gap: float = 0.1
     # round each candidate from its convex restriction (the relaxation of that path alone, the paper's
     # step before the local solve) instead of from the whole graph's relaxed values, which mix the
     # paths wherever the flow splits; False: from the whole graph's values
@@ -95,7 +100,9 @@ class GCSConfig:
             raise ValueError(f"backend must be 'clarabel' or 'cvxpy', got {self.backend!r}")
         if self.candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
-        for k in ("rounding_retries", "rounding_starts"):
+        if self.polish_gap < 0:
+            raise ValueError(f"polish_gap must be >= 0, got {self.polish_gap!r}")
+        for k in ("rounding_retries", "rounding_starts", "polish_starts"):
             if int(getattr(self, k)) < 0:
                 raise ValueError(f"{k} must be >= 0, got {getattr(self, k)!r}")
         if not 0 <= self.rotation_min_norm < 1:
@@ -352,6 +359,15 @@ class GCSPlanner:
             results.append(r)
             if r["success"] and (best is None or r["cost"] < best["cost"]):
                 best = r
+        if best is not None and cfg.polish_starts > 0 and best["cost"] > (1 + cfg.polish_gap) * relaxed:
+            # (the perturbations keep the first knot; the seeds differ from the retries')
+            hops = self._perturbed((best["states"], best["controls"]), cfg.polish_starts, spread=2.0, seed_offset=2)
+            ms_best = [modes[n] for n in best["path"]]
+            r = self.round(ms_best, None, start, finger_start, goal, finger_goal, k, starts=hops)
+            best["polished"] = bool(r["success"] and r["cost"] < best["cost"])
+            if best["polished"]:
+                best.update({k_: r[k_] for k_ in ("cost", "states", "controls", "iterations", "max_violation")})
+            best["time"] += r.get("time", 0.0)
         t_round = time.perf_counter() - t1
         if best is None:
             return GCSPlan("rounding_failed", paths[0][1:-1] if paths else [], None, None, None, relaxed,
@@ -366,17 +382,18 @@ class GCSPlanner:
                        [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
                        [n for n, _ in steps], layers=int(cfg.mode_copies))
 
-    def round(self, ms, vals, start, finger_start, goal, finger_goal, k, extra=None) -> dict:
+    def round(self, ms, vals, start, finger_start, goal, finger_goal, k, extra=None, starts=None) -> dict:
         """CRISP on the fixed mode sequence ``ms`` from the relaxed values ``vals`` (see
         ``GCSConfig.rounding_retries`` for the starts) and, if given, ``extra = (ms2, vals2)``: the same
         path's modes and values from another relaxation (its restriction), in the same batch; the
-        cheapest converged start wins."""
+        cheapest converged start wins. ``starts``: ``[(states, controls), ...]`` to start from instead
+        (``vals`` and ``extra`` unused; no retries)."""
         cfg = self.cfg
         nlp = ModeSequenceNLP(self.geom, k, ms, finger_goal=finger_goal is not None)
         R0 = np.array([[math.cos(start[2]), -math.sin(start[2])], [math.sin(start[2]), math.cos(start[2])]])
         x0 = np.concatenate((start[:2], [math.cos(start[2]), math.sin(start[2])],
                              R0.T @ (finger_start - start[:2])))
-        if any(v is None for v in vals):
+        if starts is None and any(v is None for v in vals):
             return dict(success=False, status="no relaxed values on the path", cost=float("nan"), iterations=0)
         goal_vec = [goal[0], goal[1], math.cos(goal[2]), math.sin(goal[2])]
         if finger_goal is not None:
@@ -393,6 +410,13 @@ class GCSPlanner:
             costs = [nlp.cost(res.states[b].numpy()) if res.status[b] == "converged" else math.inf for b in range(S)]
             return res, costs
 
+        if starts is not None:
+            res, costs = solve(starts)
+            b = int(np.argmin(costs))
+            ok = res.status[b] == "converged"
+            return dict(success=ok, status=res.status[b], cost=costs[b] if ok else float("nan"),
+                        iterations=res.iterations[b], max_violation=res.max_violation[b], time=max(res.time),
+                        states=res.states[b].numpy(), controls=res.controls[b].numpy())
         guesses, n_extra = self._guesses(ms, vals, x0), 0
         if extra is not None and not any(v is None for v in extra[1]):
             first = self._guesses(*extra, x0)
