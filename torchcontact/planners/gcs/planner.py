@@ -53,8 +53,10 @@ class GCSConfig:
     rounding_starts: int = 0
     # when the best rounded plan costs more than (1 + polish_gap) times the relaxation's bound, its path
     # is rounded once more from polish_starts seeded perturbations of that plan (basin hopping from the
-    # local optimum; the cheaper plan is kept): the extra solves go only to the pairs with large gaps
-    polish_starts: int = 0
+    # local optimum; the cheaper plan is kept): the extra solves go only to the pairs with large gaps.
+    # On 100 pairs: the box's mean gap 10.9 -> 10.5 %, the Tee's 94.0 -> 92.8 %, 18 and 32 plans cheaper,
+    # none dearer, for 1.4 and 6.3 s more rounding on average (BENCHMARKS.md); 0: off
+    polish_starts: int = 12
     polish_gap: float = 0.1
     # round each candidate from its convex restriction (the relaxation of that path alone, the paper's
     # step before the local solve) instead of from the whole graph's relaxed values, which mix the
