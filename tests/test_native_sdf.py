@@ -171,3 +171,24 @@ def test_torch_func_transforms_take_the_wrapped_path():
     assert torch.allclose(d, nat(p), atol=1e-6)
     g = torch.func.vmap(torch.func.grad(lambda q: nat(q)))(p)
     assert torch.allclose(g, nat.distance_and_gradient(p)[1], atol=1e-4)
+
+
+def test_a_read_only_cache_and_a_compiler_without_openmp_still_build(tmp_path, monkeypatch):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")  # the cache folder would sit under a file: it cannot be made (root ignores chmod)
+    monkeypatch.setenv("TORCHCONTACT_CACHE", str(blocker / "cache"))
+    monkeypatch.setattr(native, "_LIBS", {})
+    monkeypatch.setattr(native, "_fallback_dir", lambda: tmp_path / "fallback")
+    # a compiler wrapper that refuses -fopenmp, as Apple's clang does
+    cc = shutil.which("cc") or shutil.which("gcc")
+    wrapper = tmp_path / "cc-no-openmp"
+    wrapper.write_text(f'#!/bin/sh\nfor a in "$@"; do [ "$a" = -fopenmp ] && exit 1; done\nexec {cc} "$@"\n')
+    wrapper.chmod(0o755)
+    monkeypatch.setenv("CC", str(wrapper))
+    m = _model(2, hidden=13)
+    nat = NativeSDF(m)
+    p = _points(2, torch.float32, n=5000)[:5000]  # (not the box's faces: grid_sample's border slope)
+    d, g = nat.distance_and_gradient(p)  # past PARALLEL_MIN, on one thread without OpenMP
+    d0, g0 = m.distance_and_gradient(p)
+    assert torch.allclose(d, d0, atol=1e-6) and torch.allclose(g, g0, atol=2e-4)
+    assert [f.suffix for f in (tmp_path / "fallback").iterdir()] == [".so"]

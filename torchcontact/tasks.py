@@ -23,8 +23,8 @@ def _native(sdf: SDF) -> SDF:
     points that need a graph still take ``sdf``'s own path. Without a C compiler, ``sdf`` with a warning."""
     try:
         return sdf.native()
-    except RuntimeError as e:
-        warnings.warn(f"{e}; planning with the torch query instead", RuntimeWarning, stacklevel=3)
+    except (RuntimeError, OSError) as e:  # no compiler, or nowhere to put its output
+        warnings.warn(f"NativeSDF unavailable ({e}); planning with the torch query instead", RuntimeWarning, stacklevel=3)
         return sdf
 
 

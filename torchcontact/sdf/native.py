@@ -333,32 +333,59 @@ def _machine_key() -> str:
     return cpu
 
 
+def _fallback_dir() -> Path:
+    """Where builds go when the cache folder cannot be written (a read-only home)."""
+    return Path(tempfile.gettempdir()) / f"torchcontact-{os.getuid() if hasattr(os, 'getuid') else 'user'}" / "native"
+
+
+def _writable_cache() -> Path:
+    for d in (_cache_dir(), _fallback_dir()):
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            if os.access(d, os.W_OK):
+                return d
+        except OSError:
+            pass
+    raise OSError(f"NativeSDF: neither {_cache_dir()} nor {_fallback_dir()} can be written (set TORCHCONTACT_CACHE)")
+
+
 def build(source: str) -> ctypes.CDLL:
-    """Compile ``source`` to a shared library (cached by its hash, the compiler, flags and CPU) and load it."""
+    """Compile ``source`` to a shared library (cached by its hash, the compiler, flags and CPU) and load it.
+
+    ``FLAGS`` first; a compiler that refuses ``-march=native`` or ``-fopenmp`` (Apple's clang refuses the
+    latter) gets the flags without them: slower code (one thread, no AVX), the same function."""
     cc = os.environ.get("CC", "cc")
     key = hashlib.sha256("\n".join((source, cc, " ".join(FLAGS), _machine_key())).encode()).hexdigest()[:24]
     with _LOCK:
         if key in _LIBS:
             return _LIBS[key]
-        out = _cache_dir() / f"sdf_{key}.so"
-        if not out.is_file():
+        name = f"sdf_{key}.so"
+        out = next((d / name for d in (_cache_dir(), _fallback_dir()) if (d / name).is_file()), None)
+        if out is None:
             if shutil.which(cc) is None:
                 raise RuntimeError(f"NativeSDF needs a C compiler: CC={cc!r} was not found on PATH "
                                    f"(install gcc or clang, or set CC; sdf.compiled() needs one too)")
-            out.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp_c = tempfile.mkstemp(dir=out.parent, suffix=".c")
-            with os.fdopen(fd, "w") as fh:
-                fh.write(source)
-            tmp_so = tmp_c[:-2] + ".so.tmp"
-            try:
-                res = subprocess.run([cc, *FLAGS, tmp_c, "-o", tmp_so, "-lm"], capture_output=True, text=True)
-                if res.returncode != 0:
-                    raise RuntimeError(f"NativeSDF: {cc} failed (exit {res.returncode}):\n{res.stderr[-4000:]}")
-                os.replace(tmp_so, out)  # atomic: a concurrent build of the same key writes the same file
-            finally:
-                for t in (tmp_c, tmp_so):
-                    if os.path.exists(t):
-                        os.remove(t)
+            folder = _writable_cache()
+            out = folder / name
+            if not out.is_file():
+                fd, tmp_c = tempfile.mkstemp(dir=folder, suffix=".c")
+                with os.fdopen(fd, "w") as fh:
+                    fh.write(source)
+                tmp_so = tmp_c[:-2] + ".so.tmp"
+                try:
+                    tries = [FLAGS, tuple(f for f in FLAGS if f != "-march=native"),
+                             tuple(f for f in FLAGS if f not in ("-march=native", "-fopenmp"))]
+                    for flags in tries:
+                        res = subprocess.run([cc, *flags, tmp_c, "-o", tmp_so, "-lm"], capture_output=True, text=True)
+                        if res.returncode == 0:
+                            break
+                    else:
+                        raise RuntimeError(f"NativeSDF: {cc} failed (exit {res.returncode}):\n{res.stderr[-4000:]}")
+                    os.replace(tmp_so, out)  # atomic: a concurrent build of the same key writes the same file
+                finally:
+                    for t in (tmp_c, tmp_so):
+                        if os.path.exists(t):
+                            os.remove(t)
         lib = ctypes.CDLL(str(out))
         lib.query.restype = None
         lib.query.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
