@@ -152,6 +152,9 @@ class _Packer:
 
 
 def _neural_kernel(m: NeuralSDF, vl: int) -> tuple[str, _Packer]:
+    """C for one 16-point block of ``m``'s value and input gradient (the closed form of
+    :meth:`NeuralSDF.value_and_gradient_columns`), and the packed parameters it reads. ``vl``: lanes
+    per 32-byte vector (8 float, 4 double)."""
     D = m.dim
     pk = _Packer()
     o_c = pk.add(m.centre)
@@ -254,7 +257,7 @@ def _neural_kernel(m: NeuralSDF, vl: int) -> tuple[str, _Packer]:
     lines.append(f"  real {', '.join(f'gx{a}[B]' for a in range(D))};\n"
                  + _simd(" ".join(f"gx{a}[b] = 0;" for a in range(D))))
     if nh:
-        lines.append(f"  real gh[W0][B];")
+        lines.append("  real gh[W0][B];")
         lines.append(_matvec("gh", "g1", W0, lins[0].out_features,
                              lambda i, j, o=o_ws[0]: f"P[{o + i} + {W0} * {j}]", None, vl))
     for i in range(W0):
@@ -279,6 +282,8 @@ def _neural_kernel(m: NeuralSDF, vl: int) -> tuple[str, _Packer]:
 
 
 def _grid_kernel(g: GridSDF, vl: int) -> tuple[str, _Packer]:
+    """C for one 16-point block of ``g``'s interpolant and its exact gradient (as ``GridSDF._eval``),
+    and the packed parameters; ``vl`` unused (no matrix products)."""
     D = g.dim
     pk = _Packer()
     o_coef = pk.add(g.coef)  # cell-major: a point reads its cell's 2^D coefficients in one row
