@@ -12,6 +12,7 @@ are read at run time, so one build serves every checkpoint of an architecture.
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import itertools
 import os
@@ -327,6 +328,7 @@ def _cache_dir() -> Path:
     return Path(root) / "native"
 
 
+@functools.cache
 def _machine_key() -> str:
     """-march=native code runs only on the CPU it was built for: the key names it."""
     cpu = platform.processor() or platform.machine()
@@ -354,6 +356,28 @@ def _writable_cache() -> Path:
     raise OSError(f"NativeSDF: neither {_cache_dir()} nor {_fallback_dir()} can be written (set TORCHCONTACT_CACHE)")
 
 
+def _compile(cc: str, source: str, out: Path) -> None:
+    """``source`` compiled to ``out`` through a temporary file beside it, then renamed (atomic: a
+    concurrent build of the same key writes the same file)."""
+    fd, tmp_c = tempfile.mkstemp(dir=out.parent, suffix=".c")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(source)
+    tmp_so = tmp_c[:-2] + ".so.tmp"
+    try:
+        for flags in (FLAGS, tuple(f for f in FLAGS if f != "-march=native"),
+                      tuple(f for f in FLAGS if f not in ("-march=native", "-fopenmp"))):
+            res = subprocess.run([cc, *flags, tmp_c, "-o", tmp_so, "-lm"], capture_output=True, text=True)
+            if res.returncode == 0:
+                break
+        else:
+            raise RuntimeError(f"NativeSDF: {cc} failed (exit {res.returncode}):\n{res.stderr[-4000:]}")
+        os.replace(tmp_so, out)
+    finally:
+        for t in (tmp_c, tmp_so):
+            if os.path.exists(t):
+                os.remove(t)
+
+
 def build(source: str) -> ctypes.CDLL:
     """Compile ``source`` to a shared library (cached by its hash, the compiler, flags and CPU) and load it.
 
@@ -370,27 +394,8 @@ def build(source: str) -> ctypes.CDLL:
             if shutil.which(cc) is None:
                 raise RuntimeError(f"NativeSDF needs a C compiler: CC={cc!r} was not found on PATH "
                                    f"(install gcc or clang, or set CC; sdf.compiled() needs one too)")
-            folder = _writable_cache()
-            out = folder / name
-            if not out.is_file():
-                fd, tmp_c = tempfile.mkstemp(dir=folder, suffix=".c")
-                with os.fdopen(fd, "w") as fh:
-                    fh.write(source)
-                tmp_so = tmp_c[:-2] + ".so.tmp"
-                try:
-                    tries = [FLAGS, tuple(f for f in FLAGS if f != "-march=native"),
-                             tuple(f for f in FLAGS if f not in ("-march=native", "-fopenmp"))]
-                    for flags in tries:
-                        res = subprocess.run([cc, *flags, tmp_c, "-o", tmp_so, "-lm"], capture_output=True, text=True)
-                        if res.returncode == 0:
-                            break
-                    else:
-                        raise RuntimeError(f"NativeSDF: {cc} failed (exit {res.returncode}):\n{res.stderr[-4000:]}")
-                    os.replace(tmp_so, out)  # atomic: a concurrent build of the same key writes the same file
-                finally:
-                    for t in (tmp_c, tmp_so):
-                        if os.path.exists(t):
-                            os.remove(t)
+            out = _writable_cache() / name
+            _compile(cc, source, out)
         lib = ctypes.CDLL(str(out))
         lib.query.restype = None
         lib.query.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
@@ -442,11 +447,10 @@ class NativeSDF(SDF):
         self.dim = sdf.dim
         self.convex = sdf.convex
         self.threads = None if threads is None else int(threads)
-        sources = {dt: self._kernel(sdf, 32 // torch.empty((), dtype=dt).element_size()) for dt in _REAL}
-        self._source = {dt: src for dt, (src, _) in sources.items()}
-        self._params = {dt: packer.tensor(dt) for dt, (_, packer) in sources.items()}
-        if self._params[torch.float32].numel() >= 2 ** 31:
-            raise ValueError(f"NativeSDF: {self._params[torch.float32].numel()} parameters, more than its 32-bit offsets reach")
+        packer = self._kernel(sdf, 8)[1]  # the same parameters for either dtype's kernel
+        if packer.size >= 2 ** 31:
+            raise ValueError(f"NativeSDF: {packer.size} parameters, more than its 32-bit offsets reach")
+        self._params = {dt: packer.tensor(dt) for dt in _REAL}
         self._libs: dict = {}
         self._model_dtype = sdf.centre.dtype if isinstance(sdf, NeuralSDF) and sdf.centre.dtype in _REAL else None
         self._handle = next(_HANDLES)
@@ -457,7 +461,8 @@ class NativeSDF(SDF):
         if dtype not in self._libs:
             real = _REAL[dtype]
             defs = f"#define REAL {real}\n#define IS_DOUBLE {int(real == 'double')}\n#define TAYLOR {_horner(11 if real == 'double' else 6)}\n"
-            self._libs[dtype] = build(defs + _PRELUDE + self._source[dtype] + _DRIVER)
+            source = self._kernel(self.sdf, 32 // torch.empty((), dtype=dtype).element_size())[0]
+            self._libs[dtype] = build(defs + _PRELUDE + source + _DRIVER)
         return self._libs[dtype]
 
     def _native_ok(self, points) -> bool:

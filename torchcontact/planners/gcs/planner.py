@@ -369,7 +369,7 @@ class GCSPlanner:
             best["polished"] = bool(r["success"] and r["cost"] < best["cost"])
             if best["polished"]:
                 best.update({k_: r[k_] for k_ in ("cost", "states", "controls", "iterations", "max_violation")})
-            best["time"] += r.get("time", 0.0)
+            best["time"] += r["time"]
         t_round = time.perf_counter() - t1
         if best is None:
             return GCSPlan("rounding_failed", paths[0][1:-1] if paths else [], None, None, None, relaxed,
@@ -413,21 +413,17 @@ class GCSPlanner:
             return res, costs
 
         if starts is not None:
-            res, costs = solve(starts)
-            b = int(np.argmin(costs))
-            ok = res.status[b] == "converged"
-            return dict(success=ok, status=res.status[b], cost=costs[b] if ok else float("nan"),
-                        iterations=res.iterations[b], max_violation=res.max_violation[b], time=max(res.time),
-                        states=res.states[b].numpy(), controls=res.controls[b].numpy())
-        guesses, n_extra = self._guesses(ms, vals, x0), 0
-        if extra is not None and not any(v is None for v in extra[1]):
-            first = self._guesses(*extra, x0)
-            guesses, n_extra = first + guesses, len(first)  # the last stays the graph's (perturbed below)
-        if cfg.rounding_starts > 0:
-            guesses += self._perturbed(guesses[-1], cfg.rounding_starts, spread=3.0, seed_offset=1)
+            guesses, n_extra = list(starts), 0
+        else:
+            guesses, n_extra = self._guesses(ms, vals, x0), 0
+            if extra is not None and not any(v is None for v in extra[1]):
+                first = self._guesses(*extra, x0)
+                guesses, n_extra = first + guesses, len(first)  # the last stays the graph's (perturbed below)
+            if cfg.rounding_starts > 0:
+                guesses += self._perturbed(guesses[-1], cfg.rounding_starts, spread=3.0, seed_offset=1)
         res, costs = solve(guesses)
         t, retried = max(res.time), False
-        if not any(math.isfinite(c) for c in costs) and cfg.rounding_retries > 0:
+        if starts is None and not any(math.isfinite(c) for c in costs) and cfg.rounding_retries > 0:
             res, costs = solve(self._perturbed(guesses[-1], cfg.rounding_retries))
             t, retried = t + max(res.time), True
         b = int(np.argmin(costs))
