@@ -72,6 +72,12 @@ class CRISPPlanConfig:
     # plans straight through them and J_CRISP pulls the object into them. None: obstacles left to J_SDF
     obstacle_margin: float | None = 0.01
     contact_margin: float | None = None  # m, inset of face contacts from corners; None: the pusher's radius
+    # The plan's terminal cost as the cost of a goal error equal to the task's tolerance:
+    # w |x_N - x*|^2 becomes goal_weight (|p_N - p*| / tol_position)^2 + goal_weight (dtheta / tol_orientation)^2.
+    # None keeps CRISP's absolute 100 per m^2 and rad^2, made for a 1 m box 3 m from its goal: on a
+    # 6-10 cm object 2-5 cm from its goal its pull is below the force term's and the l1 merit's
+    # round-off, and plans stop 0.5-4 cm short (BENCHMARKS.md).
+    goal_weight: float | None = None
     crisp: dict = field(default_factory=dict)
 
 
@@ -101,6 +107,11 @@ def object_nlp(task, cfg: CRISPPlanConfig):
     max_force = cfg.object_speed * task.robot.max_speed * ls.f_max  # v = F / (mu m g)
     kw = dict(max_force=max_force, rotation="limit_surface")
     margin = task.robot.radius if cfg.contact_margin is None else float(cfg.contact_margin)
+    if cfg.goal_weight is not None:
+        if not cfg.goal_weight > 0:
+            raise ValueError(f"crisp.goal_weight must be > 0 or null, got {cfg.goal_weight!r}")
+        kw["w_goal"] = cfg.goal_weight / task.tolerance.position ** 2
+        kw["w_goal_theta"] = cfg.goal_weight / task.tolerance.orientation ** 2
     if task.tolerance.orientation >= math.pi:  # orientation is not part of the goal (a disk, say)
         kw["w_goal_theta"] = 0.0
     poly = o.polygon()
