@@ -322,6 +322,33 @@ def test_a_near_goal_is_planned_from_a_push_not_from_zero():
     assert (res.states[:, -1, :2].abs().max(-1).values < 1e-6).all()  # the all-zero start does not move
 
 
+def test_goal_weight_scales_the_plan_cost_by_the_tolerance_and_brings_small_pushes_home():
+    # CRISP's absolute 100 per m^2 barely pulls a 6 cm cube 2 cm: the plan stops short; the same
+    # weight per tolerance squared reaches the goal
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, object_nlp
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/xarm6_push_cube.yaml")
+    tol = task.tolerance
+    nlp = object_nlp(task, CRISPPlanConfig(goal_weight=4.0))
+    assert nlp.w_goal == pytest.approx(4.0 / tol.position ** 2)
+    assert nlp.w_theta == pytest.approx(4.0 / tol.orientation ** 2)
+    assert object_nlp(task, CRISPPlanConfig()).w_goal == 100.0
+    with pytest.raises(ValueError, match="goal_weight"):
+        object_nlp(task, CRISPPlanConfig(goal_weight=0.0))
+    goal = torch.tensor([[0.02 * math.cos(0.5), 0.02 * math.sin(0.5), 0.0]], dtype=D64)
+    ends = {}
+    for gw in (None, 4.0):
+        nlp = object_nlp(task, CRISPPlanConfig(goal_weight=gw))
+        res = CRISP(nlp, 30).solve(torch.zeros(1, 3, dtype=D64), {"goal": goal}, z0=nlp.initial_guess(goal, 30))
+        ends[gw] = float((res.states[0, -1, :2] - goal[0, :2]).norm())
+        # both end penalty-maxed: the cube's rotation rate, tau / (mu m g (c r)^2), makes the heading's
+        # defect 1e4 times more sensitive to the contact than on CRISP's 1 m box
+        assert res.max_violation[0] < 1e-3
+    assert ends[4.0] < 0.1 * tol.position
+    assert ends[4.0] < ends[None]
+
+
 def test_approach_term_guides_the_pusher_until_it_engages():
     """'until_engaged': the approach term stays on for a problem whose pusher has not reached the
     plan's contact, and is off for one that has (both under their plan)."""
