@@ -130,27 +130,54 @@ def test_box_plan_reaches_the_goal_with_a_valid_gap(box_plan):
     assert pose.shape == (7, 3) and finger.shape == (7, 2)
 
 
-def test_direct_clarabel_assembly_matches_cvxpy():
+@pytest.mark.parametrize("subtour_cuts", [False, True])
+def test_direct_clarabel_assembly_matches_cvxpy(subtour_cuts):
     """The same relaxation through cvxpy and through the direct Clarabel assembly (a triangle, two
-    knots per contact mode: small enough for cvxpy's compilation)."""
+    knots per contact mode: small enough for cvxpy's compilation), with and without the subtour cuts
+    (the triangle's three non-collision modes form a three-cycle)."""
     tri = 0.2 * np.array([[math.cos(a), math.sin(a)] for a in (-math.pi / 2, math.pi / 6, 5 * math.pi / 6)])
-    p = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(contact_knots=2))
+    p = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(contact_knots=3))
     vals = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for backend in ("clarabel", "cvxpy"):
             G, src, tgt, *_ = p.build(np.zeros(3), np.array([0.0, -0.25]), np.array([0.0, 0.1, 0.1]))
-            kw = dict(tol_gap_abs=1e-6, tol_gap_rel=1e-6, tol_feas=1e-6)
+            kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7)
             if backend == "cvxpy":
                 kw["solver"] = "CLARABEL"
-            info = shortest_path_relaxation(G, src, tgt, backend=backend, **kw)
-            assert info["status"] == "optimal"
+            info = shortest_path_relaxation(G, src, tgt, backend=backend, subtour_cuts=subtour_cuts, **kw)
+            assert info["status"] in ("optimal", "optimal_inaccurate")
             vals[backend] = (info["value"], {e.name: e.binary_variable.value for e in G.edges})
-    # the two solves stop at slightly different points of a degenerate optimum: 2e-4 apart at these
-    # tolerances (without the two-cycle cuts they agree to 1e-5); the cuts raise the bound 5x here
-    assert vals["clarabel"][0] == pytest.approx(vals["cvxpy"][0], rel=2e-3)
+    # the two solves stop at slightly different points of a degenerate optimum: 1e-3 to 3.4e-3 apart at
+    # this tolerance (cvxpy's reports optimal_inaccurate without the subtour cuts)
+    assert vals["clarabel"][0] == pytest.approx(vals["cvxpy"][0], rel=5e-3)
     for name, y in vals["cvxpy"][1].items():
-        assert vals["clarabel"][1][name] == pytest.approx(y, abs=1e-3)
+        assert vals["clarabel"][1][name] == pytest.approx(y, abs=2e-2)
+
+
+def test_pinned_start_pose_exposes_a_relaxation_feasible_only_by_mixing():
+    """One interval per push: every path's convex restriction is infeasible, so no plan exists. The
+    graph's relaxation without the pinned start pose was still feasible (flow splitting in a
+    non-collision mode hands its branches different poses that average to the start); with it the
+    relaxation is infeasible too, and plan() says so instead of rounding."""
+    tri = 0.2 * np.array([[math.cos(a), math.sin(a)] for a in (-math.pi / 2, math.pi / 6, 5 * math.pi / 6)])
+    problem = (np.zeros(3), np.array([0.0, -0.25]), np.array([0.0, 0.1, 0.1]))
+    kw = dict(tol_gap_abs=1e-6, tol_gap_rel=1e-6, tol_feas=1e-6)
+    status = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for pin in (False, True):
+            p = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(contact_knots=2, pin_start_pose=pin))
+            G, src, tgt, *_ = p.build(*problem)
+            status[pin] = shortest_path_relaxation(G, src, tgt, **kw)["status"]
+        for path in (["free_0", "contact_0"], ["free_0", "free_1", "contact_1"], ["free_0", "free_2", "contact_2"]):
+            G, src, tgt, *_ = p.build(*problem, path=path)
+            assert shortest_path_relaxation(G, src, tgt, **kw)["status"] == "PrimalInfeasible"
+        once = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(contact_knots=2, fallback_copies=0)).plan(*problem)
+        twice = p.plan(*problem)  # then two pushes are tried (GCSConfig.fallback_copies)
+    assert status == {False: "optimal", True: "PrimalInfeasible"}
+    assert not once.success and once.status == "relaxation status PrimalInfeasible" and once.layers == 1
+    assert twice.layers == 2 and twice.relaxation_time > once.relaxation_time * 0.5
 
 
 def test_pruned_graph_and_implied_copies_keep_the_bound(monkeypatch):
@@ -159,7 +186,9 @@ def test_pruned_graph_and_implied_copies_keep_the_bound(monkeypatch):
     a smaller conic problem."""
     from torchcontact.planners.gcs import relaxation
 
-    p = box_planner(contact_knots=3)
+    # the published graph's contact_i -> free_i reaches a first-layer non-collision mode after a push,
+    # where the start pose no longer holds: both graphs leave the pose to the edges here
+    p = box_planner(contact_knots=3, pin_start_pose=False)
     args = (np.zeros(3), np.array([-0.2, 0.0]), np.array([0.2, 0.1, 0.6]))
     kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7)
     sizes = {}
@@ -503,7 +532,10 @@ def test_fallback_graph_is_tried_once_when_no_candidate_rounds():
     summed); fallback_copies=0 stops after the first graph."""
     tri = 0.2 * np.array([[math.cos(a), math.sin(a)] for a in (-math.pi / 2, math.pi / 6, 5 * math.pi / 6)])
     args = (np.zeros(3), np.array([0.0, -0.25]), np.array([0.0, 0.1, 0.1]))
-    base = dict(contact_knots=2, candidates=1, rounding_retries=0, restriction_starts=False, crisp={"max_iterations": 2})
+    # (one interval per push and the start pose left to the edges: the relaxation is feasible only by
+    # mixing, and rounds nowhere; test_pinned_start_pose_exposes_a_relaxation_feasible_only_by_mixing pins it)
+    base = dict(contact_knots=2, candidates=1, rounding_retries=0, restriction_starts=False, crisp={"max_iterations": 2},
+                pin_start_pose=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         once = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(fallback_copies=0, **base)).plan(*args)
@@ -543,3 +575,74 @@ def test_restriction_starts_round_from_both_relaxations():
     for c_both, c_graph in zip(plans["both"].candidates, plans["graph"].candidates):
         if c_both["from_restriction"]:  # then the restriction's start was the cheaper one
             assert not c_graph["success"] or c_both["cost"] <= c_graph["cost"] * (1 + 1e-6) + 1e-9
+
+
+def _tee_planner(**cfg):
+    v = np.asarray(tee_vertices())
+    f_max = 0.5 * 0.5 * 9.81
+    return GCSPlanner(v, 0.5, f_max, f_max * float(np.linalg.norm(v, axis=1).max()) * 0.4, 0.01, 0.3, GCSConfig(**cfg))
+
+
+# a Tee pair of benchmarks/gcs_planar_pushing.py (pair 25 of seed 0) whose relaxation circulates flow
+# round the non-collision modes' three-cycles without the subtour cuts
+TEE_PAIR = (np.array([0.1874, 0.1007, 1.4401]), np.array([0.1910, 0.3007]), np.array([0.2554, 0.1489, 1.1332]))
+
+
+def test_subtour_cuts_hold_on_paths_and_tighten_the_tee_bound():
+    from torchcontact.planners.gcs.relaxation import _subtour_sets
+
+    p = _tee_planner(contact_knots=4)
+    kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7)
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for cuts in (False, True):
+            G, src, tgt, modes, *_ = p.build(*TEE_PAIR)
+            conic = G.to_conic()
+            sets = _subtour_sets(conic.vertices, conic.edges, (conic.get_vertex("source"), conic.get_vertex("target")))
+            info = shortest_path_relaxation(G, src, tgt, subtour_cuts=cuts, **kw)
+            assert info["status"] in ("optimal", "optimal_inaccurate")
+            y = {e.name: e.binary_variable.value for e in G.edges}
+            yv = {v.name: v.binary_variable.value for v in G.vertices}
+            out[cuts] = (info["value"], y, yv)
+    names = [v.name for v in conic.vertices]
+    # the sets lie in the non-collision modes (the only cycles), all subsets of 3 or more with enough edges
+    assert sets and all(names[i].startswith("free") for S, _ in sets for i in S)
+    assert len({len(S) for S, _ in sets}) == len(modes) // 2 - 2  # sizes 3..8 of the Tee's 8 free modes
+    inner_flow = lambda S, ys: sum(ys[e] for e in ys if e[0] in S and e[1] in S)  # noqa: E731
+    worst = {}
+    for cuts, (_, y, yv) in out.items():
+        worst[cuts] = max(inner_flow({names[i] for i in S}, y) - (sum(yv[names[i]] for i in S) - max(yv[names[i]] for i in S))
+                          for S, _ in sets)
+    assert worst[False] > 0.1      # circulating flow breaks a cut without them
+    assert worst[True] < 1e-5      # and every cut holds with them
+    assert out[True][0] > 1.1 * out[False][0]  # a tighter lower bound ...
+    # ... and still a bound: a simple path's convex restriction meets every cut, so no path's restriction
+    # may lie below the graph's value (the path with the most flow, and one through several free modes)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for path in (max(("free_3", "free_4", "contact_4"), ("free_3", "free_1", "free_2", "contact_2"),
+                         key=lambda q: out[True][1].get((q[-2], q[-1]), 0.0)),
+                     ("free_3", "free_2", "free_1", "free_0", "free_7", "contact_7")):
+            G, src, tgt, *_ = p.build(*TEE_PAIR, path=path)
+            r = shortest_path_relaxation(G, src, tgt, **kw)
+            assert r["value"] >= out[True][0] * (1 - 2e-3), path
+
+
+def test_first_layer_non_collision_modes_hold_the_start_pose():
+    p = box_planner(mode_copies=2, contact_knots=3)
+    start = np.array([0.05, -0.02, 0.3])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        G, src, tgt, modes, *_ = p.build(start, np.array([-0.2, 0.0]), np.array([0.2, 0.1, 0.6]))
+        info = shortest_path_relaxation(G, src, tgt, tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7)
+    assert info["status"] in ("optimal", "optimal_inaccurate")
+    pose0 = [0.05, -0.02, math.cos(0.3), math.sin(0.3)]
+    visited = False
+    for i in range(4):
+        np.testing.assert_allclose(modes[f"free_{i}#0"].fixed_pose, pose0)
+        assert modes[f"free_{i}#1"].fixed_pose is None  # after a push the pose is the push's end
+        if G.get_vertex(f"free_{i}#0").binary_variable.value > 1e-3:
+            np.testing.assert_allclose(modes[f"free_{i}#0"].pose.value, pose0, atol=1e-5)
+            visited = True
+    assert visited

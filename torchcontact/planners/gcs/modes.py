@@ -291,12 +291,15 @@ class FreeMode:
     kind = "free"
 
     def __init__(self, geom: PolygonGeometry, face: int, k: ModeConstants, knots: int = 2, duration: float = 1.0,
-                 name: str | None = None):
+                 name: str | None = None, pose=None):
+        """``pose``: the object's resting pose ``(p_x, p_y, c, s)`` where it is known (before the first
+        push it is the start's): the set then holds it fixed instead of leaving it to the edges."""
         if knots < 2:
             raise ValueError(f"knots must be >= 2, got {knots}")
         self.geom, self.face, self.k, self.knots, self.duration = geom, face, k, knots, duration
         self.h = duration / (knots - 1)
         self.name = name or f"free_{face}"
+        self.fixed_pose = None if pose is None else np.asarray(pose, dtype=np.float64).reshape(4)
 
     def add_to(self, vertex):
         import cvxpy as cp
@@ -310,6 +313,8 @@ class FreeMode:
                 cp.abs(f) <= k.finger_bound]
         A, b = g.region(i, k.finger_radius)
         cons += [f @ A.T >= b[None, :]]
+        if self.fixed_pose is not None:
+            cons.append(pose == self.fixed_pose)
         vertex.add_constraints(cons)
         vertex.add_cost(k.finger_weight * cp.sum_squares(f[1:] - f[:-1]))
         self.pose, self.f = pose, f

@@ -75,6 +75,14 @@ class GCSConfig:
     # them); the plan then reports that graph's bound, times and layers. 0 (or <= mode_copies): no retry
     fallback_copies: int = 2
     cycle_cuts: bool = True            # the two-cycle cuts (relaxation.py): without them the bound falls 12-30 %
+    # the subtour-elimination cuts on the flows (relaxation.py): without them flow circulates round the
+    # non-collision modes' three-cycles and longer ones, and the Tee's bound sat 3-29 % lower
+    subtour_cuts: bool = True
+    # Before its first push the object rests at its start pose, so the first layer's non-collision modes
+    # hold that pose as part of their sets. Left to the edges' continuity, a mode whose flow splits between
+    # two outgoing edges gives each edge's copy a different pose with the start as their flow-weighted
+    # mean: each branch's push then starts nearer its goal than the object is, and the bound falls
+    pin_start_pose: bool = True
     # "clarabel": the relaxation assembled straight into Clarabel's conic form; "cvxpy": the same
     # problem through cvxpy (15 s of compilation for the box), kept to cross-check the assembly
     backend: str = "clarabel"
@@ -246,13 +254,15 @@ class GCSPlanner:
             cons.append(zt[4:] == Rg.T @ (np.asarray(finger_goal, dtype=np.float64) - goal[:2]))
         tgt.add_constraints(cons)
         modes, vert, handle = {}, {}, {}
+        pose0 = np.array([start[0], start[1], math.cos(start[2]), math.sin(start[2])])
         layers = int(cfg.mode_copies)
         tag = (lambda c: "") if layers == 1 else (lambda c: f"#{c}")  # noqa: E731
         keep = None if path is None else set(path)
         for c in range(layers):
             for i in range(g.faces):
                 for m in (ContactMode(g, i, k, cfg.contact_knots, cfg.contact_time, name=f"contact_{i}{tag(c)}"),
-                          FreeMode(g, i, k, cfg.free_knots, cfg.free_time, name=f"free_{i}{tag(c)}")):
+                          FreeMode(g, i, k, cfg.free_knots, cfg.free_time, name=f"free_{i}{tag(c)}",
+                                   pose=pose0 if c == 0 and cfg.pin_start_pose else None)):
                     if keep is not None and m.name not in keep:
                         continue
                     v = G.add_vertex(m.name)
@@ -299,12 +309,14 @@ class GCSPlanner:
     # --- planning -------------------------------------------------------------------------------
     def plan(self, start, finger_start, goal, finger_goal=None, progress: bool = False) -> GCSPlan:
         """``start``, ``goal``: object poses (x, y, theta) m, rad; ``finger_start`` (and optionally
-        ``finger_goal``): finger centre (x, y) m in the world. If no candidate rounds, the graph of
+        ``finger_goal``): finger centre (x, y) m in the world. If no candidate rounds, or the graph's
+        relaxation is infeasible (no path of its pushes reaches the goal), the graph of
         ``GCSConfig.fallback_copies`` layers is tried once (``GCSPlan.layers`` says which gave the plan;
         its times include the first graph's, its candidates both graphs')."""
         plan = self._plan(start, finger_start, goal, finger_goal)
         cfg = self.cfg
-        if plan.status != "rounding_failed" or int(cfg.fallback_copies) <= int(cfg.mode_copies):
+        infeasible = plan.solver_status in ("PrimalInfeasible", "AlmostPrimalInfeasible", "infeasible")
+        if (plan.status != "rounding_failed" and not infeasible) or int(cfg.fallback_copies) <= int(cfg.mode_copies):
             return plan
         deeper = copy.copy(self)  # the same object and finger; only the graph's layers change
         deeper.cfg = replace(cfg, mode_copies=int(cfg.fallback_copies), fallback_copies=0)
@@ -328,7 +340,8 @@ class GCSPlanner:
         if cfg.backend == "cvxpy":
             kw["solver"] = "CLARABEL"
         try:
-            info = shortest_path_relaxation(G, src, tgt, cycle_cuts=cfg.cycle_cuts, backend=cfg.backend, **kw)
+            info = shortest_path_relaxation(G, src, tgt, cycle_cuts=cfg.cycle_cuts, subtour_cuts=cfg.subtour_cuts,
+                                            backend=cfg.backend, **kw)
         except Exception as exc:  # cvxpy raises SolverError on numerical failures
             return _failed(f"relaxation failed: {exc}", time.perf_counter() - t0)
         t_relax = time.perf_counter() - t0

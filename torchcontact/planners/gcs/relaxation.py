@@ -25,7 +25,7 @@ import numpy as np
 
 
 def shortest_path_relaxation(graph, source, target, cycle_cuts: bool = True, backend: str = "clarabel",
-                             **solve_kw):
+                             subtour_cuts: bool = False, **solve_kw):
     """Solve the relaxation of the source-target shortest path on ``graph`` (a gcsopt
     GraphOfConvexSets) and write the values back to its vertices and edges (flows in their
     ``binary_variable``, points as conditional values z / y). Returns a dict with ``status``,
@@ -37,7 +37,7 @@ def shortest_path_relaxation(graph, source, target, cycle_cuts: bool = True, bac
     conic = graph.to_conic()
     src, tgt = conic.get_vertex(source.name), conic.get_vertex(target.name)
     if backend == "clarabel":
-        out = _clarabel_relaxation(conic, src, tgt, cycle_cuts, **solve_kw)
+        out = _clarabel_relaxation(conic, src, tgt, cycle_cuts, subtour_cuts, **solve_kw)
         graph._set_solution(conic)
         out["setup_time"] = time.perf_counter() - t0 - out["solve_time"]
         return out
@@ -76,6 +76,10 @@ def shortest_path_relaxation(graph, source, target, cycle_cuts: bool = True, bac
                 rest_y = yv[i] - ye[k] - ye[k2]
                 cons += [rest_y >= 0]
                 cons += w.constraint_homogenization(zv[i] - ze_head[into] - ze_tail[outof], rest_y)
+    if subtour_cuts:
+        for S, inside in _subtour_sets(conic.vertices, conic.edges, (src, tgt)):
+            ys = [yv[i] for i in S]
+            cons += [sum(ye[k] for k in inside) <= sum(ys) - y for y in ys]
     prob = cp.Problem(cp.Minimize(cost), cons)
     t1 = time.perf_counter()
     prob.solve(**solve_kw)
@@ -202,7 +206,46 @@ def _implied_copies(V, E, terminals) -> set:
     return skip
 
 
-def _clarabel_relaxation(conic, src, tgt, cycle_cuts, **settings):
+def _subtour_sets(V, E, terminals, max_exhaustive: int = 10):
+    """Vertex sets for the subtour-elimination cuts: ``[(vertex indices S, indices of the edges inside
+    S)]``, every S of 3 or more vertices of a strongly connected component of the graph without its
+    terminals (all subsets of a component of at most ``max_exhaustive`` vertices, those of 3 of a
+    larger one).
+
+    A simple path through S uses at most (vertices of S it visits) - 1 edges inside S, so
+    ``sum_{e in E(S)} y_e <= sum_{v in S} y_v - y_k`` for every k in S. The relaxation otherwise
+    circulates flow round three-cycles and longer ones of the non-collision modes (free_0 -> free_1 ->
+    free_2 -> free_0 at 0.4-0.5 on the Tee): circulating flow of a finger at rest costs nothing and lets
+    the path's finger jump across a mode whose point is the sum of its copies."""
+    from itertools import combinations
+
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    inner = [i for i, v in enumerate(V) if not any(v is t for t in terminals)]
+    pos = {id(V[i]): j for j, i in enumerate(inner)}
+    arcs = [(pos[id(e.tail)], pos[id(e.head)], k) for k, e in enumerate(E) if id(e.tail) in pos and id(e.head) in pos]
+    if not arcs:
+        return []
+    a = np.array([(u, w) for u, w, _ in arcs])
+    adj = sp.csr_matrix((np.ones(len(a)), (a[:, 0], a[:, 1])), shape=(len(inner), len(inner)))
+    _, comp = connected_components(adj, directed=True, connection="strong")
+    out = []
+    for c in np.unique(comp):
+        members = np.flatnonzero(comp == c).tolist()
+        if len(members) < 3:
+            continue
+        sizes = range(3, len(members) + 1) if len(members) <= max_exhaustive else (3,)
+        for r in sizes:
+            for S in combinations(members, r):
+                Sset = set(S)
+                inside = [k for u, w, k in arcs if u in Sset and w in Sset]
+                if len(inside) >= r:  # fewer edges than vertices cannot break the cut
+                    out.append(([inner[j] for j in S], inside))
+    return out
+
+
+def _clarabel_relaxation(conic, src, tgt, cycle_cuts, subtour_cuts=False, **settings):
     settings.pop("solver", None)
     P = _Conic()
     V, E = conic.vertices, conic.edges
@@ -284,6 +327,13 @@ def _clarabel_relaxation(conic, src, tgt, cycle_cuts, **settings):
                                                   (zh[into], np.eye(w.size)), (zt[outof], np.eye(w.size))])
                 P.add(("zero", 1), 1, [(np.array([dy]), one), (ycols, -np.array([[1.0, -1.0, -1.0]]))])
                 P.add_program(w, cols(d, w.size), dy)
+    if subtour_cuts:
+        for S, inside in _subtour_sets(V, E, (src, tgt)):
+            r = len(S)
+            # for each k in S: sum_{v in S, v != k} y_v - sum_{e in E(S)} y_e >= 0
+            Ay = np.ones((r, r)) - np.eye(r)
+            P.add(("nonneg", r), r, [(np.array([yv + i for i in S]), Ay),
+                                     (np.array([ye + k for k in inside]), -np.ones((r, len(inside))))])
     cvec = np.zeros(P.n)
     for j, v in c.items():
         cvec[j] = v
