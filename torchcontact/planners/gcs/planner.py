@@ -76,7 +76,9 @@ class GCSConfig:
     fallback_copies: int = 2
     cycle_cuts: bool = True            # the two-cycle cuts (relaxation.py): without them the bound falls 12-30 %
     # the subtour-elimination cuts on the flows (relaxation.py): without them flow circulates round the
-    # non-collision modes' three-cycles and longer ones, and the Tee's bound sat 3-29 % lower
+    # non-collision modes' three-cycles and longer ones, and the Tee's bound sat 3-29 % lower (with the
+    # pinned start pose below: the box's 100 pairs' mean gap 10.5 -> 9.7 %, BENCHMARKS.md); no
+    # measurable cost in the relaxation's time
     subtour_cuts: bool = True
     # Before its first push the object rests at its start pose, so the first layer's non-collision modes
     # hold that pose as part of their sets. Left to the edges' continuity, a mode whose flow splits between
