@@ -29,6 +29,13 @@ crisp:
   alpha: 0.5
   handover_distance: 0.03  # m and rad from the goal: J_SDF alone finishes the push
   handover_angle: 0.3
+  # the plan's terminal cost per tolerance squared: CRISP's absolute 100 per m^2 left the 6 cm cube's
+  # and the Tee's plans 0.5-6 cm short of a goal 2-5 cm away. With the stall handover (2 s without 1 cm
+  # of progress: J_SDF alone) the Tee went from 12/20 to 14/20 (xarm6-mppi: 14/20), the cube stayed 20/20
+  # (BENCHMARKS.md)
+  goal_weight: 4.0
+  stall_steps: 40
+  stall_progress: 0.01
   approach_under_plan: always  # as measured for the arm (19/20)
   track: 10.0
   contact: 5.0
