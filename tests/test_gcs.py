@@ -117,8 +117,10 @@ def test_box_plan_reaches_the_goal_with_a_valid_gap(box_plan):
     np.testing.assert_allclose(poses[0], [0, 0, 0], atol=1e-9)
     np.testing.assert_allclose(poses[-1], [0.3, 0.1, 0.5], atol=1e-5)
     np.testing.assert_allclose(plan.finger_world()[0], [-0.2, 0.0], atol=1e-9)
-    # the relaxation is a lower bound on every rounded plan
-    assert plan.rounded_cost >= plan.relaxed_cost * (1 - 1e-4)
+    # the relaxation is a lower bound on every rounded plan; the reported one is the tight relaxation's,
+    # at least the candidates' own
+    assert plan.rounded_cost >= plan.relaxed_cost * (1 - 1e-3)
+    assert plan.relaxed_cost >= plan.candidate_bound and np.isfinite(plan.candidate_bound)
     assert 0 <= plan.gap < 0.5
     # the finger never enters the object: the disk stays outside every knot's pose
     g = PolygonGeometry(BOX)
@@ -136,7 +138,7 @@ def test_direct_clarabel_assembly_matches_cvxpy(subtour_cuts):
     knots per contact mode: small enough for cvxpy's compilation), with and without the subtour cuts
     (the triangle's three non-collision modes form a three-cycle)."""
     tri = 0.2 * np.array([[math.cos(a), math.sin(a)] for a in (-math.pi / 2, math.pi / 6, 5 * math.pi / 6)])
-    p = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(contact_knots=3))
+    p = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(contact_knots=3, pin_start_pose=True))
     vals = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -532,10 +534,10 @@ def test_fallback_graph_is_tried_once_when_no_candidate_rounds():
     summed); fallback_copies=0 stops after the first graph."""
     tri = 0.2 * np.array([[math.cos(a), math.sin(a)] for a in (-math.pi / 2, math.pi / 6, 5 * math.pi / 6)])
     args = (np.zeros(3), np.array([0.0, -0.25]), np.array([0.0, 0.1, 0.1]))
-    # (one interval per push and the start pose left to the edges: the relaxation is feasible only by
-    # mixing, and rounds nowhere; test_pinned_start_pose_exposes_a_relaxation_feasible_only_by_mixing pins it)
+    # (one interval per push, no tight relaxation: the relaxation is feasible only by mixing, and rounds
+    # nowhere; test_pinned_start_pose_exposes_a_relaxation_feasible_only_by_mixing has the tight one)
     base = dict(contact_knots=2, candidates=1, rounding_retries=0, restriction_starts=False, crisp={"max_iterations": 2},
-                pin_start_pose=False)
+                tight_bound=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         once = GCSPlanner(tri, 1.0, F_MAX, TAU_MAX, 0.01, 0.5, GCSConfig(fallback_copies=0, **base)).plan(*args)
@@ -630,7 +632,7 @@ def test_subtour_cuts_hold_on_paths_and_tighten_the_tee_bound():
 
 
 def test_first_layer_non_collision_modes_hold_the_start_pose():
-    p = box_planner(mode_copies=2, contact_knots=3)
+    p = box_planner(mode_copies=2, contact_knots=3, pin_start_pose=True)
     start = np.array([0.05, -0.02, 0.3])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -49,9 +49,7 @@ gcs:
   # no second, two-layer graph when a re-plan's candidates fail to round: J_SDF drives until the next
   # re-plan, as validated in MuJoCo (the deeper graph's relaxation and rounding would stall that re-plan)
   fallback_copies: 0
-  # the relaxation as validated in MuJoCo: without the subtour cuts and the pinned start pose (tighter
-  # bounds offline, BENCHMARKS.md; they may pick other candidate paths, not re-validated in the loop)
-  subtour_cuts: false
-  pin_start_pose: false
+  # no second, tight relaxation for the bound: the loop uses the plan, not its certificate
+  tight_bound: false
   solver_tol: 1.0e-6     # as validated in MuJoCo (the default 1e-7 gives truer bounds, not other plans' execution)
   rotation_min_norm: 0.0

@@ -75,16 +75,20 @@ class GCSConfig:
     # them); the plan then reports that graph's bound, times and layers. 0 (or <= mode_copies): no retry
     fallback_copies: int = 2
     cycle_cuts: bool = True            # the two-cycle cuts (relaxation.py): without them the bound falls 12-30 %
-    # the subtour-elimination cuts on the flows (relaxation.py): without them flow circulates round the
-    # non-collision modes' three-cycles and longer ones, and the Tee's bound sat 3-29 % lower (with the
-    # pinned start pose below: the box's 100 pairs' mean gap 10.5 -> 9.7 %, BENCHMARKS.md); no
-    # measurable cost in the relaxation's time
-    subtour_cuts: bool = True
-    # Before its first push the object rests at its start pose, so the first layer's non-collision modes
-    # hold that pose as part of their sets. Left to the edges' continuity, a mode whose flow splits between
-    # two outgoing edges gives each edge's copy a different pose with the start as their flow-weighted
-    # mean: each branch's push then starts nearer its goal than the object is, and the bound falls
-    pin_start_pose: bool = True
+    # The bound from a second, tighter relaxation of the same graph: the subtour-elimination cuts on the
+    # flows (relaxation.py; without them flow circulates round the non-collision modes' three-cycles and
+    # longer ones, letting the finger jump across a mode at no cost) and the first layer's non-collision
+    # modes holding the start pose (before its first push the object rests there; left to the edges, a
+    # mode whose flow splits gives each branch its own pose, averaging to the start). Both are valid for
+    # every plan. On 100 pairs they raised the box's bound by 0.6 % on average (up to 6 %) and the Tee's
+    # by 11 % (up to 106 %); an infeasible tight relaxation (no path of the graph reaches the goal) is
+    # reported as such. The candidate paths still come from the first relaxation: drawn from the tight
+    # one's flows, the Tee's rounded plans cost 25 % more on average (37 of 100 dearer, 15 cheaper;
+    # shorter non-collision chains that CRISP rounds worse), the box's the same (BENCHMARKS.md).
+    tight_bound: bool = True
+    # the same two for the candidates' relaxation itself (then no second solve)
+    subtour_cuts: bool = False
+    pin_start_pose: bool = False
     # "clarabel": the relaxation assembled straight into Clarabel's conic form; "cvxpy": the same
     # problem through cvxpy (15 s of compilation for the box), kept to cross-check the assembly
     backend: str = "clarabel"
@@ -141,6 +145,7 @@ class GCSPlan:
     solver_status: str
     step_modes: list[str] = field(default_factory=list)  # the mode of each of the N steps
     layers: int = 1  # mode_copies of the graph this plan (and its bound) came from
+    candidate_bound: float = float("nan")  # the candidates' relaxation's value (relaxed_cost: the tight one's)
 
     @property
     def success(self) -> bool:
@@ -224,10 +229,12 @@ class GCSPlanner:
         r = linprog(np.zeros(2), A_ub=A, b_ub=b, bounds=[(-k.finger_bound, k.finger_bound)] * 2, method="highs")
         return r.status == 0
 
-    def build(self, start, finger_start, goal, finger_goal=None, path=None):
+    def build(self, start, finger_start, goal, finger_goal=None, path=None, pin: bool | None = None):
         """The gcsopt graph for one problem; returns ``(graph, source, target, modes by name, handles)``.
         ``path``: mode names; the graph then holds only those modes, chained source -> path -> target
-        (the convex restriction to that mode sequence)."""
+        (the convex restriction to that mode sequence). ``pin``: whether the first layer's non-collision
+        modes hold the start pose (default ``GCSConfig.pin_start_pose``)."""
+        pin = self.cfg.pin_start_pose if pin is None else bool(pin)
         import cvxpy as cp
         import gcsopt
 
@@ -264,7 +271,7 @@ class GCSPlanner:
             for i in range(g.faces):
                 for m in (ContactMode(g, i, k, cfg.contact_knots, cfg.contact_time, name=f"contact_{i}{tag(c)}"),
                           FreeMode(g, i, k, cfg.free_knots, cfg.free_time, name=f"free_{i}{tag(c)}",
-                                   pose=pose0 if c == 0 and cfg.pin_start_pose else None)):
+                                   pose=pose0 if c == 0 and pin else None)):
                     if keep is not None and m.name not in keep:
                         continue
                     v = G.add_vertex(m.name)
@@ -350,7 +357,19 @@ class GCSPlanner:
         status = info["status"]
         if status not in ("optimal", "optimal_inaccurate") or info["value"] is None:
             return _failed(f"relaxation status {status}", t_relax, status)
-        relaxed = info["value"]
+        relaxed = candidate_bound = info["value"]
+        if cfg.tight_bound and not (cfg.subtour_cuts and cfg.pin_start_pose):
+            Gt, st, tt, *_ = self.build(start, finger_start, goal, finger_goal, pin=True)
+            try:
+                tight = shortest_path_relaxation(Gt, st, tt, cycle_cuts=cfg.cycle_cuts, subtour_cuts=True,
+                                                 backend=cfg.backend, **kw)
+            except Exception as exc:
+                return _failed(f"tight relaxation failed: {exc}", time.perf_counter() - t0)
+            t_relax = time.perf_counter() - t0
+            if tight["status"] not in ("optimal", "optimal_inaccurate") or tight["value"] is None:
+                # the first relaxation was feasible only by mixing: no path of this graph reaches the goal
+                return _failed(f"relaxation status {tight['status']}", t_relax, tight["status"])
+            relaxed = max(relaxed, tight["value"])
         flows = {e.name: float(e.binary_variable.value) for e in G.edges}
         paths = candidate_paths(flows, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))
         t1 = time.perf_counter()
@@ -376,7 +395,8 @@ class GCSPlanner:
             results.append(r)
             if r["success"] and (best is None or r["cost"] < best["cost"]):
                 best = r
-        if best is not None and cfg.polish_starts > 0 and best["cost"] > (1 + cfg.polish_gap) * relaxed:
+        # (against the candidates' own bound, as polishing was measured)
+        if best is not None and cfg.polish_starts > 0 and best["cost"] > (1 + cfg.polish_gap) * candidate_bound:
             # (the perturbations keep the first knot; the seeds differ from the retries')
             hops = self._perturbed((best["states"], best["controls"]), cfg.polish_starts, spread=2.0, seed_offset=2)
             ms_best = [modes[n] for n in best["path"]]
@@ -390,14 +410,14 @@ class GCSPlanner:
             return GCSPlan("rounding_failed", paths[0][1:-1] if paths else [], None, None, None, relaxed,
                            float("nan"), float("nan"), t_relax, t_round,
                            [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
-                           layers=int(cfg.mode_copies))
+                           layers=int(cfg.mode_copies), candidate_bound=candidate_bound)
         gap = (best["cost"] - relaxed) / max(relaxed, 1e-12)
         steps = [(n, modes[n].h) for n in best["path"] for _ in range(modes[n].knots - 1)]
         times = np.concatenate(([0.0], np.cumsum([h for _, h in steps])))
         return GCSPlan("ok", best["path"], best["states"], best["controls"], times, relaxed, best["cost"], gap,
                        t_relax, t_round,
                        [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
-                       [n for n, _ in steps], layers=int(cfg.mode_copies))
+                       [n for n, _ in steps], layers=int(cfg.mode_copies), candidate_bound=candidate_bound)
 
     def round(self, ms, vals, start, finger_start, goal, finger_goal, k, extra=None, starts=None) -> dict:
         """CRISP on the fixed mode sequence ``ms`` from the relaxed values ``vals`` (see
