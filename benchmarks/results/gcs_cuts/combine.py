@@ -2,7 +2,7 @@
 
 GCSConfig(tight_bound=True) keeps the candidates' relaxation, so its plans are the earlier runs'
 (gcs_polish/*_polish12_*.json: same code path, same seeds); only the reported bound changes, to the
-tight relaxation's value, which the runs with the cuts and pinned pose in the candidates' relaxation
+tight relaxation's value (or the first one's, where that came out higher within the solver's tolerance), which the runs with the cuts and pinned pose in the candidates' relaxation
 (gcs_cuts/*_cuts*.json) recorded as their relaxed_cost. Tee pair 39 rounded only on the two-layer
 fallback graph: its tight bound (tee_pair39_layers2.json) is that graph's.
 
@@ -30,6 +30,7 @@ for name, old, tight in (("box", ["box_polish12_0.json", "box_polish12_1.json"],
     bound = {i: t[i]["relaxed_cost"] for i in t}
     if name == "tee":
         bound[39] = json.loads((here / "tee_pair39_layers2.json").read_text())["tight_bound"]
+    bound = {i: max(b, o[i]["relaxed_cost"]) for i, b in bound.items()}  # the planner reports the larger
     before = [o[i]["gap"] for i in sorted(o)]
     after = [o[i]["rounded_cost"] / bound[i] - 1 for i in sorted(o)]
     rise = [bound[i] / o[i]["relaxed_cost"] - 1 for i in sorted(o)]
