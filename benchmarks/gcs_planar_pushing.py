@@ -63,6 +63,8 @@ def main(argv=None):
     ap.add_argument("--restriction-starts", action=argparse.BooleanOptionalAction, default=None,
                     help="GCSConfig.restriction_starts: round each path from the graph's values and from its convex "
                          "restriction's, in one CRISP batch (default: GCSConfig's, on)")
+    ap.add_argument("--tight-candidates", action="store_true",
+                    help="GCSConfig.tight_candidates: also round the tight relaxation's candidate paths")
     ap.add_argument("--only", default=None, help="comma-separated pair indices to run (of the --pairs drawn)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
@@ -74,6 +76,8 @@ def main(argv=None):
                                    ("fallback_copies", a.fallback_copies),
                                    ("rounding_starts", a.rounding_starts), ("polish_starts", a.polish_starts),
                                    ("restriction_starts", a.restriction_starts)) if v is not None}
+        if a.tight_candidates:
+            extra["tight_candidates"] = True
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
                                                        restriction=a.restriction, **extra))
     except ValueError as exc:

@@ -648,3 +648,16 @@ def test_first_layer_non_collision_modes_hold_the_start_pose():
             np.testing.assert_allclose(modes[f"free_{i}#0"].pose.value, pose0, atol=1e-5)
             visited = True
     assert visited
+
+
+def test_tight_candidates_add_only_new_paths_and_never_cost_more(box_plan):
+    p, plan = box_plan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        both = box_planner(candidates=2, tight_candidates=True).plan(*BOX_PLAN_PROBLEM)
+    assert both.success and both.relaxed_cost == pytest.approx(plan.relaxed_cost, rel=1e-9)
+    first = [c["path"] for c in both.candidates if not c["from_tight"]]
+    extra = [c["path"] for c in both.candidates if c["from_tight"]]
+    assert first == [c["path"] for c in plan.candidates]  # the first relaxation's candidates, as without
+    assert not any(q in first for q in extra)           # the tight ones only where they differ
+    assert both.rounded_cost <= plan.rounded_cost * (1 + 1e-9)

@@ -86,6 +86,10 @@ class GCSConfig:
     # one's flows, the Tee's rounded plans cost 25 % more on average (37 of 100 dearer, 15 cheaper;
     # shorter non-collision chains that CRISP rounds worse), the box's the same (BENCHMARKS.md).
     tight_bound: bool = True
+    # also round the tight relaxation's candidate paths (those the first did not draw) and keep the
+    # cheapest plan: on the two 100-pair runs' plans that would give mean gaps of 9.4 % (box) and 67.9 %
+    # (Tee) against 9.6 and 73.4 %, at about twice the rounding time (BENCHMARKS.md)
+    tight_candidates: bool = False
     # the same two for the candidates' relaxation itself (then no second solve)
     subtour_cuts: bool = False
     pin_start_pose: bool = False
@@ -358,8 +362,9 @@ class GCSPlanner:
         if status not in ("optimal", "optimal_inaccurate") or info["value"] is None:
             return _failed(f"relaxation status {status}", t_relax, status)
         relaxed = candidate_bound = info["value"]
+        tight_graph = None
         if cfg.tight_bound and not (cfg.subtour_cuts and cfg.pin_start_pose):
-            Gt, st, tt, *_ = self.build(start, finger_start, goal, finger_goal, pin=True)
+            Gt, st, tt, modes_t, handle_t, _ = self.build(start, finger_start, goal, finger_goal, pin=True)
             try:
                 tight = shortest_path_relaxation(Gt, st, tt, cycle_cuts=cfg.cycle_cuts, subtour_cuts=True,
                                                  backend=cfg.backend, **kw)
@@ -370,12 +375,20 @@ class GCSPlanner:
                 # the first relaxation was feasible only by mixing: no path of this graph reaches the goal
                 return _failed(f"relaxation status {tight['status']}", t_relax, tight["status"])
             relaxed = max(relaxed, tight["value"])
+            tight_graph = (Gt, modes_t, handle_t)
         flows = {e.name: float(e.binary_variable.value) for e in G.edges}
         paths = candidate_paths(flows, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))
+        sources = [(p, modes, handle, False) for p in paths]
+        if cfg.tight_candidates and tight_graph is not None:
+            Gt, modes_t, handle_t = tight_graph
+            flows_t = {e.name: float(e.binary_variable.value) for e in Gt.edges}
+            for p in candidate_paths(flows_t, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed)):
+                if p not in paths:
+                    sources.append((p, modes_t, handle_t, True))
         t1 = time.perf_counter()
         results, best = [], None
-        for path in paths:
-            ms, hd, restricted, extra = [modes[n] for n in path[1:-1]], handle, None, None
+        for path, mdict, hdict, from_tight in sources:
+            ms, hd, restricted, extra = [mdict[n] for n in path[1:-1]], hdict, None, None
             if cfg.restriction or cfg.restriction_starts:
                 G2, s2, t2, modes2, handle2, _ = self.build(start, finger_start, goal, finger_goal, path=path[1:-1])
                 try:
@@ -390,6 +403,7 @@ class GCSPlanner:
                         extra = (ms2, _relaxed_values(ms2, handle2))
             r = self.round(ms, _relaxed_values(ms, hd), start, finger_start, goal, finger_goal, k, extra)
             r["path"] = path[1:-1]
+            r["from_tight"] = from_tight
             r["restricted_cost"] = restricted
             r["layers"] = int(cfg.mode_copies)
             results.append(r)
