@@ -650,11 +650,12 @@ def test_first_layer_non_collision_modes_hold_the_start_pose():
     assert visited
 
 
-def test_tight_candidates_add_only_new_paths_and_never_cost_more(box_plan):
-    p, plan = box_plan
+def test_tight_candidates_add_only_new_paths_and_never_cost_more():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
+        plan = box_planner(candidates=2, tight_candidates=False).plan(*BOX_PLAN_PROBLEM)
         both = box_planner(candidates=2, tight_candidates=True).plan(*BOX_PLAN_PROBLEM)
+    assert not any(c["from_tight"] for c in plan.candidates)
     assert both.success and both.relaxed_cost == pytest.approx(plan.relaxed_cost, rel=1e-9)
     first = [c["path"] for c in both.candidates if not c["from_tight"]]
     extra = [c["path"] for c in both.candidates if c["from_tight"]]

@@ -87,9 +87,10 @@ class GCSConfig:
     # shorter non-collision chains that CRISP rounds worse), the box's the same (BENCHMARKS.md).
     tight_bound: bool = True
     # also round the tight relaxation's candidate paths (those the first did not draw) and keep the
-    # cheapest plan: on the two 100-pair runs' plans that would give mean gaps of 9.4 % (box) and 67.9 %
-    # (Tee) against 9.6 and 73.4 %, at about twice the rounding time (BENCHMARKS.md)
-    tight_candidates: bool = False
+    # cheapest plan. Tee pairs 0-19: mean gap 31.2 -> 28.3 %, no plan dearer, rounding 13 % longer; on
+    # the two 100-pair runs' plans it would give 9.4 % (box) and 67.9 % (Tee) against 9.6 and 73.4 %
+    # (BENCHMARKS.md)
+    tight_candidates: bool = True
     # the same two for the candidates' relaxation itself (then no second solve)
     subtour_cuts: bool = False
     pin_start_pose: bool = False
