@@ -26,8 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import finish  # noqa: E402
 
 from torchcontact.config import from_dict  # noqa: E402
-from torchcontact.planners.crisp import CRISP, CRISPConfig  # noqa: E402
-from torchcontact.planners.crisp_mppi import CRISPPlanConfig, object_nlp  # noqa: E402
+from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference  # noqa: E402
 from torchcontact.planners.factory import load_planner_config  # noqa: E402
 from torchcontact.tasks import load_task  # noqa: E402
 
@@ -50,8 +49,8 @@ def reach(task_path, planner, goal_weight, goals):
     task = load_task(task_path)
     plan_cfg = from_dict(CRISPPlanConfig, {**dict(load_planner_config(planner).crisp), "goal_weight": goal_weight},
                          "planner", "crisp")
-    nlp = object_nlp(task, plan_cfg)
-    solver = CRISP(nlp, plan_cfg.horizon, from_dict(CRISPConfig, dict(plan_cfg.crisp), "planner", "crisp.crisp"))
+    ref = CRISPReference(task, plan_cfg, task.model())  # the closed loop's problem and solver
+    nlp, solver = ref.nlp, ref.solver
     t = time.perf_counter()
     res = solver.solve(torch.zeros(len(goals), 3, dtype=torch.float64), {"goal": goals},
                        z0=nlp.initial_guess(goals, plan_cfg.horizon))

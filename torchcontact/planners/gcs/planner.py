@@ -82,9 +82,10 @@ class GCSConfig:
     # mode whose flow splits gives each branch its own pose, averaging to the start). Both are valid for
     # every plan. On 100 pairs they raised the box's bound by 0.6 % on average (up to 6 %) and the Tee's
     # by 11 % (up to 106 %); an infeasible tight relaxation (no path of the graph reaches the goal) is
-    # reported as such. The candidate paths still come from the first relaxation: drawn from the tight
-    # one's flows, the Tee's rounded plans cost 25 % more on average (37 of 100 dearer, 15 cheaper;
-    # shorter non-collision chains that CRISP rounds worse), the box's the same (BENCHMARKS.md).
+    # reported as such. The candidate paths come from the first relaxation (and, with tight_candidates,
+    # the tight one's on top): drawn from the tight one's flows alone, the Tee's rounded plans cost 25 %
+    # more on average (37 of 100 dearer, 15 cheaper; shorter non-collision chains that CRISP rounds
+    # worse), the box's the same (BENCHMARKS.md).
     tight_bound: bool = True
     # also round the tight relaxation's candidate paths (those the first did not draw) and keep the
     # cheapest plan. Tee pairs 0-19: mean gap 31.2 -> 28.3 %, no plan dearer, rounding 13 % longer; on
@@ -363,7 +364,7 @@ class GCSPlanner:
         if status not in ("optimal", "optimal_inaccurate") or info["value"] is None:
             return _failed(f"relaxation status {status}", t_relax, status)
         relaxed = candidate_bound = info["value"]
-        tight_graph = None
+        tight_paths = []  # (path, modes, handles) of the tight relaxation's candidates
         if cfg.tight_bound and not (cfg.subtour_cuts and cfg.pin_start_pose):
             Gt, st, tt, modes_t, handle_t, _ = self.build(start, finger_start, goal, finger_goal, pin=True)
             try:
@@ -376,16 +377,14 @@ class GCSPlanner:
                 # the first relaxation was feasible only by mixing: no path of this graph reaches the goal
                 return _failed(f"relaxation status {tight['status']}", t_relax, tight["status"])
             relaxed = max(relaxed, tight["value"])
-            tight_graph = (Gt, modes_t, handle_t)
+            if cfg.tight_candidates:
+                flows_t = {e.name: float(e.binary_variable.value) for e in Gt.edges}
+                tight_paths = [(p, modes_t, handle_t) for p in candidate_paths(
+                    flows_t, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))]
         flows = {e.name: float(e.binary_variable.value) for e in G.edges}
         paths = candidate_paths(flows, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))
         sources = [(p, modes, handle, False) for p in paths]
-        if cfg.tight_candidates and tight_graph is not None:
-            Gt, modes_t, handle_t = tight_graph
-            flows_t = {e.name: float(e.binary_variable.value) for e in Gt.edges}
-            for p in candidate_paths(flows_t, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed)):
-                if p not in paths:
-                    sources.append((p, modes_t, handle_t, True))
+        sources += [(p, m, h, True) for p, m, h in tight_paths if p not in paths]
         t1 = time.perf_counter()
         results, best = [], None
         for path, mdict, hdict, from_tight in sources:
