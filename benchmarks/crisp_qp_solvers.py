@@ -21,7 +21,6 @@ from torchcontact.dynamics.limit_surface import LimitSurface  # noqa: E402
 from torchcontact.planners.crisp import CRISP, CRISPConfig, PushBoxNLP  # noqa: E402
 from torchcontact.planners.crisp.nlp import evaluate  # noqa: E402
 from torchcontact.planners.crisp.solver import INF  # noqa: E402
-from torchcontact.planners.crisp.nlp import SparsePattern  # noqa: E402
 
 
 def first_qp(mu: float):
@@ -31,7 +30,7 @@ def first_qp(mu: float):
     n, me, mi = solver.dims
     x0 = torch.zeros(1, 3, dtype=torch.float64)
     goal = torch.tensor([[3.0, 0.0, math.radians(240)]], dtype=torch.float64)
-    solver.pattern = SparsePattern.probed(nlp, solver.N, x0, {"goal": goal}, solver.cfg.sparsity_probes)
+    solver.probe(x0, {"goal": goal})
     ev = evaluate(nlp, torch.zeros(1, n, dtype=torch.float64), x0, {"goal": goal}, True)
     H, Aeq, Ain, Hq, A, C, G = solver._qp_matrices(ev.hess[0], ev.jac_eq[0], ev.jac_in[0])
     g = np.concatenate((ev.grad[0], np.full(2 * me + mi, mu)))

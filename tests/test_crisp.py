@@ -665,7 +665,9 @@ def test_sparse_qps_take_the_same_steps_as_dense_blocks(qp_solver):
     nlp = _box_nlp(0.05)
     x0 = torch.zeros(1, 3, dtype=D64)
     params = {"goal": torch.tensor([[2.0, 0.5, 1.0]], dtype=D64)}
-    runs = [CRISP(nlp, 20, CRISPConfig(qp_solver=qp_solver, sparsity_probes=k, max_iterations=8)).solve(x0, params)
+    # exact_bounds off: the bound rows are found at the probes, which the dense blocks do not take
+    runs = [CRISP(nlp, 20, CRISPConfig(qp_solver=qp_solver, sparsity_probes=k, max_iterations=8,
+                                       exact_bounds=False)).solve(x0, params)
             for k in (0, 4)]
     assert len(runs[0].merit_history[0]) == len(runs[1].merit_history[0]) == 8
     assert np.allclose(runs[0].merit_history[0], runs[1].merit_history[0], rtol=1e-6)
@@ -682,7 +684,7 @@ def test_pattern_growth_mid_solve_keeps_the_sqp_path(qp_solver):
     nlp, N = _box_nlp(0.05), 10
     x0 = torch.zeros(1, 3, dtype=D64)
     params = {"goal": torch.tensor([[0.8, 0.3, 0.5]], dtype=D64)}
-    cfg = CRISPConfig(qp_solver=qp_solver, max_iterations=6)
+    cfg = CRISPConfig(qp_solver=qp_solver, max_iterations=6, exact_bounds=False)  # growth alone
     probed = CRISP(nlp, N, cfg)
     ref = probed.solve(x0, params)
     narrow = CRISP(nlp, N, cfg)
@@ -708,8 +710,9 @@ def test_clarabel_rows_from_the_layout_equal_the_stacked_ones():
     ev = evaluate(nlp, z, x0, params, derivatives=True)
     H, Aeq, Ain, Hq, A, C, G = solver._qp_matrices(ev.hess[0], ev.jac_eq[0], ev.jac_in[0])
     n, me, mi = solver.dims
-    lo = np.concatenate((-ev.c_in[0], np.full(n, -0.5), np.zeros(2 * me + mi)))
-    hi = np.concatenate((np.full(mi, 1e20), np.full(n, 0.5), np.full(2 * me + mi, 1e20)))
+    ones = np.ones(mi)
+    _, _, lo, hi = solver._qp_vectors(ev.grad[0], ev.c_eq[0], ev.c_in[0], ones[:me], ones, 0.5)
+    mi = len(solver._layout()["rows"])  # the QP's inequality rows: the bound rows are bounds on the step
     Ml, src, sign, fhi, _, _ = solver._layout()["clarabel"]
     fast = sp.csc_matrix((np.concatenate((A.data, C.data))[src] * sign, Ml.indices, Ml.indptr), shape=Ml.shape)
     stacked = sp.vstack((A, -C[lo > -1e19], C[hi < 1e19]), format="csc")
@@ -733,14 +736,14 @@ def test_proxsuite_rows_in_time_step_order_give_the_same_qp():
     mats = {}
     for i in range(2):
         H, Aeq, Ain, Hq, A, C, G = solver._qp_matrices(ev.hess[i], ev.jac_eq[i], ev.jac_in[i])
-        g = np.concatenate((ev.grad[i], np.full(2 * me + mi, 10.0)))
-        lo = np.concatenate((-ev.c_in[i], np.full(n, -0.5), np.zeros(2 * me + mi)))
-        hi = np.concatenate((np.full(mi, 1e20), np.full(n, 0.5), np.full(2 * me + mi, 1e20)))
-        mats[i] = (H, Aeq, Ain, Hq, g, A, -ev.c_eq[i], C, lo, hi, G)
+        g, b, lo, hi = solver._qp_vectors(ev.grad[i], ev.c_eq[i], ev.c_in[i], np.full(me, 10.0), np.full(mi, 10.0), 0.5)
+        mats[i] = (H, Aeq, Ain, Hq, g, A, b, C, lo, hi, G)
+    rows = solver._layout()["rows"]
+    mi = len(rows)  # the QP's inequality rows: the bound rows are bounds on the step
     _, _, E, _, M, l, u = solver._proxsuite_qp(*mats[0][3:10])
     assert E.shape[0] == 0 and M.shape[0] == me + mats[0][7].shape[0]
     col_step = np.concatenate([np.arange(n) // (n // N), np.arange(me) // nlp.nx, np.arange(me) // nlp.nx,
-                               np.arange(mi) // nlp.n_ineq])
+                               rows // nlp.n_ineq])
     R = M.tocsr()
     row_step = np.array([col_step[R.indices[R.indptr[r]:R.indptr[r + 1]]].max() for r in range(R.shape[0])])
     lowest = np.array([col_step[R.indices[R.indptr[r]:R.indptr[r + 1]]].min() for r in range(R.shape[0])])
@@ -775,3 +778,56 @@ def test_qp_tolerance_default_follows_the_solver():
     assert CRISPConfig(qp_solver="piqp", qp_eps_abs=1e-5).qp_eps_abs == 1e-5
     with pytest.raises(ValueError, match="qp_eps_abs"):
         CRISPConfig(qp_eps_abs=0.0)
+
+
+@pytest.mark.parametrize("make, per_step", [
+    (lambda: PushBoxNLP((1.0, 0.5), LimitSurface(1.0, 0.5, 0.56), 0.05, max_force=5.0),
+     list(range(8)) + list(range(18, 22))),  # force signs, contact ranges, force bounds
+    (lambda: PolygonFaceNLP([[0, 0], [0.2, 0], [0.2, 0.1], [0, 0.1]], LimitSurface(1.0, 0.5, 0.11), 0.05),
+     list(range(4))),  # lambda_i >= 0
+    (lambda: SDFPushNLP(Circle(0.1), LimitSurface(1.0, 0.5, 0.1), 0.05), [1]),  # lambda >= 0, not the gap
+])
+def test_probes_find_the_bound_rows_and_only_them(make, per_step):
+    """A bound row is affine in one variable of z: its value moves by coef * dz_j between any two
+    points, and every other row (complementarity, exclusivity, the SDF's gap) is left to the penalties."""
+    nlp, N = make(), 3
+    x0 = torch.zeros(1, 3, dtype=D64)
+    params = {"goal": torch.tensor([[0.3, 0.1, 0.2]], dtype=D64)}
+    bd = SparsePattern.probed(nlp, N, x0, params, probes=4).bounds
+    assert sorted(bd["row"].tolist()) == sorted(k * nlp.n_ineq + r for k in range(N) for r in per_step)
+    g = torch.Generator().manual_seed(5)
+    z1, z2 = (torch.randn(1, N * (nlp.nx + nlp.nu), generator=g, dtype=D64) for _ in range(2))
+    c1, c2 = (evaluate(nlp, z, x0, params, derivatives=False).c_in[0] for z in (z1, z2))
+    dz = (z2 - z1)[0].numpy()
+    assert np.allclose(c2[bd["row"]] - c1[bd["row"]], bd["coef"] * dz[bd["col"]], atol=1e-12)
+
+
+@pytest.mark.parametrize("qp", ["clarabel", "piqp", "osqp", "proxsuite"])
+def test_exact_bounds_project_the_guess_and_hold_at_every_iterate(qp):
+    """The integrator's u <= u_max is a bound row: the QP holds it on the step (no inequality rows are
+    left), a guess beyond it is projected onto it, and the known optimum (u = u_max, active) is reached."""
+    nlp, N = Integrator(u_max=0.5), 10
+    solver = CRISP(nlp, N, CRISPConfig(qp_solver=qp))
+    z0 = torch.full((1, N * 2), 2.0, dtype=D64)  # u = 2 > u_max everywhere
+    res = solver.solve(torch.zeros(1, 1), {"goal": torch.ones(1, 1)}, z0=z0)
+    assert len(solver._layout()["rows"]) == 0
+    assert res.status == ["converged"]
+    # OSQP stalls on some of these QPs with or without the bounds (BENCHMARKS.md); the rest solve every one
+    assert res.qp_failures == [[]] or qp == "osqp"
+    assert torch.allclose(res.controls[0, :, 0], torch.full((N,), 0.5, dtype=D64), atol=1e-4)
+    assert (res.controls <= 0.5 + 1e-12).all()
+
+
+def test_exact_bounds_keep_the_push_box_forces_signed_and_shrink_its_qp():
+    """From zeros, every force keeps its sign and every contact its face's range exactly (not to the
+    tolerance, as penalised rows do), and the QP keeps 10 of the 18 inequality rows a step."""
+    nlp, N = _box_nlp(dt=0.05), 20
+    goal = torch.tensor([[0.6, 0.2, 0.8]], dtype=D64)
+    solver = CRISP(nlp, N)
+    res = solver.solve(torch.zeros(1, 3), {"goal": goal})
+    assert res.status == ["converged"] and res.max_violation[0] < 1e-6
+    assert len(solver._layout()["rows"]) == 10 * N
+    u = res.controls[0]
+    mag = u[:, 2:] * torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=D64)
+    assert (mag >= -1e-12).all() and (u[:, 0].abs() <= 0.5 + 1e-12).all() and (u[:, 1].abs() <= 0.25 + 1e-12).all()
+    assert (res.states[0, -1, :2] - goal[0, :2]).norm() < 0.05

@@ -9,3 +9,5 @@ crisp:
   replan_angle: 0.25
   replan_min: 10         # control steps between plans at least (0.5 s)
   replan_every: 40
+  crisp:                 # CRISPConfig: every closed loop was validated with the bound rows penalised
+    exact_bounds: false

@@ -163,13 +163,20 @@ class SparsePattern:
     u_k -> block k's control part, x_{k+1} -> block k's state part.
     """
 
-    def __init__(self, N: int, nx: int, nu: int, m: int, masks: dict | None = None):
+    def __init__(self, N: int, nx: int, nu: int, m: int, masks: dict | None = None, bounds: dict | None = None):
         """``masks``: optional structural sparsity of the blocks, boolean arrays broadcastable to
         ``eq (N, nx, ns)``, ``inq (N, m, ns)``, ``hess (N, ns, ns)`` (``ns = 2 nx + nu``); entries
         outside them are left out of the matrices (they must be zero), the rest are kept even where
         their value is zero, so the sparsity of the assembled matrices does not change between
-        iterations. Default: every block dense."""
+        iterations. Default: every block dense.
+
+        ``bounds``: the inequality rows that are bounds on one variable, ``a z_j + b >= 0`` with a
+        constant (:meth:`probed` finds them): ``{"row": global row k m + r, "step": k, "entry": r's
+        entry of s_k, "col": j, "coef": a}``, arrays of one length. Default: none."""
         self.N, self.nx, self.nu, self.m = N, nx, nu, m
+        empty = dict(row=np.zeros(0, np.int64), step=np.zeros(0, np.int64), entry=np.zeros(0, np.int64),
+                     col=np.zeros(0, np.int64), coef=np.zeros(0))
+        self.bounds = {k: np.asarray(v) for k, v in (bounds or empty).items()}
         w = nx + nu
         ns = 2 * nx + nu
         self.n = N * w
@@ -220,13 +227,50 @@ class SparsePattern:
                 for key, blocks in (("eq", ev.jac_eq), ("inq", ev.jac_in), ("hess", ev.hess))}
 
     def covers(self, ev: "Evaluation") -> bool:
-        """Whether every nonzero (or NaN) derivative entry of ``ev`` lies inside the masks."""
-        return all(not np.any(nz & ~self.masks[key]) for key, nz in self.nonzeros(ev).items())
+        """Whether every nonzero (or NaN) derivative entry of ``ev`` lies inside the masks, and every
+        bound row's entry equals its coefficient."""
+        return (all(not np.any(nz & ~self.masks[key]) for key, nz in self.nonzeros(ev).items())
+                and bool(self._bound_holds(ev).all()))
+
+    def _bound_holds(self, ev: "Evaluation") -> np.ndarray:
+        bd = self.bounds
+        vals = ev.jac_in[:, bd["step"], bd["row"] % self.m, bd["entry"]]  # (B, n_bounds)
+        return np.all(np.abs(vals - bd["coef"]) <= 1e-12 * np.abs(bd["coef"]), axis=0)
 
     def grown(self, ev: "Evaluation") -> "SparsePattern":
-        """A pattern whose masks also hold the nonzeros of ``ev`` (any problem of its batch)."""
+        """A pattern whose masks also hold the nonzeros of ``ev`` (any problem of its batch), less the
+        bounds whose rows now have a second entry or another coefficient."""
         masks = {key: self.masks[key] | nz for key, nz in self.nonzeros(ev).items()}
-        return SparsePattern(self.N, self.nx, self.nu, self.m, masks)
+        bd = self.bounds
+        keep = self._bound_holds(ev) & (masks["inq"][bd["step"], bd["row"] % self.m].sum(-1) == 1)
+        return SparsePattern(self.N, self.nx, self.nu, self.m, masks, {k: v[keep] for k, v in bd.items()})
+
+    def _find_bounds(self, ev: "Evaluation") -> dict:
+        """The inequality rows whose only structural entry is one variable of z (not x_0), with the same
+        nonzero derivative at every point of ``ev``: affine in that variable, so their linearisation is
+        exact."""
+        mask = self.masks["inq"]
+        k, r = np.nonzero(mask.sum(-1) == 1)
+        e = mask[k, r].argmax(-1)
+        col = self.cols[k, e]
+        vals = ev.jac_in[:, k, r, e]
+        coef = vals[0] if len(vals) else np.zeros(0)
+        ok = (col >= 0) & (coef != 0) & np.all(np.abs(vals - coef) <= 1e-12 * np.abs(coef), axis=0)
+        return dict(row=(k * self.m + r)[ok], step=k[ok], entry=e[ok], col=col[ok], coef=coef[ok])
+
+    def step_box(self, c_in: np.ndarray, radius) -> tuple[np.ndarray, np.ndarray]:
+        """The step's box: ``|p|_inf <= radius`` (a scalar or ``(n,)``) and the bound rows'
+        ``a p_j >= -c`` at ``c_in (N m,)``, the rows' values at the current point -> ``lo, hi (n,)``."""
+        lo = np.full(self.n, -1.0) * radius
+        hi = np.full(self.n, 1.0) * radius
+        bd = self.bounds
+        if len(bd["row"]):
+            lim = -c_in[bd["row"]] / bd["coef"]
+            up = bd["coef"] < 0
+            np.maximum.at(lo, bd["col"][~up], lim[~up])
+            np.minimum.at(hi, bd["col"][up], lim[up])
+            lo = np.minimum(lo, hi)  # round-off at an active pair of bounds must not empty the box
+        return lo, hi
 
     @classmethod
     def probed(cls, nlp: TrajectoryNLP, N: int, x0: torch.Tensor, params: dict, probes: int = 4,
@@ -246,7 +290,9 @@ class SparsePattern:
         if nlp.constant_hessian and not np.array_equal(ev.hess, np.broadcast_to(ev.hess[:1], ev.hess.shape)):
             raise ValueError(f"{type(nlp).__name__} sets constant_hessian, but its objective's Hessian differs "
                              f"between random points: it is not quadratic with constant weights")
-        return cls(N, nlp.nx, nlp.nu, nlp.n_ineq, cls.nonzeros(ev))
+        pat = cls(N, nlp.nx, nlp.nu, nlp.n_ineq, cls.nonzeros(ev))
+        pat.bounds = pat._find_bounds(ev)
+        return pat
 
     @staticmethod
     def assemble_data(pat, blocks: np.ndarray) -> np.ndarray:

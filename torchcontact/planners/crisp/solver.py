@@ -23,7 +23,6 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import numpy as np
 import proxsuite
@@ -87,6 +86,11 @@ class CRISPConfig:
     # blocks). Most of a dense block is structurally zero (push box: 87 % of the inequality Jacobian,
     # 94 % of the Hessian), and the QP solvers' factorisations pay for every stored entry
     sparsity_probes: int = 4
+    # inequality rows that are bounds on one variable (a z_j + b >= 0, found at the probes: push box's
+    # force signs and contact ranges, 8 of its 18 rows a step) held exactly in every QP, as bounds on the
+    # step, instead of l1-penalised rows with slacks: their linearisation is exact, so a point that
+    # satisfies them keeps satisfying them (the initial guess is projected onto them). Needs probes
+    exact_bounds: bool = True
     time_limit: float | None = None     # s, for the whole batch
 
     def __post_init__(self):
@@ -169,7 +173,9 @@ class CRISP:
         if getattr(self, "_lay", None) is not None and self._lay["pattern"] is pat:
             return self._lay
         n, me, mi = self.dims
-        ny = n + 2 * me + mi
+        rows = np.setdiff1d(np.arange(mi), pat.bounds["row"])  # the inequality rows the QP keeps
+        mq = len(rows)
+        ny = n + 2 * me + mq
         nh, ne, ni = pat.hess["nnz"], pat.eq["nnz"], pat.inq["nnz"]
         minus, plus = nh + ne + ni, nh + ne + ni + 1   # labels of the constants -1 and +1
 
@@ -182,22 +188,29 @@ class CRISP:
 
         H, Aeq, Ain = lab(pat.hess, 0), lab(pat.eq, nh), lab(pat.inq, nh + ne)
         Hq = sp.block_diag((sp.triu(H), sp.csc_matrix((ny - n, ny - n))), format="csc")
-        A = sp.hstack((Aeq, eye(me, minus), eye(me, plus), sp.csc_matrix((me, mi))), format="csc")
-        G = sp.hstack((Ain, sp.csc_matrix((mi, 2 * me)), eye(mi, plus)), format="csc")
+        A = sp.hstack((Aeq, eye(me, minus), eye(me, plus), sp.csc_matrix((me, mq))), format="csc")
+        G = sp.hstack((Ain[rows], sp.csc_matrix((mq, 2 * me)), eye(mq, plus)), format="csc")
         C = sp.vstack((G, eye(ny, plus)), format="csc")
         # Clarabel's rows [A; -C; C over the trust region] (every lower side is finite, only the trust
         # region's upper sides are): entries labelled by their position in [A.data, C.data], with signs
         na = A.nnz
         Al = sp.csc_matrix((np.arange(1, na + 1, dtype=np.float64), A.indices, A.indptr), shape=A.shape)
         Cl = sp.csc_matrix((np.arange(na + 1, na + C.nnz + 1, dtype=np.float64), C.indices, C.indptr), shape=C.shape)
-        top = slice(mi, mi + n)
+        top = slice(mq, mq + n)
         Ml = sp.vstack((Al, Cl, Cl[top]), format="csc")
         one = lambda M, v: sp.csc_matrix((np.full(M.nnz, v), M.indices, M.indptr), shape=M.shape)  # noqa: E731
         sign = sp.vstack((one(A, 1.0), one(C, -1.0), one(C, 1.0)[top]), format="csc")
         assert np.array_equal(sign.indices, Ml.indices) and np.array_equal(sign.indptr, Ml.indptr)
         fhi = np.zeros(C.shape[0], dtype=bool)
         fhi[top] = True
-        self._lay = dict(pattern=pat, mats={k: (M, M.data.astype(np.int64) - 1) for k, M in
+        # ProxSuite's rows of [A; C] sorted by time step (stable: a step's rows keep their kinds' order).
+        # Its KKT puts every row after the variables in the order given, without a fill-reducing
+        # permutation across them: the push-box QP took 73 s with A and C apart, 106 s in the natural
+        # order in one block, and 1.5 s with each step's rows together (BENCHMARKS.md)
+        step = lambda m: np.repeat(np.arange(self.N), m // self.N)  # noqa: E731  (every block is step-major)
+        k_in = rows // (mi // self.N) if mi else rows
+        order = np.argsort(np.concatenate((step(me), k_in, step(n), step(me), step(me), k_in)), kind="stable")
+        self._lay = dict(pattern=pat, rows=rows, stage_order=order, mats={k: (M, M.data.astype(np.int64) - 1) for k, M in
                                             dict(H=H, Aeq=Aeq, Ain=Ain, Hq=Hq, A=A, G=G, C=C).items()},
                          clarabel=(Ml, Ml.data.astype(np.int64) - 1, sign.data, fhi, A.nnz, C.nnz))
         return self._lay
@@ -214,6 +227,26 @@ class CRISP:
             m.data, m.indices, m.indptr = vals[src], M.indices, M.indptr
             out[k] = m
         return out["H"], out["Aeq"], out["Ain"], out["Hq"], out["A"], out["C"], out["G"]
+
+    def probe(self, x0: torch.Tensor, params: dict):
+        """Read the blocks' structural sparsity (and, with ``exact_bounds``, the bound rows) from the
+        derivatives at random points: ``x0 (B, nx)`` and ``params`` as for :meth:`solve`."""
+        self.pattern = SparsePattern.probed(self.nlp, self.N, x0, params, self.cfg.sparsity_probes)
+        if not self.cfg.exact_bounds:
+            self.pattern.bounds = {k: v[:0] for k, v in self.pattern.bounds.items()}
+        self._probed = True
+
+    def _qp_vectors(self, grad, c_eq, c_in, mu_eq, mu_in, radius):
+        """One problem's slack-QP vectors at the current point: ``g, b`` and the sides ``lo, hi`` of
+        ``C = [G; I]`` (the kept inequality rows, then the step's box and the slacks' signs)."""
+        n, me, _ = self.dims
+        rows = self._layout()["rows"]
+        mq = len(rows)
+        lo_p, hi_p = self.pattern.step_box(c_in, radius)
+        g = np.concatenate((grad, mu_eq, mu_eq, mu_in[rows]))
+        lo = np.concatenate((-c_in[rows], lo_p, np.zeros(2 * me + mq)))
+        hi = np.concatenate((np.full(mq, INF), hi_p, np.full(2 * me + mq, INF)))
+        return g, -c_eq, lo, hi
 
     # --- main loop ------------------------------------------------------------------------------
     def solve(self, x0: torch.Tensor, params: dict | None = None, z0: torch.Tensor | None = None,
@@ -268,12 +301,17 @@ class CRISP:
             return {k: (v[i_list] if torch.is_tensor(v) else v) for k, v in params.items()}
 
         if not self._probed:
-            self.pattern = SparsePattern.probed(nlp, self.N, x0, params, cfg.sparsity_probes)
-            self._probed = True
+            self.probe(x0, params)
         ev = self._covered(evaluate(nlp, z, x0, params, derivatives=True))
         hess = ev.hess[0].copy() if nlp.constant_hessian else None
         cur = dict(cost=ev.cost.copy(), c_eq=ev.c_eq.copy(), c_in=ev.c_in.copy(), grad=ev.grad.copy(),
                    jac_eq=ev.jac_eq.copy(), jac_in=ev.jac_in.copy(), hess=ev.hess.copy())
+        if cfg.exact_bounds and len(self.pattern.bounds["row"]):
+            # the guess projected onto the bound rows (the QPs keep them exactly from then on)
+            shift = np.stack([np.clip(0.0, *self.pattern.step_box(ev.c_in[i], np.inf)) for i in range(B)])
+            if np.any(shift != 0):
+                z = z + torch.from_numpy(shift)
+                ev = self._covered(evaluate(nlp, z, x0, params, derivatives=True))
         bar = tqdm(total=max_it, desc="crisp", disable=not progress)
         for _ in range(max_it):
             act = [i for i in range(B) if status[i] == RUNNING]
@@ -290,10 +328,8 @@ class CRISP:
             mats, steps, ok = {}, {}, {}
             for i in act:
                 H, Aeq, Ain, Hq, A, C, G = self._qp_matrices(cur["hess"][i], cur["jac_eq"][i], cur["jac_in"][i])
-                g = np.concatenate((cur["grad"][i], mu_eq[i], mu_eq[i], mu_in[i]))
-                b = -cur["c_eq"][i]
-                lo = np.concatenate((-cur["c_in"][i], np.full(n, -delta[i]), np.zeros(2 * me + mi)))
-                hi = np.concatenate((np.full(mi, INF), np.full(n, delta[i]), np.full(2 * me + mi, INF)))
+                g, b, lo, hi = self._qp_vectors(cur["grad"][i], cur["c_eq"][i], cur["c_in"][i], mu_eq[i], mu_in[i],
+                                                delta[i])
                 mats[i] = (H, Aeq, Ain, Hq, g, A, b, C, lo, hi, G)
             self._solve_qps(qps, mats, act, steps, ok, failures)
             # trial points
@@ -410,10 +446,14 @@ class CRISP:
             results = {i: self._osqp(qps, i, *mats[i][3:10]) for i in act}
         else:
             results = self._proxsuite(qps, mats, act)
+        mq = len(self._lay["rows"])
         for i in act:
             x, msg = results[i]
             if x is not None:
-                steps[i], ok[i] = x[:n].copy(), True
+                # into the step's box: the QP holds it to its tolerance only, and the bound rows must stay
+                # satisfied for their linearisation to stay exact
+                lo, hi = mats[i][8], mats[i][9]
+                steps[i], ok[i] = np.clip(x[:n], lo[mq:mq + n], hi[mq:mq + n]), True
             else:
                 ok[i] = False
                 failures[i].append(msg)
@@ -450,7 +490,7 @@ class CRISP:
         updated in place (same sparsity: no new symbolic factorisation)."""
         import piqp
 
-        mi = self.dims[2]
+        mi = len(self._lay["rows"])
         P = Hq  # the upper triangle already
         h_u = np.full(mi, np.inf)
         x_u = np.where(hi[mi:] >= INF / 2, np.inf, hi[mi:])
@@ -491,21 +531,10 @@ class CRISP:
         qps[i] = (r.x, r.y)
         return r.x, ""
 
-    @cached_property
-    def _stage_order(self) -> np.ndarray:
-        """The rows of ``[A; C]`` sorted by time step (stable: a step's rows keep their kinds' order).
-        ProxSuite's KKT puts every row after the variables in the order given, without a fill-reducing
-        permutation across them: the push-box QP took 73 s with A and C apart, 106 s in the natural
-        order in one block, and 1.5 s with each step's rows together (BENCHMARKS.md). The dimensions
-        are fixed per solver (a grown sparsity pattern keeps them)."""
-        n, me, mi = self.dims
-        step = lambda m: np.repeat(np.arange(self.N), m // self.N)  # noqa: E731  (every block is step-major)
-        return np.argsort(np.concatenate((step(me), step(mi), step(n), step(me), step(me), step(mi))), kind="stable")
-
     def _proxsuite_qp(self, Hq, g, A, b, C, lo, hi):
         """The slack QP for ProxSuite: the equalities as rows with equal sides, in one block with the
-        inequalities, every row in time-step order (:attr:`_stage_order`)."""
-        order = self._stage_order
+        inequalities, every row in time-step order (the layout's ``stage_order``)."""
+        order = self._lay["stage_order"]
         M = sp.vstack((A, C), format="csr")[order].tocsc()
         l = np.concatenate((b, lo))[order]
         u = np.concatenate((b, hi))[order]
@@ -554,10 +583,10 @@ class CRISP:
     def _second_order_correction(self, qps, i, mat, p, c_eq_t, c_in_t, failures):
         """The QP again with the constraint values at z + p, linearised back to z: rhs -(c(z + p) - J p)."""
         H, Aeq, Ain, Hq, g, A, b, C, lo, hi, G = mat
-        n, me, mi = self.dims
+        rows = self._lay["rows"]
         b2 = -(c_eq_t - Aeq @ p)
         lo2 = lo.copy()
-        lo2[:mi] = -(c_in_t - Ain @ p)
+        lo2[:len(rows)] = -(c_in_t - Ain @ p)[rows]
         mats = {i: (H, Aeq, Ain, Hq, g, A, b2, C, lo2, hi, G)}
         steps, ok, fail = {}, {}, {i: []}
         self._solve_qps(qps, mats, [i], steps, ok, fail)
