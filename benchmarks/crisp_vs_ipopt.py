@@ -137,12 +137,15 @@ def goal_error(x_end, goal):
 
 def crisp(nlp, N, x0, goal, qp_solver="clarabel", qp_eps=None):
     """``qp_solver``: a CRISPConfig.qp_solver, or one with ``-dense`` appended: the QPs then store the
-    per-step blocks dense (``sparsity_probes=0``, as before the structural sparsity)."""
+    per-step blocks dense (``sparsity_probes=0``, as before the structural sparsity, and so no exact
+    bounds), or with ``-penalised``: the bound rows stay l1-penalised rows (``exact_bounds=False``)."""
     name = "crisp" if qp_solver == "clarabel" else f"crisp-{qp_solver}"
     dense = qp_solver.endswith("-dense")
-    qp_solver = qp_solver.removesuffix("-dense")
+    penalised = qp_solver.endswith("-penalised")
+    qp_solver = qp_solver.removesuffix("-dense").removesuffix("-penalised")
     extra = {} if qp_eps is None else {"qp_eps_abs": qp_eps}
-    solver = CRISP(nlp, N, CRISPConfig(qp_solver=qp_solver, sparsity_probes=0 if dense else 4, **extra))
+    solver = CRISP(nlp, N, CRISPConfig(qp_solver=qp_solver, sparsity_probes=0 if dense else 4,
+                                       exact_bounds=not (dense or penalised), **extra))
     res = solver.solve(torch.tensor([x0], dtype=torch.float64), {"goal": torch.tensor([goal], dtype=torch.float64)})
     return dict(solver=name, success=res.status[0] == "converged", status=res.status[0],
                 iterations=res.iterations[0], time_s=res.time[0], max_violation=res.max_violation[0],
@@ -157,7 +160,8 @@ def main(argv=None):
                     help="push T: this many more goals at the same distance in directions around the circle")
     ap.add_argument("--no-ipopt", action="store_true")
     ap.add_argument("--qp-solvers", default="clarabel,piqp",
-                    help="CRISP's QP solvers to run, comma-separated; NAME-dense: with dense per-step blocks")
+                    help="CRISP's QP solvers to run, comma-separated; NAME-dense: with dense per-step blocks; "
+                         "NAME-penalised: the bound rows penalised, not exact")
     ap.add_argument("--qp-eps", type=float, default=None,
                     help="CRISPConfig.qp_eps_abs, the QPs' absolute tolerance (default: the config's)")
     ap.add_argument("--json")
