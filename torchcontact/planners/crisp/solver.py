@@ -87,9 +87,11 @@ class CRISPConfig:
     # 94 % of the Hessian), and the QP solvers' factorisations pay for every stored entry
     sparsity_probes: int = 4
     # inequality rows that are bounds on one variable (a z_j + b >= 0, found at the probes: push box's
-    # force signs and contact ranges, 8 of its 18 rows a step) held exactly in every QP, as bounds on the
-    # step, instead of l1-penalised rows with slacks: their linearisation is exact, so a point that
-    # satisfies them keeps satisfying them (the initial guess is projected onto them). Needs probes
+    # force signs and contact ranges, 8 of its 18 rows a step) held in every QP as bounds on the step
+    # instead of l1-penalised rows with slacks: their linearisation is exact, so a point that satisfies
+    # them keeps satisfying them (to the QP's tolerance; the initial guess is projected onto them), and
+    # the QP loses their rows and slacks. Push box from zeros, 19 goals: PIQP 0.86 -> 0.64 s median,
+    # Clarabel 2.50 -> 1.46 s (BENCHMARKS.md). Needs probes (sparsity_probes > 0)
     exact_bounds: bool = True
     time_limit: float | None = None     # s, for the whole batch
 
@@ -446,14 +448,14 @@ class CRISP:
             results = {i: self._osqp(qps, i, *mats[i][3:10]) for i in act}
         else:
             results = self._proxsuite(qps, mats, act)
-        mq = len(self._lay["rows"])
         for i in act:
             x, msg = results[i]
             if x is not None:
-                # into the step's box: the QP holds it to its tolerance only, and the bound rows must stay
-                # satisfied for their linearisation to stay exact
-                lo, hi = mats[i][8], mats[i][9]
-                steps[i], ok[i] = np.clip(x[:n], lo[mq:mq + n], hi[mq:mq + n]), True
+                # not clipped into the step's box: at penalties of 1e6 a clip of the QP's 1e-7 round-off
+                # moves the model's merit by 0.1, enough to reject the step (Clarabel's push T from zeros
+                # then ended penalty_maxed more often); a bound row left off by round-off is back inside
+                # after the next step, whose box starts at -c / a
+                steps[i], ok[i] = x[:n].copy(), True
             else:
                 ok[i] = False
                 failures[i].append(msg)
