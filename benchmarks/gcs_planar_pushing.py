@@ -65,6 +65,8 @@ def main(argv=None):
                          "restriction's, in one CRISP batch (default: GCSConfig's, on)")
     ap.add_argument("--tight-candidates", action="store_true",
                     help="GCSConfig.tight_candidates: also round the tight relaxation's candidate paths")
+    ap.add_argument("--exact-bounds", action=argparse.BooleanOptionalAction, default=None,
+                    help="CRISPConfig.exact_bounds in the rounding (default: GCSConfig's, off)")
     ap.add_argument("--only", default=None, help="comma-separated pair indices to run (of the --pairs drawn)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
@@ -78,6 +80,8 @@ def main(argv=None):
                                    ("restriction_starts", a.restriction_starts)) if v is not None}
         if a.tight_candidates:
             extra["tight_candidates"] = True
+        if a.exact_bounds is not None:
+            extra["crisp"] = {**GCSConfig().crisp, "exact_bounds": a.exact_bounds}
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
                                                        restriction=a.restriction, **extra))
     except ValueError as exc:

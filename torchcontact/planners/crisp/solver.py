@@ -15,7 +15,10 @@ if it is feasible; otherwise the penalties of the violated constraints grow tenf
 
 The QP matrices store only the structural nonzeros of the per-step blocks, read from the derivatives
 at random points at the first solve (and grown if a later derivative falls outside them): most of a
-dense block is zero, and the solvers' factorisations pay for every stored entry.
+dense block is zero, and the solvers' factorisations pay for every stored entry. The same probes find
+the inequality rows that bound one variable (a z_j + b >= 0: force signs, contact ranges, force caps);
+with ``exact_bounds`` they leave the slack QP and bound the step instead, ``a p_j >= -c``, inside the
+trust region's box: their linearisation is exact, so they need no penalty.
 """
 from __future__ import annotations
 
