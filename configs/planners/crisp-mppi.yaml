@@ -31,5 +31,3 @@ crisp:
   approach_under_plan: when_blocked  # J_SDF's approach term routes the pusher round the object to the plan's contact (BENCHMARKS.md)
   track: 10.0
   contact: 5.0
-  crisp:                 # CRISPConfig: every closed loop was validated with the bound rows penalised
-    exact_bounds: false
