@@ -66,7 +66,7 @@ def main(argv=None):
     ap.add_argument("--tight-candidates", action="store_true",
                     help="GCSConfig.tight_candidates: also round the tight relaxation's candidate paths")
     ap.add_argument("--exact-bounds", action=argparse.BooleanOptionalAction, default=None,
-                    help="CRISPConfig.exact_bounds in the rounding (default: GCSConfig's, off)")
+                    help="CRISPConfig.exact_bounds in the rounding (default: GCSConfig's, on)")
     ap.add_argument("--only", default=None, help="comma-separated pair indices to run (of the --pairs drawn)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)

@@ -53,3 +53,6 @@ gcs:
   tight_bound: false
   solver_tol: 1.0e-6     # as validated in MuJoCo (the default 1e-7 gives truer bounds, not other plans' execution)
   rotation_min_norm: 0.0
+  crisp:                 # the rounding's CRISPConfig, as validated in MuJoCo (the bound rows penalised)
+    max_iterations: 300
+    exact_bounds: false

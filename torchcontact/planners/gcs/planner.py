@@ -106,8 +106,9 @@ class GCSConfig:
     # below zero with 8 knots); 1e-7 lands within 0.2 % of it for 5-10 % more time
     solver_tol: float = 1e-7
     seed: int = 0
-    # exact_bounds off: the rounding was measured (and gcs-mppi validated) with the bound rows penalised
-    crisp: dict = field(default_factory=lambda: {"max_iterations": 300, "exact_bounds": False})
+    # the rounding's CRISPConfig (exact bounds, as by default: 100 box pairs' mean gap 9.4 -> 8.9 %, one plan
+    # cheaper, none dearer; BENCHMARKS.md)
+    crisp: dict = field(default_factory=lambda: {"max_iterations": 300})
 
     def __post_init__(self):
         if int(self.mode_copies) < 1:
