@@ -831,3 +831,23 @@ def test_exact_bounds_keep_the_push_box_forces_signed_and_shrink_its_qp():
     mag = u[:, 2:] * torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=D64)
     assert (mag >= -1e-8).all() and (u[:, 0].abs() <= 0.5 + 1e-8).all() and (u[:, 1].abs() <= 0.25 + 1e-8).all()
     assert (res.states[0, -1, :2] - goal[0, :2]).norm() < 0.05
+
+
+class SinIntegrator(Integrator):
+    """x' = x + dt sin(u): a nonlinear defect whose linearisation leaves a violation of O(step^3)."""
+
+    def defect(self, s, p):
+        x, u, xn = self.split(s)
+        return xn - x - self.dt * torch.sin(u)
+
+
+def test_near_feasible_stall_at_the_penalty_cap_goes_on_with_tighter_qps():
+    """With every step 'tiny' (min_relative_step 0.5) and no room to raise the penalties, the first step's
+    small violation used to end the solve penalty_maxed; now it goes on, QPs at a hundredth of the
+    tolerance, until feasible. A violation far above tolerance still ends penalty_maxed at once."""
+    cfg = CRISPConfig(min_relative_step=0.5, penalty_max=10.0)
+    res = CRISP(SinIntegrator(), 10, cfg).solve(torch.zeros(1, 1), {"goal": torch.full((1, 1), 0.3)})
+    assert res.status == ["converged"] and res.max_violation[0] < 1e-6
+    assert res.qp_tolerance == [pytest.approx(1e-8)]
+    far = CRISP(SinIntegrator(), 10, cfg).solve(torch.zeros(1, 1), {"goal": torch.full((1, 1), 0.5)})
+    assert far.status == ["penalty_maxed"] and far.max_violation[0] > 1e-3 and far.qp_tolerance == [1e-6]

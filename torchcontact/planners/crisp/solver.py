@@ -134,6 +134,9 @@ class CRISPResult:
     time: list[float]
     qp_failures: list[list[str]] = field(default_factory=list)
     penalties: tuple | None = None  # final (mu_eq (B, N nx), mu_in (B, N m)), to warm-start a re-solve
+    # the QP tolerance each problem ended with: the config's, or a hundredth of ``tolerance`` where the
+    # solve stalled near-feasible at the penalty cap and went on with tighter QPs
+    qp_tolerance: list[float] = field(default_factory=list)
 
     @property
     def success(self) -> list[bool]:
@@ -285,6 +288,8 @@ class CRISP:
         check_finite("z0", z)
 
         delta = np.full(B, cfg.trust_radius)
+        self._eps = np.full(B, cfg.qp_eps_abs)  # per problem: tightened where the QPs' accuracy stalls it
+        rescue = np.zeros(B, dtype=bool)  # near-feasible at the penalty cap: see the stopping rules
         mu_eq = np.full((B, me), cfg.penalty)
         mu_in = np.full((B, mi), cfg.penalty)
         if penalties is not None:
@@ -387,7 +392,10 @@ class CRISP:
             for i in act:
                 small = delta[i] < cfg.min_trust_radius
                 if ok[i]:
-                    small = small or np.abs(steps[i]).max() < cfg.min_relative_step * max(1.0, float(z[i].abs().max()))
+                    tiny = np.abs(steps[i]).max() < cfg.min_relative_step * max(1.0, float(z[i].abs().max()))
+                    if tiny and rescue[i]:  # a tiny step is what fixes a tiny violation: stop only once feasible
+                        tiny = _violation(cur["c_eq"][i:i + 1], cur["c_in"][i:i + 1])[0] < cfg.tolerance
+                    small = small or tiny
                 if not small:
                     if iters[i] >= max_it:
                         status[i], t_done[i] = ITERATION_LIMIT, time.perf_counter() - t_start
@@ -409,6 +417,15 @@ class CRISP:
                     bad_in = np.tile(bad_in.reshape(self.N, -1).any(0), self.N)
                 room = np.any(mu_eq[i][bad_eq] < cfg.penalty_max) or np.any(mu_in[i][bad_in] < cfg.penalty_max)
                 if not room:
+                    if not rescue[i] and viol < 1e3 * cfg.tolerance:
+                        # penalties at their cap and the violation just above tolerance (Clarabel's push T
+                        # ended at 3-4e-6): the steps that would remove it are below min_relative_step, and
+                        # the QPs' tolerance may be what leaves it. Go on with QPs solved to a hundredth of
+                        # the tolerance, stopping on a tiny step only once feasible
+                        rescue[i] = True
+                        self._eps[i] = min(self._eps[i], 1e-2 * cfg.tolerance)
+                        delta[i] = cfg.trust_radius
+                        continue
                     status[i], t_done[i] = INFEASIBLE, time.perf_counter() - t_start
                     continue
                 mu_eq[i][bad_eq] = np.minimum(mu_eq[i][bad_eq] * 10, cfg.penalty_max)
@@ -422,7 +439,7 @@ class CRISP:
         return CRISPResult(z=z, states=states, controls=controls, status=status, iterations=iters,
                            merit_history=hist, max_violation=_violation(cur["c_eq"], cur["c_in"]).tolist(),
                            cost=cur["cost"].tolist(), time=t_done, qp_failures=failures,
-                           penalties=(mu_eq, mu_in))
+                           penalties=(mu_eq, mu_in), qp_tolerance=self._eps.tolist())
 
     def _covered(self, ev):
         """``ev``, after growing the sparsity pattern if one of its derivatives lies outside it (the
@@ -438,14 +455,14 @@ class CRISP:
             workers = min(len(act), self.cfg.threads or os.cpu_count() or 1)
             if workers > 1:
                 with ThreadPoolExecutor(workers) as pool:
-                    results = dict(zip(act, pool.map(lambda i: self._clarabel(*mats[i][3:10]), act)))
+                    results = dict(zip(act, pool.map(lambda i: self._clarabel(*mats[i][3:10], eps=self._qp_eps(i)), act)))
             else:
-                results = {i: self._clarabel(*mats[i][3:10]) for i in act}
+                results = {i: self._clarabel(*mats[i][3:10], eps=self._qp_eps(i)) for i in act}
         elif self.cfg.qp_solver == "piqp":
             results = {i: self._piqp(qps, i, *mats[i][3:]) for i in act}  # PIQP also takes G, the last entry
             for i in act:  # PIQP stalls now and then on the high-penalty QPs: Clarabel takes those
                 if results[i][0] is None:
-                    x, msg = self._clarabel(*mats[i][3:10])
+                    x, msg = self._clarabel(*mats[i][3:10], eps=self._qp_eps(i))
                     results[i] = (x, "") if x is not None else (None, results[i][1] + "; then " + msg)
         elif self.cfg.qp_solver == "osqp":
             results = {i: self._osqp(qps, i, *mats[i][3:10]) for i in act}
@@ -463,8 +480,9 @@ class CRISP:
                 ok[i] = False
                 failures[i].append(msg)
 
-    def _clarabel(self, Hq, g, A, b, C, lo, hi):
-        """Clarabel on A x = b, lo <= C x <= hi (finite sides only), upper triangle of H."""
+    def _clarabel(self, Hq, g, A, b, C, lo, hi, eps=None):
+        """Clarabel on A x = b, lo <= C x <= hi (finite sides only), upper triangle of H, to tolerance ``eps``
+        (default the config's)."""
         import clarabel
 
         flo, fhi = lo > -INF / 2, hi < INF / 2
@@ -479,8 +497,9 @@ class CRISP:
         cones = [clarabel.ZeroConeT(A.shape[0]), clarabel.NonnegativeConeT(int(flo.sum() + fhi.sum()))]
         st = clarabel.DefaultSettings()
         st.verbose = False
-        st.tol_gap_abs = st.tol_gap_rel = self.cfg.qp_eps_abs
-        st.tol_feas = self.cfg.qp_eps_abs
+        eps = self.cfg.qp_eps_abs if eps is None else float(eps)
+        st.tol_gap_abs = st.tol_gap_rel = eps
+        st.tol_feas = eps
         st.max_iter = 200
         st.iterative_refinement_enable = self.cfg.qp_refinement
         r = clarabel.DefaultSolver(Hq, g, M, rhs, cones, st).solve()  # Hq: upper triangle already
@@ -502,12 +521,13 @@ class CRISP:
         key = (P.nnz, A.nnz, G.nnz)
         if qps[i] is not None and qps[i][1] == key:
             s = qps[i][0]
+            s.settings.eps_abs = self._qp_eps(i)
             s.update(P=P, c=g, A=A, b=b, G=G, h_l=lo[:mi], h_u=h_u, x_l=lo[mi:], x_u=x_u)
         else:
             s = piqp.SparseSolver()
             st = s.settings
             st.verbose = False
-            st.eps_abs, st.eps_rel = self.cfg.qp_eps_abs, 0.0
+            st.eps_abs, st.eps_rel = self._qp_eps(i), 0.0
             st.max_iter = 200
             s.setup(P, g, A, b, G, lo[:mi], h_u, lo[mi:], x_u)
             qps[i] = (s, key)
@@ -526,7 +546,7 @@ class CRISP:
         l = np.concatenate((b, lo))
         u = np.concatenate((b, np.where(hi >= INF, np.inf, hi)))
         s = osqp.OSQP()
-        s.setup(Hq, g, M, l, u, verbose=False, eps_abs=self.cfg.qp_eps_abs, eps_rel=0.0, polishing=True,
+        s.setup(Hq, g, M, l, u, verbose=False, eps_abs=self._qp_eps(i), eps_rel=0.0, polishing=True,
                 max_iter=self.cfg.qp_max_iter)
         if qps[i] is not None and len(qps[i][0]) == Hq.shape[0]:
             s.warm_start(x=qps[i][0], y=qps[i][1])
@@ -552,7 +572,7 @@ class CRISP:
             for i in act:
                 Hq, g, A, b, C, lo, hi = self._proxsuite_qp(*mats[i][3:10])
                 q = batch.init_qp_in_place(Hq.shape[0], A.shape[0], C.shape[0])
-                self._settings(q)
+                self._settings(q, self._qp_eps(i))
                 q.init(Hq, g, A, b, C, lo, hi)
             if self.cfg.threads:
                 proxsuite.proxqp.sparse.solve_in_parallel(batch, self.cfg.threads)
@@ -565,9 +585,10 @@ class CRISP:
                 Hq, g, A, b, C, lo, hi = self._proxsuite_qp(*mats[i][3:10])
                 if qps[i] is None:
                     qps[i] = proxsuite.proxqp.sparse.QP(Hq.shape[0], A.shape[0], C.shape[0])
-                    self._settings(qps[i])
+                    self._settings(qps[i], self._qp_eps(i))
                     qps[i].init(Hq, g, A, b, C, lo, hi)
                 else:
+                    qps[i].settings.eps_abs = self._qp_eps(i)
                     qps[i].update(Hq, g, A, b, C, lo, hi)
                 qps[i].solve()
                 res[i] = qps[i].results
@@ -580,8 +601,13 @@ class CRISP:
                 results[i] = (None, f"ProxSuite status {st} after {r.info.iter} iterations")
         return results
 
-    def _settings(self, q):
-        q.settings.eps_abs, q.settings.eps_rel = self.cfg.qp_eps_abs, 0.0
+    def _qp_eps(self, i: int) -> float:
+        """Problem ``i``'s QP tolerance in the current solve (the config's outside one)."""
+        eps = getattr(self, "_eps", None)
+        return float(eps[i]) if eps is not None and i < len(eps) else self.cfg.qp_eps_abs
+
+    def _settings(self, q, eps):
+        q.settings.eps_abs, q.settings.eps_rel = eps, 0.0
         q.settings.max_iter, q.settings.verbose = self.cfg.qp_max_iter, False
         q.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
 
