@@ -9,5 +9,5 @@ crisp:
   replan_angle: 0.25
   replan_min: 10         # control steps between plans at least (0.5 s)
   replan_every: 40
-  crisp:                 # CRISPConfig: every closed loop was validated with the bound rows penalised
-    exact_bounds: false
+  crisp:                 # CRISPConfig: the bound rows penalised; with exact bounds crisp-ik did worse in
+    exact_bounds: false  # MuJoCo (Tee 18/20 against 19/20, slower to the goal on 4 of 6 tasks; BENCHMARKS.md)

@@ -39,5 +39,5 @@ crisp:
   approach_under_plan: always  # as measured for the arm (19/20)
   track: 10.0
   contact: 5.0
-  crisp:                 # CRISPConfig: every closed loop was validated with the bound rows penalised
+  crisp:                 # CRISPConfig: validated with the bound rows penalised; exact bounds not re-run for the arm
     exact_bounds: false
