@@ -851,3 +851,17 @@ def test_near_feasible_stall_at_the_penalty_cap_goes_on_with_tighter_qps():
     assert res.qp_tolerance == [pytest.approx(1e-8)]
     far = CRISP(SinIntegrator(), 10, cfg).solve(torch.zeros(1, 1), {"goal": torch.full((1, 1), 0.5)})
     assert far.status == ["penalty_maxed"] and far.max_violation[0] > 1e-3 and far.qp_tolerance == [1e-6]
+
+
+def test_a_projected_guess_starts_the_solve_where_the_projection_lands():
+    """The guess beyond a bound row is projected first, and the first QP is built at the projected point:
+    one iteration from u = 2 equals one iteration from u = u_max = 0.5 (states as given)."""
+    nlp, N = Integrator(u_max=0.5), 10
+    beyond = torch.full((1, N * 2), 2.0, dtype=D64)
+    onto = beyond.clone().reshape(1, N, 2)
+    onto[..., 0] = 0.5
+    onto = onto.reshape(1, -1)
+    runs = [CRISP(nlp, N).solve(torch.zeros(1, 1), {"goal": torch.ones(1, 1)}, z0=z0, max_iterations=1)
+            for z0 in (beyond, onto)]
+    assert torch.allclose(runs[0].z, runs[1].z, atol=1e-9)
+    assert runs[0].merit_history[0] == pytest.approx(runs[1].merit_history[0], rel=1e-9)

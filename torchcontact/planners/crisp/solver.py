@@ -93,8 +93,8 @@ class CRISPConfig:
     # force signs and contact ranges, 8 of its 18 rows a step) held in every QP as bounds on the step
     # instead of l1-penalised rows with slacks: their linearisation is exact, so a point that satisfies
     # them keeps satisfying them (to the QP's tolerance; the initial guess is projected onto them), and
-    # the QP loses their rows and slacks. Push box from zeros, 19 goals: PIQP 0.86 -> 0.64 s median,
-    # Clarabel 2.50 -> 1.46 s (BENCHMARKS.md). Needs probes (sparsity_probes > 0)
+    # the QP loses their rows and slacks. Push box from zeros, 19 goals: PIQP 0.97 -> 0.67 s median,
+    # Clarabel 2.89 -> 1.86 s (BENCHMARKS.md). Needs probes (sparsity_probes > 0)
     exact_bounds: bool = True
     time_limit: float | None = None     # s, for the whole batch
 
@@ -313,15 +313,15 @@ class CRISP:
         if not self._probed:
             self.probe(x0, params)
         ev = self._covered(evaluate(nlp, z, x0, params, derivatives=True))
-        hess = ev.hess[0].copy() if nlp.constant_hessian else None
-        cur = dict(cost=ev.cost.copy(), c_eq=ev.c_eq.copy(), c_in=ev.c_in.copy(), grad=ev.grad.copy(),
-                   jac_eq=ev.jac_eq.copy(), jac_in=ev.jac_in.copy(), hess=ev.hess.copy())
         if cfg.exact_bounds and len(self.pattern.bounds["row"]):
             # the guess projected onto the bound rows (the QPs keep them exactly from then on)
             shift = np.stack([np.clip(0.0, *self.pattern.step_box(ev.c_in[i], np.inf)) for i in range(B)])
             if np.any(shift != 0):
                 z = z + torch.from_numpy(shift)
                 ev = self._covered(evaluate(nlp, z, x0, params, derivatives=True))
+        hess = ev.hess[0].copy() if nlp.constant_hessian else None
+        cur = dict(cost=ev.cost.copy(), c_eq=ev.c_eq.copy(), c_in=ev.c_in.copy(), grad=ev.grad.copy(),
+                   jac_eq=ev.jac_eq.copy(), jac_in=ev.jac_in.copy(), hess=ev.hess.copy())
         bar = tqdm(total=max_it, desc="crisp", disable=not progress)
         for _ in range(max_it):
             act = [i for i in range(B) if status[i] == RUNNING]
