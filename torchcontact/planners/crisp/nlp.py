@@ -156,6 +156,11 @@ def evaluate(nlp: TrajectoryNLP, z: torch.Tensor, x0: torch.Tensor, params: dict
     return ev
 
 
+def _same_coefficient(vals: np.ndarray, coef: np.ndarray) -> np.ndarray:
+    """``vals (B, k)`` equal to ``coef (k,)`` in every row, to round-off -> ``(k,)`` bool."""
+    return np.all(np.abs(vals - coef) <= 1e-12 * np.abs(coef), axis=0)
+
+
 class SparsePattern:
     """COO -> CSC assembly of the per-step blocks into matrices over z, computed once per (N, nx, nu, m).
 
@@ -234,8 +239,7 @@ class SparsePattern:
 
     def _bound_holds(self, ev: "Evaluation") -> np.ndarray:
         bd = self.bounds
-        vals = ev.jac_in[:, bd["step"], bd["row"] % self.m, bd["entry"]]  # (B, n_bounds)
-        return np.all(np.abs(vals - bd["coef"]) <= 1e-12 * np.abs(bd["coef"]), axis=0)
+        return _same_coefficient(ev.jac_in[:, bd["step"], bd["row"] % self.m, bd["entry"]], bd["coef"])
 
     def grown(self, ev: "Evaluation") -> "SparsePattern":
         """A pattern whose masks also hold the nonzeros of ``ev`` (any problem of its batch), less the
@@ -255,7 +259,7 @@ class SparsePattern:
         col = self.cols[k, e]
         vals = ev.jac_in[:, k, r, e]
         coef = vals[0] if len(vals) else np.zeros(0)
-        ok = (col >= 0) & (coef != 0) & np.all(np.abs(vals - coef) <= 1e-12 * np.abs(coef), axis=0)
+        ok = (col >= 0) & (coef != 0) & _same_coefficient(vals, coef)
         return dict(row=(k * self.m + r)[ok], step=k[ok], entry=e[ok], col=col[ok], coef=coef[ok])
 
     def step_box(self, c_in: np.ndarray, radius) -> tuple[np.ndarray, np.ndarray]:
@@ -274,11 +278,12 @@ class SparsePattern:
 
     @classmethod
     def probed(cls, nlp: TrajectoryNLP, N: int, x0: torch.Tensor, params: dict, probes: int = 4,
-               seed: int = 0) -> "SparsePattern":
+               seed: int = 0, find_bounds: bool = True) -> "SparsePattern":
         """The structural sparsity of ``nlp``'s blocks, read from its derivatives at ``probes`` random
         points per problem (``z``, ``x0`` standard normal; ``params`` as given, leading ``(B,)``). An
         entry that is zero at every probe is taken as structurally zero; CRISP checks every later
-        evaluation against the masks and grows them when one is not (:meth:`grown`)."""
+        evaluation against the masks and grows them when one is not (:meth:`grown`). ``find_bounds``: also
+        record the rows that bound one variable (:attr:`bounds`)."""
         g = torch.Generator().manual_seed(int(seed))
         B = x0.shape[0]
         rep = {k: (v.repeat_interleave(probes, 0) if torch.is_tensor(v) and v.dim() >= 1 else v)
@@ -291,7 +296,8 @@ class SparsePattern:
             raise ValueError(f"{type(nlp).__name__} sets constant_hessian, but its objective's Hessian differs "
                              f"between random points: it is not quadratic with constant weights")
         pat = cls(N, nlp.nx, nlp.nu, nlp.n_ineq, cls.nonzeros(ev))
-        pat.bounds = pat._find_bounds(ev)
+        if find_bounds:
+            pat.bounds = pat._find_bounds(ev)
         return pat
 
     @staticmethod

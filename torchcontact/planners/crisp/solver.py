@@ -169,6 +169,7 @@ class CRISP:
         self.pattern = SparsePattern(self.N, nlp.nx, nlp.nu, nlp.n_ineq)
         self._probed = self.cfg.sparsity_probes == 0
         self._grew = False
+        self._eps = None  # each problem's QP tolerance during a solve (see solve's stopping rules)
         n, me, mi = self.pattern.n, self.N * nlp.nx, self.N * nlp.n_ineq
         self.dims = (n, me, mi)
 
@@ -239,9 +240,8 @@ class CRISP:
     def probe(self, x0: torch.Tensor, params: dict):
         """Read the blocks' structural sparsity (and, with ``exact_bounds``, the bound rows) from the
         derivatives at random points: ``x0 (B, nx)`` and ``params`` as for :meth:`solve`."""
-        self.pattern = SparsePattern.probed(self.nlp, self.N, x0, params, self.cfg.sparsity_probes)
-        if not self.cfg.exact_bounds:
-            self.pattern.bounds = {k: v[:0] for k, v in self.pattern.bounds.items()}
+        self.pattern = SparsePattern.probed(self.nlp, self.N, x0, params, self.cfg.sparsity_probes,
+                                            find_bounds=self.cfg.exact_bounds)
         self._probed = True
 
     def _qp_vectors(self, grad, c_eq, c_in, mu_eq, mu_in, radius):
@@ -602,9 +602,8 @@ class CRISP:
         return results
 
     def _qp_eps(self, i: int) -> float:
-        """Problem ``i``'s QP tolerance in the current solve (the config's outside one)."""
-        eps = getattr(self, "_eps", None)
-        return float(eps[i]) if eps is not None and i < len(eps) else self.cfg.qp_eps_abs
+        """Problem ``i``'s QP tolerance in the current solve (the config's before any)."""
+        return self.cfg.qp_eps_abs if self._eps is None else float(self._eps[i])
 
     def _settings(self, q, eps):
         q.settings.eps_abs, q.settings.eps_rel = eps, 0.0
