@@ -865,3 +865,33 @@ def test_a_projected_guess_starts_the_solve_where_the_projection_lands():
             for z0 in (beyond, onto)]
     assert torch.allclose(runs[0].z, runs[1].z, atol=1e-9)
     assert runs[0].merit_history[0] == pytest.approx(runs[1].merit_history[0], rel=1e-9)
+
+
+
+def test_no_second_order_correction_for_a_step_that_predicts_no_decrease():
+    """A step whose merit model predicts no decrease is rejected whatever its trial merit, so it gets
+    no second-order correction (a second QP). From zeros the push box reaches such steps; every
+    correction made is for a step predicting a decrease, read back from the QP it re-solves."""
+    nlp, N = _box_nlp(dt=0.05), 30
+    solver = CRISP(nlp, N, CRISPConfig(qp_solver="piqp"))
+    preds = []
+    orig = solver._second_order_correction
+
+    def recorded(qps, i, mat, p, c_eq_t, c_in_t, failures):
+        H, Aeq, Ain, _, g, _, b, _, lo, _, _ = mat
+        n, me, _ = solver.dims
+        rows = solver._layout()["rows"]
+        c_eq, c_in = -b, -lo[:len(rows)]  # the bound rows hold exactly: no penalty term
+        mu_eq, mu_in = g[n:n + me], g[n + 2 * me:]
+        pred = (-(g[:n] @ p + 0.5 * p @ (H @ p)) + mu_eq @ (np.abs(c_eq) - np.abs(c_eq + Aeq @ p))
+                + mu_in @ (np.maximum(0, -c_in) - np.maximum(0, -(c_in + Ain[rows] @ p))))
+        preds.append(pred)
+        return orig(qps, i, mat, p, c_eq_t, c_in_t, failures)
+
+    solver._second_order_correction = recorded
+    res = solver.solve(torch.zeros(1, 3), {"goal": torch.tensor([[1.0, 0.3, 1.0]], dtype=D64)})
+    assert res.status == ["converged"] and len(preds) > 0
+    assert min(preds) > 0
+    # rejected steps that predicted no decrease still count as iterations and repeat the merit
+    hist = res.merit_history[0]
+    assert len(hist) == res.iterations[0] and any(a == b for a, b in zip(hist, hist[1:]))

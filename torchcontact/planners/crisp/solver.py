@@ -342,24 +342,33 @@ class CRISP:
                                                 delta[i])
                 mats[i] = (H, Aeq, Ain, Hq, g, A, b, C, lo, hi, G)
             self._solve_qps(qps, mats, act, steps, ok, failures)
-            # trial points
-            good = [i for i in act if ok[i]]
+            # the merit model's predicted decrease, before any trial point. A step that predicts none is
+            # rejected whatever the merit does there (rho = -1), so its trial point and second-order
+            # correction (a second QP) are skipped: the same iterates as the paper's loop, fewer QPs
+            phi0s, preds = {}, {}
             for i in act:
                 iters[i] += 1
                 if not ok[i]:
                     delta[i] /= 4
+                    continue
+                p = steps[i]
+                H, Aeq, Ain = mats[i][:3]
+                phi0s[i] = _merit(cur["cost"][i], cur["c_eq"][i], cur["c_in"][i], mu_eq[i], mu_in[i])
+                model = (cur["cost"][i] + cur["grad"][i] @ p + 0.5 * p @ (H @ p)
+                         + mu_eq[i] @ np.abs(cur["c_eq"][i] + Aeq @ p)
+                         + mu_in[i] @ np.maximum(0.0, -(cur["c_in"][i] + Ain @ p)))
+                preds[i] = phi0s[i] - model
+                if preds[i] <= 0:
+                    delta[i] /= 4
+                    hist[i].append(float(phi0s[i]))
+            # trial points
+            good = [i for i in act if ok[i] and preds[i] > 0]
             if good:
                 P = torch.from_numpy(np.stack([steps[i] for i in good]))
                 zt = z[good] + P
                 evt = evaluate(nlp, zt, x0[good], sub(good), derivatives="deferred", hessian=hess)
                 for j, i in enumerate(good):
-                    p = steps[i]
-                    H, Aeq, Ain = mats[i][:3]
-                    phi0 = _merit(cur["cost"][i], cur["c_eq"][i], cur["c_in"][i], mu_eq[i], mu_in[i])
-                    model = (cur["cost"][i] + cur["grad"][i] @ p + 0.5 * p @ (H @ p)
-                             + mu_eq[i] @ np.abs(cur["c_eq"][i] + Aeq @ p)
-                             + mu_in[i] @ np.maximum(0.0, -(cur["c_in"][i] + Ain @ p)))
-                    pred = phi0 - model
+                    p, phi0, pred = steps[i], phi0s[i], preds[i]
                     phit = _merit(evt.cost[j], evt.c_eq[j], evt.c_in[j], mu_eq[i], mu_in[i])
                     ared = phi0 - phit
                     take = (zt[j], evt, j)
@@ -371,7 +380,7 @@ class CRISP:
                             phis = _merit(evs.cost[0], evs.c_eq[0], evs.c_in[0], mu_eq[i], mu_in[i])
                             if phis < phit:
                                 ared, p, take = phi0 - phis, soc, (zs[0], evs, 0)
-                    rho = ared / pred if pred > 0 else -1.0
+                    rho = ared / pred
                     accept = True
                     if rho < 0 or ared < cfg.min_actual_reduction:
                         delta[i] /= 4
