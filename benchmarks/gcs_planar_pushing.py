@@ -67,6 +67,9 @@ def main(argv=None):
                     help="GCSConfig.tight_candidates: also round the tight relaxation's candidate paths")
     ap.add_argument("--exact-bounds", action=argparse.BooleanOptionalAction, default=None,
                     help="CRISPConfig.exact_bounds in the rounding (default: GCSConfig's, on)")
+    ap.add_argument("--ranked-paths", type=int, default=None,
+                    help="GCSConfig.ranked_paths: also round this many one-push paths with the cheapest restrictions")
+    ap.add_argument("--chain-slack", type=int, default=None, help="GCSConfig.chain_slack (default: GCSConfig's)")
     ap.add_argument("--only", default=None, help="comma-separated pair indices to run (of the --pairs drawn)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
@@ -77,7 +80,8 @@ def main(argv=None):
         extra = {k: v for k, v in (("contact_knots", a.contact_knots), ("solver_tol", a.solver_tol),
                                    ("fallback_copies", a.fallback_copies),
                                    ("rounding_starts", a.rounding_starts), ("polish_starts", a.polish_starts),
-                                   ("restriction_starts", a.restriction_starts)) if v is not None}
+                                   ("restriction_starts", a.restriction_starts), ("ranked_paths", a.ranked_paths),
+                                   ("chain_slack", a.chain_slack)) if v is not None}
         if a.tight_candidates:
             extra["tight_candidates"] = True
         if a.exact_bounds is not None:
@@ -103,6 +107,7 @@ def main(argv=None):
                          rounding_time=plan.rounding_time, candidates=len(plan.candidates), layers=plan.layers,
                          restricted_cost=next((c.get("restricted_cost") for c in plan.candidates
                                                if c.get("path") == plan.modes), None),
+                         origin=next((c.get("origin") for c in plan.candidates if c.get("path") == plan.modes), None),
                          solver_status=plan.solver_status))
     ok = [r for r in rows if r["success"]]
     relaxed = [r for r in rows if "relaxation_time" in r]

@@ -662,3 +662,40 @@ def test_tight_candidates_add_only_new_paths_and_never_cost_more():
     assert first == [c["path"] for c in plan.candidates]  # the first relaxation's candidates, as without
     assert not any(q in first for q in extra)           # the tight ones only where they differ
     assert both.rounded_cost <= plan.rounded_cost * (1 + 1e-9)
+
+
+def test_one_push_paths_are_the_simple_chains_to_each_face_within_the_slack():
+    """The box's non-collision regions meet at the corners only (opposite faces' half-planes are apart):
+    from the region of face 0 the chains are a ring round the box."""
+    p = box_planner()
+    start, finger = np.zeros(3), np.array([0.0, -0.2])  # below face 0, in its region only
+    shortest = {tuple(q) for q in p.one_push_paths(start, finger, np.array([0.1, 0.0, 0.2]), slack=0)}
+    assert shortest == {("free_0", "contact_0"), ("free_0", "free_1", "contact_1"), ("free_0", "free_3", "contact_3"),
+                        ("free_0", "free_1", "free_2", "contact_2"), ("free_0", "free_3", "free_2", "contact_2")}
+    longer = {tuple(q) for q in p.one_push_paths(start, finger, np.array([0.1, 0.0, 0.2]), slack=2)}
+    # face 1 the other way round (four modes, two more than its shortest); face 0 has no other chain
+    assert longer - shortest == {("free_0", "free_3", "free_2", "free_1", "contact_1"),
+                                 ("free_0", "free_1", "free_2", "free_3", "contact_3")}
+
+
+def test_ranked_paths_add_the_cheapest_restrictions_and_never_cost_more():
+    """Ranked paths are one-push paths the flows did not draw, the cheapest restrictions first, rounded
+    from their own restriction; the flows' candidates are rounded as before, so the plan costs no more."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = box_planner(candidates=1, tight_candidates=False, polish_starts=0).plan(*BOX_PLAN_PROBLEM)
+        p = box_planner(candidates=1, tight_candidates=False, polish_starts=0, ranked_paths=2)
+        ranked = p.plan(*BOX_PLAN_PROBLEM)
+    drawn = [c for c in ranked.candidates if c["origin"] == "flows"]
+    extra = [c for c in ranked.candidates if c["origin"] == "ranked"]
+    assert [c["path"] for c in drawn] == [c["path"] for c in plain.candidates]
+    assert len(extra) == 2 and not any(c["path"] in [d["path"] for d in drawn] for c in extra)
+    everything = [q for q in p.one_push_paths(*BOX_PLAN_PROBLEM[:3], slack=p.cfg.chain_slack)
+                  if q not in [d["path"] for d in drawn]]
+    assert all(c["path"] in everything for c in extra)
+    # the two cheapest restrictions among the paths not drawn, in order, each a bound below its plan
+    assert extra[0]["restricted_cost"] <= extra[1]["restricted_cost"]
+    for c in extra:
+        if c["success"]:
+            assert c["cost"] >= c["restricted_cost"] * (1 - 1e-3)
+    assert ranked.success and ranked.rounded_cost <= plain.rounded_cost * (1 + 1e-9)

@@ -105,6 +105,14 @@ class GCSConfig:
     # to 3e-5 but 0.5-2 % above the relaxation's optimum (a bound above a feasible path's cost, gaps
     # below zero with 8 knots); 1e-7 lands within 0.2 % of it for 5-10 % more time
     solver_tol: float = 1e-7
+    # also round the ranked_paths one-push paths with the cheapest convex restrictions (the relaxation of
+    # each path alone, a lower bound on its plan) among those not drawn from the flows: every simple
+    # chain of non-collision modes from the finger's start to a face, at most chain_slack modes longer
+    # than that face's shortest, then the face's contact mode. The flows point at a mixture of paths and
+    # can miss the cheap ones: on the Tee's worst pairs the drawn paths' restrictions were 1.5-3x the
+    # cheapest one-push restriction. One SDP per enumerated path (the one-layer graph only); 0: off
+    ranked_paths: int = 0
+    chain_slack: int = 1
     seed: int = 0
     # the rounding's CRISPConfig (exact bounds, as by default: 100 box pairs' mean gap 9.4 -> 8.9 %, one plan
     # cheaper, none dearer; BENCHMARKS.md)
@@ -126,7 +134,7 @@ class GCSConfig:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
         if self.polish_gap < 0:
             raise ValueError(f"polish_gap must be >= 0, got {self.polish_gap!r}")
-        for k in ("rounding_retries", "rounding_starts", "polish_starts"):
+        for k in ("rounding_retries", "rounding_starts", "polish_starts", "ranked_paths", "chain_slack"):
             if int(getattr(self, k)) < 0:
                 raise ValueError(f"{k} must be >= 0, got {getattr(self, k)!r}")
         if not 0 <= self.rotation_min_norm < 1:
@@ -236,6 +244,30 @@ class GCSPlanner:
         b = -np.concatenate((bi, bj)) - 1e-3
         r = linprog(np.zeros(2), A_ub=A, b_ub=b, bounds=[(-k.finger_bound, k.finger_bound)] * 2, method="highs")
         return r.status == 0
+
+    def one_push_paths(self, start, finger_start, goal, slack: int = 1) -> list[list[str]]:
+        """The one-layer graph's paths with one push: a simple chain of non-collision modes from a region
+        holding the finger's start to ``free_i``, then ``contact_i``, for every face ``i``; per face only
+        the chains at most ``slack`` modes longer than its shortest."""
+        start, goal = _pose("start", start), _pose("goal", goal)
+        finger_start = _point("finger_start", finger_start)
+        c0, s0 = math.cos(start[2]), math.sin(start[2])
+        f0 = np.array([[c0, s0], [-s0, c0]]) @ (finger_start - start[:2])
+        k = self.constants(start, goal, f0)
+        faces = range(self.geom.faces)
+        adj = {i: [j for j in faces if j != i and self._regions_meet(i, j, k)] for i in faces}
+        chains: dict[int, list[list[int]]] = {}
+        stack = [[j] for j in self.geom.regions_of(f0, k.finger_radius)]
+        while stack:  # every simple chain (the free modes' graph is small: one mode per face)
+            chain = stack.pop()
+            chains.setdefault(chain[-1], []).append(chain)
+            stack += [chain + [j] for j in adj[chain[-1]] if j not in chain]
+        out = []
+        for i in sorted(chains):
+            shortest = min(len(c) for c in chains[i])
+            out += [[f"free_{j}" for j in c] + [f"contact_{i}"] for c in sorted(chains[i], key=len)
+                    if len(c) <= shortest + slack]
+        return out
 
     def build(self, start, finger_start, goal, finger_goal=None, path=None, pin: bool | None = None):
         """The gcsopt graph for one problem; returns ``(graph, source, target, modes by name, handles)``.
@@ -385,27 +417,48 @@ class GCSPlanner:
                     flows_t, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))]
         flows = {e.name: float(e.binary_variable.value) for e in G.edges}
         paths = candidate_paths(flows, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))
-        sources = [(p, modes, handle, False) for p in paths]
-        sources += [(p, m, h, True) for p, m, h in tight_paths if p not in paths]
+        sources = [(p, modes, handle, "flows") for p in paths]
+        sources += [(p, m, h, "tight") for p, m, h in tight_paths if p not in paths]
         t1 = time.perf_counter()
-        results, best = [], None
-        for path, mdict, hdict, from_tight in sources:
-            ms, hd, restricted, extra = [mdict[n] for n in path[1:-1]], hdict, None, None
-            if cfg.restriction or cfg.restriction_starts:
-                G2, s2, t2, modes2, handle2, _ = self.build(start, finger_start, goal, finger_goal, path=path[1:-1])
+        restrictions = {}  # path -> (relaxation info, modes, handles) of its convex restriction
+
+        def restrict(path):
+            if path not in restrictions:
+                G2, s2, t2, modes2, handle2, _ = self.build(start, finger_start, goal, finger_goal, path=list(path))
                 try:
                     info2 = shortest_path_relaxation(G2, s2, t2, cycle_cuts=False, backend=cfg.backend, **kw)
                 except Exception:  # noqa: BLE001 - a failed restriction falls back to the graph's values
                     info2 = {"status": "error", "value": None}
+                restrictions[path] = (info2, modes2, handle2)
+            return restrictions[path]
+
+        if cfg.ranked_paths > 0 and cfg.mode_copies == 1:
+            drawn = {tuple(p[1:-1]) for p, _, _, _ in sources}
+            ranked = []
+            for path in self.one_push_paths(start, finger_start, goal, cfg.chain_slack):
+                if tuple(path) in drawn:
+                    continue
+                info2 = restrict(tuple(path))[0]
+                if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
+                    ranked.append((float(info2["value"]), path))
+            ranked.sort(key=lambda vp: vp[0])
+            sources += [(["source", *p, "target"], modes, handle, "ranked") for _, p in ranked[:cfg.ranked_paths]]
+        results, best = [], None
+        for path, mdict, hdict, origin in sources:
+            ms, hd, restricted, extra = [mdict[n] for n in path[1:-1]], hdict, None, None
+            if cfg.restriction or cfg.restriction_starts or origin == "ranked":
+                info2, modes2, handle2 = restrict(tuple(path[1:-1]))
                 if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
                     ms2, restricted = [modes2[n] for n in path[1:-1]], float(info2["value"])
-                    if cfg.restriction:
+                    # (a ranked path may carry no flow: the graph's values say nothing about it)
+                    if cfg.restriction or origin == "ranked":
                         ms, hd = ms2, handle2
                     else:
                         extra = (ms2, _relaxed_values(ms2, handle2))
             r = self.round(ms, _relaxed_values(ms, hd), start, finger_start, goal, finger_goal, k, extra)
             r["path"] = path[1:-1]
-            r["from_tight"] = from_tight
+            r["from_tight"] = origin == "tight"
+            r["origin"] = origin  # "flows", "tight" (the tight relaxation's flows) or "ranked" (by restriction)
             r["restricted_cost"] = restricted
             r["layers"] = int(cfg.mode_copies)
             results.append(r)
