@@ -423,7 +423,8 @@ def test_convex_restriction_bounds_its_path_between_relaxation_and_rounding():
         # optimum here (so above the path's own relaxation); at the default 1e-7 within 0.2 %
         assert c["restricted_cost"] >= plan.relaxed_cost * (1 - 2e-3)
         if c["success"]:
-            assert c["cost"] >= c["restricted_cost"] * (1 - 1e-4) - 1e-7
+            # 1e-3: a restriction solve can stop that far above its optimum (a ranked path's here: 1.8e-4)
+            assert c["cost"] >= c["restricted_cost"] * (1 - 1e-3) - 1e-7
     with pytest.raises(ValueError, match="distinct modes"):
         p.build(np.array([0.0, 0, 0]), np.array([-0.2, 0.0]), np.array([0.3, 0.1, 0.5]), path=["free_0", "free_9"])
 
@@ -683,7 +684,7 @@ def test_ranked_paths_add_the_cheapest_restrictions_and_never_cost_more():
     from their own restriction; the flows' candidates are rounded as before, so the plan costs no more."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        plain = box_planner(candidates=1, tight_candidates=False, polish_starts=0).plan(*BOX_PLAN_PROBLEM)
+        plain = box_planner(candidates=1, tight_candidates=False, polish_starts=0, ranked_paths=0).plan(*BOX_PLAN_PROBLEM)
         p = box_planner(candidates=1, tight_candidates=False, polish_starts=0, ranked_paths=2)
         ranked = p.plan(*BOX_PLAN_PROBLEM)
     drawn = [c for c in ranked.candidates if c["origin"] == "flows"]

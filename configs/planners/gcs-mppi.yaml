@@ -51,6 +51,8 @@ gcs:
   fallback_copies: 0
   # no second, tight relaxation for the bound: the loop uses the plan, not its certificate
   tight_bound: false
+  # only the flows' candidates, as validated in MuJoCo (ranking the one-push paths costs an SDP per path)
+  ranked_paths: 0
   solver_tol: 1.0e-6     # as validated in MuJoCo (the default 1e-7 gives truer bounds, not other plans' execution)
   rotation_min_norm: 0.0
   crisp:                 # the rounding's CRISPConfig, as validated in MuJoCo (the bound rows penalised)

@@ -110,8 +110,10 @@ class GCSConfig:
     # chain of non-collision modes from the finger's start to a face, at most chain_slack modes longer
     # than that face's shortest, then the face's contact mode. The flows point at a mixture of paths and
     # can miss the cheap ones: on the Tee's worst pairs the drawn paths' restrictions were 1.5-3x the
-    # cheapest one-push restriction. One SDP per enumerated path (the one-layer graph only); 0: off
-    ranked_paths: int = 0
+    # cheapest one-push restriction. One SDP per enumerated path (the one-layer graph only). With 3: the
+    # box's 100 pairs' mean gap 8.9 -> 8.5 % (6 plans cheaper, none dearer) for 3 s more rounding; the
+    # Tee's six worst pairs' 481 -> 171 % (BENCHMARKS.md); 0: off
+    ranked_paths: int = 3
     chain_slack: int = 1
     seed: int = 0
     # the rounding's CRISPConfig (exact bounds, as by default: 100 box pairs' mean gap 9.4 -> 8.9 %, one plan
