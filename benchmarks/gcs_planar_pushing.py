@@ -70,6 +70,7 @@ def main(argv=None):
     ap.add_argument("--ranked-paths", type=int, default=None,
                     help="GCSConfig.ranked_paths: also round this many one-push paths with the cheapest restrictions")
     ap.add_argument("--chain-slack", type=int, default=None, help="GCSConfig.chain_slack (default: GCSConfig's)")
+    ap.add_argument("--ranked-solves", type=int, default=None, help="GCSConfig.ranked_solves (default: GCSConfig's)")
     ap.add_argument("--only", default=None, help="comma-separated pair indices to run (of the --pairs drawn)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
@@ -81,7 +82,8 @@ def main(argv=None):
                                    ("fallback_copies", a.fallback_copies),
                                    ("rounding_starts", a.rounding_starts), ("polish_starts", a.polish_starts),
                                    ("restriction_starts", a.restriction_starts), ("ranked_paths", a.ranked_paths),
-                                   ("chain_slack", a.chain_slack)) if v is not None}
+                                   ("chain_slack", a.chain_slack), ("ranked_solves", a.ranked_solves))
+                 if v is not None}
         if a.tight_candidates:
             extra["tight_candidates"] = True
         if a.exact_bounds is not None:
@@ -108,6 +110,7 @@ def main(argv=None):
                          restricted_cost=next((c.get("restricted_cost") for c in plan.candidates
                                                if c.get("path") == plan.modes), None),
                          origin=next((c.get("origin") for c in plan.candidates if c.get("path") == plan.modes), None),
+                         path_bound=plan.path_bound, certified_gap=plan.certified_gap,
                          solver_status=plan.solver_status))
     ok = [r for r in rows if r["success"]]
     relaxed = [r for r in rows if "relaxation_time" in r]
@@ -120,6 +123,10 @@ def main(argv=None):
     if ok:
         g = 100 * np.array([r["gap"] for r in ok])
         print(f"  gap              mean {g.mean():6.1f} %  median {np.median(g):6.1f} %  max {g.max():6.1f} %")
+        c = 100 * np.array([r["certified_gap"] for r in ok if np.isfinite(r["path_bound"])])
+        if len(c):
+            print(f"  certified gap    mean {c.mean():6.1f} %  median {np.median(c):6.1f} %  max {c.max():6.1f} %"
+                  f"  (against the paths' bound where higher; {len(c)} plans)")
         modes = np.array([sum(m.startswith("contact") for m in r["modes"]) for r in ok])
         print(f"  contact modes per plan: {np.bincount(modes).tolist()} (count of plans with 0, 1, 2, ... modes)")
         deeper = sum(r["layers"] > a.mode_copies for r in ok)

@@ -700,3 +700,57 @@ def test_ranked_paths_add_the_cheapest_restrictions_and_never_cost_more():
         if c["success"]:
             assert c["cost"] >= c["restricted_cost"] * (1 - 1e-3)
     assert ranked.success and ranked.rounded_cost <= plain.rounded_cost * (1 + 1e-9)
+    # the cheapest restriction over every path: between the graph's relaxation and the plan (to the SDP
+    # solves' accuracy: here the restriction of the plan's own path stopped 0.13 % below the graph's value)
+    assert math.isnan(plain.path_bound) and plain.certified_gap == pytest.approx(plain.gap)
+    assert ranked.relaxed_cost * (1 - 5e-3) <= ranked.path_bound <= ranked.rounded_cost * (1 + 1e-3)
+    assert 0 <= ranked.certified_gap * (1 - 1e-9) <= ranked.gap + 1e-3
+
+
+def test_chain_bound_is_the_shortest_free_motion_to_the_face():
+    """One region: the finger straight out from face 0 at distance d from its contact line reaches the
+    face in free_knots - 1 equal steps, k_f d^2 / (K - 1). Round the corner to face 1 with two knots
+    per mode: the shared knot on the edge x = 0.11 of both regions, worked out by hand below (cheaper
+    than the straight push: the motion is split in two). A chain through regions that do not meet is
+    infinite."""
+    f0 = np.array([0.02, -0.25])                     # below face 0 (y = -0.1), finger radius 0.01
+    around = {}
+    for K in (2, 3):
+        p = box_planner(free_knots=K, finger_weight=2.0)
+        k = p.constants(np.zeros(3), np.array([0.1, 0.0, 0.2]))
+        d = 0.25 - 0.1 - 0.01
+        assert p.chain_bound([0], 0, f0, k) == pytest.approx(2.0 * d ** 2 / (K - 1), rel=1e-5)
+        around[K] = p.chain_bound([0, 1], 1, f0, k)
+    # K = 2: f0 -> c = (0.11, y_c), y_c <= -0.11 -> e = (0.11, y_e), y_e >= -0.1 on face 1: the optimum
+    # y_e = -0.1, y_c = -0.175, cost 2 (0.09^2 + 2 0.075^2)
+    assert around[2] == pytest.approx(2.0 * (0.09 ** 2 + 2 * 0.075 ** 2), rel=1e-5)
+    assert around[3] < around[2]  # more knots split the same motion further
+    assert p.chain_bound([0, 2], 2, f0, k) == math.inf  # opposite faces' regions do not meet
+
+
+def test_cheapest_restrictions_match_solving_every_path():
+    """The bounded search returns what one restriction per path gives, with fewer restriction solves."""
+    from torchcontact.planners.gcs.relaxation import shortest_path_relaxation
+
+    p = box_planner(ranked_paths=2)
+    start, finger, goal = BOX_PLAN_PROBLEM
+    cache = {}
+
+    def restrict(path):
+        if path not in cache:
+            G, s, t, m, h, _ = p.build(start, finger, goal, path=list(path))
+            cache[path] = (shortest_path_relaxation(G, s, t, cycle_cuts=False, tol_gap_abs=1e-7, tol_gap_rel=1e-7,
+                                                    tol_feas=1e-7, direct_solve_method="qdldl"), m, h)
+        return cache[path]
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        every = p.one_push_paths(start, finger, goal, slack=None)
+        skip = {tuple(every[0])}
+        got, bound = p.cheapest_restrictions(start, finger, goal, None, 2, restrict, skip=skip)
+        searched = len(cache)
+        brute = sorted((restrict(tuple(q))[0]["value"], q) for q in every
+                       if tuple(q) not in skip and restrict(tuple(q))[0]["value"] is not None)
+    assert [v for v, _ in got] == pytest.approx([v for v, _ in brute[:2]], rel=1e-6)
+    assert bound == pytest.approx(brute[0][0], rel=1e-6)  # the cheapest, found without solving every path
+    assert searched < len(cache)

@@ -107,14 +107,16 @@ class GCSConfig:
     solver_tol: float = 1e-7
     # also round the ranked_paths one-push paths with the cheapest convex restrictions (the relaxation of
     # each path alone, a lower bound on its plan) among those not drawn from the flows: every simple
-    # chain of non-collision modes from the finger's start to a face, at most chain_slack modes longer
-    # than that face's shortest, then the face's contact mode. The flows point at a mixture of paths and
-    # can miss the cheap ones: on the Tee's worst pairs the drawn paths' restrictions were 1.5-3x the
-    # cheapest one-push restriction. One SDP per enumerated path (the one-layer graph only). With 3: the
-    # box's 100 pairs' mean gap 8.9 -> 8.5 % (6 plans cheaper, none dearer) for 3 s more rounding; the
-    # Tee's six worst pairs' 481 -> 171 % (BENCHMARKS.md); 0: off
+    # chain of non-collision modes from the finger's start to a face (None; or at most chain_slack modes
+    # longer than that face's shortest), then the face's contact mode. The flows point at a mixture of
+    # paths and can miss the cheap ones: on the Tee's worst pairs the drawn paths' restrictions were
+    # 1.5-3x the cheapest one-push restriction. Found by branch and bound (cheapest_restrictions), at
+    # most ranked_solves restriction SDPs; the one-layer graph only. With 3 and one SDP per path of slack
+    # 1: the box's 100 pairs' mean gap 8.9 -> 8.5 % (6 plans cheaper, none dearer); the Tee's six worst
+    # pairs' 481 -> 171 %, with every chain by branch and bound 159 % (BENCHMARKS.md); 0: off
     ranked_paths: int = 3
-    chain_slack: int = 1
+    chain_slack: int | None = None
+    ranked_solves: int = 40
     seed: int = 0
     # the rounding's CRISPConfig (exact bounds, as by default: 100 box pairs' mean gap 9.4 -> 8.9 %, one plan
     # cheaper, none dearer; BENCHMARKS.md)
@@ -136,8 +138,9 @@ class GCSConfig:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
         if self.polish_gap < 0:
             raise ValueError(f"polish_gap must be >= 0, got {self.polish_gap!r}")
-        for k in ("rounding_retries", "rounding_starts", "polish_starts", "ranked_paths", "chain_slack"):
-            if int(getattr(self, k)) < 0:
+        for k in ("rounding_retries", "rounding_starts", "polish_starts", "ranked_paths", "chain_slack",
+                  "ranked_solves"):
+            if getattr(self, k) is not None and int(getattr(self, k)) < 0:
                 raise ValueError(f"{k} must be >= 0, got {getattr(self, k)!r}")
         if not 0 <= self.rotation_min_norm < 1:
             raise ValueError(f"rotation_min_norm must be in [0, 1), got {self.rotation_min_norm!r}")
@@ -164,10 +167,26 @@ class GCSPlan:
     step_modes: list[str] = field(default_factory=list)  # the mode of each of the N steps
     layers: int = 1  # mode_copies of the graph this plan (and its bound) came from
     candidate_bound: float = float("nan")  # the candidates' relaxation's value (relaxed_cost: the tight one's)
+    # the cheapest convex restriction over every path of the one-layer graph (GCSPlanner.cheapest_restrictions
+    # with every chain enumerated): also a lower bound on every plan of that graph, often far above
+    # relaxed_cost where the relaxation's flows mix paths; nan where not computed (ranked_paths = 0,
+    # a chain_slack, mode_copies > 1)
+    path_bound: float = float("nan")
 
     @property
     def success(self) -> bool:
         return self.status == "ok"
+
+    @property
+    def bound(self) -> float:
+        """The best lower bound on the graph's optimum: ``relaxed_cost`` or ``path_bound`` if higher."""
+        return self.relaxed_cost if not self.path_bound > self.relaxed_cost else self.path_bound
+
+    @property
+    def certified_gap(self) -> float:
+        """``(rounded_cost - bound) / bound``: how far the plan may be from the graph's optimum at most
+        (``gap`` is against ``relaxed_cost``, the paper's definition)."""
+        return (self.rounded_cost - self.bound) / max(self.bound, 1e-12)
 
     def object_poses(self) -> np.ndarray:
         """``(N + 1, 3)`` (x, y, theta) of the object at the knots."""
@@ -247,10 +266,10 @@ class GCSPlanner:
         r = linprog(np.zeros(2), A_ub=A, b_ub=b, bounds=[(-k.finger_bound, k.finger_bound)] * 2, method="highs")
         return r.status == 0
 
-    def one_push_paths(self, start, finger_start, goal, slack: int = 1) -> list[list[str]]:
+    def one_push_paths(self, start, finger_start, goal, slack: int | None = 1) -> list[list[str]]:
         """The one-layer graph's paths with one push: a simple chain of non-collision modes from a region
         holding the finger's start to ``free_i``, then ``contact_i``, for every face ``i``; per face only
-        the chains at most ``slack`` modes longer than its shortest."""
+        the chains at most ``slack`` modes longer than its shortest (``None``: every chain)."""
         start, goal = _pose("start", start), _pose("goal", goal)
         finger_start = _point("finger_start", finger_start)
         c0, s0 = math.cos(start[2]), math.sin(start[2])
@@ -268,14 +287,131 @@ class GCSPlanner:
         for i in sorted(chains):
             shortest = min(len(c) for c in chains[i])
             out += [[f"free_{j}" for j in c] + [f"contact_{i}"] for c in sorted(chains[i], key=len)
-                    if len(c) <= shortest + slack]
+                    if slack is None or len(c) <= shortest + slack]
         return out
 
-    def build(self, start, finger_start, goal, finger_goal=None, path=None, pin: bool | None = None):
+    def cheapest_restrictions(self, start, finger_start, goal, finger_goal, count: int, restrict,
+                              skip=(), kw=None) -> tuple[list[tuple[float, list[str]]], float]:
+        """The ``count`` one-push paths (of :meth:`one_push_paths` with ``GCSConfig.chain_slack``, less
+        those in ``skip``) with the cheapest convex restrictions, as ``[(cost, path), ...]`` cheapest
+        first, one per set of regions and face; and a lower bound on every such path's restriction
+        (so on every plan along them). ``restrict(path tuple) -> (info, modes, handles)`` solves (and
+        caches) a restriction.
+
+        Branch and bound instead of one SDP per path: a path's restriction costs at least the finger's
+        cheapest free motion through its chain to the face (:meth:`chain_bound`, a small QP) plus the
+        cheapest push on that face from any of its contact points (one SDP per face). Paths are solved
+        in the order of that bound until it reaches the ``count``-th cheapest restriction found, or
+        ``GCSConfig.ranked_solves`` restrictions were solved; the paths left unsolved bound the rest."""
+        from .relaxation import shortest_path_relaxation
+
+        cfg = self.cfg
+        start, goal = _pose("start", start), _pose("goal", goal)
+        finger_start = _point("finger_start", finger_start)
+        c0, s0 = math.cos(start[2]), math.sin(start[2])
+        f0 = np.array([[c0, s0], [-s0, c0]]) @ (finger_start - start[:2])
+        k = self.constants(start, goal, f0)
+        paths = [p for p in self.one_push_paths(start, finger_start, goal, cfg.chain_slack) if tuple(p) not in skip]
+        face_of = lambda p: int(p[-1].rsplit("_", 1)[1])  # noqa: E731
+        push = {}
+        for i in sorted({face_of(p) for p in paths}):
+            G, s_, t_, _, _, _ = self.build(start, finger_start, goal, finger_goal, path=[f"contact_{i}"],
+                                            free_finger_start=True)
+            try:
+                info = shortest_path_relaxation(G, s_, t_, cycle_cuts=False, backend=cfg.backend, **(kw or {}))
+                ok = info["status"] in ("optimal", "optimal_inaccurate") and info["value"] is not None
+            except Exception:  # noqa: BLE001 - no bound: the face's paths are solved in the chain's order
+                info, ok = {"value": 0.0}, True
+            # (a face that cannot push the object to the goal bounds its paths at infinity)
+            push[i] = float(info["value"]) if ok else math.inf
+        order = []
+        for p in paths:
+            i = face_of(p)
+            lb = push[i] + (self.chain_bound([int(n.rsplit("_", 1)[1]) for n in p[:-1]], i, f0, k)
+                            if math.isfinite(push[i]) else 0.0)
+            order.append((lb, len(order), p))
+        order.sort()
+        best: list[tuple[float, list[str]]] = []
+        solves, seen, bound = 0, set(), math.inf
+        for lb, _, p in order:
+            # the restriction solves stop within their tolerance of the optimum: stop a hair early
+            if not math.isfinite(lb) or solves >= cfg.ranked_solves or (
+                    len(best) >= count and lb >= best[count - 1][0] * (1 - 1e-6)):
+                bound = min(bound, lb)  # every path from here on costs at least this
+                break
+            # the same regions in another order: where they overlap, the finger passes through them
+            # alike and the restrictions cost the same (Tee pair 75: six orders of four regions)
+            key = (p[-1], frozenset(p[:-1]))
+            if key in seen:
+                bound = min(bound, lb)
+                continue
+            info2 = restrict(tuple(p))[0]
+            solves += 1
+            if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
+                seen.add(key)
+                best.append((float(info2["value"]), p))
+                best.sort(key=lambda vp: vp[0])
+                bound = min(bound, float(info2["value"]))
+            elif info2["status"] not in ("infeasible", "PrimalInfeasible", "AlmostPrimalInfeasible"):
+                bound = min(bound, lb)  # a failed solve: the path keeps its bound
+        return best[:count], bound
+
+    def chain_bound(self, chain: list[int], face: int, f0: np.ndarray, k: ModeConstants) -> float:
+        """The cheapest free motion of the finger (k_f sum |f_{j+1} - f_j|^2 over ``free_knots`` knots per
+        mode, the non-collision modes' cost) from ``f0 (2,)`` (object frame, m) through the regions of
+        ``chain`` (face indices; the last is ``face``) to a contact point on ``face``: a small QP, solved
+        by Clarabel. With the object at rest before the push, a one-push path's restriction costs at
+        least this plus the cheapest push on the face from any contact point. ``inf`` if infeasible."""
+        import clarabel
+        import scipy.sparse as sp
+
+        g, K = self.geom, int(self.cfg.free_knots)
+        n = len(chain) * (K - 1)               # knots after f0, each (x, y); then lam
+        nv = 2 * n + 1
+        # sum over the n steps of |F_t - F_{t-1}|^2, F_0 = f0 fixed: (1/2) x'Px + q'x + const
+        D = sp.diags([np.ones(n), -np.ones(n - 1)], [0, -1], shape=(n, n), format="csc")
+        L = sp.kron(D.T @ D, sp.eye(2), format="csc")
+        P = sp.block_diag((2 * k.finger_weight * L, sp.csc_matrix((1, 1))), format="csc")
+        q = np.zeros(nv)
+        q[:2] = -2 * k.finger_weight * f0
+        const = k.finger_weight * float(f0 @ f0)
+        rows, rhs = [], []
+        lo, hi = (float(x[face]) for x in g.lam_bounds(k.finger_radius))
+        base, e = g.finger_on_face(face, 0.0, k.finger_radius), g.e[face]
+        # the last knot on the face: F_n - lam e = base (2 equality rows)
+        Aeq = sp.lil_matrix((2, nv))
+        Aeq[0, 2 * n - 2], Aeq[1, 2 * n - 1] = 1.0, 1.0
+        Aeq[0, 2 * n], Aeq[1, 2 * n] = -e[0], -e[1]
+        ineq, bin_ = [], []
+        for r, j in enumerate(chain):
+            A, b = g.region(j, k.finger_radius)
+            for t in range(r * (K - 1), (r + 1) * (K - 1) + 1):  # the mode's knots (0: f0, fixed)
+                if t == 0:
+                    continue
+                M = sp.lil_matrix((len(A), nv))
+                M[:, 2 * t - 2:2 * t] = -A                    # -A f + s = -b, s >= 0
+                ineq.append(M.tocsc())
+                bin_.append(-b)
+        box = sp.hstack((sp.eye(2 * n), sp.csc_matrix((2 * n, 1))), format="csc")
+        lam = sp.csc_matrix(([1.0, -1.0], ([0, 1], [nv - 1, nv - 1])), shape=(2, nv))
+        A_all = sp.vstack([Aeq.tocsc(), *ineq, box, -box, lam], format="csc")
+        b_all = np.concatenate([base, *bin_, np.full(4 * n, k.finger_bound), [hi, -lo]])
+        cones = [clarabel.ZeroConeT(2), clarabel.NonnegativeConeT(len(b_all) - 2)]
+        st = clarabel.DefaultSettings()
+        st.verbose = False
+        sol = clarabel.DefaultSolver(sp.triu(P, format="csc"), q, A_all, b_all, cones, st).solve()
+        if str(sol.status) not in ("Solved", "AlmostSolved"):
+            return math.inf
+        return float(sol.obj_val) + const
+
+    def build(self, start, finger_start, goal, finger_goal=None, path=None, pin: bool | None = None,
+              free_finger_start: bool = False):
         """The gcsopt graph for one problem; returns ``(graph, source, target, modes by name, handles)``.
         ``path``: mode names; the graph then holds only those modes, chained source -> path -> target
         (the convex restriction to that mode sequence). ``pin``: whether the first layer's non-collision
-        modes hold the start pose (default ``GCSConfig.pin_start_pose``)."""
+        modes hold the start pose (default ``GCSConfig.pin_start_pose``). ``free_finger_start``: the
+        source fixes the object's pose only, the finger anywhere in the free-motion box (with ``path =
+        [contact_i]``: the cheapest push on face i from any contact point, a bound for every one-push path)."""
         pin = self.cfg.pin_start_pose if pin is None else bool(pin)
         import cvxpy as cp
         import gcsopt
@@ -295,7 +431,11 @@ class GCSPlanner:
         G = gcsopt.GraphOfConvexSets()
         src = G.add_vertex("source")
         zs = src.add_variable(6)
-        src.add_constraint(zs == np.concatenate((start[:2], [math.cos(start[2]), math.sin(start[2])], f0)))
+        if free_finger_start:
+            src.add_constraints([zs[:4] == np.array([start[0], start[1], math.cos(start[2]), math.sin(start[2])]),
+                                 cp.abs(zs[4:]) <= k.finger_bound])
+        else:
+            src.add_constraint(zs == np.concatenate((start[:2], [math.cos(start[2]), math.sin(start[2])], f0)))
         tgt = G.add_vertex("target")
         zt = tgt.add_variable(6)
         cons = [zt[:4] == np.array([goal[0], goal[1], math.cos(goal[2]), math.sin(goal[2])]),
@@ -436,15 +576,14 @@ class GCSPlanner:
 
         if cfg.ranked_paths > 0 and cfg.mode_copies == 1:
             drawn = {tuple(p[1:-1]) for p, _, _, _ in sources}
-            ranked = []
-            for path in self.one_push_paths(start, finger_start, goal, cfg.chain_slack):
-                if tuple(path) in drawn:
-                    continue
-                info2 = restrict(tuple(path))[0]
-                if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
-                    ranked.append((float(info2["value"]), path))
-            ranked.sort(key=lambda vp: vp[0])
-            sources += [(["source", *p, "target"], modes, handle, "ranked") for _, p in ranked[:cfg.ranked_paths]]
+            ranked, path_bound = self.cheapest_restrictions(start, finger_start, goal, finger_goal, cfg.ranked_paths,
+                                                            restrict, skip=drawn, kw=kw)
+            sources += [(["source", *p, "target"], modes, handle, "ranked") for _, p in ranked]
+            # every path of the one-layer graph is a one-push path (or, where start = goal, none):
+            # with all of them enumerated, the cheapest restriction bounds every plan of this graph
+            certify = cfg.chain_slack is None and np.abs(np.asarray(start) - np.asarray(goal)).max() > 1e-9
+        else:
+            certify, path_bound = False, math.nan
         results, best = [], None
         for path, mdict, hdict, origin in sources:
             ms, hd, restricted, extra = [mdict[n] for n in path[1:-1]], hdict, None, None
@@ -476,19 +615,31 @@ class GCSPlanner:
             if best["polished"]:
                 best.update({k_: r[k_] for k_ in ("cost", "states", "controls", "iterations", "max_violation")})
             best["time"] += r["time"]
+        if certify:
+            for path, _, _, _ in sources:
+                if path[1:-1] and tuple(path[1:-1]) in drawn:
+                    info2 = restrict(tuple(path[1:-1]))[0]
+                    if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
+                        path_bound = min(path_bound, float(info2["value"]))
+                    elif info2["status"] not in ("infeasible", "PrimalInfeasible", "AlmostPrimalInfeasible"):
+                        path_bound = math.nan  # a drawn path with no bound: nothing certified
+                        break
+        else:
+            path_bound = math.nan
         t_round = time.perf_counter() - t1
         if best is None:
             return GCSPlan("rounding_failed", paths[0][1:-1] if paths else [], None, None, None, relaxed,
                            float("nan"), float("nan"), t_relax, t_round,
                            [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
-                           layers=int(cfg.mode_copies), candidate_bound=candidate_bound)
+                           layers=int(cfg.mode_copies), candidate_bound=candidate_bound, path_bound=path_bound)
         gap = (best["cost"] - relaxed) / max(relaxed, 1e-12)
         steps = [(n, modes[n].h) for n in best["path"] for _ in range(modes[n].knots - 1)]
         times = np.concatenate(([0.0], np.cumsum([h for _, h in steps])))
         return GCSPlan("ok", best["path"], best["states"], best["controls"], times, relaxed, best["cost"], gap,
                        t_relax, t_round,
                        [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
-                       [n for n, _ in steps], layers=int(cfg.mode_copies), candidate_bound=candidate_bound)
+                       [n for n, _ in steps], layers=int(cfg.mode_copies), candidate_bound=candidate_bound,
+                       path_bound=path_bound)
 
     def round(self, ms, vals, start, finger_start, goal, finger_goal, k, extra=None, starts=None) -> dict:
         """CRISP on the fixed mode sequence ``ms`` from the relaxed values ``vals`` (see
