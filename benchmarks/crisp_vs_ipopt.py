@@ -164,6 +164,8 @@ def main(argv=None):
                          "NAME-penalised: the bound rows penalised, not exact")
     ap.add_argument("--qp-eps", type=float, default=None,
                     help="CRISPConfig.qp_eps_abs, the QPs' absolute tolerance (default: the config's)")
+    ap.add_argument("--batched", action="store_true",
+                    help="also solve each group's goals (push box, push T) in one batched CRISP call per QP solver")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     problems = []
@@ -201,14 +203,39 @@ def main(argv=None):
             rs = [r for r in rows if r["solver"] == solver and r["problem"].startswith("push_t") == (group == "push_t")]
             if rs:
                 ok = [r for r in rs if r["success"]]
+                t = np.array([r["time_s"] for r in rs])
                 print(f"{solver:6s} {group:9s} success {len(ok)}/{len(rs)}  median time "
-                      f"{np.median([r['time_s'] for r in rs]):.2f} s  median iterations "
+                      f"{np.median(t):.2f} s (mean {t.mean():.2f}, total {t.sum():.1f})  median iterations "
                       f"{np.median([r['iterations'] for r in rs]):.0f}  end from the goal: median "
                       f"{100 * np.median([r['goal_position_error'] for r in rs]):.1f} cm, worst "
                       f"{100 * max(r['goal_position_error'] for r in rs):.1f} cm and "
                       f"{max(r['goal_angle_error'] for r in rs):.2f} rad")
+    batched = []
+    if a.batched:
+        for group in ("push_box", "push_t"):
+            probs = [p for p in problems if p[0].startswith("push_t") == (group == "push_t")]
+            if not probs:
+                continue
+            nlp, N = probs[0][1], probs[0][2]
+            goals = torch.tensor([p[3] for p in probs], dtype=torch.float64)
+            for q in a.qp_solvers.split(","):
+                q = q.removesuffix("-dense").removesuffix("-penalised")
+                extra = {} if a.qp_eps is None else {"qp_eps_abs": a.qp_eps}
+                solver = CRISP(nlp, N, CRISPConfig(qp_solver=q, **extra))
+                t0 = time.perf_counter()
+                res = solver.solve(torch.zeros(len(probs), 3, dtype=torch.float64), {"goal": goals})
+                wall = time.perf_counter() - t0
+                seq = [r["time_s"] for r in rows if r["problem"] in {p[0] for p in probs}
+                       and r["solver"] == ("crisp" if q == "clarabel" else f"crisp-{q}")]
+                b = dict(group=group, qp_solver=q, problems=len(probs), wall_s=wall,
+                         converged=sum(st == "converged" for st in res.status),
+                         median_iterations=float(np.median(res.iterations)), sequential_total_s=float(sum(seq)))
+                batched.append(b)
+                print(f"batched {group:9s} crisp-{q:9s} {len(probs)} problems in one call: {wall:.2f} s "
+                      f"({wall / len(probs):.2f} s a problem), converged {b['converged']}/{len(probs)}; "
+                      f"one at a time: {sum(seq):.1f} s", flush=True)
     if a.json:
-        write_json(a.json, rows)
+        write_json(a.json, {"rows": rows, "batched": batched} if a.batched else rows)
     return rows
 
 
