@@ -754,3 +754,29 @@ def test_cheapest_restrictions_match_solving_every_path():
     assert [v for v, _ in got] == pytest.approx([v for v, _ in brute[:2]], rel=1e-6)
     assert bound == pytest.approx(brute[0][0], rel=1e-6)  # the cheapest, found without solving every path
     assert searched < len(cache)
+
+
+def test_tee_path_bound_is_the_cheapest_restriction_solved():
+    """On the Tee (pair 1 of the benchmark), where several orders of the same regions reach a face: the
+    bound is the cheapest restriction solved (orders skipped for rounding are solved where their chain
+    bound is below it)."""
+    from torchcontact.planners.gcs.relaxation import shortest_path_relaxation
+    from torchcontact.tasks import load_task
+
+    p = GCSPlanner.from_task(load_task("configs/tasks/push_tee.yaml"), GCSConfig())
+    start, finger, goal = np.array([0.1377, 0.0262, 1.3668]), np.array([0.3333, 0.0681]), np.array([0.1895, -0.2984, 1.1228])
+    kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7, direct_solve_method="qdldl")
+    cache = {}
+
+    def restrict(path):
+        if path not in cache:
+            G, s, t, m, h, _ = p.build(start, finger, goal, path=list(path))
+            cache[path] = (shortest_path_relaxation(G, s, t, cycle_cuts=False, **kw), m, h)
+        return cache[path]
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        best, bound = p.cheapest_restrictions(start, finger, goal, None, 3, restrict, kw=kw)
+    solved = [info["value"] for info, _, _ in cache.values() if info["value"] is not None]
+    # (before the skipped orders were solved, one of their chain bounds, 8 % lower, was the bound)
+    assert bound == pytest.approx(min(solved), rel=1e-9) and bound <= best[0][0]

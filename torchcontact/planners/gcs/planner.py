@@ -332,7 +332,16 @@ class GCSPlanner:
             order.append((lb, len(order), p))
         order.sort()
         best: list[tuple[float, list[str]]] = []
-        solves, seen, bound = 0, set(), math.inf
+        solves, seen, bound, dups = 0, set(), math.inf, []
+
+        def value(p, lb):
+            """The path's restriction, or its bound where the solve fails (inf where infeasible)."""
+            info2 = restrict(tuple(p))[0]
+            if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
+                return float(info2["value"]), True
+            return (math.inf if info2["status"] in ("infeasible", "PrimalInfeasible", "AlmostPrimalInfeasible")
+                    else lb), False
+
         for lb, _, p in order:
             # the restriction solves stop within their tolerance of the optimum: stop a hair early
             if not math.isfinite(lb) or solves >= cfg.ranked_solves or (
@@ -343,17 +352,19 @@ class GCSPlanner:
             # alike and the restrictions cost the same (Tee pair 75: six orders of four regions)
             key = (p[-1], frozenset(p[:-1]))
             if key in seen:
-                bound = min(bound, lb)
+                dups.append((lb, p))
                 continue
-            info2 = restrict(tuple(p))[0]
+            v, ok = value(p, lb)
             solves += 1
-            if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
+            bound = min(bound, v)
+            if ok:
                 seen.add(key)
-                best.append((float(info2["value"]), p))
+                best.append((v, p))
                 best.sort(key=lambda vp: vp[0])
-                bound = min(bound, float(info2["value"]))
-            elif info2["status"] not in ("infeasible", "PrimalInfeasible", "AlmostPrimalInfeasible"):
-                bound = min(bound, lb)  # a failed solve: the path keeps its bound
+        # a skipped order whose bound is below the cheapest found may cost less: solve it for the bound
+        for lb, p in dups:
+            if lb < bound:
+                bound = min(bound, value(p, lb)[0])
         return best[:count], bound
 
     def chain_bound(self, chain: list[int], face: int, f0: np.ndarray, k: ModeConstants) -> float:
