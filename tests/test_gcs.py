@@ -780,3 +780,39 @@ def test_tee_path_bound_is_the_cheapest_restriction_solved():
     solved = [info["value"] for info, _, _ in cache.values() if info["value"] is not None]
     # (before the skipped orders were solved, one of their chain bounds, 8 % lower, was the bound)
     assert bound == pytest.approx(min(solved), rel=1e-9) and bound <= best[0][0]
+
+
+def test_chain_graph_holds_every_chain_and_bounds_the_tee_at_its_cheapest_restriction():
+    """The chain graph (a vertex per simple chain of non-collision modes) has exactly the one-layer graph's
+    one-push paths. On the Tee pair, where the subtour-cut graph's flow splits and re-joins round the free
+    modes, its relaxation is far tighter, and still a bound: no path's restriction lies below it."""
+    from torchcontact.planners.gcs.planner import _unchain
+
+    assert _unchain(["source", "chain_4-3", "enter_3", "contact_3", "target"]) == \
+        ["source", "free_4", "free_3", "contact_3", "target"]
+    p = _tee_planner(contact_knots=4)
+    kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7, direct_solve_method="qdldl")
+    cache = {}
+
+    def restrict(path):
+        if path not in cache:
+            G2, s2, t2, m, h, _ = p.build(*TEE_PAIR, path=list(path))
+            cache[path] = (shortest_path_relaxation(G2, s2, t2, cycle_cuts=False, **kw), m, h)
+        return cache[path]
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        G, src, tgt, *_ = p.build(*TEE_PAIR, pin=True)
+        subtour = shortest_path_relaxation(G, src, tgt, subtour_cuts=True, **kw)["value"]
+        G, src, tgt, *_ = p.build(*TEE_PAIR, chains=True)
+        info = shortest_path_relaxation(G, src, tgt, cycle_cuts=False, **kw)
+        _, bound = p.cheapest_restrictions(*TEE_PAIR, None, 1, restrict, kw=kw)
+        every = p.one_push_paths(*TEE_PAIR, slack=None)
+        with pytest.raises(ValueError, match="one-layer"):
+            p.build(*TEE_PAIR, path=["free_3", "contact_3"], chains=True)
+    chains = {tuple(_unchain([v.name])) for v in G.vertices if v.name.startswith("chain_")}
+    assert chains == {tuple(q[:-1]) for q in every}
+    assert info["status"] in ("optimal", "optimal_inaccurate")
+    assert info["value"] > 1.5 * subtour                         # (0.0109 against 0.0062)
+    assert info["value"] <= bound * (1 + 2e-3)                   # the cheapest of every path's restriction
+    assert info["value"] >= bound * (1 - 2e-2)                   # and here it is tight at that path

@@ -92,6 +92,14 @@ class GCSConfig:
     # the two 100-pair runs' plans it would give 9.4 % (box) and 67.9 % (Tee) against 9.6 and 73.4 %
     # (BENCHMARKS.md)
     tight_candidates: bool = True
+    # the tight bound from the chain graph (GCSPlanner.build(chains=True); one layer only): every simple
+    # chain of non-collision modes from the finger's start is one vertex, so the relaxation has no cycle
+    # to circulate flow round and mixes paths only where their chains enter a face. In the subtour-cut
+    # graph the flow still split and re-joined round the free modes (Tee pair 59: 0.3-0.6 on most
+    # free-free edges, bound 0.00625); the chain graph's relaxation there is integral, at the cheapest
+    # path's restriction (0.01168). Its candidates are rounded from their restrictions. False: the
+    # subtour-cut graph above
+    chain_relaxation: bool = True
     # the same two for the candidates' relaxation itself (then no second solve)
     subtour_cuts: bool = False
     pin_start_pose: bool = False
@@ -416,13 +424,19 @@ class GCSPlanner:
         return float(sol.obj_val) + const
 
     def build(self, start, finger_start, goal, finger_goal=None, path=None, pin: bool | None = None,
-              free_finger_start: bool = False):
+              free_finger_start: bool = False, chains: bool = False):
         """The gcsopt graph for one problem; returns ``(graph, source, target, modes by name, handles)``.
         ``path``: mode names; the graph then holds only those modes, chained source -> path -> target
         (the convex restriction to that mode sequence). ``pin``: whether the first layer's non-collision
         modes hold the start pose (default ``GCSConfig.pin_start_pose``). ``free_finger_start``: the
         source fixes the object's pose only, the finger anywhere in the free-motion box (with ``path =
-        [contact_i]``: the cheapest push on face i from any contact point, a bound for every one-push path)."""
+        [contact_i]``: the cheapest push on face i from any contact point, a bound for every one-push path).
+        ``chains``: the one-layer graph with each simple chain of non-collision modes from the finger's
+        start one vertex (``chain_4-3``: the finger through regions 4 then 3, the object at the start
+        pose), into ``enter_i`` (the finger's point as it enters ``contact_i``, so the contact mode keeps
+        a single edge in), then ``contact_i``: the same plans as the one-layer graph, in a graph with no
+        cycles whose relaxation can mix chains only where they enter a face (see
+        ``GCSConfig.chain_relaxation``)."""
         pin = self.cfg.pin_start_pose if pin is None else bool(pin)
         import cvxpy as cp
         import gcsopt
@@ -460,6 +474,10 @@ class GCSPlanner:
         layers = int(cfg.mode_copies)
         tag = (lambda c: "") if layers == 1 else (lambda c: f"#{c}")  # noqa: E731
         keep = None if path is None else set(path)
+        if chains:
+            if layers != 1 or path is not None:
+                raise ValueError("chains: the one-layer graph (mode_copies = 1) without a path only")
+            return self._build_chains(G, src, tgt, zs, zt, regions, pose0, k, start, goal)
         for c in range(layers):
             for i in range(g.faces):
                 for m in (ContactMode(g, i, k, cfg.contact_knots, cfg.contact_time, name=f"contact_{i}{tag(c)}"),
@@ -508,6 +526,79 @@ class GCSPlanner:
                         edge(fi, f"free_{j}{tag(c)}")
         return G, src, tgt, modes, handle, k
 
+    def _build_chains(self, G, src, tgt, zs, zt, regions, pose0, k, start, goal):
+        import cvxpy as cp
+        import scipy.sparse as sp
+
+        cfg, g = self.cfg, self.geom
+        modes, vert, handle = {}, {}, {}
+        chains = self._chains(regions, k)
+        faces = sorted({c[-1] for c in chains})
+        pose0 = np.asarray(pose0, dtype=np.float64)
+        for i in faces:
+            m = ContactMode(g, i, k, cfg.contact_knots, cfg.contact_time, name=f"contact_{i}")
+            v = G.add_vertex(m.name)
+            handle[m.name], modes[m.name], vert[m.name] = m.add_to(v), m, v
+            v = G.add_vertex(f"enter_{i}")
+            z = v.add_variable(2)
+            A, b = g.region(i, k.finger_radius)
+            v.add_constraint(np.vstack((A, np.eye(2), -np.eye(2))) @ z
+                             >= np.concatenate((b, np.full(4, -k.finger_bound))))
+            handle[f"enter_{i}"], vert[f"enter_{i}"] = z, v
+        K = int(cfg.free_knots)
+        for c in chains:
+            # the chain's knots stacked (modes share their end knots), the object resting at the start pose:
+            # the free modes' sets and costs in one linear inequality and one sum of squares (cvxpy's
+            # conic reformulation, per atom, would otherwise dominate the relaxation's time)
+            n = len(c) * (K - 1) + 1
+            rows, rhs = [], []
+            for r, j in enumerate(c):
+                A, b = g.region(j, k.finger_radius)
+                for t in range(r * (K - 1), (r + 1) * (K - 1) + 1):
+                    M = np.zeros((len(A), 2 * n))
+                    M[:, 2 * t:2 * t + 2] = A
+                    rows.append(M)
+                    rhs.append(b)
+            rows += [np.eye(2 * n), -np.eye(2 * n)]
+            rhs += [np.full(2 * n, -k.finger_bound)] * 2
+            D = sp.kron(sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n)), sp.eye(2)).toarray()
+            name = "chain_" + "-".join(map(str, c))
+            v = G.add_vertex(name)
+            x = v.add_variable(2 * n)
+            v.add_constraint(np.vstack(rows) @ x >= np.concatenate(rhs))
+            v.add_cost(k.finger_weight * cp.sum_squares(D @ x))
+            vert[name], handle[name] = v, x
+        rest = np.abs(np.asarray(start) - np.asarray(goal)).max() <= 1e-9
+
+        def edge(a, b, ua, ub):
+            e = G.add_edge(vert.get(a, src), vert.get(b, tgt))
+            e.add_constraint(ua == ub)
+
+        for c in chains:
+            name = "chain_" + "-".join(map(str, c))
+            x = handle[name]
+            edge("source", name, zs, cp.hstack((pose0, x[:2])))
+            edge(name, f"enter_{c[-1]}", x[-2:], handle[f"enter_{c[-1]}"])
+            if rest:
+                edge(name, "target", cp.hstack((pose0, x[-2:])), zt)
+        for i in faces:
+            m = modes[f"contact_{i}"]
+            edge(f"enter_{i}", f"contact_{i}", cp.hstack((pose0, handle[f"enter_{i}"])),
+                 m.boundary(handle[m.name], "in"))
+            edge(f"contact_{i}", "target", m.boundary(handle[m.name], "out"), zt)
+        return G, src, tgt, modes, handle, k
+
+    def _chains(self, regions, k) -> list[list[int]]:
+        """Every simple chain of non-collision regions (face indices) starting in ``regions``."""
+        faces = range(self.geom.faces)
+        adj = {i: [j for j in faces if j != i and self._regions_meet(i, j, k)] for i in faces}
+        chains, stack = [], [[j] for j in regions]
+        while stack:
+            c = stack.pop()
+            chains.append(c)
+            stack += [c + [j] for j in adj[c[-1]] if j not in c]
+        return chains
+
     # --- planning -------------------------------------------------------------------------------
     def plan(self, start, finger_start, goal, finger_goal=None, progress: bool = False) -> GCSPlan:
         """``start``, ``goal``: object poses (x, y, theta) m, rad; ``finger_start`` (and optionally
@@ -552,11 +643,13 @@ class GCSPlanner:
             return _failed(f"relaxation status {status}", t_relax, status)
         relaxed = candidate_bound = info["value"]
         tight_paths = []  # (path, modes, handles) of the tight relaxation's candidates
-        if cfg.tight_bound and not (cfg.subtour_cuts and cfg.pin_start_pose):
-            Gt, st, tt, modes_t, handle_t, _ = self.build(start, finger_start, goal, finger_goal, pin=True)
+        by_chain = bool(cfg.chain_relaxation) and int(cfg.mode_copies) == 1
+        if cfg.tight_bound and (by_chain or not (cfg.subtour_cuts and cfg.pin_start_pose)):
+            Gt, st, tt, modes_t, handle_t, _ = self.build(start, finger_start, goal, finger_goal, pin=True,
+                                                          chains=by_chain)
             try:
-                tight = shortest_path_relaxation(Gt, st, tt, cycle_cuts=cfg.cycle_cuts, subtour_cuts=True,
-                                                 backend=cfg.backend, **kw)
+                tight = shortest_path_relaxation(Gt, st, tt, cycle_cuts=cfg.cycle_cuts and not by_chain,
+                                                 subtour_cuts=not by_chain, backend=cfg.backend, **kw)
             except Exception as exc:
                 return _failed(f"tight relaxation failed: {exc}", time.perf_counter() - t0)
             t_relax = time.perf_counter() - t0
@@ -566,12 +659,15 @@ class GCSPlanner:
             relaxed = max(relaxed, tight["value"])
             if cfg.tight_candidates:
                 flows_t = {e.name: float(e.binary_variable.value) for e in Gt.edges}
-                tight_paths = [(p, modes_t, handle_t) for p in candidate_paths(
-                    flows_t, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))]
+                drawn_t = candidate_paths(flows_t, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))
+                if by_chain:  # (the chain graph's paths in the one-layer graph's modes, rounded from restrictions)
+                    tight_paths = [(_unchain(p), modes, handle) for p in drawn_t]
+                else:
+                    tight_paths = [(p, modes_t, handle_t) for p in drawn_t]
         flows = {e.name: float(e.binary_variable.value) for e in G.edges}
         paths = candidate_paths(flows, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))
         sources = [(p, modes, handle, "flows") for p in paths]
-        sources += [(p, m, h, "tight") for p, m, h in tight_paths if p not in paths]
+        sources += [(p, m, h, "chains" if by_chain else "tight") for p, m, h in tight_paths if p not in paths]
         t1 = time.perf_counter()
         restrictions = {}  # path -> (relaxation info, modes, handles) of its convex restriction
 
@@ -598,19 +694,20 @@ class GCSPlanner:
         results, best = [], None
         for path, mdict, hdict, origin in sources:
             ms, hd, restricted, extra = [mdict[n] for n in path[1:-1]], hdict, None, None
-            if cfg.restriction or cfg.restriction_starts or origin == "ranked":
+            if cfg.restriction or cfg.restriction_starts or origin in ("ranked", "chains"):
                 info2, modes2, handle2 = restrict(tuple(path[1:-1]))
                 if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
                     ms2, restricted = [modes2[n] for n in path[1:-1]], float(info2["value"])
                     # (a ranked path may carry no flow: the graph's values say nothing about it)
-                    if cfg.restriction or origin == "ranked":
+                    if cfg.restriction or origin in ("ranked", "chains"):
                         ms, hd = ms2, handle2
                     else:
                         extra = (ms2, _relaxed_values(ms2, handle2))
             r = self.round(ms, _relaxed_values(ms, hd), start, finger_start, goal, finger_goal, k, extra)
             r["path"] = path[1:-1]
-            r["from_tight"] = origin == "tight"
-            r["origin"] = origin  # "flows", "tight" (the tight relaxation's flows) or "ranked" (by restriction)
+            r["from_tight"] = origin in ("tight", "chains")
+            # "flows", "tight" (the tight relaxation's flows), "chains" (the chain graph's) or "ranked"
+            r["origin"] = origin
             r["restricted_cost"] = restricted
             r["layers"] = int(cfg.mode_copies)
             results.append(r)
@@ -764,6 +861,18 @@ def candidate_paths(flows: dict, source: str, target: str, count: int, rng) -> l
         if p:
             out.setdefault(tuple(p), p)
     return list(out.values())
+
+
+def _unchain(path: list[str]) -> list[str]:
+    """A path of the chain graph in the one-layer graph's mode names: ``chain_4-3`` -> ``free_4, free_3``;
+    ``enter_i`` dropped."""
+    out = []
+    for n in path:
+        if n.startswith("chain_"):
+            out += [f"free_{j}" for j in n[len("chain_"):].split("-")]
+        elif not n.startswith("enter_"):
+            out.append(n)
+    return out
 
 
 def _relaxed_values(ms, handle) -> list:
