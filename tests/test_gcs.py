@@ -816,3 +816,18 @@ def test_chain_graph_holds_every_chain_and_bounds_the_tee_at_its_cheapest_restri
     assert info["value"] > 1.5 * subtour                         # (0.0109 against 0.0062)
     assert info["value"] <= bound * (1 + 2e-3)                   # the cheapest of every path's restriction
     assert info["value"] >= bound * (1 - 2e-2)                   # and here it is tight at that path
+
+
+def test_chain_relaxation_adds_its_bound_and_paths_and_never_costs_more():
+    """The chain graph is solved besides the subtour-cut graph: every path rounded without it is rounded
+    with it, the bound does not fall, and the plan costs no more."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        off = box_planner(candidates=2, chain_relaxation=False).plan(*BOX_PLAN_PROBLEM)
+        on = box_planner(candidates=2).plan(*BOX_PLAN_PROBLEM)
+    assert on.success and off.success
+    assert on.relaxed_cost >= off.relaxed_cost * (1 - 1e-4)
+    assert {tuple(c["path"]) for c in off.candidates} <= {tuple(c["path"]) for c in on.candidates}
+    assert not any(c["origin"] == "chains" for c in off.candidates)
+    assert all(c["origin"] in ("flows", "tight", "chains", "ranked") for c in on.candidates)
+    assert on.rounded_cost <= off.rounded_cost * (1 + 1e-9)

@@ -92,13 +92,14 @@ class GCSConfig:
     # the two 100-pair runs' plans it would give 9.4 % (box) and 67.9 % (Tee) against 9.6 and 73.4 %
     # (BENCHMARKS.md)
     tight_candidates: bool = True
-    # the tight bound from the chain graph (GCSPlanner.build(chains=True); one layer only): every simple
-    # chain of non-collision modes from the finger's start is one vertex, so the relaxation has no cycle
-    # to circulate flow round and mixes paths only where their chains enter a face. In the subtour-cut
-    # graph the flow still split and re-joined round the free modes (Tee pair 59: 0.3-0.6 on most
-    # free-free edges, bound 0.00625); the chain graph's relaxation there is integral, at the cheapest
-    # path's restriction (0.01168). Its candidates are rounded from their restrictions. False: the
-    # subtour-cut graph above
+    # a third relaxation, of the chain graph (GCSPlanner.build(chains=True); one layer only), for the bound:
+    # every simple chain of non-collision modes from the finger's start is one vertex, so the relaxation
+    # has no cycle to circulate flow round and mixes paths only where their chains enter a face. In the
+    # subtour-cut graph the flow still split and re-joined round the free modes (Tee pair 59: 0.3-0.6 on
+    # most free-free edges, bound 0.00625); the chain graph's relaxation there is integral, at the
+    # cheapest path's restriction (0.01168). Its candidates (tight_candidates) are rounded from their
+    # restrictions. It is solved besides the subtour-cut graph, not instead: with the chain graph's
+    # candidates alone Tee pair 39 lost the subtour graph's path and its plan cost 12x more (BENCHMARKS.md)
     chain_relaxation: bool = True
     # the same two for the candidates' relaxation itself (then no second solve)
     subtour_cuts: bool = False
@@ -642,9 +643,13 @@ class GCSPlanner:
         if status not in ("optimal", "optimal_inaccurate") or info["value"] is None:
             return _failed(f"relaxation status {status}", t_relax, status)
         relaxed = candidate_bound = info["value"]
-        tight_paths = []  # (path, modes, handles) of the tight relaxation's candidates
-        by_chain = bool(cfg.chain_relaxation) and int(cfg.mode_copies) == 1
-        if cfg.tight_bound and (by_chain or not (cfg.subtour_cuts and cfg.pin_start_pose)):
+        tight_paths = []  # (path, modes, handles, origin) of the tight relaxations' candidates
+        graphs = []  # the tight relaxations: (chain graph?) in the order solved
+        if cfg.tight_bound and not (cfg.subtour_cuts and cfg.pin_start_pose):
+            graphs.append(False)
+        if cfg.tight_bound and cfg.chain_relaxation and int(cfg.mode_copies) == 1:
+            graphs.append(True)
+        for by_chain in graphs:
             Gt, st, tt, modes_t, handle_t, _ = self.build(start, finger_start, goal, finger_goal, pin=True,
                                                           chains=by_chain)
             try:
@@ -661,13 +666,15 @@ class GCSPlanner:
                 flows_t = {e.name: float(e.binary_variable.value) for e in Gt.edges}
                 drawn_t = candidate_paths(flows_t, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))
                 if by_chain:  # (the chain graph's paths in the one-layer graph's modes, rounded from restrictions)
-                    tight_paths = [(_unchain(p), modes, handle) for p in drawn_t]
+                    tight_paths += [(_unchain(p), modes, handle, "chains") for p in drawn_t]
                 else:
-                    tight_paths = [(p, modes_t, handle_t) for p in drawn_t]
+                    tight_paths += [(p, modes_t, handle_t, "tight") for p in drawn_t]
         flows = {e.name: float(e.binary_variable.value) for e in G.edges}
         paths = candidate_paths(flows, "source", "target", cfg.candidates, np.random.default_rng(cfg.seed))
         sources = [(p, modes, handle, "flows") for p in paths]
-        sources += [(p, m, h, "chains" if by_chain else "tight") for p, m, h in tight_paths if p not in paths]
+        for p, m, h, origin in tight_paths:
+            if all(p != q for q, *_ in sources):
+                sources.append((p, m, h, origin))
         t1 = time.perf_counter()
         restrictions = {}  # path -> (relaxation info, modes, handles) of its convex restriction
 
