@@ -831,3 +831,9 @@ def test_chain_relaxation_adds_its_bound_and_paths_and_never_costs_more():
     assert not any(c["origin"] == "chains" for c in off.candidates)
     assert all(c["origin"] in ("flows", "tight", "chains", "ranked") for c in on.candidates)
     assert on.rounded_cost <= off.rounded_cost * (1 + 1e-9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        alone = box_planner(candidates=2, subtour_bound=False).plan(*BOX_PLAN_PROBLEM)
+    # the chain graph alone: the same bound (it is the higher one), no subtour-graph candidates
+    assert alone.relaxed_cost == pytest.approx(on.relaxed_cost, rel=1e-6)
+    assert not any(c["origin"] == "tight" for c in alone.candidates)

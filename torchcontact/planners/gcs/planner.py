@@ -101,6 +101,11 @@ class GCSConfig:
     # restrictions. It is solved besides the subtour-cut graph, not instead: with the chain graph's
     # candidates alone Tee pair 39 lost the subtour graph's path and its plan cost 12x more (BENCHMARKS.md)
     chain_relaxation: bool = True
+    # solve the subtour-cut graph for the tight bound and its candidates (with chain_relaxation on, the
+    # chain graph's bound is the higher one; the subtour graph then adds only its candidate paths). False
+    # with the chain graph on: the box's relaxation 7.7 -> about 6.8 s mean with the same 100 plans, but
+    # Tee pair 39's plan 12x dearer (BENCHMARKS.md)
+    subtour_bound: bool = True
     # the same two for the candidates' relaxation itself (then no second solve)
     subtour_cuts: bool = False
     pin_start_pose: bool = False
@@ -645,7 +650,7 @@ class GCSPlanner:
         relaxed = candidate_bound = info["value"]
         tight_paths = []  # (path, modes, handles, origin) of the tight relaxations' candidates
         graphs = []  # the tight relaxations: (chain graph?) in the order solved
-        if cfg.tight_bound and not (cfg.subtour_cuts and cfg.pin_start_pose):
+        if cfg.tight_bound and cfg.subtour_bound and not (cfg.subtour_cuts and cfg.pin_start_pose):
             graphs.append(False)
         if cfg.tight_bound and cfg.chain_relaxation and int(cfg.mode_copies) == 1:
             graphs.append(True)
