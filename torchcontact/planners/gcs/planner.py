@@ -289,14 +289,9 @@ class GCSPlanner:
         c0, s0 = math.cos(start[2]), math.sin(start[2])
         f0 = np.array([[c0, s0], [-s0, c0]]) @ (finger_start - start[:2])
         k = self.constants(start, goal, f0)
-        faces = range(self.geom.faces)
-        adj = {i: [j for j in faces if j != i and self._regions_meet(i, j, k)] for i in faces}
         chains: dict[int, list[list[int]]] = {}
-        stack = [[j] for j in self.geom.regions_of(f0, k.finger_radius)]
-        while stack:  # every simple chain (the free modes' graph is small: one mode per face)
-            chain = stack.pop()
+        for chain in self._chains(self.geom.regions_of(f0, k.finger_radius), k):
             chains.setdefault(chain[-1], []).append(chain)
-            stack += [chain + [j] for j in adj[chain[-1]] if j not in chain]
         out = []
         for i in sorted(chains):
             shortest = min(len(c) for c in chains[i])
@@ -568,12 +563,11 @@ class GCSPlanner:
             rows += [np.eye(2 * n), -np.eye(2 * n)]
             rhs += [np.full(2 * n, -k.finger_bound)] * 2
             D = sp.kron(sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n)), sp.eye(2)).toarray()
-            name = "chain_" + "-".join(map(str, c))
-            v = G.add_vertex(name)
+            v = G.add_vertex(_chain_name(c))
             x = v.add_variable(2 * n)
             v.add_constraint(np.vstack(rows) @ x >= np.concatenate(rhs))
             v.add_cost(k.finger_weight * cp.sum_squares(D @ x))
-            vert[name], handle[name] = v, x
+            vert[v.name], handle[v.name] = v, x
         rest = np.abs(np.asarray(start) - np.asarray(goal)).max() <= 1e-9
 
         def edge(a, b, ua, ub):
@@ -581,7 +575,7 @@ class GCSPlanner:
             e.add_constraint(ua == ub)
 
         for c in chains:
-            name = "chain_" + "-".join(map(str, c))
+            name = _chain_name(c)
             x = handle[name]
             edge("source", name, zs, cp.hstack((pose0, x[:2])))
             edge(name, f"enter_{c[-1]}", x[-2:], handle[f"enter_{c[-1]}"])
@@ -595,7 +589,8 @@ class GCSPlanner:
         return G, src, tgt, modes, handle, k
 
     def _chains(self, regions, k) -> list[list[int]]:
-        """Every simple chain of non-collision regions (face indices) starting in ``regions``."""
+        """Every simple chain of non-collision regions (face indices) starting in ``regions``, depth first
+        (the free modes' graph is small: one mode per face)."""
         faces = range(self.geom.faces)
         adj = {i: [j for j in faces if j != i and self._regions_meet(i, j, k)] for i in faces}
         chains, stack = [], [[j] for j in regions]
@@ -873,6 +868,11 @@ def candidate_paths(flows: dict, source: str, target: str, count: int, rng) -> l
         if p:
             out.setdefault(tuple(p), p)
     return list(out.values())
+
+
+def _chain_name(chain: list[int]) -> str:
+    """The chain graph's vertex for the regions ``chain``: ``[4, 3]`` -> ``chain_4-3`` (see _unchain)."""
+    return "chain_" + "-".join(map(str, chain))
 
 
 def _unchain(path: list[str]) -> list[str]:
