@@ -259,12 +259,18 @@ class ContactMode:
         knot = lambda j: [I[k][j] for k in ("lam", "c", "s", "px", "py")]  # noqa: E731
         return [knot(j) + knot(j + 1) + [I["cn"][j], I["cf"][j]] for j in range(N - 1)]
 
-    def add_to(self, vertex):
-        """Declare the block moment matrices on a gcsopt vertex with the relaxation's constraints and cost."""
+    def conic_key(self) -> tuple:
+        """What this mode's convex set depends on (see conic_cache.py), for one geometry."""
+        return ("contact", self.face, self.knots, self.duration, repr(self.k))
+
+    def add_to(self, vertex, constraints: bool = True):
+        """Declare the block moment matrices on a gcsopt vertex with the relaxation's constraints and cost
+        (``constraints=False``: the variables only, for a vertex that shares an identical mode's conic form)."""
         mom = SparseMoments(self.qcqp, self.cliques())
         mom.variables(vertex.add_variable)
-        vertex.add_constraints(mom.constraints())
-        vertex.add_cost(mom.cost())
+        if constraints:
+            vertex.add_constraints(mom.constraints())
+            vertex.add_cost(mom.cost())
         return mom
 
     def boundary(self, mom, which: str):
@@ -301,12 +307,20 @@ class FreeMode:
         self.name = name or f"free_{face}"
         self.fixed_pose = None if pose is None else np.asarray(pose, dtype=np.float64).reshape(4)
 
-    def add_to(self, vertex):
+    def conic_key(self) -> tuple:
+        """What this mode's convex set depends on (see conic_cache.py), for one geometry."""
+        pose = None if self.fixed_pose is None else tuple(self.fixed_pose.tolist())
+        return ("free", self.face, self.knots, self.duration, pose, repr(self.k))
+
+    def add_to(self, vertex, constraints: bool = True):
         import cvxpy as cp
 
         k, g, i = self.k, self.geom, self.face
         pose = vertex.add_variable(4)
         f = vertex.add_variable((self.knots, 2))
+        self.pose, self.f = pose, f
+        if not constraints:
+            return pose, f
         x0, x1, y0, y1 = k.workspace
         cons = [pose[0] >= x0, pose[0] <= x1, pose[1] >= y0, pose[1] <= y1,
                 cp.norm(pose[2:4]) <= 1,

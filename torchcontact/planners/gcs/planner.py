@@ -240,6 +240,8 @@ class GCSPlanner:
         if not finger_radius >= 0:
             raise ValueError(f"finger_radius must be >= 0 m, got {finger_radius!r}")
         self.cfg = config or GCSConfig()
+        # the modes' conic forms, shared by the graphs of the problem being planned (conic_cache.py)
+        self._conic_cache: dict | None = None
         self.mass, self.f_max, self.tau_max = float(mass), float(f_max), float(tau_max)
         self.finger_radius, self.finger_friction = float(finger_radius), float(finger_friction)
 
@@ -440,7 +442,8 @@ class GCSPlanner:
         ``GCSConfig.chain_relaxation``)."""
         pin = self.cfg.pin_start_pose if pin is None else bool(pin)
         import cvxpy as cp
-        import gcsopt
+
+        from .conic_cache import SharedConicGraph
 
         cfg, g = self.cfg, self.geom
         R0 = np.array([[math.cos(start[2]), -math.sin(start[2])], [math.sin(start[2]), math.cos(start[2])]])
@@ -454,7 +457,7 @@ class GCSPlanner:
         if not regions:
             raise ValueError(f"finger_start {list(finger_start)} is within the finger radius of the object's faces "
                              f"(or too near a corner): no non-collision mode holds it")
-        G = gcsopt.GraphOfConvexSets()
+        G = SharedConicGraph(self._conic_cache)
         src = G.add_vertex("source")
         zs = src.add_variable(6)
         if free_finger_start:
@@ -470,6 +473,9 @@ class GCSPlanner:
             Rg = np.array([[math.cos(goal[2]), -math.sin(goal[2])], [math.sin(goal[2]), math.cos(goal[2])]])
             cons.append(zt[4:] == Rg.T @ (np.asarray(finger_goal, dtype=np.float64) - goal[:2]))
         tgt.add_constraints(cons)
+        # (their constraints are added anyway: they are cheap, and only the conic form is shared)
+        src.share(("source", bool(free_finger_start), tuple(start), tuple(f0), repr(k)))
+        tgt.share(("target", tuple(goal), None if finger_goal is None else tuple(finger_goal), repr(k)))
         modes, vert, handle = {}, {}, {}
         pose0 = np.array([start[0], start[1], math.cos(start[2]), math.sin(start[2])])
         layers = int(cfg.mode_copies)
@@ -487,7 +493,7 @@ class GCSPlanner:
                     if keep is not None and m.name not in keep:
                         continue
                     v = G.add_vertex(m.name)
-                    handle[m.name] = m.add_to(v)
+                    handle[m.name] = m.add_to(v, constraints=not v.share(m.conic_key()))
                     modes[m.name], vert[m.name] = m, v
 
         def bnd(name, which):
@@ -498,6 +504,7 @@ class GCSPlanner:
             ua = zs if a == "source" else bnd(a, "out")
             ub = zt if b == "target" else bnd(b, "in")
             e.add_constraint(ua == ub)
+            e.share("boundary")
 
         if path is not None:
             unknown = [n for n in path if n not in modes]
@@ -539,8 +546,9 @@ class GCSPlanner:
         for i in faces:
             m = ContactMode(g, i, k, cfg.contact_knots, cfg.contact_time, name=f"contact_{i}")
             v = G.add_vertex(m.name)
-            handle[m.name], modes[m.name], vert[m.name] = m.add_to(v), m, v
+            handle[m.name], modes[m.name], vert[m.name] = m.add_to(v, constraints=not v.share(m.conic_key())), m, v
             v = G.add_vertex(f"enter_{i}")
+            v.share(("enter", i, repr(k)))
             z = v.add_variable(2)
             A, b = g.region(i, k.finger_radius)
             v.add_constraint(np.vstack((A, np.eye(2), -np.eye(2))) @ z
@@ -570,9 +578,11 @@ class GCSPlanner:
             vert[v.name], handle[v.name] = v, x
         rest = np.abs(np.asarray(start) - np.asarray(goal)).max() <= 1e-9
 
-        def edge(a, b, ua, ub):
+        def edge(a, b, ua, ub, form=None):
             e = G.add_edge(vert.get(a, src), vert.get(b, tgt))
             e.add_constraint(ua == ub)
+            if form is not None:
+                e.share(form)
 
         for c in chains:
             name = _chain_name(c)
@@ -584,8 +594,9 @@ class GCSPlanner:
         for i in faces:
             m = modes[f"contact_{i}"]
             edge(f"enter_{i}", f"contact_{i}", cp.hstack((pose0, handle[f"enter_{i}"])),
-                 m.boundary(handle[m.name], "in"))
-            edge(f"contact_{i}", "target", m.boundary(handle[m.name], "out"), zt)
+                 m.boundary(handle[m.name], "in"), "enter")
+            # (the constraint of build's contact -> target edges)
+            edge(f"contact_{i}", "target", m.boundary(handle[m.name], "out"), zt, "boundary")
         return G, src, tgt, modes, handle, k
 
     def _chains(self, regions, k) -> list[list[int]]:
@@ -621,6 +632,14 @@ class GCSPlanner:
         return second
 
     def _plan(self, start, finger_start, goal, finger_goal=None) -> GCSPlan:
+        # every graph of this problem shares its modes' conic forms; the next problem's constants differ
+        self._conic_cache = {}
+        try:
+            return self._plan_shared(start, finger_start, goal, finger_goal)
+        finally:
+            self._conic_cache = None
+
+    def _plan_shared(self, start, finger_start, goal, finger_goal=None) -> GCSPlan:
         start = _pose("start", start)
         goal = _pose("goal", goal)
         finger_start = _point("finger_start", finger_start)

@@ -118,36 +118,27 @@ class _Conic:
         self.cones.append(cone)  # (kind, dimension): rows for zero / nonneg / soc, the matrix side for psd
         self.m += size
 
+    def add_sparse(self, cone, size: int, r, c, v, const=None):
+        """Rows ``size`` in ``cone`` from triplets (rows local to the block, absolute columns)."""
+        self.rows.append(np.asarray(r) + self.m)
+        self.cols.append(np.asarray(c))
+        self.vals.append(np.asarray(v, dtype=np.float64))
+        self.h.append(np.zeros(size) if const is None else np.asarray(const, dtype=np.float64))
+        self.cones.append(cone)
+        self.m += size
+
     def add_program(self, prog, x_cols, y_col, y_const=None):
         """``A x + b y in K`` of a gcsopt conic program; ``y_col`` None means y = ``y_const``."""
         if prog.A.shape[0] == 0:
             return
-        start = 0
-        for cone, size in prog.K:
-            A = prog.A[start:start + size]
-            b = prog.b[start:start + size]
-            name = cone.__name__
-            if name == "SvecPSD":
-                n = int(round((-1 + (1 + 8 * size) ** 0.5) / 2))
-                # gcsopt: the upper triangle row by row; Clarabel: the upper triangle column by column
-                order = [(i, j) for i in range(n) for j in range(i, n)]
-                perm = np.argsort([j * (j + 1) // 2 + i for i, j in order])
-                A, b = A[perm], b[perm]
-                cone_key = ("psd", n)
-            elif name == "PSD":
-                raise NotImplementedError("full PSD cones: declare symmetric variables (gcsopt gives SvecPSD)")
-            elif name in ("Zero", "NonNeg", "SOC"):
-                cone_key = (name.lower(), size)
-            else:
-                raise NotImplementedError(f"cone {name}")
-            terms = [(x_cols, A)]
-            const = None
+        x_cols = np.asarray(x_cols)
+        for cone_key, size, (r, c, v), b in _program_slices(prog):
             if y_col is not None:
-                terms.append((np.array([y_col]), b[:, None]))
+                nz = np.flatnonzero(b)
+                self.add_sparse(cone_key, size, np.concatenate((r, nz)),
+                                np.concatenate((x_cols[c], np.full(len(nz), y_col))), np.concatenate((v, b[nz])))
             else:
-                const = b * y_const
-            self.add(cone_key, size, terms, const)
-            start += size
+                self.add_sparse(cone_key, size, r, x_cols[c], v, b * y_const)
 
     def solve(self, cost, settings):
         import clarabel
@@ -176,6 +167,40 @@ class _Conic:
         solver = clarabel.DefaultSolver(P, cost, -G.tocsc(), h, K, st)
         r = solver.solve()
         return r, time.perf_counter() - t
+
+
+def _program_slices(prog) -> list:
+    """A gcsopt conic program's rows per cone in Clarabel's order: ``[(cone key, rows, (r, c, v) of A's
+    nonzeros, b), ...]``, computed once per program (and shared by the copies conic_cache.py makes of
+    it: the same matrices, so the same slices); a program is added once per edge copy and cut."""
+    holder = getattr(prog, "_sparse_slices", None)
+    if holder is None:
+        holder = prog._sparse_slices = [None]
+    if holder[0] is not None:
+        return holder[0]
+    out, start = [], 0
+    for cone, size in prog.K:
+        A = prog.A[start:start + size]
+        b = prog.b[start:start + size]
+        name = cone.__name__
+        if name == "SvecPSD":
+            n = int(round((-1 + (1 + 8 * size) ** 0.5) / 2))
+            # gcsopt: the upper triangle row by row; Clarabel: the upper triangle column by column
+            order = [(i, j) for i in range(n) for j in range(i, n)]
+            perm = np.argsort([j * (j + 1) // 2 + i for i, j in order])
+            A, b = A[perm], b[perm]
+            cone_key = ("psd", n)
+        elif name == "PSD":
+            raise NotImplementedError("full PSD cones: declare symmetric variables (gcsopt gives SvecPSD)")
+        elif name in ("Zero", "NonNeg", "SOC"):
+            cone_key = (name.lower(), size)
+        else:
+            raise NotImplementedError(f"cone {name}")
+        r, c = np.nonzero(A)
+        out.append((cone_key, size, (r, c, A[r, c]), np.array(b, dtype=np.float64)))
+        start += size
+    holder[0] = out
+    return out
 
 
 def _implied_copies(V, E, terminals) -> set:
