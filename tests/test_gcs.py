@@ -225,6 +225,57 @@ def test_pruned_graph_and_implied_copies_keep_the_bound(monkeypatch):
     assert solved[0] < 0.6 * published[0] and solved[1] < 0.5 * published[1]
 
 
+def test_shared_conic_forms_give_the_relaxations_of_unshared_graphs():
+    """The graphs of one problem share their modes' conic forms (conic_cache.py): the candidates' graph,
+    the chain graph, a restriction and a two-layer graph (whose layers share within it) have the bounds,
+    flows and relaxed values they have when each compiles its own, and a vertex that shares builds no
+    constraints of its own."""
+    from torchcontact.planners.gcs.planner import _relaxed_values
+
+    args = (np.zeros(3), np.array([-0.2, 0.0]), np.array([0.2, 0.1, 0.6]))
+    kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7)
+    path = box_planner(contact_knots=3).one_push_paths(*args)[0]
+    graphs = [dict(), dict(pin=True, chains=True), dict(path=path), dict(layers=2)]
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for shared in (False, True):
+            p1, p2 = box_planner(contact_knots=3), box_planner(contact_knots=3, mode_copies=2)
+            cache = {} if shared else None
+            p1._conic_cache = p2._conic_cache = cache  # (the two-layer graph's k equals the one-layer one's)
+            for j, g in enumerate(graphs):
+                g = dict(g)
+                p = p2 if g.pop("layers", 1) == 2 else p1
+                G, src, tgt, modes, handle, _ = p.build(*args, **g)
+                contact = [v for v in G.vertices if v.name.startswith("contact")]
+                if shared and j > 0:
+                    assert all(v.reuses and not v.constraints for v in contact)
+                if shared and j == 3:  # (its contact modes were all compiled by the earlier graphs)
+                    assert sum(e.key is not None and e.key in cache for e in G.edges) > 0
+                info = shortest_path_relaxation(G, src, tgt, cycle_cuts="chains" not in g and "path" not in g, **kw)
+                assert info["status"] in ("optimal", "optimal_inaccurate")
+                names = sorted(modes)
+                vals = _relaxed_values([modes[n] for n in names], handle)
+                out[shared, j] = (info["value"], {e.name: e.binary_variable.value for e in G.edges}, vals)
+    for j in range(len(graphs)):
+        (v0, f0, x0), (v1, f1, x1) = out[False, j], out[True, j]
+        assert v1 == pytest.approx(v0, rel=1e-9)
+        assert f1 == pytest.approx(f0, abs=1e-9)
+        for a, b in zip(x0, x1):
+            assert (a is None) == (b is None)
+            if a is not None:
+                for key in a:
+                    assert np.allclose(a[key], b[key], atol=1e-8)
+    # a vertex that shares a form it can no longer find refuses to compile as an empty set
+    p = box_planner(contact_knots=3)
+    p._conic_cache = {}
+    p.build(*args)[0].to_conic()
+    G = p.build(*args)[0]
+    p._conic_cache.clear()
+    with pytest.raises(RuntimeError, match="shares is gone"):
+        G.to_conic()
+
+
 def test_mode_copies_layer_the_graph():
     """Two layers: every mode twice, a push leads into the next layer's non-collision mode of the
     same face, never back; one layer is the published graph less its unusable contact_i -> free_i."""

@@ -92,6 +92,13 @@ def shortest_path_relaxation(graph, source, target, cycle_cuts: bool = True, bac
                 solve_time=solve_time, setup_time=(t1 - t0) + max(0.0, total - solve_time))
 
 
+class _Eye:
+    """``coef`` times the ``n x n`` identity, as a term of :meth:`_Conic.add`."""
+
+    def __init__(self, n: int, coef: float = 1.0):
+        self.n, self.coef = int(n), float(coef)
+
+
 class _Conic:
     """Rows ``G x + h`` in cones, assembled sparse; columns allocated per block of variables."""
 
@@ -107,8 +114,15 @@ class _Conic:
         return start
 
     def add(self, cone, size: int, terms, const=None):
-        """``terms``: list of (column start, dense matrix (size x k)) or (column index array, coefs)."""
+        """``terms``: list of (column start, matrix (size x k): dense, or an :class:`_Eye`) or (column index
+        array, coefs)."""
         for col, M in terms:
+            if isinstance(M, _Eye):  # (a vertex's point against its copies: thousands of columns, no dense eye)
+                r = c = np.arange(M.n)
+                self.rows.append(r + self.m)
+                self.cols.append((col + c) if np.isscalar(col) else np.asarray(col)[c])
+                self.vals.append(np.full(M.n, M.coef))
+                continue
             M = np.atleast_2d(np.asarray(M, dtype=np.float64))
             r, c = np.nonzero(M)
             self.rows.append(r + self.m)
@@ -301,7 +315,7 @@ def _clarabel_relaxation(conic, src, tgt, cycle_cuts, subtour_cuts=False, **sett
             P.add_program(e.tail, cols(zt[k], e.tail.size), ye + k)
         if (k, "head") not in implied:
             P.add_program(e.head, cols(zh[k], e.head.size), ye + k)
-    P.add(("nonneg", len(E)), len(E), [(ye, np.eye(len(E)))])
+    P.add(("nonneg", len(E)), len(E), [(ye, _Eye(len(E)))])
     vidx = {id(v): i for i, v in enumerate(V)}
     for i, v in enumerate(V):
         inc = [k for k, e in enumerate(E) if e.head is v]
@@ -316,21 +330,21 @@ def _clarabel_relaxation(conic, src, tgt, cycle_cuts, subtour_cuts=False, **sett
             return [(np.array([ye + k]), -one) for k in ks]
 
         def copies(starts):
-            return [(s, -np.eye(n)) for s in starts]
+            return [(s, _Eye(n, -1.0)) for s in starts]
 
         if v is src or v is tgt:
             P.add(("zero", 1), 1, [(np.array([yv + i]), one)], [-1.0])
             through, blocked = (out, inc) if v is src else (inc, out)
             P.add(("zero", 1), 1, flow(through), [1.0])
             if blocked:
-                P.add(("zero", len(blocked)), len(blocked), [(np.array([ye + k for k in blocked]), np.eye(len(blocked)))])
-            P.add(("zero", n), n, [(zv[i], np.eye(n))] + copies([zt[k] for k in out] if v is src else [zh[k] for k in inc]))
+                P.add(("zero", len(blocked)), len(blocked), [(np.array([ye + k for k in blocked]), _Eye(len(blocked)))])
+            P.add(("zero", n), n, [(zv[i], _Eye(n))] + copies([zt[k] for k in out] if v is src else [zh[k] for k in inc]))
         else:
             P.add(("nonneg", 1), 1, [(np.array([yv + i]), -one)], [1.0])
             P.add(("zero", 1), 1, [(np.array([yv + i]), one)] + flow(inc))
             P.add(("zero", 1), 1, [(np.array([yv + i]), one)] + flow(out))
-            P.add(("zero", n), n, [(zv[i], np.eye(n))] + copies([zh[k] for k in inc]))
-            P.add(("zero", n), n, [(zv[i], np.eye(n))] + copies([zt[k] for k in out]))
+            P.add(("zero", n), n, [(zv[i], _Eye(n))] + copies([zh[k] for k in inc]))
+            P.add(("zero", n), n, [(zv[i], _Eye(n))] + copies([zt[k] for k in out]))
     if cycle_cuts:
         index = {e.name: k for k, e in enumerate(E)}
         for k, e in enumerate(E):
@@ -348,8 +362,8 @@ def _clarabel_relaxation(conic, src, tgt, cycle_cuts, subtour_cuts=False, **sett
                 # equal to that difference keeps every row of the program sparse
                 d = P.block(w.size)
                 dy = P.block(1)
-                P.add(("zero", w.size), w.size, [(d, np.eye(w.size)), (zv[i], -np.eye(w.size)),
-                                                  (zh[into], np.eye(w.size)), (zt[outof], np.eye(w.size))])
+                P.add(("zero", w.size), w.size, [(d, _Eye(w.size)), (zv[i], _Eye(w.size, -1.0)),
+                                                  (zh[into], _Eye(w.size)), (zt[outof], _Eye(w.size))])
                 P.add(("zero", 1), 1, [(np.array([dy]), one), (ycols, -np.array([[1.0, -1.0, -1.0]]))])
                 P.add_program(w, cols(d, w.size), dy)
     if subtour_cuts:
