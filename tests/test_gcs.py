@@ -276,6 +276,39 @@ def test_shared_conic_forms_give_the_relaxations_of_unshared_graphs():
         G.to_conic()
 
 
+def test_relaxations_solved_at_once_match_one_after_the_other():
+    """``shortest_path_relaxations`` with two threads (Clarabel releasing the GIL) gives each job the bound
+    and flows it has alone; a job that fails to assemble returns its exception without stopping the rest;
+    and the planner's bound does not depend on ``relaxation_threads``."""
+    from torchcontact.planners.gcs.relaxation import shortest_path_relaxations
+
+    args = (np.zeros(3), np.array([-0.2, 0.0]), np.array([0.2, 0.1, 0.6]))
+    kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7)
+    p = box_planner(contact_knots=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out = {}
+        for threads in (1, 2):
+            G, s_, t_, *_ = p.build(*args)
+            Gc, sc, tc, *_ = p.build(*args, pin=True, chains=True)
+            Gb, *_ = p.build(*args)
+            jobs = [(G, s_, t_, dict(cycle_cuts=True)), (Gb, s_, t_, {}), (Gc, sc, tc, dict(cycle_cuts=False))]
+            Gb.vertices = [v for v in Gb.vertices if v.name != "target"]  # (its edges into the target: no conic form)
+            infos = shortest_path_relaxations(jobs, threads=threads, **kw)
+            assert isinstance(infos[1], Exception)
+            out[threads] = [(i["value"], {e.name: e.binary_variable.value for e in g.edges})
+                            for i, g in ((infos[0], G), (infos[2], Gc))]
+        for (v1, f1), (v2, f2) in zip(out[1], out[2]):
+            assert v2 == pytest.approx(v1, rel=1e-9) and f2 == pytest.approx(f1, abs=1e-9)
+        assert out[1][1][0] >= out[1][0][0] * (1 - 1e-6)  # (the chain graph's bound is the tighter)
+        plans = [box_planner(contact_knots=2, relaxation_threads=n, ranked_paths=0, polish_starts=0).plan(*args[:2], args[2])
+                 for n in (1, 2)]
+    assert plans[1].relaxed_cost == pytest.approx(plans[0].relaxed_cost, rel=1e-9)
+    assert plans[1].rounded_cost == pytest.approx(plans[0].rounded_cost, rel=1e-6)
+    with pytest.raises(ValueError, match="relaxation_threads"):
+        GCSConfig(relaxation_threads=0)
+
+
 def test_mode_copies_layer_the_graph():
     """Two layers: every mode twice, a push leads into the next layer's non-collision mode of the
     same face, never back; one layer is the published graph less its unusable contact_i -> free_i."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import time
 from dataclasses import dataclass, field, replace
 
@@ -22,7 +23,7 @@ import torch
 
 from ..crisp.solver import CRISP, CRISPConfig
 from .modes import ContactMode, FreeMode, ModeConstants, PolygonGeometry
-from .relaxation import shortest_path_relaxation
+from .relaxation import shortest_path_relaxation, shortest_path_relaxations
 from .rounding import ModeSequenceNLP, guess_from_relaxation
 
 
@@ -109,6 +110,11 @@ class GCSConfig:
     # the same two for the candidates' relaxation itself (then no second solve)
     subtour_cuts: bool = False
     pin_start_pose: bool = False
+    # how many of a plan's relaxations (the candidates' graph and the tight ones) Clarabel solves at once, in
+    # threads (it releases the GIL; the conic forms are still built one after the other): None, the CPUs
+    # this process may use; 1, one after the other. The box's three relaxations on the 2 cores here: about
+    # 6.3 -> 4.9 s (BENCHMARKS.md)
+    relaxation_threads: int | None = None
     # "clarabel": the relaxation assembled straight into Clarabel's conic form; "cvxpy": the same
     # problem through cvxpy (15 s of compilation for the box), kept to cross-check the assembly
     backend: str = "clarabel"
@@ -156,6 +162,9 @@ class GCSConfig:
                   "ranked_solves"):
             if getattr(self, k) is not None and int(getattr(self, k)) < 0:
                 raise ValueError(f"{k} must be >= 0, got {getattr(self, k)!r}")
+        if self.relaxation_threads is not None and int(self.relaxation_threads) < 1:
+            raise ValueError(f"relaxation_threads must be >= 1 (or None: the CPUs available), got "
+                             f"{self.relaxation_threads!r}")
         if not 0 <= self.rotation_min_norm < 1:
             raise ValueError(f"rotation_min_norm must be in [0, 1), got {self.rotation_min_norm!r}")
 
@@ -612,6 +621,16 @@ class GCSPlanner:
         return chains
 
     # --- planning -------------------------------------------------------------------------------
+    def _threads(self, jobs: int) -> int:
+        """How many of a plan's ``jobs`` relaxations are solved at once (``GCSConfig.relaxation_threads``)."""
+        n = self.cfg.relaxation_threads
+        if n is None:
+            try:
+                n = len(os.sched_getaffinity(0))
+            except AttributeError:  # (not on every platform)
+                n = os.cpu_count() or 1
+        return max(1, min(int(n), jobs))
+
     def plan(self, start, finger_start, goal, finger_goal=None, progress: bool = False) -> GCSPlan:
         """``start``, ``goal``: object poses (x, y, theta) m, rad; ``finger_start`` (and optionally
         ``finger_goal``): finger centre (x, y) m in the world. If no candidate rounds, or the graph's
@@ -652,31 +671,36 @@ class GCSPlanner:
                   direct_solve_method=cfg.linear_solver)
         if cfg.backend == "cvxpy":
             kw["solver"] = "CLARABEL"
-        try:
-            info = shortest_path_relaxation(G, src, tgt, cycle_cuts=cfg.cycle_cuts, subtour_cuts=cfg.subtour_cuts,
-                                            backend=cfg.backend, **kw)
-        except Exception as exc:  # cvxpy raises SolverError on numerical failures
-            return _failed(f"relaxation failed: {exc}", time.perf_counter() - t0)
-        t_relax = time.perf_counter() - t0
-        status = info["status"]
-        if status not in ("optimal", "optimal_inaccurate") or info["value"] is None:
-            return _failed(f"relaxation status {status}", t_relax, status)
-        relaxed = candidate_bound = info["value"]
-        tight_paths = []  # (path, modes, handles, origin) of the tight relaxations' candidates
         graphs = []  # the tight relaxations: (chain graph?) in the order solved
         if cfg.tight_bound and cfg.subtour_bound and not (cfg.subtour_cuts and cfg.pin_start_pose):
             graphs.append(False)
         if cfg.tight_bound and cfg.chain_relaxation and int(cfg.mode_copies) == 1:
             graphs.append(True)
-        for by_chain in graphs:
-            Gt, st, tt, modes_t, handle_t, _ = self.build(start, finger_start, goal, finger_goal, pin=True,
-                                                          chains=by_chain)
-            try:
-                tight = shortest_path_relaxation(Gt, st, tt, cycle_cuts=cfg.cycle_cuts and not by_chain,
-                                                 subtour_cuts=not by_chain, backend=cfg.backend, **kw)
-            except Exception as exc:
-                return _failed(f"tight relaxation failed: {exc}", time.perf_counter() - t0)
-            t_relax = time.perf_counter() - t0
+        tight_graphs = [self.build(start, finger_start, goal, finger_goal, pin=True, chains=by_chain) for by_chain in graphs]
+        jobs = [(G, src, tgt, dict(cycle_cuts=cfg.cycle_cuts, subtour_cuts=cfg.subtour_cuts))]
+        jobs += [(Gt, st, tt, dict(cycle_cuts=cfg.cycle_cuts and not by_chain, subtour_cuts=not by_chain))
+                 for by_chain, (Gt, st, tt, *_) in zip(graphs, tight_graphs)]
+        if cfg.backend == "clarabel":
+            infos = shortest_path_relaxations(jobs, threads=self._threads(len(jobs)), **kw)
+        else:
+            infos = []
+            for Gj, sj, tj, opts in jobs:
+                try:
+                    infos.append(shortest_path_relaxation(Gj, sj, tj, backend=cfg.backend, **opts, **kw))
+                except Exception as exc:  # noqa: BLE001 - cvxpy raises SolverError on numerical failures
+                    infos.append(exc)
+        t_relax = time.perf_counter() - t0
+        info = infos[0]
+        if isinstance(info, Exception):
+            return _failed(f"relaxation failed: {info}", t_relax)
+        status = info["status"]
+        if status not in ("optimal", "optimal_inaccurate") or info["value"] is None:
+            return _failed(f"relaxation status {status}", t_relax, status)
+        relaxed = candidate_bound = info["value"]
+        tight_paths = []  # (path, modes, handles, origin) of the tight relaxations' candidates
+        for by_chain, (Gt, st, tt, modes_t, handle_t, _), tight in zip(graphs, tight_graphs, infos[1:]):
+            if isinstance(tight, Exception):
+                return _failed(f"tight relaxation failed: {tight}", t_relax)
             if tight["status"] not in ("optimal", "optimal_inaccurate") or tight["value"] is None:
                 # the first relaxation was feasible only by mixing: no path of this graph reaches the goal
                 return _failed(f"relaxation status {tight['status']}", t_relax, tight["status"])

@@ -33,16 +33,17 @@ def shortest_path_relaxation(graph, source, target, cycle_cuts: bool = True, bac
     compilation), in s."""
     from gcsopt.graph_problems.utils import define_variables, enforce_edge_programs, set_solution
 
-    t0 = time.perf_counter()
-    conic = graph.to_conic()
-    src, tgt = conic.get_vertex(source.name), conic.get_vertex(target.name)
     if backend == "clarabel":
-        out = _clarabel_relaxation(conic, src, tgt, cycle_cuts, subtour_cuts, **solve_kw)
-        graph._set_solution(conic)
-        out["setup_time"] = time.perf_counter() - t0 - out["solve_time"]
+        out = shortest_path_relaxations([(graph, source, target, dict(cycle_cuts=cycle_cuts, subtour_cuts=subtour_cuts))],
+                                        threads=1, **solve_kw)[0]
+        if isinstance(out, Exception):
+            raise out
         return out
     if backend != "cvxpy":
         raise ValueError(f"backend must be 'clarabel' or 'cvxpy', got {backend!r}")
+    t0 = time.perf_counter()
+    conic = graph.to_conic()
+    src, tgt = conic.get_vertex(source.name), conic.get_vertex(target.name)
     yv, zv, ye, ze, ze_tail, ze_head = define_variables(conic, False)
     cost, cons = enforce_edge_programs(conic, ye, ze, ze_tail, ze_head)
     cons += [ye >= 0]
@@ -90,6 +91,53 @@ def shortest_path_relaxation(graph, source, target, cycle_cuts: bool = True, bac
     solve_time = float(stats.solve_time) if stats is not None and stats.solve_time is not None else total
     return dict(status=str(prob.status), value=None if prob.value is None else float(prob.value),
                 solve_time=solve_time, setup_time=(t1 - t0) + max(0.0, total - solve_time))
+
+
+def shortest_path_relaxations(jobs, threads: int = 1, **solve_kw) -> list:
+    """Several relaxations on the Clarabel backend, up to ``threads`` solved at once. ``jobs``: ``[(graph,
+    source, target, {"cycle_cuts": ..., "subtour_cuts": ...}), ...]``. Returns, per job, the dict of
+    :func:`shortest_path_relaxation` (``solve_time``: that job's own solve) or the exception it raised.
+
+    Clarabel releases the GIL while it solves, so independent relaxations (the candidates' graph and the
+    tight ones of a plan) overlap on a second core; the conic forms are built, and the solutions written
+    back, in this thread, one job at a time (gcsopt and cvxpy objects are not shared across threads)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    settings = dict(solve_kw)
+    settings.pop("solver", None)
+    ready, out = [], [None] * len(jobs)
+    for n, (graph, source, target, opts) in enumerate(jobs):
+        t0 = time.perf_counter()
+        try:
+            conic = graph.to_conic()
+            src, tgt = conic.get_vertex(source.name), conic.get_vertex(target.name)
+            P, cvec, finish = _assemble(conic, src, tgt, opts.get("cycle_cuts", True), opts.get("subtour_cuts", False))
+        except Exception as exc:  # noqa: BLE001 - reported per job
+            out[n] = exc
+            continue
+        ready.append((n, graph, conic, P, cvec, finish, time.perf_counter() - t0))
+
+    def solve(item):
+        try:
+            return item[3].solve(item[4], dict(settings))
+        except Exception as exc:  # noqa: BLE001
+            return exc
+
+    if threads > 1 and len(ready) > 1:
+        with ThreadPoolExecutor(max_workers=min(int(threads), len(ready))) as pool:
+            solved = list(pool.map(solve, ready))
+    else:
+        solved = [solve(item) for item in ready]
+    for (n, graph, conic, _, _, finish, t_setup), res in zip(ready, solved):
+        if isinstance(res, Exception):
+            out[n] = res
+            continue
+        t0 = time.perf_counter()
+        info = finish(*res)
+        graph._set_solution(conic)
+        info["setup_time"] = t_setup + time.perf_counter() - t0
+        out[n] = info
+    return out
 
 
 class _Eye:
@@ -284,8 +332,9 @@ def _subtour_sets(V, E, terminals, max_exhaustive: int = 10):
     return out
 
 
-def _clarabel_relaxation(conic, src, tgt, cycle_cuts, subtour_cuts=False, **settings):
-    settings.pop("solver", None)
+def _assemble(conic, src, tgt, cycle_cuts, subtour_cuts=False):
+    """The relaxation of ``conic`` in Clarabel's form: ``(problem, cost vector, finish)``, where
+    ``finish(result, solve time)`` writes the solution back to the conic graph and returns the info dict."""
     P = _Conic()
     V, E = conic.vertices, conic.edges
     yv = P.block(len(V))
@@ -376,7 +425,10 @@ def _clarabel_relaxation(conic, src, tgt, cycle_cuts, subtour_cuts=False, **sett
     cvec = np.zeros(P.n)
     for j, v in c.items():
         cvec[j] = v
-    r, t_solve = P.solve(cvec, dict(settings))
+    return P, cvec, lambda r, t_solve: _write_back(V, E, yv, ye, zv, zs, r, t_solve)
+
+
+def _write_back(V, E, yv, ye, zv, zs, r, t_solve) -> dict:
     x = np.asarray(r.x)
     status = str(r.status)
     ok = status in ("Solved", "AlmostSolved") and np.all(np.isfinite(x))
