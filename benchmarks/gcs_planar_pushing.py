@@ -67,6 +67,10 @@ def main(argv=None):
                     help="GCSConfig.tight_candidates: also round the tight relaxation's candidate paths")
     ap.add_argument("--exact-bounds", action=argparse.BooleanOptionalAction, default=None,
                     help="CRISPConfig.exact_bounds in the rounding (default: GCSConfig's, on)")
+    ap.add_argument("--qp-solver", default=None, choices=("clarabel", "piqp", "proxsuite", "osqp"),
+                    help="CRISPConfig.qp_solver in the rounding (default: GCSConfig's crisp settings, Clarabel)")
+    ap.add_argument("--relaxation-threads", type=int, default=None,
+                    help="GCSConfig.relaxation_threads: relaxations solved at once (default: the CPUs available)")
     ap.add_argument("--ranked-paths", type=int, default=None,
                     help="GCSConfig.ranked_paths: also round this many one-push paths with the cheapest restrictions")
     ap.add_argument("--chain-slack", type=int, default=None, help="GCSConfig.chain_slack (default: GCSConfig's)")
@@ -82,12 +86,15 @@ def main(argv=None):
                                    ("fallback_copies", a.fallback_copies),
                                    ("rounding_starts", a.rounding_starts), ("polish_starts", a.polish_starts),
                                    ("restriction_starts", a.restriction_starts), ("ranked_paths", a.ranked_paths),
-                                   ("chain_slack", a.chain_slack), ("ranked_solves", a.ranked_solves))
+                                   ("chain_slack", a.chain_slack), ("ranked_solves", a.ranked_solves),
+                                   ("relaxation_threads", a.relaxation_threads))
                  if v is not None}
         if a.tight_candidates:
             extra["tight_candidates"] = True
-        if a.exact_bounds is not None:
-            extra["crisp"] = {**GCSConfig().crisp, "exact_bounds": a.exact_bounds}
+        crisp = {**({} if a.exact_bounds is None else {"exact_bounds": a.exact_bounds}),
+                 **({} if a.qp_solver is None else {"qp_solver": a.qp_solver})}
+        if crisp:
+            extra["crisp"] = {**GCSConfig().crisp, **crisp}
         planner = GCSPlanner.from_task(task, GCSConfig(candidates=a.candidates, mode_copies=a.mode_copies,
                                                        restriction=a.restriction, **extra))
     except ValueError as exc:
