@@ -15,6 +15,8 @@ from gcsopt.graphs import GraphOfConvexSets
 from gcsopt.edges import ConicEdge, ConvexEdge
 from gcsopt.vertices import ConicVertex, ConvexVertex
 
+from .relaxation import slices_holder
+
 
 class SharedConicVertex(ConvexVertex):
     """A gcsopt vertex whose conic form comes from ``cache[key]`` where an identical vertex compiled it."""
@@ -56,15 +58,8 @@ class SharedConicVertex(ConvexVertex):
         out = ConicVertex(self.name, template.size, id_to_range, self.binary_variable)
         # (the matrices are only read from here on: shared, not copied)
         out.c, out.d, out.A, out.b, out.K = template.c.copy(), template.d, template.A, template.b, list(template.K)
-        out._sparse_slices = _holder(template)
+        out._sparse_slices = slices_holder(template)
         return out
-
-
-def _holder(template):
-    """The sparse rows relaxation.py derives from a conic program, shared with its copies (same matrices)."""
-    if getattr(template, "_sparse_slices", None) is None:
-        template._sparse_slices = [None]
-    return template._sparse_slices
 
 
 class SharedConicEdge(ConvexEdge):
@@ -96,7 +91,7 @@ class SharedConicEdge(ConvexEdge):
             id_to_range[i] = range(r.start + conic_tail.size, r.stop + conic_tail.size)
         out = ConicEdge(conic_tail, conic_head, template.size, id_to_range, self.binary_variable)
         out.c, out.d, out.A, out.b, out.K = template.c.copy(), template.d, template.A, template.b, list(template.K)
-        out._sparse_slices = _holder(template)
+        out._sparse_slices = slices_holder(template)
         return out
 
 

@@ -680,15 +680,7 @@ class GCSPlanner:
         jobs = [(G, src, tgt, dict(cycle_cuts=cfg.cycle_cuts, subtour_cuts=cfg.subtour_cuts))]
         jobs += [(Gt, st, tt, dict(cycle_cuts=cfg.cycle_cuts and not by_chain, subtour_cuts=not by_chain))
                  for by_chain, (Gt, st, tt, *_) in zip(graphs, tight_graphs)]
-        if cfg.backend == "clarabel":
-            infos = shortest_path_relaxations(jobs, threads=self._threads(len(jobs)), **kw)
-        else:
-            infos = []
-            for Gj, sj, tj, opts in jobs:
-                try:
-                    infos.append(shortest_path_relaxation(Gj, sj, tj, backend=cfg.backend, **opts, **kw))
-                except Exception as exc:  # noqa: BLE001 - cvxpy raises SolverError on numerical failures
-                    infos.append(exc)
+        infos = shortest_path_relaxations(jobs, threads=self._threads(len(jobs)), backend=cfg.backend, **kw)
         t_relax = time.perf_counter() - t0
         info = infos[0]
         if isinstance(info, Exception):

@@ -93,16 +93,25 @@ def shortest_path_relaxation(graph, source, target, cycle_cuts: bool = True, bac
                 solve_time=solve_time, setup_time=(t1 - t0) + max(0.0, total - solve_time))
 
 
-def shortest_path_relaxations(jobs, threads: int = 1, **solve_kw) -> list:
-    """Several relaxations on the Clarabel backend, up to ``threads`` solved at once. ``jobs``: ``[(graph,
-    source, target, {"cycle_cuts": ..., "subtour_cuts": ...}), ...]``. Returns, per job, the dict of
-    :func:`shortest_path_relaxation` (``solve_time``: that job's own solve) or the exception it raised.
+def shortest_path_relaxations(jobs, threads: int = 1, backend: str = "clarabel", **solve_kw) -> list:
+    """Several relaxations, up to ``threads`` solved at once (Clarabel backend; with ``backend="cvxpy"``
+    one after the other). ``jobs``: ``[(graph, source, target, {"cycle_cuts": ..., "subtour_cuts": ...}),
+    ...]``. Returns, per job, the dict of :func:`shortest_path_relaxation` (``solve_time``: that job's own
+    solve) or the exception it raised.
 
     Clarabel releases the GIL while it solves, so independent relaxations (the candidates' graph and the
     tight ones of a plan) overlap on a second core; the conic forms are built, and the solutions written
     back, in this thread, one job at a time (gcsopt and cvxpy objects are not shared across threads)."""
     from concurrent.futures import ThreadPoolExecutor
 
+    if backend != "clarabel":
+        out = []
+        for graph, source, target, opts in jobs:
+            try:
+                out.append(shortest_path_relaxation(graph, source, target, backend=backend, **opts, **solve_kw))
+            except Exception as exc:  # noqa: BLE001 - cvxpy raises SolverError on numerical failures
+                out.append(exc)
+        return out
     settings = dict(solve_kw)
     settings.pop("solver", None)
     ready, out = [], [None] * len(jobs)
@@ -164,21 +173,20 @@ class _Conic:
     def add(self, cone, size: int, terms, const=None):
         """``terms``: list of (column start, matrix (size x k): dense, or an :class:`_Eye`) or (column index
         array, coefs)."""
+        rows, cols, vals = [], [], []
         for col, M in terms:
             if isinstance(M, _Eye):  # (a vertex's point against its copies: thousands of columns, no dense eye)
                 r = c = np.arange(M.n)
-                self.rows.append(r + self.m)
-                self.cols.append((col + c) if np.isscalar(col) else np.asarray(col)[c])
-                self.vals.append(np.full(M.n, M.coef))
-                continue
-            M = np.atleast_2d(np.asarray(M, dtype=np.float64))
-            r, c = np.nonzero(M)
-            self.rows.append(r + self.m)
-            self.cols.append((col + c) if np.isscalar(col) else np.asarray(col)[c])
-            self.vals.append(M[r, c])
-        self.h.append(np.zeros(size) if const is None else np.asarray(const, dtype=np.float64))
-        self.cones.append(cone)  # (kind, dimension): rows for zero / nonneg / soc, the matrix side for psd
-        self.m += size
+                v = np.full(M.n, M.coef)
+            else:
+                M = np.atleast_2d(np.asarray(M, dtype=np.float64))
+                r, c = np.nonzero(M)
+                v = M[r, c]
+            rows.append(r)
+            cols.append((col + c) if np.isscalar(col) else np.asarray(col)[c])
+            vals.append(v)
+        cat = lambda a, dtype: np.concatenate(a) if a else np.zeros(0, dtype)  # noqa: E731
+        self.add_sparse(cone, size, cat(rows, int), cat(cols, int), cat(vals, float), const)
 
     def add_sparse(self, cone, size: int, r, c, v, const=None):
         """Rows ``size`` in ``cone`` from triplets (rows local to the block, absolute columns)."""
@@ -186,7 +194,7 @@ class _Conic:
         self.cols.append(np.asarray(c))
         self.vals.append(np.asarray(v, dtype=np.float64))
         self.h.append(np.zeros(size) if const is None else np.asarray(const, dtype=np.float64))
-        self.cones.append(cone)
+        self.cones.append(cone)  # (kind, dimension): rows for zero / nonneg / soc, the matrix side for psd
         self.m += size
 
     def add_program(self, prog, x_cols, y_col, y_const=None):
@@ -231,13 +239,19 @@ class _Conic:
         return r, time.perf_counter() - t
 
 
+def slices_holder(prog) -> list:
+    """The one-item list in which :func:`_program_slices` keeps ``prog``'s sparse rows; a copy of ``prog``
+    with the same matrices (conic_cache.py) takes the same list."""
+    if getattr(prog, "_sparse_slices", None) is None:
+        prog._sparse_slices = [None]
+    return prog._sparse_slices
+
+
 def _program_slices(prog) -> list:
     """A gcsopt conic program's rows per cone in Clarabel's order: ``[(cone key, rows, (r, c, v) of A's
     nonzeros, b), ...]``, computed once per program (and shared by the copies conic_cache.py makes of
     it: the same matrices, so the same slices); a program is added once per edge copy and cut."""
-    holder = getattr(prog, "_sparse_slices", None)
-    if holder is None:
-        holder = prog._sparse_slices = [None]
+    holder = slices_holder(prog)
     if holder[0] is not None:
         return holder[0]
     out, start = [], 0
