@@ -39,6 +39,40 @@ def pairs(n: int, radius: float, seed: int):
     return out
 
 
+def bound_only(a, planner, task, only):
+    """``--bound-only``: each pair's bound (and, with ``--plans``, the earlier plans' gap against it)."""
+    import json
+
+    from tqdm import tqdm
+
+    plans = {}
+    for f in (a.plans.split(",") if a.plans else []):
+        for r in json.loads(Path(f).read_text())["rows"]:
+            if r.get("success"):
+                plans[r["pair"]] = min(plans.get(r["pair"], math.inf), r["rounded_cost"])
+    rows = []
+    for i, (start, finger, goal) in enumerate(tqdm(pairs(a.pairs, planner.geom.radius, a.seed), desc=task.name)):
+        if only is not None and i not in only:
+            continue
+        b = planner.bound(start, finger, goal)
+        row = dict(pair=i, start=start.tolist(), finger=finger.tolist(), goal=goal.tolist(), bound=b["bound"],
+                   values=b["values"], statuses=b["statuses"], relaxation_time=b["time"])
+        if i in plans:
+            row.update(rounded_cost=plans[i], gap=(plans[i] - b["bound"]) / b["bound"])
+        rows.append(row)
+    print(f"machine: {machine()}")
+    t = np.array([r["relaxation_time"] for r in rows])
+    print(f"{task.name}: {len(rows)} pairs, relaxation mean {t.mean():.2f} s, median {np.median(t):.2f} s, "
+          f"max {t.max():.2f} s")
+    g = 100 * np.array([r["gap"] for r in rows if "gap" in r and np.isfinite(r["gap"])])
+    if len(g):
+        print(f"  gap of the earlier plans against this bound: mean {g.mean():.1f} %, median {np.median(g):.1f} %, "
+              f"max {g.max():.1f} %, min {g.min():.2f} % ({len(g)} pairs)")
+    if a.json:
+        write_json(a.json, dict(task=a.task, machine=machine(), bound_only=True, plans=a.plans, rows=rows))
+    return rows
+
+
 def main(argv=None):
     from tqdm import tqdm
 
@@ -75,6 +109,13 @@ def main(argv=None):
                     help="GCSConfig.ranked_paths: also round this many one-push paths with the cheapest restrictions")
     ap.add_argument("--chain-slack", type=int, default=None, help="GCSConfig.chain_slack (default: GCSConfig's)")
     ap.add_argument("--ranked-solves", type=int, default=None, help="GCSConfig.ranked_solves (default: GCSConfig's)")
+    ap.add_argument("--lifted-rotations", action=argparse.BooleanOptionalAction, default=None,
+                    help="GCSConfig.lifted_rotations: the chain graph's contact modes with lifted turns (default: on)")
+    ap.add_argument("--bound-only", action="store_true",
+                    help="the relaxations' bound alone (GCSPlanner.bound), no rounding; with --plans, the gap of the "
+                         "cheapest earlier plan per pair against it")
+    ap.add_argument("--plans", default=None,
+                    help="comma-separated JSON files of earlier runs (their rows' rounded_cost per pair), for --bound-only")
     ap.add_argument("--only", default=None, help="comma-separated pair indices to run (of the --pairs drawn)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
@@ -87,7 +128,8 @@ def main(argv=None):
                                    ("rounding_starts", a.rounding_starts), ("polish_starts", a.polish_starts),
                                    ("restriction_starts", a.restriction_starts), ("ranked_paths", a.ranked_paths),
                                    ("chain_slack", a.chain_slack), ("ranked_solves", a.ranked_solves),
-                                   ("relaxation_threads", a.relaxation_threads))
+                                   ("relaxation_threads", a.relaxation_threads),
+                                   ("lifted_rotations", a.lifted_rotations))
                  if v is not None}
         if a.tight_candidates:
             extra["tight_candidates"] = True
@@ -102,6 +144,8 @@ def main(argv=None):
         return []
     rows = []
     warnings.simplefilter("ignore")  # cvxpy's notes on gcsopt's expressions
+    if a.bound_only:
+        return bound_only(a, planner, task, only)
     for i, (start, finger, goal) in enumerate(tqdm(pairs(a.pairs, planner.geom.radius, a.seed), desc=task.name)):
         if only is not None and i not in only:
             continue

@@ -119,9 +119,11 @@ def test_box_plan_reaches_the_goal_with_a_valid_gap(box_plan):
     np.testing.assert_allclose(plan.finger_world()[0], [-0.2, 0.0], atol=1e-9)
     # the relaxation is a lower bound on every rounded plan; the reported one is the tight relaxation's,
     # at least the candidates' own
-    assert plan.rounded_cost >= plan.relaxed_cost * (1 - 1e-3)
+    # (to the SDP solves' accuracy: Clarabel's AlmostSolved stops for the lifted chain graph here 0.17 %
+    # above the plan, which satisfies every row of the lifted modes to 1e-8)
+    assert plan.rounded_cost >= plan.relaxed_cost * (1 - 3e-3)
     assert plan.relaxed_cost >= plan.candidate_bound and np.isfinite(plan.candidate_bound)
-    assert 0 <= plan.gap < 0.5
+    assert -3e-3 <= plan.gap < 0.5
     # the finger never enters the object: the disk stays outside every knot's pose
     g = PolygonGeometry(BOX)
     f = plan.states[:, 4:]
@@ -248,7 +250,9 @@ def test_shared_conic_forms_give_the_relaxations_of_unshared_graphs():
                 p = p2 if g.pop("layers", 1) == 2 else p1
                 G, src, tgt, modes, handle, _ = p.build(*args, **g)
                 contact = [v for v in G.vertices if v.name.startswith("contact")]
-                if shared and j > 0:
+                if shared and j == 1:  # the chain graph's contact modes are lifted: a form of their own
+                    assert p.cfg.lifted_rotations and not any(v.reuses for v in contact)
+                elif shared and j > 0:
                     assert all(v.reuses and not v.constraints for v in contact)
                 if shared and j == 3:  # (its contact modes were all compiled by the earlier graphs)
                     assert sum(e.key is not None and e.key in cache for e in G.edges) > 0
@@ -504,8 +508,9 @@ def test_convex_restriction_bounds_its_path_between_relaxation_and_rounding():
     for c in plan.candidates:
         assert c["restricted_cost"] is not None
         # 0.2 %: at Clarabel's tolerance 1e-6 the whole graph's solve stopped about 0.5 % above its
-        # optimum here (so above the path's own relaxation); at the default 1e-7 within 0.2 %
-        assert c["restricted_cost"] >= plan.relaxed_cost * (1 - 2e-3)
+        # optimum here (so above the path's own relaxation); at the default 1e-7 within 0.2 %. (Against the
+        # candidates' graph: the restrictions' blocks are plain, the lifted chain graph's bound may be higher)
+        assert c["restricted_cost"] >= plan.candidate_bound * (1 - 2e-3)
         if c["success"]:
             # 1e-3: a restriction solve can stop that far above its optimum (a ranked path's here: 1.8e-4)
             assert c["cost"] >= c["restricted_cost"] * (1 - 1e-3) - 1e-7
@@ -784,11 +789,12 @@ def test_ranked_paths_add_the_cheapest_restrictions_and_never_cost_more():
         if c["success"]:
             assert c["cost"] >= c["restricted_cost"] * (1 - 1e-3)
     assert ranked.success and ranked.rounded_cost <= plain.rounded_cost * (1 + 1e-9)
-    # the cheapest restriction over every path: between the graph's relaxation and the plan (to the SDP
-    # solves' accuracy: here the restriction of the plan's own path stopped 0.13 % below the graph's value)
+    # the cheapest restriction over every path: between the candidates' graph's relaxation and the plan (to
+    # the SDP solves' accuracy: here the restriction of the plan's own path stopped 0.13 % below the graph's
+    # value). The restrictions' blocks are plain, so the lifted chain graph's bound may lie above it
     assert math.isnan(plain.path_bound) and plain.certified_gap == pytest.approx(plain.gap)
-    assert ranked.relaxed_cost * (1 - 5e-3) <= ranked.path_bound <= ranked.rounded_cost * (1 + 1e-3)
-    assert 0 <= ranked.certified_gap * (1 - 1e-9) <= ranked.gap + 1e-3
+    assert ranked.candidate_bound * (1 - 5e-3) <= ranked.path_bound <= ranked.rounded_cost * (1 + 1e-3)
+    assert -3e-3 <= ranked.certified_gap <= ranked.gap + 1e-3  # (the bound to the solves' accuracy, above)
 
 
 def test_chain_bound_is_the_shortest_free_motion_to_the_face():
@@ -874,7 +880,7 @@ def test_chain_graph_holds_every_chain_and_bounds_the_tee_at_its_cheapest_restri
 
     assert _unchain(["source", "chain_4-3", "enter_3", "contact_3", "target"]) == \
         ["source", "free_4", "free_3", "contact_3", "target"]
-    p = _tee_planner(contact_knots=4)
+    p = _tee_planner(contact_knots=4, lifted_rotations=False)  # (the restrictions' plain blocks)
     kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7, direct_solve_method="qdldl")
     cache = {}
 
@@ -921,3 +927,81 @@ def test_chain_relaxation_adds_its_bound_and_paths_and_never_costs_more():
     # the chain graph alone: the same bound (it is the higher one), no subtour-graph candidates
     assert alone.relaxed_cost == pytest.approx(on.relaxed_cost, rel=1e-6)
     assert not any(c["origin"] == "tight" for c in alone.candidates)
+
+
+def _residuals(q, x):
+    """Every constraint of QCQP ``q`` at ``x = [1, y]``: (max |equality|, min inequality)."""
+    quad = lambda M: float(x @ M @ x)  # noqa: E731
+    eqs = [quad(q.matrix(t)) for _, t in q.eqs] + [float(q.vector(t) @ x) for _, t in q.lin_eqs]
+    ins = [quad(q.matrix(t)) for _, t in q.ineqs] + [float(q.vector(t) @ x) for _, t in q.lins]
+    return max(abs(v) for v in eqs), min(ins)
+
+
+def test_lifted_turns_hold_on_every_plan_of_the_mode():
+    """ContactMode(lifted=True) adds per interval w = lam c_n and the turn (cd, sd) with their laws: a
+    trajectory of the quasi-static model (forces and contact points drawn, the pose integrated by the
+    mode's own laws) satisfies every row, and a turn that disagrees with its torque violates one."""
+    g = PolygonGeometry(BOX)
+    k = box_planner().constants(np.zeros(3), np.array([0.3, 0.1, 0.5]), np.array([-0.2, 0.0]))
+    rng = np.random.default_rng(3)
+    for face in range(4):
+        m = ContactMode(g, face, k, knots=6, duration=1.0, lifted=True)
+        I, q, N = m.idx, m.qcqp, m.knots
+        assert {"w", "cd", "sd"} <= set(I) and len(m.cliques()[0]) == 15  # a 16 x 16 block with the constant
+        a, b = m.h / k.f_max ** 2, m.h / k.tau_max ** 2
+        v, e, t, nin = g.vertices[face], g.e[face], g.t[face], -g.n[face]
+        x = np.zeros(q.n + 1)
+        x[0] = 1.0
+        th, p = rng.uniform(-np.pi, np.pi), rng.uniform(-0.2, 0.2, 2)
+        for j in range(N):
+            lam = rng.uniform(0, 1)
+            x[[I["lam"][j], I["c"][j], I["s"][j], I["px"][j], I["py"][j]]] = lam, np.cos(th), np.sin(th), *p
+            if j == N - 1:
+                break
+            cn = rng.uniform(0, 2 * k.f_max)
+            cf = rng.uniform(-k.finger_friction, k.finger_friction) * cn
+            fB = cn * nin + cf * t
+            pc = v + lam * e
+            tau = float(pc[0] * fB[1] - pc[1] * fB[0])
+            if abs(b * tau) > 0.8:  # (a turn of at most 53 degrees per step: the torque law needs |sd| <= 1)
+                scale = 0.8 / abs(b * tau)
+                cn, cf, fB, tau = cn * scale, cf * scale, fB * scale, tau * scale
+            R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+            x[[I["cn"][j], I["cf"][j], I["w"][j]]] = cn, cf, lam * cn
+            x[[I["cd"][j], I["sd"][j]]] = np.sqrt(1 - (b * tau) ** 2), b * tau
+            th, p = th + np.arcsin(b * tau), p + a * R @ fB
+        eq, ineq = _residuals(q, x)
+        assert eq < 1e-12 and ineq > -1e-12
+        # the same knots with one step's turn of the opposite sense: the lifted rows catch it
+        x[I["sd"][1]] *= -1
+        assert _residuals(q, x)[0] > 1e-3
+
+
+def test_lifted_turns_tighten_the_chain_graph_bound_below_a_plan():
+    """The chain graph's bound with lifted turns (the default) against the plain blocks, on a box pair of
+    benchmarks/gcs_planar_pushing.py whose push turns 63 degrees (pair 3 of seed 0): higher by more than
+    5 % (0.0477 -> 0.0513), and still below a rounded plan of the pair (0.0549)."""
+    from torchcontact.planners.gcs.planner import _relaxed_values
+    from torchcontact.tasks import load_task
+
+    pair = (np.array([-0.22543, 0.102375, 0.462409]), np.array([-0.026878, 0.07835]),
+            np.array([0.069231, -0.069793, 1.562031]))
+    task = load_task("configs/tasks/push_box.yaml")
+    kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7, direct_solve_method="qdldl")
+    value = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for lifted in (False, True):
+            p = GCSPlanner.from_task(task, GCSConfig(lifted_rotations=lifted))
+            G, src, tgt, *_ = p.build(*pair, pin=True, chains=True)
+            info = shortest_path_relaxation(G, src, tgt, cycle_cuts=False, **kw)
+            assert info["status"] in ("optimal", "optimal_inaccurate")
+            value[lifted] = info["value"]
+        path = ["free_0", "free_1", "free_2", "contact_2"]
+        G2, s2, t2, modes, h2, k = p.build(*pair, path=path)
+        shortest_path_relaxation(G2, s2, t2, cycle_cuts=False, **kw)
+        ms = [modes[n] for n in path]
+        plan = p.round(ms, _relaxed_values(ms, h2), *pair[:3], None, k)
+    assert plan["success"]
+    assert value[True] > 1.05 * value[False]
+    assert value[True] <= plan["cost"] * (1 + 2e-3)

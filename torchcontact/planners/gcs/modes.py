@@ -170,12 +170,15 @@ class ContactMode:
     kind = "contact"
 
     def __init__(self, geom: PolygonGeometry, face: int, k: ModeConstants, knots: int = 4, duration: float = 2.0,
-                 name: str | None = None):
+                 name: str | None = None, lifted: bool = False):
+        """``lifted``: each interval's turn also as variables of its block (:meth:`_lift`): the same plans,
+        a tighter relaxation, about twice the solve time."""
         if knots < 2:
             raise ValueError(f"knots must be >= 2, got {knots}")
         self.geom, self.face, self.k, self.knots, self.duration = geom, face, k, knots, duration
         self.h = duration / (knots - 1)
         self.name = name or f"contact_{face}"
+        self.lifted = bool(lifted)
         self.qcqp = self._build()
 
     def _build(self) -> QCQP:
@@ -249,19 +252,62 @@ class ContactMode:
             for var, w in ((px, kv), (py, kv), (c, kw), (s, kw)):
                 q.add_cost({(var[j + 1], var[j + 1]): w, (var[j], var[j]): w, (var[j], var[j + 1]): -2 * w})
         self.idx = dict(lam=lam, c=c, s=s, px=px, py=py, cn=cn, cf=cf)
+        if self.lifted:
+            self._lift(q)
         return q
+
+    def _lift(self, q: QCQP) -> None:
+        """Per interval j, three more variables: ``w = lam c_n`` (so the torque is linear in the block) and
+        the turn ``(cd, sd) = (cos, sin)`` of the step, with
+
+            sd = h tau / tau_max^2 (linear),  cd^2 + sd^2 >= 1,  0 <= cd <= 1,  |sd| <= 1,
+            r_{j+1} = R(cd, sd) r_j,  c_j c_{j+1} + s_j s_{j+1} = cd,  lo c_n <= w <= hi c_n.
+
+        All hold on every plan of the QCQP. In the plain relaxation a mode's rotation moves through mixed
+        moments (its first moments cross the unit disk's inside, |(c, s)| down to 0.03) with steps whose
+        mean sine, the torque, stays near zero, so the object turns with hardly any force. Here the linear
+        torque's products with the block's variables tie each step's turn to the forces and to the rotation
+        it turns: on the restrictions of three loose Tee pairs 0.0075 -> 0.0097, 0.0077 -> 0.0091 and
+        0.0164 -> 0.0205 (BENCHMARKS.md)."""
+        g, k, i, N, h = self.geom, self.k, self.face, self.knots, self.h
+        lam_lo, lam_hi = (float(x[i]) for x in g.lam_bounds(k.finger_radius))
+        v, e, t, nin = g.vertices[i], g.e[i], g.t[i], -g.n[i]
+        b = h / k.tau_max ** 2
+        vxn, vxt, exn = _cross(v, nin), _cross(v, t), _cross(e, nin)
+        I = self.idx
+        W, CD, SD = [], [], []
+        for j in range(N - 1):
+            w, cd, sd = q.var(f"w{j}"), q.var(f"cd{j}"), q.var(f"sd{j}")
+            W.append(w), CD.append(cd), SD.append(sd)
+            lam, cn, cf = I["lam"][j], I["cn"][j], I["cf"][j]
+            cj, sj, cj1, sj1 = I["c"][j], I["s"][j], I["c"][j + 1], I["s"][j + 1]
+            q.add_eq("lift_w", _ordered({(0, w): 1.0, (lam, cn): -1.0}))
+            q.add_lin(f"@{j}", {w: 1.0, cn: -lam_lo})
+            q.add_lin(f"@{j}", {w: -1.0, cn: lam_hi})
+            q.add_lin_eq("lift_torque", {sd: 1.0, cn: -b * vxn, cf: -b * vxt, w: -b * exn})
+            # (the side of cd^2 + sd^2 = 1 that matters: with cd <= 1 it gives cd >= 1 - sd^2, a turn only
+            # with torque. As an equality Clarabel stopped 0.5 % above a box pair's optimum, AlmostSolved)
+            q.add_ineq("lift_so2", {(0, 0): -1.0, (cd, cd): 1.0, (sd, sd): 1.0})
+            for row in ({cd: 1.0}, {0: 1.0, cd: -1.0}, {0: 1.0, sd: -1.0}, {0: 1.0, sd: 1.0}):
+                q.add_lin(f"@{j}", row)
+            q.add_eq("lift_compose", _ordered({(0, cj1): 1.0, (cd, cj): -1.0, (sd, sj): 1.0}))
+            q.add_eq("lift_compose", _ordered({(0, sj1): 1.0, (sd, cj): -1.0, (cd, sj): -1.0}))
+            q.add_eq("lift_cos", _ordered({(cj, cj1): 1.0, (sj, sj1): 1.0, (0, cd): -1.0}))
+        I.update(w=W, cd=CD, sd=SD)
 
     # --- the convex set ------------------------------------------------------------------------
     def cliques(self) -> list[list[int]]:
-        """One clique per interval: knot j, knot j + 1 and the forces of interval j. Every term of the
-        QCQP lives in one of them, so the chain of 13 x 13 blocks is as tight as the full moment matrix."""
+        """One clique per interval: knot j, knot j + 1 and the forces of interval j (and, lifted, its turn
+        variables). Every term of the QCQP lives in one of them, so the chain of 13 x 13 (16 x 16) blocks
+        is as tight as the full moment matrix."""
         I, N = self.idx, self.knots
         knot = lambda j: [I[k][j] for k in ("lam", "c", "s", "px", "py")]  # noqa: E731
-        return [knot(j) + knot(j + 1) + [I["cn"][j], I["cf"][j]] for j in range(N - 1)]
+        lifted = lambda j: [I[k][j] for k in ("w", "cd", "sd")] if self.lifted else []  # noqa: E731
+        return [knot(j) + knot(j + 1) + [I["cn"][j], I["cf"][j]] + lifted(j) for j in range(N - 1)]
 
     def conic_key(self) -> tuple:
         """What this mode's convex set depends on (see conic_cache.py), for one geometry."""
-        return ("contact", self.face, self.knots, self.duration, repr(self.k))
+        return ("contact", self.face, self.knots, self.duration, self.lifted, repr(self.k))
 
     def add_to(self, vertex, constraints: bool = True):
         """Declare the block moment matrices on a gcsopt vertex with the relaxation's constraints and cost

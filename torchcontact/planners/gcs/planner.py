@@ -102,6 +102,13 @@ class GCSConfig:
     # restrictions. It is solved besides the subtour-cut graph, not instead: with the chain graph's
     # candidates alone Tee pair 39 lost the subtour graph's path and its plan cost 12x more (BENCHMARKS.md)
     chain_relaxation: bool = True
+    # the chain graph's contact modes with each interval's turn lifted into its semidefinite block
+    # (ContactMode(lifted=True)): the same plans, a tighter bound. In the plain blocks a push's rotation
+    # moves through mixed moments whose mean torque is near zero, so the object turns with hardly any
+    # force. On 100 pairs the Tee's bound rose 4.4 % on average (up to 22 %), its mean gap 13.5 -> 8.1 %;
+    # the box's 2.2 % (up to 13 %), 6.0 -> 3.6 %, for a box relaxation of 6.9 s instead of 4.9 s (the
+    # other graphs, their candidates and the restrictions stay plain; BENCHMARKS.md)
+    lifted_rotations: bool = True
     # solve the subtour-cut graph for the tight bound and its candidates (with chain_relaxation on, the
     # chain graph's bound is the higher one; the subtour graph then adds only its candidate paths). False
     # with the chain graph on: the box's relaxation 7.7 -> about 6.8 s mean with the same 100 plans, but
@@ -553,7 +560,8 @@ class GCSPlanner:
         faces = sorted({c[-1] for c in chains})
         pose0 = np.asarray(pose0, dtype=np.float64)
         for i in faces:
-            m = ContactMode(g, i, k, cfg.contact_knots, cfg.contact_time, name=f"contact_{i}")
+            m = ContactMode(g, i, k, cfg.contact_knots, cfg.contact_time, name=f"contact_{i}",
+                            lifted=cfg.lifted_rotations)
             v = G.add_vertex(m.name)
             handle[m.name], modes[m.name], vert[m.name] = m.add_to(v, constraints=not v.share(m.conic_key())), m, v
             v = G.add_vertex(f"enter_{i}")
@@ -658,15 +666,33 @@ class GCSPlanner:
         finally:
             self._conic_cache = None
 
-    def _plan_shared(self, start, finger_start, goal, finger_goal=None) -> GCSPlan:
-        start = _pose("start", start)
-        goal = _pose("goal", goal)
+    def bound(self, start, finger_start, goal, finger_goal=None) -> dict:
+        """The graph's lower bound alone, without rounding: ``{"bound": the highest value of the plan's
+        relaxations (the candidates' graph and the tight ones), "values": [...], "statuses": [...],
+        "time": s}``; ``bound`` is NaN where a relaxation failed or was not solved to optimality."""
+        start, goal = _pose("start", start), _pose("goal", goal)
         finger_start = _point("finger_start", finger_start)
         if finger_goal is not None:
             finger_goal = _point("finger_goal", finger_goal)
-        cfg = self.cfg
         t0 = time.perf_counter()
-        G, src, tgt, modes, handle, k = self.build(start, finger_start, goal, finger_goal)
+        self._conic_cache = {}
+        try:
+            infos = self._relaxations(start, finger_start, goal, finger_goal)[3]
+        finally:
+            self._conic_cache = None
+        ok = [i for i in infos if not isinstance(i, Exception) and i["status"] in ("optimal", "optimal_inaccurate")
+              and i["value"] is not None]
+        return {"bound": max(i["value"] for i in ok) if len(ok) == len(infos) else math.nan,
+                "values": [None if isinstance(i, Exception) else i["value"] for i in infos],
+                "statuses": [f"error: {i}" if isinstance(i, Exception) else i["status"] for i in infos],
+                "time": time.perf_counter() - t0}
+
+    def _relaxations(self, start, finger_start, goal, finger_goal):
+        """Build the candidates' graph and the tight ones (GCSConfig.tight_bound, chain_relaxation) and
+        solve their relaxations at once: ``(the candidates' graph's build, [chain graph?], the tight
+        graphs' builds, the solve infos (or exceptions), Clarabel's settings)``."""
+        cfg = self.cfg
+        built = self.build(start, finger_start, goal, finger_goal)
         kw = dict(tol_gap_abs=cfg.solver_tol, tol_gap_rel=cfg.solver_tol, tol_feas=cfg.solver_tol, max_iter=500,
                   direct_solve_method=cfg.linear_solver)
         if cfg.backend == "cvxpy":
@@ -677,10 +703,23 @@ class GCSPlanner:
         if cfg.tight_bound and cfg.chain_relaxation and int(cfg.mode_copies) == 1:
             graphs.append(True)
         tight_graphs = [self.build(start, finger_start, goal, finger_goal, pin=True, chains=by_chain) for by_chain in graphs]
+        G, src, tgt = built[:3]
         jobs = [(G, src, tgt, dict(cycle_cuts=cfg.cycle_cuts, subtour_cuts=cfg.subtour_cuts))]
         jobs += [(Gt, st, tt, dict(cycle_cuts=cfg.cycle_cuts and not by_chain, subtour_cuts=not by_chain))
                  for by_chain, (Gt, st, tt, *_) in zip(graphs, tight_graphs)]
         infos = shortest_path_relaxations(jobs, threads=self._threads(len(jobs)), backend=cfg.backend, **kw)
+        return built, graphs, tight_graphs, infos, kw
+
+    def _plan_shared(self, start, finger_start, goal, finger_goal=None) -> GCSPlan:
+        start = _pose("start", start)
+        goal = _pose("goal", goal)
+        finger_start = _point("finger_start", finger_start)
+        if finger_goal is not None:
+            finger_goal = _point("finger_goal", finger_goal)
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        (G, src, tgt, modes, handle, k), graphs, tight_graphs, infos, kw = self._relaxations(
+            start, finger_start, goal, finger_goal)
         t_relax = time.perf_counter() - t0
         info = infos[0]
         if isinstance(info, Exception):

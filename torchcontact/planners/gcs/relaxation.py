@@ -133,8 +133,13 @@ def shortest_path_relaxations(jobs, threads: int = 1, backend: str = "clarabel",
             return exc
 
     if threads > 1 and len(ready) > 1:
+        # the largest problems first, so the longest solve does not start last
+        order = sorted(range(len(ready)), key=lambda i: -len(ready[i][4]))
         with ThreadPoolExecutor(max_workers=min(int(threads), len(ready))) as pool:
-            solved = list(pool.map(solve, ready))
+            done = list(pool.map(solve, [ready[i] for i in order]))
+        solved = [None] * len(ready)
+        for i, res in zip(order, done):
+            solved[i] = res
     else:
         solved = [solve(item) for item in ready]
     for (n, graph, conic, _, _, finish, t_setup), res in zip(ready, solved):
