@@ -978,9 +978,9 @@ def test_lifted_turns_hold_on_every_plan_of_the_mode():
 
 
 def test_lifted_turns_tighten_the_chain_graph_bound_below_a_plan():
-    """The chain graph's bound with lifted turns (the default) against the plain blocks, on a box pair of
-    benchmarks/gcs_planar_pushing.py whose push turns 63 degrees (pair 3 of seed 0): higher by more than
-    5 % (0.0477 -> 0.0513), and still below a rounded plan of the pair (0.0549)."""
+    """The chain graph's bound with lifted turns (the default, through ``GCSPlanner.bound``) against the
+    plain blocks, on a box pair of benchmarks/gcs_planar_pushing.py whose push turns 63 degrees (pair 3 of
+    seed 0): higher by more than 5 % (0.0477 -> 0.0513), and still below a rounded plan of the pair (0.0549)."""
     from torchcontact.planners.gcs.planner import _relaxed_values
     from torchcontact.tasks import load_task
 
@@ -991,12 +991,17 @@ def test_lifted_turns_tighten_the_chain_graph_bound_below_a_plan():
     value = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for lifted in (False, True):
-            p = GCSPlanner.from_task(task, GCSConfig(lifted_rotations=lifted))
-            G, src, tgt, *_ = p.build(*pair, pin=True, chains=True)
-            info = shortest_path_relaxation(G, src, tgt, cycle_cuts=False, **kw)
-            assert info["status"] in ("optimal", "optimal_inaccurate")
-            value[lifted] = info["value"]
+        p = GCSPlanner.from_task(task, GCSConfig(lifted_rotations=False))
+        G, src, tgt, *_ = p.build(*pair, pin=True, chains=True)
+        info = shortest_path_relaxation(G, src, tgt, cycle_cuts=False, **kw)
+        assert info["status"] in ("optimal", "optimal_inaccurate")
+        value[False] = info["value"]
+        # the planner's bound alone: its three relaxations, the chain graph (lifted) last and highest
+        p = GCSPlanner.from_task(task, GCSConfig())
+        b = p.bound(*pair)
+        assert len(b["values"]) == 3 and all(st in ("optimal", "optimal_inaccurate") for st in b["statuses"])
+        assert b["bound"] == max(b["values"]) == b["values"][-1] and b["time"] > 0
+        value[True] = b["values"][-1]
         path = ["free_0", "free_1", "free_2", "contact_2"]
         G2, s2, t2, modes, h2, k = p.build(*pair, path=path)
         shortest_path_relaxation(G2, s2, t2, cycle_cuts=False, **kw)

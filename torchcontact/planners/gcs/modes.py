@@ -275,10 +275,11 @@ class ContactMode:
         b = h / k.tau_max ** 2
         vxn, vxt, exn = _cross(v, nin), _cross(v, t), _cross(e, nin)
         I = self.idx
-        W, CD, SD = [], [], []
+        lifted = {"w": [], "cd": [], "sd": []}
         for j in range(N - 1):
-            w, cd, sd = q.var(f"w{j}"), q.var(f"cd{j}"), q.var(f"sd{j}")
-            W.append(w), CD.append(cd), SD.append(sd)
+            for name in lifted:
+                lifted[name].append(q.var(f"{name}{j}"))
+            w, cd, sd = (lifted[name][-1] for name in ("w", "cd", "sd"))
             lam, cn, cf = I["lam"][j], I["cn"][j], I["cf"][j]
             cj, sj, cj1, sj1 = I["c"][j], I["s"][j], I["c"][j + 1], I["s"][j + 1]
             q.add_eq("lift_w", _ordered({(0, w): 1.0, (lam, cn): -1.0}))
@@ -293,7 +294,7 @@ class ContactMode:
             q.add_eq("lift_compose", _ordered({(0, cj1): 1.0, (cd, cj): -1.0, (sd, sj): 1.0}))
             q.add_eq("lift_compose", _ordered({(0, sj1): 1.0, (sd, cj): -1.0, (cd, sj): -1.0}))
             q.add_eq("lift_cos", _ordered({(cj, cj1): 1.0, (sj, sj1): 1.0, (0, cd): -1.0}))
-        I.update(w=W, cd=CD, sd=SD)
+        I.update(lifted)
 
     # --- the convex set ------------------------------------------------------------------------
     def cliques(self) -> list[list[int]]:

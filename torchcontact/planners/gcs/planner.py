@@ -12,6 +12,7 @@ mode sequence from the relaxed solution. The best feasible rounding is the plan.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import os
@@ -658,28 +659,27 @@ class GCSPlanner:
         second.candidates = plan.candidates + second.candidates
         return second
 
-    def _plan(self, start, finger_start, goal, finger_goal=None) -> GCSPlan:
+    @contextlib.contextmanager
+    def _one_problem(self):
         # every graph of this problem shares its modes' conic forms; the next problem's constants differ
         self._conic_cache = {}
         try:
-            return self._plan_shared(start, finger_start, goal, finger_goal)
+            yield
         finally:
             self._conic_cache = None
+
+    def _plan(self, start, finger_start, goal, finger_goal=None) -> GCSPlan:
+        with self._one_problem():
+            return self._plan_shared(*_problem(start, finger_start, goal, finger_goal))
 
     def bound(self, start, finger_start, goal, finger_goal=None) -> dict:
         """The graph's lower bound alone, without rounding: ``{"bound": the highest value of the plan's
         relaxations (the candidates' graph and the tight ones), "values": [...], "statuses": [...],
         "time": s}``; ``bound`` is NaN where a relaxation failed or was not solved to optimality."""
-        start, goal = _pose("start", start), _pose("goal", goal)
-        finger_start = _point("finger_start", finger_start)
-        if finger_goal is not None:
-            finger_goal = _point("finger_goal", finger_goal)
+        problem = _problem(start, finger_start, goal, finger_goal)
         t0 = time.perf_counter()
-        self._conic_cache = {}
-        try:
-            infos = self._relaxations(start, finger_start, goal, finger_goal)[3]
-        finally:
-            self._conic_cache = None
+        with self._one_problem():
+            infos = self._relaxations(*problem)[3]
         ok = [i for i in infos if not isinstance(i, Exception) and i["status"] in ("optimal", "optimal_inaccurate")
               and i["value"] is not None]
         return {"bound": max(i["value"] for i in ok) if len(ok) == len(infos) else math.nan,
@@ -711,11 +711,6 @@ class GCSPlanner:
         return built, graphs, tight_graphs, infos, kw
 
     def _plan_shared(self, start, finger_start, goal, finger_goal=None) -> GCSPlan:
-        start = _pose("start", start)
-        goal = _pose("goal", goal)
-        finger_start = _point("finger_start", finger_start)
-        if finger_goal is not None:
-            finger_goal = _point("finger_goal", finger_goal)
         cfg = self.cfg
         t0 = time.perf_counter()
         (G, src, tgt, modes, handle, k), graphs, tight_graphs, infos, kw = self._relaxations(
@@ -972,6 +967,12 @@ def _relaxed_values(ms, handle) -> list:
             pose, f = handle[m.name]
             vals.append(None if pose.value is None else {"pose": pose.value, "f": f.value})
     return vals
+
+
+def _problem(start, finger_start, goal, finger_goal):
+    """The checked ``(start, finger_start, goal, finger_goal)`` of one plan (``finger_goal`` may be None)."""
+    return (_pose("start", start), _point("finger_start", finger_start), _pose("goal", goal),
+            None if finger_goal is None else _point("finger_goal", finger_goal))
 
 
 def _failed(msg, t, status="error") -> GCSPlan:
