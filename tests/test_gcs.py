@@ -596,6 +596,37 @@ def test_rounding_starts_join_the_batch_and_never_cost_more(box_plan):
         GCSConfig(rounding_starts=-1)
 
 
+def test_pruning_skips_only_candidates_whose_restriction_is_above_the_best_plan():
+    """Branch and bound over the candidates (``prune_margin``): a path whose convex restriction costs more
+    than (1 + margin) times the best plan is not rounded. Rounded anyway, such a path ends above its
+    restriction and so above the plan; the plan and the candidates that are rounded do not change."""
+    problem = (np.array([0.0, 0, 0]), np.array([-0.2, 0.0]), np.array([0.3, -0.15, -1.2]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        full = box_planner(candidates=5, polish_starts=0, prune_margin=None).plan(*problem)
+        pruned = box_planner(candidates=5, polish_starts=0, prune_margin=0.02).plan(*problem)
+    assert full.success and pruned.success
+    assert [c["path"] for c in pruned.candidates] == [c["path"] for c in full.candidates]
+    skipped = [i for i, c in enumerate(pruned.candidates) if c["status"].startswith("pruned")]
+    assert skipped and len(skipped) < len(pruned.candidates)
+    assert pruned.rounded_cost == pytest.approx(full.rounded_cost, rel=1e-9)
+    assert pruned.modes == full.modes
+    for i, (c, f) in enumerate(zip(pruned.candidates, full.candidates)):
+        assert c["restricted_cost"] == pytest.approx(f["restricted_cost"], rel=1e-6)
+        if i in skipped:
+            assert not c["success"] and c["iterations"] == 0 and c["time"] == 0.0
+            assert c["restricted_cost"] > 1.02 * pruned.rounded_cost
+            # the soundness of the rule: rounded, the path costs at least its restriction (to the SDP's accuracy)
+            assert not f["success"] or f["cost"] >= c["restricted_cost"] * (1 - 1e-3) > pruned.rounded_cost
+        else:
+            assert c["success"] == f["success"]
+            if c["success"]:
+                assert c["cost"] == pytest.approx(f["cost"], rel=1e-9)
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="prune_margin"):
+            GCSConfig(prune_margin=bad)
+
+
 def test_polishing_rounds_the_best_path_again_only_past_the_gap_and_never_costs_more(box_plan):
     """``polish_starts`` perturbations of the best plan, on its path, only where the gap exceeds
     ``polish_gap``; the plan kept is the cheaper one and still reaches the goal."""
@@ -647,11 +678,12 @@ def test_fallback_graph_is_tried_once_when_no_candidate_rounds():
 def test_restriction_starts_round_from_both_relaxations():
     """With ``restriction_starts`` every candidate is rounded from the graph's values and from its
     restriction's in one CRISP batch (each start solved as alone), so no candidate costs more than
-    from either set of starts alone."""
+    from either set of starts alone. (Every candidate rounded, ``prune_margin=None``: the comparison is
+    per candidate.)"""
     problem = ([0, 0, 0], [-0.2, 0.0], [0.25, -0.1, -0.9])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        plans = {name: box_planner(candidates=2, **cfg).plan(*problem)
+        plans = {name: box_planner(candidates=2, prune_margin=None, **cfg).plan(*problem)
                  for name, cfg in (("graph", {"restriction_starts": False}), ("restriction", {"restriction": True}),
                                    ("both", {"restriction_starts": True}))}
     assert all(p.success for p in plans.values())

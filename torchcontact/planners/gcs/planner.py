@@ -69,6 +69,14 @@ class GCSConfig:
     # often lead CRISP to different local optima: on 100 pairs the Tee's mean gap fell from 118 % to 94 %,
     # the box's from 11.3 % to 10.9 %, no plan dearer, for one more SDP per candidate (BENCHMARKS.md)
     restriction_starts: bool = True
+    # Branch and bound over the candidates: a path's convex restriction bounds every plan along it from
+    # below, so a candidate whose restriction costs more than (1 + prune_margin) times the cheapest plan
+    # rounded so far (or is infeasible) cannot round cheaper and is not rounded; nor is the best plan
+    # polished where it lies within the margin of its own path's restriction. The candidates are rounded
+    # cheapest restriction first, their restrictions solved up front, relaxation_threads at a time. The
+    # margin covers the SDP solves' accuracy. Needs restrictions (``restriction`` or
+    # ``restriction_starts``); None: every candidate rounded in the order drawn, as before
+    prune_margin: float | None = 0.02
     # layers of the mode graph: with 2, a plan may push on one face, go round and push on another
     # (contact_i -> free_i of the next layer); each layer adds every mode again (the relaxation grows)
     mode_copies: int = 1
@@ -164,6 +172,8 @@ class GCSConfig:
             raise ValueError(f"backend must be 'clarabel' or 'cvxpy', got {self.backend!r}")
         if self.candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {self.candidates}")
+        if self.prune_margin is not None and not self.prune_margin >= 0:
+            raise ValueError(f"prune_margin must be >= 0 or None (every candidate rounded), got {self.prune_margin!r}")
         if self.polish_gap < 0:
             raise ValueError(f"polish_gap must be >= 0, got {self.polish_gap!r}")
         for k in ("rounding_retries", "rounding_starts", "polish_starts", "ranked_paths", "chain_slack",
@@ -767,11 +777,26 @@ class GCSPlanner:
             certify = cfg.chain_slack is None and np.abs(np.asarray(start) - np.asarray(goal)).max() > 1e-9
         else:
             certify, path_bound = False, math.nan
-        results, best = [], None
-        for path, mdict, hdict, origin in sources:
-            ms, hd, restricted, extra = [mdict[n] for n in path[1:-1]], hdict, None, None
-            if cfg.restriction or cfg.restriction_starts or origin in ("ranked", "chains"):
+        uses_restriction = [cfg.restriction or cfg.restriction_starts or origin in ("ranked", "chains")
+                            for _, _, _, origin in sources]
+        prune = cfg.prune_margin is not None and (cfg.restriction or cfg.restriction_starts)
+        order = list(range(len(sources)))
+        if prune:
+            todo = [tuple(sources[j][0][1:-1]) for j in order if uses_restriction[j]]
+            self._restrict_all(dict.fromkeys(p for p in todo if p not in restrictions), restrictions, start,
+                               finger_start, goal, finger_goal, kw)
+
+            def lower(j):
+                info2 = restrictions[tuple(sources[j][0][1:-1])][0] if uses_restriction[j] else {"value": None}
+                return float(info2["value"]) if info2.get("value") is not None else math.inf
+            order.sort(key=lower)  # cheapest restriction first: the best plan early, so more is pruned
+        results, best = [None] * len(sources), None
+        for j in order:
+            path, mdict, hdict, origin = sources[j]
+            ms, hd, restricted, extra, infeasible = [mdict[n] for n in path[1:-1]], hdict, None, None, False
+            if uses_restriction[j]:
                 info2, modes2, handle2 = restrict(tuple(path[1:-1]))
+                infeasible = info2["status"] in ("infeasible", "PrimalInfeasible")
                 if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
                     ms2, restricted = [modes2[n] for n in path[1:-1]], float(info2["value"])
                     # (a ranked path may carry no flow: the graph's values say nothing about it)
@@ -779,18 +804,30 @@ class GCSPlanner:
                         ms, hd = ms2, handle2
                     else:
                         extra = (ms2, _relaxed_values(ms2, handle2))
-            r = self.round(ms, _relaxed_values(ms, hd), start, finger_start, goal, finger_goal, k, extra)
+            if prune and (infeasible or (best is not None and restricted is not None
+                                         and restricted > (1 + cfg.prune_margin) * best["cost"])):
+                why = "restriction infeasible" if infeasible else \
+                    f"restriction {restricted:.6g} above the best plan's {best['cost']:.6g}"
+                r = dict(success=False, status=f"pruned: {why}", cost=float("nan"), iterations=0,
+                         max_violation=float("nan"), time=0.0, retried=False, start=-1, from_restriction=False)
+            else:
+                r = self.round(ms, _relaxed_values(ms, hd), start, finger_start, goal, finger_goal, k, extra)
             r["path"] = path[1:-1]
             r["from_tight"] = origin in ("tight", "chains")
             # "flows", "tight" (the tight relaxation's flows), "chains" (the chain graph's) or "ranked"
             r["origin"] = origin
             r["restricted_cost"] = restricted
             r["layers"] = int(cfg.mode_copies)
-            results.append(r)
+            results[j] = r
             if r["success"] and (best is None or r["cost"] < best["cost"]):
                 best = r
         # (against the candidates' own bound, as polishing was measured)
-        if best is not None and cfg.polish_starts > 0 and best["cost"] > (1 + cfg.polish_gap) * candidate_bound:
+        polish = best is not None and cfg.polish_starts > 0 and best["cost"] > (1 + cfg.polish_gap) * candidate_bound
+        if polish and prune and best["restricted_cost"] is not None \
+                and best["cost"] <= (1 + cfg.prune_margin) * best["restricted_cost"]:
+            # no plan along this path is cheaper than its restriction: polishing could gain the margin at most
+            best["polished"], polish = False, False
+        if polish:
             # (the perturbations keep the first knot; the seeds differ from the retries')
             hops = self._perturbed((best["states"], best["controls"]), cfg.polish_starts, spread=2.0, seed_offset=2)
             ms_best = [modes[n] for n in best["path"]]
@@ -824,6 +861,17 @@ class GCSPlanner:
                        [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
                        [n for n, _ in steps], layers=int(cfg.mode_copies), candidate_bound=candidate_bound,
                        path_bound=path_bound)
+
+    def _restrict_all(self, paths, restrictions: dict, start, finger_start, goal, finger_goal, kw):
+        """The convex restrictions of ``paths`` (tuples of mode names), solved ``relaxation_threads`` at a
+        time, into ``restrictions``: path -> (relaxation info, modes, handles), as ``restrict`` caches them."""
+        paths = list(paths)
+        built = [self.build(start, finger_start, goal, finger_goal, path=list(p)) for p in paths]
+        infos = shortest_path_relaxations([(b[0], b[1], b[2], {"cycle_cuts": False}) for b in built],
+                                          threads=self._threads(len(built)), backend=self.cfg.backend, **kw)
+        for p, b, info in zip(paths, built, infos):
+            # (a failed restriction: the candidate is rounded from the graph's values, as by ``restrict``)
+            restrictions[p] = ({"status": "error", "value": None} if isinstance(info, Exception) else info, b[3], b[4])
 
     def round(self, ms, vals, start, finger_start, goal, finger_goal, k, extra=None, starts=None) -> dict:
         """CRISP on the fixed mode sequence ``ms`` from the relaxed values ``vals`` (see
