@@ -8,7 +8,10 @@ two modes (contact i -> non-collision i is dropped: a path enters contact i only
 so it could never take that edge). The shortest path's convex relaxation (gcsopt, cvxpy with
 Clarabel) gives a lower bound on the cost and edge flows; candidate paths are drawn from the flows
 (the greedy path plus randomised depth-first searches), and each is rounded by CRISP on its fixed
-mode sequence from the relaxed solution. The best feasible rounding is the plan.
+mode sequence from the relaxed solution. The best feasible rounding is the plan. The rounding is a
+branch and bound (``GCSConfig.prune_margin``): each path's convex restriction bounds every plan along
+it, so the paths are rounded cheapest restriction first and those whose bound lies above the best
+plan found are skipped.
 """
 from __future__ import annotations
 
