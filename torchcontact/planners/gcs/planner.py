@@ -27,7 +27,7 @@ import torch
 
 from ..crisp.solver import CRISP, CRISPConfig
 from .modes import ContactMode, FreeMode, ModeConstants, PolygonGeometry
-from .relaxation import shortest_path_relaxation, shortest_path_relaxations
+from .relaxation import shortest_path_relaxations
 from .rounding import ModeSequenceNLP, guess_from_relaxation
 
 
@@ -762,12 +762,7 @@ class GCSPlanner:
 
         def restrict(path):
             if path not in restrictions:
-                G2, s2, t2, modes2, handle2, _ = self.build(start, finger_start, goal, finger_goal, path=list(path))
-                try:
-                    info2 = shortest_path_relaxation(G2, s2, t2, cycle_cuts=False, backend=cfg.backend, **kw)
-                except Exception:  # noqa: BLE001 - a failed restriction falls back to the graph's values
-                    info2 = {"status": "error", "value": None}
-                restrictions[path] = (info2, modes2, handle2)
+                self._restrict_all([path], restrictions, start, finger_start, goal, finger_goal, kw)
             return restrictions[path]
 
         if cfg.ranked_paths > 0 and cfg.mode_copies == 1:
@@ -873,7 +868,7 @@ class GCSPlanner:
         infos = shortest_path_relaxations([(b[0], b[1], b[2], {"cycle_cuts": False}) for b in built],
                                           threads=self._threads(len(built)), backend=self.cfg.backend, **kw)
         for p, b, info in zip(paths, built, infos):
-            # (a failed restriction: the candidate is rounded from the graph's values, as by ``restrict``)
+            # (a failed restriction: its candidate is rounded from the graph's values)
             restrictions[p] = ({"status": "error", "value": None} if isinstance(info, Exception) else info, b[3], b[4])
 
     def round(self, ms, vals, start, finger_start, goal, finger_goal, k, extra=None, starts=None) -> dict:
