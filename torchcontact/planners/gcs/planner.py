@@ -360,7 +360,7 @@ class GCSPlanner:
                                             free_finger_start=True)
             try:
                 info = shortest_path_relaxation(G, s_, t_, cycle_cuts=False, backend=cfg.backend, **(kw or {}))
-                ok = info["status"] in ("optimal", "optimal_inaccurate") and info["value"] is not None
+                ok = _solved_value(info) is not None
             except Exception:  # noqa: BLE001 - no bound: the face's paths are solved in the chain's order
                 info, ok = {"value": 0.0}, True
             # (a face that cannot push the object to the goal bounds its paths at infinity)
@@ -378,8 +378,8 @@ class GCSPlanner:
         def value(p, lb):
             """The path's restriction, or its bound where the solve fails (inf where infeasible)."""
             info2 = restrict(tuple(p))[0]
-            if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
-                return float(info2["value"]), True
+            if _solved_value(info2) is not None:
+                return _solved_value(info2), True
             return (math.inf if info2["status"] in ("infeasible", "PrimalInfeasible", "AlmostPrimalInfeasible")
                     else lb), False
 
@@ -693,9 +693,8 @@ class GCSPlanner:
         t0 = time.perf_counter()
         with self._one_problem():
             infos = self._relaxations(*problem)[3]
-        ok = [i for i in infos if not isinstance(i, Exception) and i["status"] in ("optimal", "optimal_inaccurate")
-              and i["value"] is not None]
-        return {"bound": max(i["value"] for i in ok) if len(ok) == len(infos) else math.nan,
+        ok = [v for v in map(_solved_value, infos) if v is not None]
+        return {"bound": max(ok) if len(ok) == len(infos) else math.nan,
                 "values": [None if isinstance(i, Exception) else i["value"] for i in infos],
                 "statuses": [f"error: {i}" if isinstance(i, Exception) else i["status"] for i in infos],
                 "time": time.perf_counter() - t0}
@@ -733,14 +732,14 @@ class GCSPlanner:
         if isinstance(info, Exception):
             return _failed(f"relaxation failed: {info}", t_relax)
         status = info["status"]
-        if status not in ("optimal", "optimal_inaccurate") or info["value"] is None:
+        if _solved_value(info) is None:
             return _failed(f"relaxation status {status}", t_relax, status)
         relaxed = candidate_bound = info["value"]
         tight_paths = []  # (path, modes, handles, origin) of the tight relaxations' candidates
         for by_chain, (Gt, st, tt, modes_t, handle_t, _), tight in zip(graphs, tight_graphs, infos[1:]):
             if isinstance(tight, Exception):
                 return _failed(f"tight relaxation failed: {tight}", t_relax)
-            if tight["status"] not in ("optimal", "optimal_inaccurate") or tight["value"] is None:
+            if _solved_value(tight) is None:
                 # the first relaxation was feasible only by mixing: no path of this graph reaches the goal
                 return _failed(f"relaxation status {tight['status']}", t_relax, tight["status"])
             relaxed = max(relaxed, tight["value"])
@@ -785,8 +784,8 @@ class GCSPlanner:
                                finger_start, goal, finger_goal, kw)
 
             def lower(j):
-                info2 = restrictions[tuple(sources[j][0][1:-1])][0] if uses_restriction[j] else {"value": None}
-                return float(info2["value"]) if info2.get("value") is not None else math.inf
+                v = _solved_value(restrictions[tuple(sources[j][0][1:-1])][0]) if uses_restriction[j] else None
+                return math.inf if v is None else v
             order.sort(key=lower)  # cheapest restriction first: the best plan early, so more is pruned
         results, best = [None] * len(sources), None
         for j in order:
@@ -795,8 +794,8 @@ class GCSPlanner:
             if uses_restriction[j]:
                 info2, modes2, handle2 = restrict(tuple(path[1:-1]))
                 infeasible = info2["status"] in ("infeasible", "PrimalInfeasible")
-                if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
-                    ms2, restricted = [modes2[n] for n in path[1:-1]], float(info2["value"])
+                if _solved_value(info2) is not None:
+                    ms2, restricted = [modes2[n] for n in path[1:-1]], _solved_value(info2)
                     # (a ranked path may carry no flow: the graph's values say nothing about it)
                     if cfg.restriction or origin in ("ranked", "chains"):
                         ms, hd = ms2, handle2
@@ -838,8 +837,8 @@ class GCSPlanner:
             for path, _, _, _ in sources:
                 if path[1:-1] and tuple(path[1:-1]) in drawn:
                     info2 = restrict(tuple(path[1:-1]))[0]
-                    if info2["status"] in ("optimal", "optimal_inaccurate") and info2["value"] is not None:
-                        path_bound = min(path_bound, float(info2["value"]))
+                    if _solved_value(info2) is not None:
+                        path_bound = min(path_bound, _solved_value(info2))
                     elif info2["status"] not in ("infeasible", "PrimalInfeasible", "AlmostPrimalInfeasible"):
                         path_bound = math.nan  # a drawn path with no bound: nothing certified
                         break
@@ -1013,6 +1012,14 @@ def _relaxed_values(ms, handle) -> list:
             pose, f = handle[m.name]
             vals.append(None if pose.value is None else {"pose": pose.value, "f": f.value})
     return vals
+
+
+def _solved_value(info) -> float | None:
+    """A relaxation's value where it was solved (optimal or optimal_inaccurate), else None (an
+    exception from the solve included)."""
+    if isinstance(info, Exception) or info["status"] not in ("optimal", "optimal_inaccurate") or info["value"] is None:
+        return None
+    return float(info["value"])
 
 
 def _problem(start, finger_start, goal, finger_goal):
