@@ -280,6 +280,49 @@ def test_shared_conic_forms_give_the_relaxations_of_unshared_graphs():
         G.to_conic()
 
 
+@pytest.mark.parametrize("lifted", [False, True])
+def test_contact_mode_conic_form_without_cvxpy_is_cvxpys(lifted):
+    """A contact mode's conic form assembled from its sparse systems (SparseMoments.conic_program) is,
+    entry for entry, what gcsopt compiles through cvxpy's reduction chain from the same mode's cvxpy
+    constraints: columns, rows, cones, cost."""
+    from gcsopt.vertices import ConvexVertex
+
+    p = box_planner()
+    k = p.constants(np.zeros(3), np.array([0.2, 0.1, 0.5]), np.array([-0.2, 0.0]))
+    mode = ContactMode(p.geom, 1, k, 5, 2.0, lifted=lifted)
+    v = ConvexVertex("contact_1")
+    mom = mode.add_to(v)  # (a plain gcsopt vertex: cvxpy constraints)
+    ref, direct = v.to_conic(), mom.conic_program("contact_1", v.binary_variable)
+    assert direct.id_to_range == ref.id_to_range and direct.size == ref.size
+    assert [(K.__name__, n) for K, n in direct.K] == [(K.__name__, n) for K, n in ref.K]
+    assert np.array_equal(direct.A.toarray(), ref.A)
+    assert np.array_equal(direct.b, ref.b) and np.array_equal(direct.c, ref.c) and direct.d == ref.d
+
+
+def test_graphs_built_before_any_is_compiled_build_a_modes_rows_once():
+    """Every graph of a plan is built before the first is compiled. A later graph's vertex of a mode that
+    an earlier one claimed builds no rows, whichever graph is compiled first, and both relaxations are
+    those of graphs that compile their own."""
+    args = (np.zeros(3), np.array([-0.2, 0.0]), np.array([0.2, 0.1, 0.6]))
+    kw = dict(tol_gap_abs=1e-7, tol_gap_rel=1e-7, tol_feas=1e-7)
+    p = box_planner(contact_knots=3)
+    ref = []
+    for pin in (False, True):
+        G, src, tgt, *_ = p.build(*args, pin=pin)
+        ref.append(shortest_path_relaxation(G, src, tgt, **kw)["value"])
+    p._conic_cache = {}
+    first, second = p.build(*args), p.build(*args, pin=True)
+    c1 = [v for v in first[0].vertices if v.name.startswith("contact")]
+    c2 = [v for v in second[0].vertices if v.name.startswith("contact")]
+    assert all(v.direct is not None and not v.reuses for v in c1)
+    assert all(v.direct is None and v.reuses and not v.constraints for v in c2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        v2 = shortest_path_relaxation(*second[:3], **kw)["value"]  # compiles the first graph's modes
+        v1 = shortest_path_relaxation(*first[:3], **kw)["value"]
+    assert v1 == pytest.approx(ref[0], rel=1e-9) and v2 == pytest.approx(ref[1], rel=1e-9)
+
+
 def test_relaxations_solved_at_once_match_one_after_the_other():
     """``shortest_path_relaxations`` with two threads (Clarabel releasing the GIL) gives each job the bound
     and flows it has alone; a job that fails to assemble returns its exception without stopping the rest;

@@ -24,25 +24,41 @@ class SharedConicVertex(ConvexVertex):
     def __init__(self, name, cache: dict | None):
         super().__init__(name)
         self.cache, self.key, self.reuses = cache, None, False
+        # a callable giving this vertex's conic form without cvxpy (SparseMoments.conic_program); the
+        # vertex then holds no cvxpy constraints
+        self.direct = None
 
     def share(self, key) -> bool:
         """Mark this vertex as the mode ``key`` (hashable: everything its conic form depends on). True if
-        an earlier vertex of that key compiled its form: then add the variables only (in the same order
-        as that vertex), no constraints or cost."""
+        an earlier vertex of that key compiled its form or will (it was built first, in this graph or
+        another of the problem): then add the variables only (in the same order as that vertex), no
+        constraints or cost."""
         if self.cache is None:
             return False
         self.key = key
         self.reuses = key in self.cache
+        if not self.reuses:
+            self.cache[key] = _Pending(self)
         return self.reuses
+
+    def _compile(self):
+        return self.direct() if self.direct is not None else super().to_conic()
 
     def to_conic(self):
         if self.key is None:
-            return super().to_conic()
+            return self._compile()
         hit = self.cache.get(self.key)
+        if isinstance(hit, _Pending):
+            # the first vertex of the key compiles it, whichever graph is compiled first
+            if hit.vertex is not self:
+                hit.vertex.to_conic()
+                hit = self.cache.get(self.key)
+            else:
+                hit = None
         if hit is None:
             if self.reuses:  # (the cache was emptied between build and solve)
                 raise RuntimeError(f"vertex {self.name!r}: the conic form of {self.key!r} it shares is gone")
-            conic = super().to_conic()
+            conic = self._compile()
             self.cache[self.key] = (conic, [(v.id, v.shape) for v in self.variables])
             return conic
         template, tvars = hit
@@ -60,6 +76,14 @@ class SharedConicVertex(ConvexVertex):
         out.c, out.d, out.A, out.b, out.K = template.c.copy(), template.d, template.A, template.b, list(template.K)
         out._sparse_slices = slices_holder(template)
         return out
+
+
+class _Pending:
+    """A key claimed at build time by the vertex that will compile its form (graphs of a problem are all
+    built before any is compiled, so the later ones would otherwise build the mode's rows again)."""
+
+    def __init__(self, vertex):
+        self.vertex = vertex
 
 
 class SharedConicEdge(ConvexEdge):

@@ -315,7 +315,9 @@ class ContactMode:
         (``constraints=False``: the variables only, for a vertex that shares an identical mode's conic form)."""
         mom = SparseMoments(self.qcqp, self.cliques())
         mom.variables(vertex.add_variable)
-        if constraints:
+        if constraints and hasattr(vertex, "direct"):  # (conic_cache.SharedConicVertex: compiled without cvxpy)
+            vertex.direct = lambda: mom.conic_program(vertex.name, vertex.binary_variable)
+        elif constraints:
             vertex.add_constraints(mom.constraints())
             vertex.add_cost(mom.cost())
         return mom

@@ -9,6 +9,7 @@ rank one, and then ``y = X[1:, 0]``.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -234,6 +235,48 @@ class SparseMoments:
 
         return cp.hstack([cp.vec(Xk, order="F") for Xk in self.X])
 
+    def conic_program(self, name: str, binary_variable=None, products: bool = True):
+        """The relaxation of :meth:`constraints` and :meth:`cost` as a gcsopt ``ConicVertex``, assembled
+        from the sparse systems directly: what gcsopt's ``to_conic`` makes of them through cvxpy's
+        reduction chain (a contact mode's took 0.1-0.2 s there, most of a box relaxation's compilation),
+        in the same layout, so edges compiled by cvxpy against these blocks find their entries.
+
+        Columns: each block's upper triangle row by row (cvxpy's reduced symmetric variable; gcsopt reads
+        the values back by ``np.triu_indices``). Rows ``A x + b`` in cones: the equalities (zero cone),
+        the inequalities (nonnegative) and, per block, the block in gcsopt's ``SvecPSD`` order (the upper
+        triangle row by row, off-diagonal entries times sqrt 2). ``A`` is kept sparse (CSR)."""
+        import scipy.sparse as sp
+        from cvxpy.constraints.psd import SvecPSD
+        import cvxpy as cp
+        from gcsopt.vertices import ConicVertex
+
+        (Aeq, beq), (Ain, _) = self._systems(products)
+        sizes = [len(c) for c in self.cliques]
+        tri = np.concatenate(([0], np.cumsum([n * (n + 1) // 2 for n in sizes])))
+        # the stacked column-major entries of every block -> their upper-triangle columns
+        full = []
+        for k, n in enumerate(sizes):
+            i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+            a, b = np.minimum(i, j), np.maximum(i, j)
+            full.append((tri[k] + a * n - a * (a - 1) // 2 + (b - a)).reshape(-1, order="F"))
+        full = np.concatenate(full)
+        N = int(tri[-1])
+        S = sp.csr_matrix((np.ones(len(full)), (np.arange(len(full)), full)), shape=(len(full), N))
+        scale = []
+        for n in sizes:
+            a, b = np.triu_indices(n)
+            scale.append(np.where(a == b, 1.0, math.sqrt(2.0)))
+        A = sp.vstack((Aeq @ S, Ain @ S, sp.diags(np.concatenate(scale)))).tocsr()
+        A.sum_duplicates()
+        A.eliminate_zeros()
+        prog = ConicVertex(name, N, {Xk.id: range(int(tri[k]), int(tri[k + 1])) for k, Xk in enumerate(self.X)},
+                           binary_variable)
+        prog.c, prog.d = S.T @ self._cost_vector(), 0.0
+        prog.A, prog.b = A, np.concatenate((-beq, np.zeros(A.shape[0] - len(beq))))
+        prog.K = [(cp.Zero, Aeq.shape[0])] + ([(cp.NonNeg, Ain.shape[0])] if Ain.shape[0] else [])
+        prog.K += [(SvecPSD, n * (n + 1) // 2) for n in sizes]
+        return prog
+
     def _systems(self, products: bool):
         """``((A_eq, b_eq), (A_in, 0))`` sparse, over the blocks' entries stacked column-major: block k's
         entry (i, j) is column ``offset_k + j n_k + i``. Equalities: each block's X[0, 0] (= b_eq = 1, or
@@ -312,12 +355,16 @@ class SparseMoments:
         return np.concatenate(([0], np.cumsum([len(c) ** 2 for c in self.cliques])))
 
     def cost(self):
+        return self._cost_vector() @ self._stacked()
+
+    def _cost_vector(self) -> np.ndarray:
+        """The cost's coefficients on the blocks' stacked (column-major) entries."""
         off = self._offsets()
         c = np.zeros(int(off[-1]))
         for t in self.q.cost_terms:
             k = self._place_quadratic(t)
             c[off[k]:off[k + 1]] += self._local_matrix(k, t).reshape(-1, order="F")
-        return c @ self._stacked()
+        return c
 
     def first(self, g: int):
         """The first moment (the relaxed value) of variable ``g``: an entry of a block's first column."""

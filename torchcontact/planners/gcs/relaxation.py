@@ -256,9 +256,12 @@ def _program_slices(prog) -> list:
     """A gcsopt conic program's rows per cone in Clarabel's order: ``[(cone key, rows, (r, c, v) of A's
     nonzeros, b), ...]``, computed once per program (and shared by the copies conic_cache.py makes of
     it: the same matrices, so the same slices); a program is added once per edge copy and cut."""
+    import scipy.sparse as sp
+
     holder = slices_holder(prog)
     if holder[0] is not None:
         return holder[0]
+    sparse = sp.issparse(prog.A)  # (SparseMoments.conic_program's CSR; gcsopt's own are dense)
     out, start = [], 0
     for cone, size in prog.K:
         A = prog.A[start:start + size]
@@ -277,8 +280,14 @@ def _program_slices(prog) -> list:
             cone_key = (name.lower(), size)
         else:
             raise NotImplementedError(f"cone {name}")
-        r, c = np.nonzero(A)
-        out.append((cone_key, size, (r, c, A[r, c]), np.array(b, dtype=np.float64)))
+        if sparse:
+            A = A.tocoo()
+            keep = A.data != 0
+            r, c, v = A.row[keep], A.col[keep], A.data[keep]
+        else:
+            r, c = np.nonzero(A)
+            v = A[r, c]
+        out.append((cone_key, size, (r, c, v), np.array(b, dtype=np.float64)))
         start += size
     holder[0] = out
     return out
