@@ -1,6 +1,7 @@
 """CRISP: derivatives against finite differences, known optima, the push box converging to a
 feasible contact plan, batched = single solves, statuses for infeasible problems, bad input."""
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -851,6 +852,10 @@ def test_near_feasible_stall_at_the_penalty_cap_goes_on_with_tighter_qps():
     assert res.qp_tolerance == [pytest.approx(1e-8)]
     far = CRISP(SinIntegrator(), 10, cfg).solve(torch.zeros(1, 1), {"goal": torch.full((1, 1), 0.5)})
     assert far.status == ["penalty_maxed"] and far.max_violation[0] > 1e-3 and far.qp_tolerance == [1e-6]
+    # switched off, the near-feasible solve ends penalty_maxed as the paper's rule has it
+    off = replace(cfg, near_feasible_rescue=False)
+    plain = CRISP(SinIntegrator(), 10, off).solve(torch.zeros(1, 1), {"goal": torch.full((1, 1), 0.3)})
+    assert plain.status == ["penalty_maxed"] and 1e-6 < plain.max_violation[0] < 1e-3 and plain.qp_tolerance == [1e-6]
 
 
 def test_a_projected_guess_starts_the_solve_where_the_projection_lands():

@@ -96,6 +96,10 @@ class CRISPConfig:
     # the QP loses their rows and slacks. Push box from zeros, 19 goals: PIQP 0.97 -> 0.67 s median,
     # Clarabel 2.89 -> 1.86 s (BENCHMARKS.md). Needs probes (sparsity_probes > 0)
     exact_bounds: bool = True
+    # a solve whose penalties are capped while its violation is below 1e3 tolerances goes on with QPs at
+    # a hundredth of the tolerance, stopping on a tiny step only once feasible, instead of ending
+    # penalty_maxed (Clarabel's push T with exact bounds: 5/7 -> 6/7 converged; see the stopping rules)
+    near_feasible_rescue: bool = True
     time_limit: float | None = None     # s, for the whole batch
 
     def __post_init__(self):
@@ -426,7 +430,7 @@ class CRISP:
                     bad_in = np.tile(bad_in.reshape(self.N, -1).any(0), self.N)
                 room = np.any(mu_eq[i][bad_eq] < cfg.penalty_max) or np.any(mu_in[i][bad_in] < cfg.penalty_max)
                 if not room:
-                    if not rescue[i] and viol < 1e3 * cfg.tolerance:
+                    if cfg.near_feasible_rescue and not rescue[i] and viol < 1e3 * cfg.tolerance:
                         # penalties at their cap and the violation just above tolerance (Clarabel's push T
                         # ended at 3-4e-6): the steps that would remove it are below min_relative_step, and
                         # the QPs' tolerance may be what leaves it. Go on with QPs solved to a hundredth of
