@@ -319,34 +319,36 @@ class SparseMoments:
             for col in (range(sizes[k]) if products else (0,)):
                 eq.add({idx(k, i, col): a[i] for i in np.nonzero(a)[0]})
         lins = [(t, {i for i in t if i != 0}) for _, t in q.lins]
-        # the cliques holding each inequality's variables: a pair's home is the first clique in both
-        holds = [frozenset(k for k, p in enumerate(self.pos) if all(i in p for i in sup)) for _, sup in lins]
+        # which cliques hold each inequality's variables (L x K): a pair's home is the first clique in both
+        holds = np.array([[all(i in p for i in sup) for p in self.pos] for _, sup in lins], dtype=bool)
+        holds = holds.reshape(len(lins), len(self.pos))
         for (t, sup), h in zip(lins, holds):
-            k = min(h)
+            if not h.any():
+                raise ValueError(f"an inequality over {sorted(sup)} fits in no clique")
+            k = int(np.argmax(h))
             a = self._local_vector(k, t)
             ineq.add({idx(k, i, 0): a[i] for i in np.nonzero(a)[0]})
-        local: dict = {}
-
-        def vec(n, k):
-            if (n, k) not in local:
-                g = self._local_vector(k, lins[n][0])
-                local[n, k] = (g, np.nonzero(g)[0])
-            return local[n, k]
-
-        for a in range(len(lins) if products else 0):
-            for b in range(a + 1, len(lins)):
-                both = holds[a] & holds[b]
-                if not both:
-                    continue
-                k = min(both)
-                # (g_a' x)(g_b' x) >= 0  ->  g_a' X g_b >= 0
-                (ga, ia), (gb, ib) = vec(a, k), vec(b, k)
-                row: dict = {}
-                for i in ia:
-                    for j in ib:
-                        key = idx(k, i, j)
-                        row[key] = row.get(key, 0.0) + ga[i] * gb[j]
-                ineq.add(row)
+        if products and len(lins) > 1:
+            # (g_a' x)(g_b' x) >= 0 -> g_a' X g_b >= 0 for every pair a < b sharing a clique, in that order;
+            # vectorised per clique (a mode has ~200 inequalities, so ~20,000 pairs)
+            A, B = np.triu_indices(len(lins), 1)
+            both = holds[A] & holds[B]
+            shared = both.any(1)
+            A, B, home = A[shared], B[shared], np.argmax(both[shared], 1)
+            rows = []
+            for k in np.unique(home):
+                sel = np.flatnonzero(home == k)
+                n = sizes[k]
+                G = np.zeros((len(lins), n))  # (L, n_k): the inequalities that clique k holds
+                for m in np.flatnonzero(holds[:, k]):
+                    G[m] = self._local_vector(k, lins[m][0])
+                # entry (i, j) of the pair's row: g_a[i] g_b[j], at column off_k + j n_k + i
+                outer = G[A[sel], :, None] * G[B[sel], None, :]
+                r, i, j = np.nonzero(outer)
+                rows.append((sel[r], off[k] + j * n + i, outer[r, i, j]))
+            r, c, v = (np.concatenate(x) for x in zip(*rows))
+            order = np.lexsort((c, r))  # (the pairs' order, as the rows were added one by one)
+            ineq.add_rows(len(A), r[order], c[order], v[order])
         n = int(off[-1])
         return eq.matrix(n), ineq.matrix(n)
 
@@ -402,6 +404,14 @@ class _Rows:
                 self.c.append(int(col))
                 self.v.append(float(val))
         self.b.append(float(rhs))
+
+    def add_rows(self, count: int, r, c, v):
+        """``count`` rows at once from triplets (rows numbered from 0 within them; zero rhs)."""
+        keep = np.asarray(v) != 0
+        self.r.extend((np.asarray(r)[keep] + len(self.b)).tolist())
+        self.c.extend(np.asarray(c)[keep].tolist())
+        self.v.extend(np.asarray(v, dtype=np.float64)[keep].tolist())
+        self.b.extend([0.0] * int(count))
 
     def matrix(self, n: int):
         import scipy.sparse as sp
