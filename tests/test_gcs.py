@@ -299,6 +299,52 @@ def test_contact_mode_conic_form_without_cvxpy_is_cvxpys(lifted):
     assert np.array_equal(direct.b, ref.b) and np.array_equal(direct.c, ref.c) and direct.d == ref.d
 
 
+def test_edges_and_chain_vertices_compiled_without_cvxpy_are_cvxpys():
+    """The continuity edges (affine equalities read from cvxpy's operator trees) and the chain graph's
+    free-motion chains (linear set, least-squares cost) assembled without cvxpy's reduction chain are the
+    forms gcsopt compiles through it, entry for entry (a chain's epigraph column aside, which has a
+    fresh id either way)."""
+    import cvxpy as cp
+    from gcsopt.edges import ConvexEdge
+    from gcsopt.vertices import ConvexVertex
+
+    from torchcontact.planners.gcs.conic_cache import _equality_edge
+
+    p = box_planner(contact_knots=3)
+    args = (np.zeros(3), np.array([-0.2, 0.05]), np.array([0.2, 0.1, 0.6]))
+    edges = chains = 0
+    for kw in (dict(), dict(pin=True, chains=True)):
+        G = p.build(*args, **kw)[0]
+        conic = {v.name: v.to_conic() for v in G.vertices}
+        for e in G.edges:
+            direct = _equality_edge(e, conic[e.tail.name], conic[e.head.name])
+            ref = ConvexEdge.to_conic(e, conic[e.tail.name], conic[e.head.name])
+            assert direct is not None and direct.size == ref.size and direct.id_to_range == ref.id_to_range
+            assert [(K.__name__, n) for K, n in direct.K] == [(K.__name__, n) for K, n in ref.K]
+            assert np.array_equal(direct.A.toarray(), ref.A) and np.array_equal(direct.b, ref.b)
+            assert np.array_equal(direct.c, ref.c) and direct.d == ref.d
+            edges += 1
+        for v in (v for v in G.vertices if v.name.startswith("chain")):
+            direct = v.to_conic()
+            M, h, D, w = v.direct.args[2:]
+            twin = ConvexVertex(v.name)
+            x = twin.add_variable(v.variables[0].size)
+            twin.add_constraint(M @ x >= h)
+            twin.add_cost(w * cp.sum_squares(D @ x))
+            ref = twin.to_conic()
+            assert direct.size == ref.size and direct.id_to_range[v.variables[0].id] == ref.id_to_range[x.id]
+            assert [(K.__name__, n) for K, n in direct.K] == [(K.__name__, n) for K, n in ref.K]
+            assert np.array_equal(direct.A.toarray(), ref.A) and np.array_equal(direct.b, ref.b)
+            assert np.array_equal(direct.c, ref.c) and direct.d == ref.d
+            chains += 1
+    assert edges > 20 and chains > 2
+    # anything else (here: an edge with a cost) is left to gcsopt
+    G = p.build(*args)[0]
+    e = G.edges[0]
+    e.add_cost(cp.sum(e.tail.variables[0]))
+    assert _equality_edge(e, e.tail.to_conic(), e.head.to_conic()) is None
+
+
 def test_graphs_built_before_any_is_compiled_build_a_modes_rows_once():
     """Every graph of a plan is built before the first is compiled. A later graph's vertex of a mode that
     an earlier one claimed builds no rows, whichever graph is compiled first, and both relaxations are

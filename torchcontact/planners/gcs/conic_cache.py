@@ -101,12 +101,16 @@ class SharedConicEdge(ConvexEdge):
         if self.cache is not None and tk is not None and hk is not None:
             self.key = ("edge", tk, hk, form)
 
+    def _compile(self, conic_tail, conic_head):
+        direct = _equality_edge(self, conic_tail, conic_head)
+        return direct if direct is not None else super().to_conic(conic_tail, conic_head)
+
     def to_conic(self, conic_tail, conic_head):
         if self.key is None or self.variables:
-            return super().to_conic(conic_tail, conic_head)
+            return self._compile(conic_tail, conic_head)
         template = self.cache.get(self.key)
         if template is None:
-            conic = super().to_conic(conic_tail, conic_head)
+            conic = self._compile(conic_tail, conic_head)
             self.cache[self.key] = conic
             return conic
         # gcsopt's edge columns: the tail's, then the head's shifted by the tail's size (no slack here)
@@ -136,3 +140,99 @@ class SharedConicGraph(GraphOfConvexSets):
         edge = SharedConicEdge(tail, head, self.cache)
         self.edges.append(edge)
         return edge
+
+
+def _equality_edge(edge, conic_tail, conic_head):
+    """The conic form gcsopt's ``ConvexEdge.to_conic`` compiles, for an edge whose constraints are affine
+    equalities between its ends' variables (the graphs' continuity constraints), extracted straight
+    from cvxpy's linear operator trees: no reduction chain, which cost 5 ms an edge (the Tee's chain graph
+    has 1,360). None where the edge is anything else (own variables, a cost, another constraint or
+    variable attribute): gcsopt compiles those."""
+    from numbers import Number
+
+    import cvxpy as cp
+    import numpy as np
+    import scipy.sparse as sp
+    from cvxpy.cvxcore.python import canonInterface
+
+    if edge.variables or not (isinstance(edge.cost, Number) and edge.cost == 0) or not edge.constraints:
+        return None
+    if not all(isinstance(c, cp.constraints.zero.Equality) for c in edge.constraints):
+        return None
+    # each variable's entries (column-major) -> its columns in the edge's program: the tail's, then the head's
+    colmap = {}
+    for conic, variables, shift in ((conic_tail, edge.tail.variables, 0), (conic_head, edge.head.variables, conic_tail.size)):
+        for v in variables:
+            r = conic.id_to_range.get(v.id)
+            attrs = {k for k, on in v.attributes.items() if on}
+            if r is None or attrs - {"symmetric"}:
+                return None
+            if attrs:
+                n = v.shape[0]
+                i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+                a, b = np.minimum(i, j), np.maximum(i, j)
+                local = (a * n - a * (a - 1) // 2 + (b - a)).reshape(-1, order="F")
+            else:
+                local = np.arange(v.size)
+            if len(r) != (local.max() + 1 if v.size else 0):
+                return None
+            colmap[v.id] = r.start + shift + local
+    size = conic_tail.size + conic_head.size
+    rows, cols, vals, b, K, m = [], [], [], [], [], 0
+    for con in edge.constraints:
+        expr = con.expr
+        vs = expr.variables()
+        if any(v.id not in colmap for v in vs) or expr.parameters():
+            return None
+        offsets, o = {}, 0
+        for v in vs:
+            offsets[v.id], o = o, o + v.size
+        T = canonInterface.get_problem_matrix([expr.canonical_form[0]], o, offsets, {-1: 1}, {-1: 0}, expr.size).tocoo()
+        r, c = T.row % expr.size, T.row // expr.size  # the tensor: (rows x (entries + 1)), column-major
+        const = c == o
+        bi = np.zeros(expr.size)
+        np.add.at(bi, r[const], T.data[const])
+        full = np.concatenate([colmap[v.id] for v in vs]) if vs else np.zeros(0, int)
+        rows.append(r[~const] + m)
+        cols.append(full[c[~const]])
+        vals.append(T.data[~const])
+        b.append(bi)
+        K.append((cp.Zero, expr.size))
+        m += expr.size
+    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, size))
+    A.sum_duplicates()
+    A.eliminate_zeros()
+    id_to_range = dict(conic_tail.id_to_range)
+    for i, r in conic_head.id_to_range.items():
+        id_to_range[i] = range(r.start + conic_tail.size, r.stop + conic_tail.size)
+    out = ConicEdge(conic_tail, conic_head, size, id_to_range, edge.binary_variable)
+    out.c, out.d, out.A, out.b, out.K = np.zeros(size), 0, A, np.concatenate(b), K
+    return out
+
+
+def least_squares_vertex(vertex, x, G, h, D, weight: float):
+    """The conic form of the set ``G x >= h`` with the cost ``weight |D x|^2`` on a vertex whose one
+    variable is ``x (n,)``, as gcsopt compiles it through cvxpy (an epigraph column t first, then x;
+    ``G x - h`` nonnegative; ``(1 + t, 1 - t, 2 D x)`` in a second-order cone), assembled directly: the
+    Tee's chain graph has 620 such vertices, 7 ms each through cvxpy."""
+    import cvxpy as cp
+    import numpy as np
+    import scipy.sparse as sp
+
+    G, D = sp.csr_matrix(G), sp.csr_matrix(D)
+    n = x.size
+    size = n + 1
+    t_col = sp.csr_matrix(([1.0, -1.0], ([0, 1], [0, 0])), shape=(2, 1))
+    A = sp.vstack((sp.hstack((sp.csr_matrix((G.shape[0], 1)), G)),
+                   sp.hstack((t_col, sp.csr_matrix((2, n)))),
+                   sp.hstack((sp.csr_matrix((D.shape[0], 1)), 2.0 * D)))).tocsr()
+    A.eliminate_zeros()
+    out = ConicVertex(vertex.name, size, {cp.Variable().id: range(0, 1), x.id: range(1, size)},
+                      vertex.binary_variable)
+    out.c = np.zeros(size)
+    out.c[0] = float(weight)
+    out.d = 0.0
+    out.A = A
+    out.b = np.concatenate((-np.asarray(h, dtype=np.float64), [1.0, 1.0], np.zeros(D.shape[0])))
+    out.K = [(cp.NonNeg, G.shape[0]), (cp.SOC, 2 + D.shape[0])]
+    return out

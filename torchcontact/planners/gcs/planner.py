@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import math
 import os
 import time
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 
 from ..crisp.solver import CRISP, CRISPConfig
+from .conic_cache import least_squares_vertex
 from .modes import ContactMode, FreeMode, ModeConstants, PolygonGeometry
 from .relaxation import shortest_path_relaxations
 from .rounding import ModeSequenceNLP, guess_from_relaxation
@@ -604,8 +606,9 @@ class GCSPlanner:
             D = sp.kron(sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n)), sp.eye(2)).toarray()
             v = G.add_vertex(_chain_name(c))
             x = v.add_variable(2 * n)
-            v.add_constraint(np.vstack(rows) @ x >= np.concatenate(rhs))
-            v.add_cost(k.finger_weight * cp.sum_squares(D @ x))
+            # (the conic form of x with M x >= rhs and the cost k_f |D x|^2, assembled without cvxpy)
+            v.direct = functools.partial(least_squares_vertex, v, x, np.vstack(rows), np.concatenate(rhs), D,
+                                         k.finger_weight)
             vert[v.name], handle[v.name] = v, x
         rest = np.abs(np.asarray(start) - np.asarray(goal)).max() <= 1e-9
 
