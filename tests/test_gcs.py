@@ -321,7 +321,7 @@ def test_edges_and_chain_vertices_compiled_without_cvxpy_are_cvxpys():
             ref = ConvexEdge.to_conic(e, conic[e.tail.name], conic[e.head.name])
             assert direct is not None and direct.size == ref.size and direct.id_to_range == ref.id_to_range
             assert [(K.__name__, n) for K, n in direct.K] == [(K.__name__, n) for K, n in ref.K]
-            assert np.array_equal(direct.A.toarray(), ref.A) and np.array_equal(direct.b, ref.b)
+            assert np.array_equal(direct.A, ref.A) and np.array_equal(direct.b, ref.b)
             assert np.array_equal(direct.c, ref.c) and direct.d == ref.d
             edges += 1
         for v in (v for v in G.vertices if v.name.startswith("chain")):
@@ -343,6 +343,13 @@ def test_edges_and_chain_vertices_compiled_without_cvxpy_are_cvxpys():
     e = G.edges[0]
     e.add_cost(cp.sum(e.tail.variables[0]))
     assert _equality_edge(e, e.tail.to_conic(), e.head.to_conic()) is None
+    # the graph's own name checks (sets, not gcsopt's list scans) still refuse duplicates
+    with pytest.raises(ValueError, match="aleady defined"):
+        G.add_vertex(G.vertices[1].name)
+    with pytest.raises(ValueError, match="aleady defined"):
+        G.add_edge(e.tail, e.head)
+    with pytest.raises(ValueError, match="not defined"):
+        G.add_edge(e.tail, type(e.head)("elsewhere", None))
 
 
 def test_graphs_built_before_any_is_compiled_build_a_modes_rows_once():

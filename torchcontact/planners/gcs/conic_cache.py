@@ -11,7 +11,7 @@ all, so the mode's QCQP rows are not built for them either.
 """
 from __future__ import annotations
 
-from gcsopt.graphs import GraphOfConvexSets
+from gcsopt.graphs import GraphOfConicSets, GraphOfConvexSets
 from gcsopt.edges import ConicEdge, ConvexEdge
 from gcsopt.vertices import ConicVertex, ConvexVertex
 
@@ -125,21 +125,46 @@ class SharedConicEdge(ConvexEdge):
 
 class SharedConicGraph(GraphOfConvexSets):
     """A gcsopt graph of :class:`SharedConicVertex`; ``cache`` (a dict, or None: nothing shared) may be
-    shared by several graphs of the same problem."""
+    shared by several graphs of the same problem. Names are checked against sets and vertices found by
+    name through a dict: gcsopt scans its lists for both, and the Tee's chain graph has 1,360 edges."""
 
     def __init__(self, cache: dict | None = None, directed: bool = True):
+        if not directed:
+            raise ValueError("SharedConicGraph: directed graphs only")
         super().__init__(directed)
         self.cache = cache
+        self._vertex_names, self._edge_names = set(), set()
+
+    def has_vertex(self, name):
+        return name in self._vertex_names
+
+    def has_edge(self, name):
+        return tuple(name) in self._edge_names
 
     def _add_vertex(self, name):
         vertex = SharedConicVertex(name, self.cache)
         self.vertices.append(vertex)
+        self._vertex_names.add(name)
         return vertex
 
     def _add_edge(self, tail, head):
         edge = SharedConicEdge(tail, head, self.cache)
         self.edges.append(edge)
+        self._edge_names.add((tail.name, head.name))
         return edge
+
+    def to_conic(self):
+        """gcsopt's ``GraphOfConvexSets.to_conic``, the vertices of each edge looked up by name in a dict
+        (the names are unique here by construction, so its checks are not repeated)."""
+        conic_graph = GraphOfConicSets(directed=True)
+        by_name = {}
+        for vertex in self.vertices:
+            conic_vertex = vertex.to_conic()
+            conic_graph.vertices.append(conic_vertex)
+            by_name[vertex.name] = conic_vertex
+        for edge in self.edges:
+            conic_graph.edges.append(edge.to_conic(by_name[edge.tail.name], by_name[edge.head.name]))
+        return conic_graph
 
 
 def _equality_edge(edge, conic_tail, conic_head):
@@ -152,7 +177,6 @@ def _equality_edge(edge, conic_tail, conic_head):
 
     import cvxpy as cp
     import numpy as np
-    import scipy.sparse as sp
     from cvxpy.cvxcore.python import canonInterface
 
     if edge.variables or not (isinstance(edge.cost, Number) and edge.cost == 0) or not edge.constraints:
@@ -199,9 +223,8 @@ def _equality_edge(edge, conic_tail, conic_head):
         b.append(bi)
         K.append((cp.Zero, expr.size))
         m += expr.size
-    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, size))
-    A.sum_duplicates()
-    A.eliminate_zeros()
+    A = np.zeros((m, size))  # (dense, as gcsopt's: a few rows)
+    np.add.at(A, (np.concatenate(rows), np.concatenate(cols)), np.concatenate(vals))
     id_to_range = dict(conic_tail.id_to_range)
     for i, r in conic_head.id_to_range.items():
         id_to_range[i] = range(r.start + conic_tail.size, r.stop + conic_tail.size)
@@ -219,14 +242,14 @@ def least_squares_vertex(vertex, x, G, h, D, weight: float):
     import numpy as np
     import scipy.sparse as sp
 
-    G, D = sp.csr_matrix(G), sp.csr_matrix(D)
+    G, D = np.asarray(G, dtype=np.float64), np.asarray(D, dtype=np.float64)
     n = x.size
     size = n + 1
-    t_col = sp.csr_matrix(([1.0, -1.0], ([0, 1], [0, 0])), shape=(2, 1))
-    A = sp.vstack((sp.hstack((sp.csr_matrix((G.shape[0], 1)), G)),
-                   sp.hstack((t_col, sp.csr_matrix((2, n)))),
-                   sp.hstack((sp.csr_matrix((D.shape[0], 1)), 2.0 * D)))).tocsr()
-    A.eliminate_zeros()
+    A = np.zeros((G.shape[0] + 2 + D.shape[0], size))
+    A[:G.shape[0], 1:] = G
+    A[G.shape[0], 0], A[G.shape[0] + 1, 0] = 1.0, -1.0
+    A[G.shape[0] + 2:, 1:] = 2.0 * D
+    A = sp.csr_matrix(A)
     out = ConicVertex(vertex.name, size, {cp.Variable().id: range(0, 1), x.id: range(1, size)},
                       vertex.binary_variable)
     out.c = np.zeros(size)

@@ -274,6 +274,7 @@ class GCSPlanner:
         self.cfg = config or GCSConfig()
         # the modes' conic forms, shared by the graphs of the problem being planned (conic_cache.py)
         self._conic_cache: dict | None = None
+        self._meets: dict = {}  # whether two faces' non-collision regions meet, per finger radius and box (LPs)
         self.mass, self.f_max, self.tau_max = float(mass), float(f_max), float(tau_max)
         self.finger_radius, self.finger_friction = float(finger_radius), float(finger_friction)
 
@@ -303,6 +304,12 @@ class GCSPlanner:
             finger_bound=bound, finger_weight=cfg.finger_weight)
 
     def _regions_meet(self, i: int, j: int, k: ModeConstants) -> bool:
+        key = (i, j, k.finger_radius, k.finger_bound)
+        if key not in self._meets:
+            self._meets[key] = self._regions_meet_lp(i, j, k)
+        return self._meets[key]
+
+    def _regions_meet_lp(self, i: int, j: int, k: ModeConstants) -> bool:
         from scipy.optimize import linprog
 
         g = self.geom
@@ -568,7 +575,6 @@ class GCSPlanner:
 
     def _build_chains(self, G, src, tgt, zs, zt, regions, pose0, k, start, goal):
         import cvxpy as cp
-        import scipy.sparse as sp
 
         cfg, g = self.cfg, self.geom
         modes, vert, handle = {}, {}, {}
@@ -603,7 +609,9 @@ class GCSPlanner:
                     rhs.append(b)
             rows += [np.eye(2 * n), -np.eye(2 * n)]
             rhs += [np.full(2 * n, -k.finger_bound)] * 2
-            D = sp.kron(sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n)), sp.eye(2)).toarray()
+            D = np.zeros((2 * (n - 1), 2 * n))  # successive knots' differences, per axis
+            r = np.arange(2 * (n - 1))
+            D[r, r], D[r, r + 2] = -1.0, 1.0
             v = G.add_vertex(_chain_name(c))
             x = v.add_variable(2 * n)
             # (the conic form of x with M x >= rhs and the cost k_f |D x|^2, assembled without cvxpy)

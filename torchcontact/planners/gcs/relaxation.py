@@ -371,12 +371,10 @@ def _assemble(conic, src, tgt, cycle_cuts, subtour_cuts=False):
     zt = [P.block(e.tail.size) for e in E]
     zh = [P.block(e.head.size) for e in E]
     zs = [P.block(e.slack_size) for e in E]
-    c = {}
+    c = []
 
-    def add_cost(col, vec):
-        for j, v in enumerate(np.atleast_1d(vec)):
-            if v:
-                c[col + j] = c.get(col + j, 0.0) + float(v)
+    def add_cost(col, vec):  # (applied at the end, when the columns are all allocated)
+        c.append((col, np.atleast_1d(np.asarray(vec, dtype=np.float64))))
 
     def cols(start, size):
         return np.arange(start, start + size)
@@ -384,8 +382,11 @@ def _assemble(conic, src, tgt, cycle_cuts, subtour_cuts=False):
     implied = _implied_copies(V, E, (src, tgt))
     for k, e in enumerate(E):
         x_cols = np.concatenate((cols(zt[k], e.tail.size), cols(zh[k], e.head.size), cols(zs[k], e.slack_size)))
-        for j, v in zip(x_cols, e.c):
-            add_cost(int(j), v)
+        ec = np.asarray(e.c, dtype=np.float64)
+        nt, nh = e.tail.size, e.head.size
+        add_cost(zt[k], ec[:nt])
+        add_cost(zh[k], ec[nt:nt + nh])
+        add_cost(zs[k], ec[nt + nh:])
         add_cost(ye + k, e.d)
         P.add_program(e, x_cols, ye + k)
         if (k, "tail") not in implied:
@@ -394,11 +395,13 @@ def _assemble(conic, src, tgt, cycle_cuts, subtour_cuts=False):
             P.add_program(e.head, cols(zh[k], e.head.size), ye + k)
     P.add(("nonneg", len(E)), len(E), [(ye, _Eye(len(E)))])
     vidx = {id(v): i for i, v in enumerate(V)}
+    into_v, out_of_v = [[] for _ in V], [[] for _ in V]
+    for k, e in enumerate(E):
+        into_v[vidx[id(e.head)]].append(k)
+        out_of_v[vidx[id(e.tail)]].append(k)
     for i, v in enumerate(V):
-        inc = [k for k, e in enumerate(E) if e.head is v]
-        out = [k for k, e in enumerate(E) if e.tail is v]
-        for j, cv in enumerate(v.c):
-            add_cost(zv[i] + j, cv)
+        inc, out = into_v[i], out_of_v[i]
+        add_cost(zv[i], v.c)
         add_cost(yv + i, v.d)
         n = v.size
         one = np.ones((1, 1))
@@ -451,8 +454,8 @@ def _assemble(conic, src, tgt, cycle_cuts, subtour_cuts=False):
             P.add(("nonneg", r), r, [(np.array([yv + i for i in S]), Ay),
                                      (np.array([ye + k for k in inside]), -np.ones((r, len(inside))))])
     cvec = np.zeros(P.n)
-    for j, v in c.items():
-        cvec[j] = v
+    for col, vec in c:
+        cvec[col:col + len(vec)] += vec
     return P, cvec, lambda r, t_solve: _write_back(V, E, yv, ye, zv, zs, r, t_solve)
 
 
