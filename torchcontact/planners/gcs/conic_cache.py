@@ -7,7 +7,16 @@ PSD cones and a few thousand sparse rows) is the same in each graph: the same fa
 constants. Compiled again it cost about a third of the box's relaxation time. Here the first vertex of
 a kind compiles it, and later vertices of that kind get a copy of it that points at their own
 variables (created in the same order, so matched one to one). Those vertices need no constraints at
-all, so the mode's QCQP rows are not built for them either.
+all, so the mode's QCQP rows are not built for them either; a mode is claimed when its first vertex
+is built, since a plan builds all its graphs before compiling any.
+
+cvxpy's reduction chain costs 5-10 ms a program whatever its size, and a Tee problem has about 2,000
+of them (its chain graph: 620 chains, 1,360 edges). So the forms the graphs are made of are assembled
+here directly, in the layout gcsopt's cvxpy compile gives them (the same columns, rows, cones and
+cost, entry for entry; tests/test_gcs.py): contact modes from their moment systems
+(``SparseMoments.conic_program``), continuity edges from cvxpy's linear operator trees
+(:func:`_equality_edge`) and free-motion chains (:func:`least_squares_vertex`). Anything else goes
+through gcsopt.
 """
 from __future__ import annotations
 
@@ -178,6 +187,7 @@ def _equality_edge(edge, conic_tail, conic_head):
     import cvxpy as cp
     import numpy as np
     from cvxpy.cvxcore.python import canonInterface
+    from cvxpy.lin_ops.lin_op import CONSTANT_ID
 
     if edge.variables or not (isinstance(edge.cost, Number) and edge.cost == 0) or not edge.constraints:
         return None
@@ -211,7 +221,11 @@ def _equality_edge(edge, conic_tail, conic_head):
         offsets, o = {}, 0
         for v in vs:
             offsets[v.id], o = o, o + v.size
-        T = canonInterface.get_problem_matrix([expr.canonical_form[0]], o, offsets, {-1: 1}, {-1: 0}, expr.size).tocoo()
+        try:  # (cvxpy's internal API: should it change, gcsopt compiles the edge)
+            T = canonInterface.get_problem_matrix([expr.canonical_form[0]], o, offsets, {CONSTANT_ID: 1},
+                                                  {CONSTANT_ID: 0}, expr.size).tocoo()
+        except Exception:  # noqa: BLE001
+            return None
         r, c = T.row % expr.size, T.row // expr.size  # the tensor: (rows x (entries + 1)), column-major
         const = c == o
         bi = np.zeros(expr.size)
