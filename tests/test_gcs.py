@@ -39,8 +39,10 @@ def test_geometry_normals_inertia_and_refusals():
     # a U: a wall's half-plane crosses the slot into the other arm, which one region per face cannot avoid
     U = np.array([[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1], [0.05, 0.1], [0.05, -0.05], [-0.05, -0.05], [-0.05, 0.1],
                   [-0.1, 0.1]])
-    with pytest.raises(ValueError, match="meets the object"):
-        PolygonGeometry(U).check_regions(0.005, 0.3)
+    u = PolygonGeometry(U)
+    for _ in range(2):  # (the second time from the check's cache)
+        with pytest.raises(ValueError, match="meets the object"):
+            u.check_regions(0.005, 0.3)
     with pytest.raises(ValueError, match="counter-clockwise"):
         PolygonGeometry(BOX[::-1])
     with pytest.raises(ValueError, match="centre of mass"):

@@ -67,6 +67,7 @@ class PolygonGeometry:
         self.convex = not self.concave.any()
         if self.convex and np.any(self.d <= 0):
             raise ValueError("the centre of mass (the origin) must lie inside the polygon")
+        self._regions_checked: dict = {}  # (radius, bound) -> why a region meets the object, or None
 
     @property
     def faces(self) -> int:
@@ -124,6 +125,14 @@ class PolygonGeometry:
         (each convex piece offset by it, a superset of the true growth); raises ValueError if not."""
         if self.convex:
             return  # a half-plane outside a face of a convex polygon never meets it
+        key = (float(radius), float(bound))  # (every graph built checks: the Tee's are 16 LPs)
+        if key not in self._regions_checked:
+            self._regions_checked[key] = self._region_conflict(radius, bound)
+        if self._regions_checked[key] is not None:
+            raise ValueError(self._regions_checked[key])
+
+    def _region_conflict(self, radius: float, bound: float) -> str | None:
+        """Why a face's region meets the grown object (:meth:`check_regions`), or None."""
         from scipy.optimize import linprog
 
         from ...sim.decompose import convex_pieces
@@ -141,8 +150,9 @@ class PolygonGeometry:
                                                           np.hstack((N, np.ones((len(N), 1)))))),
                               b_ub=np.concatenate((-b, c)), bounds=[(-bound, bound)] * 2 + [(None, 1.0)], method="highs")
                 if res.status == 0 and -res.fun > 1e-7:
-                    raise ValueError(f"face {i}'s non-collision region meets the object: this shape needs a finer "
-                                     f"free-space decomposition than one region per face")
+                    return (f"face {i}'s non-collision region meets the object: this shape needs a finer "
+                            f"free-space decomposition than one region per face")
+        return None
 
 
 @dataclass

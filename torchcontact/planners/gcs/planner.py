@@ -429,18 +429,18 @@ class GCSPlanner:
         g, K = self.geom, int(self.cfg.free_knots)
         n = len(chain) * (K - 1)               # knots after f0, each (x, y); then lam
         nv = 2 * n + 1
-        # sum over the n steps of |F_t - F_{t-1}|^2, F_0 = f0 fixed: (1/2) x'Px + q'x + const
-        D = sp.diags([np.ones(n), -np.ones(n - 1)], [0, -1], shape=(n, n), format="csc")
-        L = sp.kron(D.T @ D, sp.eye(2), format="csc")
-        P = sp.block_diag((2 * k.finger_weight * L, sp.csc_matrix((1, 1))), format="csc")
+        # sum over the n steps of |F_t - F_{t-1}|^2, F_0 = f0 fixed: (1/2) x'Px + q'x + const. (Dense numpy
+        # then one sparse conversion: a few dozen entries, and the Tee's pairs have ~600 chains each)
+        D = np.eye(n) - np.eye(n, k=-1)
+        P = np.zeros((nv, nv))
+        P[:2 * n, :2 * n] = 2 * k.finger_weight * np.kron(D.T @ D, np.eye(2))
         q = np.zeros(nv)
         q[:2] = -2 * k.finger_weight * f0
         const = k.finger_weight * float(f0 @ f0)
-        rows, rhs = [], []
         lo, hi = (float(x[face]) for x in g.lam_bounds(k.finger_radius))
         base, e = g.finger_on_face(face, 0.0, k.finger_radius), g.e[face]
         # the last knot on the face: F_n - lam e = base (2 equality rows)
-        Aeq = sp.lil_matrix((2, nv))
+        Aeq = np.zeros((2, nv))
         Aeq[0, 2 * n - 2], Aeq[1, 2 * n - 1] = 1.0, 1.0
         Aeq[0, 2 * n], Aeq[1, 2 * n] = -e[0], -e[1]
         ineq, bin_ = [], []
@@ -449,18 +449,19 @@ class GCSPlanner:
             for t in range(r * (K - 1), (r + 1) * (K - 1) + 1):  # the mode's knots (0: f0, fixed)
                 if t == 0:
                     continue
-                M = sp.lil_matrix((len(A), nv))
+                M = np.zeros((len(A), nv))
                 M[:, 2 * t - 2:2 * t] = -A                    # -A f + s = -b, s >= 0
-                ineq.append(M.tocsc())
+                ineq.append(M)
                 bin_.append(-b)
-        box = sp.hstack((sp.eye(2 * n), sp.csc_matrix((2 * n, 1))), format="csc")
-        lam = sp.csc_matrix(([1.0, -1.0], ([0, 1], [nv - 1, nv - 1])), shape=(2, nv))
-        A_all = sp.vstack([Aeq.tocsc(), *ineq, box, -box, lam], format="csc")
+        box = np.hstack((np.eye(2 * n), np.zeros((2 * n, 1))))
+        lam = np.zeros((2, nv))
+        lam[0, nv - 1], lam[1, nv - 1] = 1.0, -1.0
+        A_all = sp.csc_matrix(np.vstack([Aeq, *ineq, box, -box, lam]))
         b_all = np.concatenate([base, *bin_, np.full(4 * n, k.finger_bound), [hi, -lo]])
         cones = [clarabel.ZeroConeT(2), clarabel.NonnegativeConeT(len(b_all) - 2)]
         st = clarabel.DefaultSettings()
         st.verbose = False
-        sol = clarabel.DefaultSolver(sp.triu(P, format="csc"), q, A_all, b_all, cones, st).solve()
+        sol = clarabel.DefaultSolver(sp.csc_matrix(np.triu(P)), q, A_all, b_all, cones, st).solve()
         if str(sol.status) not in ("Solved", "AlmostSolved"):
             return math.inf
         return float(sol.obj_val) + const
