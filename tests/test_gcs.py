@@ -354,6 +354,34 @@ def test_edges_and_chain_vertices_compiled_without_cvxpy_are_cvxpys():
         G.add_edge(e.tail, type(e.head)("elsewhere", None))
 
 
+def test_moment_systems_products_only_within_a_clique():
+    """The linear inequalities' products are rows only for pairs that share a clique: two inequalities
+    in two cliques with no common variable give none (and no error), one in each clique of a shared
+    variable gives one; ``triu_columns`` indexes a symmetric matrix's upper triangle as np.triu_indices."""
+    from torchcontact.planners.gcs.qcqp import QCQP, triu_columns
+
+    q = QCQP()
+    x, y, z = q.var("x"), q.var("y"), q.var("z")
+    q.add_lin("a", {0: 1.0, x: -1.0})
+    q.add_lin("b", {0: 1.0, z: -1.0})
+    apart = SparseMoments(q, [[x], [z, y]])
+    assert apart._systems(True)[1][0].shape[0] == 2  # the two first-moment rows, no product
+    q.add_lin("c", {y: 1.0})
+    shared = SparseMoments(q, [[x], [z, y]])
+    Ain = shared._systems(True)[1][0]
+    assert Ain.shape[0] == 3 + 1  # b and c share the second clique: one product row
+    # the product row is b * c = (1 - z) y = y - z y, in the second block over [1, y, z]
+    row = Ain[-1].toarray().ravel()[4:]  # (block one: 2 x 2 entries)
+    M = row.reshape(3, 3, order="F")
+    assert M[0, 1] + M[1, 0] == pytest.approx(1.0) and M[1, 2] + M[2, 1] == pytest.approx(-1.0)
+    assert np.count_nonzero(M) == 2
+    for n in (1, 4):
+        M = np.zeros((n, n))
+        a, b = np.triu_indices(n)
+        M[a, b] = M[b, a] = np.arange(len(a))
+        assert np.array_equal(triu_columns(n), M.reshape(-1, order="F"))
+
+
 def test_graphs_built_before_any_is_compiled_build_a_modes_rows_once():
     """Every graph of a plan is built before the first is compiled. A later graph's vertex of a mode that
     an earlier one claimed builds no rows, whichever graph is compiled first, and both relaxations are

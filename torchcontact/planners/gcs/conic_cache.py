@@ -24,6 +24,7 @@ from gcsopt.graphs import GraphOfConicSets, GraphOfConvexSets
 from gcsopt.edges import ConicEdge, ConvexEdge
 from gcsopt.vertices import ConicVertex, ConvexVertex
 
+from .qcqp import triu_columns
 from .relaxation import slices_holder
 
 
@@ -201,13 +202,7 @@ def _equality_edge(edge, conic_tail, conic_head):
             attrs = {k for k, on in v.attributes.items() if on}
             if r is None or attrs - {"symmetric"}:
                 return None
-            if attrs:
-                n = v.shape[0]
-                i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-                a, b = np.minimum(i, j), np.maximum(i, j)
-                local = (a * n - a * (a - 1) // 2 + (b - a)).reshape(-1, order="F")
-            else:
-                local = np.arange(v.size)
+            local = triu_columns(v.shape[0]) if attrs else np.arange(v.size)
             if len(r) != (local.max() + 1 if v.size else 0):
                 return None
             colmap[v.id] = r.start + shift + local

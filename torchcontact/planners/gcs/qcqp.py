@@ -147,6 +147,14 @@ def shor_constraints(q: QCQP, X, products: str = "all", one=1.0, eq_products: bo
     return cons
 
 
+def triu_columns(n: int) -> np.ndarray:
+    """``(n * n,)``: for each entry of an ``n x n`` symmetric matrix, column-major, its index in the upper
+    triangle taken row by row (cvxpy's reduced symmetric variable, and gcsopt's ``np.triu_indices``)."""
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    a, b = np.minimum(i, j), np.maximum(i, j)
+    return (a * n - a * (a - 1) // 2 + (b - a)).reshape(-1, order="F")
+
+
 def rank_one_ratio(X: np.ndarray) -> float:
     """Second over first eigenvalue of a (relaxed) moment matrix: 0 for an exact (rank-one) relaxation."""
     w = np.linalg.eigvalsh(0.5 * (X + X.T))
@@ -254,12 +262,7 @@ class SparseMoments:
         sizes = [len(c) for c in self.cliques]
         tri = np.concatenate(([0], np.cumsum([n * (n + 1) // 2 for n in sizes])))
         # the stacked column-major entries of every block -> their upper-triangle columns
-        full = []
-        for k, n in enumerate(sizes):
-            i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-            a, b = np.minimum(i, j), np.maximum(i, j)
-            full.append((tri[k] + a * n - a * (a - 1) // 2 + (b - a)).reshape(-1, order="F"))
-        full = np.concatenate(full)
+        full = np.concatenate([tri[k] + triu_columns(n) for k, n in enumerate(sizes)])
         N = int(tri[-1])
         S = sp.csr_matrix((np.ones(len(full)), (np.arange(len(full)), full)), shape=(len(full), N))
         scale = []
@@ -335,7 +338,7 @@ class SparseMoments:
             both = holds[A] & holds[B]
             shared = both.any(1)
             A, B, home = A[shared], B[shared], np.argmax(both[shared], 1)
-            rows = []
+            rows = [(np.zeros(0, int), np.zeros(0, int), np.zeros(0))]  # (no pair may share a clique)
             for k in np.unique(home):
                 sel = np.flatnonzero(home == k)
                 n = sizes[k]
