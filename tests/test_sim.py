@@ -123,3 +123,47 @@ def test_bench_sweeps_write_tables_and_plots(tmp_path):
     assert summary.count("| push_box | mppi |") == 2
     for png in ("latency.png", "success_vs_mppi_num_samples.png"):
         assert (out / png).stat().st_size > 1000
+
+
+def test_obstacle_clearance_is_the_signed_distance_to_the_nearest_obstacle():
+    # push_cube_with_cube: an 8 cm cube, a 2 cm-half pusher cube, a disk of radius 4 cm at (0.18, 0.1)
+    # and a 6 cm box at (0.2, -0.12) turned 0.3 rad, at least 4 cm from the cube in every pose below
+    task = load_task(ROOT / "configs" / "tasks" / "push_cube_with_cube.yaml")
+    m = build_scene(task).model()
+    d = mujoco.MjData(m)
+    io = SimState(m, task)
+    assert len(io.object_obstacle_pairs) == 2 and len(io.tool_obstacle_pairs) == 2  # no support pads
+    # below the disk 2 cm apart, overlapping it by 3 cm, 1 cm to its right
+    for (x, y), want in (((0.18, 0.0), 0.02), ((0.18, 0.05), -0.03), ((0.27, 0.1), 0.01)):
+        io.set_planar(d, [x, y, 0.0, 0.18, 0.2])   # the pusher 4 cm above the disk's top
+        mujoco.mj_forward(m, d)
+        obj, tool = io.obstacle_clearance(d)
+        assert obj == pytest.approx(want, abs=2e-4)
+        assert tool == pytest.approx(0.04, abs=2e-4)
+    # a task without obstacles has nothing to be near
+    plain = load_task(ROOT / "configs" / "tasks" / "push_box.yaml")
+    mp = build_scene(plain).model()
+    assert SimState(mp, plain).obstacle_clearance(mujoco.MjData(mp)) == (np.inf, np.inf)
+
+
+def test_bench_on_a_task_with_obstacles_reports_the_closest_approach(tmp_path):
+    import yaml
+
+    from torchcontact.evaluate import bench
+
+    data = yaml.safe_load(open(ROOT / "configs" / "tasks" / "push_cube_with_cube.yaml"))
+    data["time_limit"] = 0.2
+    path = tmp_path / "short.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "bench"
+    records = bench([load_task(path)], ["mppi"], trials=2, seed=0, out=str(out), sweeps=["costs.d_safe=0.01,0.03"],
+                    progress=False)
+    # the cube starts 0.112 m from the disk (its corner (0.04, 0.04) to (0.18, 0.1), less the radius)
+    # and cannot close much of that in four control steps
+    start = float(np.hypot(0.14, 0.06) - 0.04)
+    for r in records:
+        assert start - 0.02 < r["obstacle_clearance"] <= start + 0.01
+        assert 0.0 < r["pusher_obstacle_clearance"] < 0.3
+    summary = (out / "summary.md").read_text()
+    assert "obstacle_clearance_min" in summary and summary.count("| push_cube_with_cube | mppi |") == 2
+    assert (out / "obstacle_clearance_vs_costs_d_safe.png").stat().st_size > 1000

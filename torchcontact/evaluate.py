@@ -82,24 +82,33 @@ def summarize(records: list[dict], keys=("task", "planner")) -> list[dict]:
         groups.setdefault(tuple(r.get(k) for k in keys), []).append(r)
     rows = []
     for key, rs in groups.items():
-        med = lambda f: statistics.median([r[f] for r in rs if r[f] is not None]) if any(r[f] is not None for r in rs) else None  # noqa: E731
-        rows.append(dict(zip(keys, key), trials=len(rs), success_rate=sum(r["success"] for r in rs) / len(rs),
-                         time_to_goal=med("time_to_goal"), final_position_error=med("final_position_error"),
-                         final_orientation_error=med("final_orientation_error"),
-                         peak_penetration=med("peak_penetration"), latency_ms_p95=med("latency_ms_p95"),
-                         object_path_length=med("object_path_length"), robot_path_length=med("robot_path_length"),
-                         latency_ms_mean=med("latency_ms_mean")))
+        med = lambda f: statistics.median([r[f] for r in rs if r.get(f) is not None]) if any(r.get(f) is not None for r in rs) else None  # noqa: E731
+        row = dict(zip(keys, key), trials=len(rs), success_rate=sum(r["success"] for r in rs) / len(rs),
+                   time_to_goal=med("time_to_goal"), final_position_error=med("final_position_error"),
+                   final_orientation_error=med("final_orientation_error"),
+                   peak_penetration=med("peak_penetration"), latency_ms_p95=med("latency_ms_p95"),
+                   object_path_length=med("object_path_length"), robot_path_length=med("robot_path_length"),
+                   latency_ms_mean=med("latency_ms_mean"))
+        if any("obstacle_clearance" in r for r in rs):  # tasks with obstacles: the worst trial matters
+            row.update(obstacle_clearance=med("obstacle_clearance"),
+                       obstacle_clearance_min=min(r["obstacle_clearance"] for r in rs),
+                       pusher_obstacle_clearance_min=min(r["pusher_obstacle_clearance"] for r in rs))
+        rows.append(row)
     return rows
 
 
 def summary_markdown(rows: list[dict], keys) -> str:
     cols = list(keys) + ["trials", "success_rate", "time_to_goal", "final_position_error", "final_orientation_error",
                          "peak_penetration", "latency_ms_p95"]
+    if any("obstacle_clearance" in r for r in rows):
+        cols += ["obstacle_clearance", "obstacle_clearance_min", "pusher_obstacle_clearance_min"]
     fmt = lambda v: "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
-        lines.append("| " + " | ".join(f"{100 * r[c]:.0f} %" if c == "success_rate" else fmt(r[c]) for c in cols) + " |")
-    return "\n".join(lines) + "\n\nMedians over trials (time to goal over successful trials). Units: s, m, rad, ms.\n"
+        lines.append("| " + " | ".join(f"{100 * r[c]:.0f} %" if c == "success_rate" else fmt(r.get(c)) for c in cols) + " |")
+    note = " `_min`: the worst trial's closest approach to an obstacle (< 0: overlap)." if "obstacle_clearance" in cols else ""
+    return ("\n".join(lines) + "\n\nMedians over trials (time to goal over successful trials)." + note
+            + " Units: s, m, rad, ms.\n")
 
 
 def parse_sweeps(items) -> list[tuple[str, list]]:
@@ -141,7 +150,13 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
 
     plot_latency(summarize(records, ("task", "planner")), str(outdir / "latency.png"))
     for k in names:
+        groups = summarize(records, ("task", "planner", k))
         sweep_rows = [dict(task=r["task"], planner=r["planner"], value=r[k], success_rate=r["success_rate"])
-                      for r in summarize(records, ("task", "planner", k))]
+                      for r in groups]
         plot_sweep(sweep_rows, k, str(outdir / f"success_vs_{k.replace('.', '_')}.png"))
+        clear = [dict(task=r["task"], planner=r["planner"], value=r[k], success_rate=r["obstacle_clearance_min"])
+                 for r in groups if "obstacle_clearance_min" in r]
+        if clear:
+            plot_sweep(clear, k, str(outdir / f"obstacle_clearance_vs_{k.replace('.', '_')}.png"),
+                       ylabel="worst trial's closest approach to an obstacle (mm)", scale=1e3, ylim=None)
     return records

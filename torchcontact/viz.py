@@ -81,8 +81,10 @@ def _save(fig, path: str) -> str:
     return path
 
 
-def plot_sweep(rows, param: str, path: str) -> str:
-    """Success rate against a swept parameter, one line per task x planner. ``rows``: dicts with
+def plot_sweep(rows, param: str, path: str, ylabel: str = "success (%)", scale: float = 100.0,
+               ylim=(-5, 105)) -> str:
+    """Success rate (or, with ``ylabel``/``scale``/``ylim``, another per-group figure held in the rows'
+    ``success_rate``) against a swept parameter, one line per task x planner. ``rows``: dicts with
     task, planner, value, success_rate."""
     import matplotlib
 
@@ -93,10 +95,11 @@ def plot_sweep(rows, param: str, path: str) -> str:
     keys = sorted({(r["task"], r["planner"]) for r in rows})
     for key in keys:
         pts = sorted((r["value"], r["success_rate"]) for r in rows if (r["task"], r["planner"]) == key)
-        ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], marker="o", label=f"{key[0]} / {key[1]}")
+        ax.plot([p[0] for p in pts], [scale * p[1] for p in pts], marker="o", label=f"{key[0]} / {key[1]}")
     ax.set_xlabel(param)
-    ax.set_ylabel("success (%)")
-    ax.set_ylim(-5, 105)
+    ax.set_ylabel(ylabel)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     return _save(fig, path)

@@ -69,6 +69,10 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     hold = int(math.ceil(HOLD_S / task.dt))
     vmax = task.robot.joint_speed if arm else task.robot.max_speed
     link_pen = np.zeros(trials)
+    # the seed's clearance margin acts only near obstacles: its effect is read as the closest approach
+    has_obstacles = bool(task.obstacles)
+    clear_obj = np.full(trials, np.inf)
+    clear_tool = np.full(trials, np.inf)
     joint_excess = np.zeros(trials)
 
     inside = np.zeros(trials, dtype=int)
@@ -106,6 +110,9 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
                 mujoco.mj_step(m, d)
             pp, po, f = io.contacts(d)
             pen[i] = max(pen[i], pp, po)
+            if has_obstacles:
+                co, ct = io.obstacle_clearance(d)
+                clear_obj[i], clear_tool[i] = min(clear_obj[i], co), min(clear_tool[i], ct)
             touch = f > 1e-3
             switches[i] += touch != prev_touch[i]
             force_tv[i] += abs(f - prev_force[i])
@@ -152,6 +159,8 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
             latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
             wall_time=float(wall), steps=int(n),
         ))
+        if has_obstacles:
+            records[-1].update(obstacle_clearance=float(clear_obj[i]), pusher_obstacle_clearance=float(clear_tool[i]))
         if arm:
             records[-1].update(link_table_penetration=float(link_pen[i]), joint_limit_excess=float(joint_excess[i]))
     return records, np.stack(history), frames

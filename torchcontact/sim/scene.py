@@ -217,6 +217,25 @@ class SimState:
         self.object_geoms = {i for i in range(model.ngeom) if model.geom_bodyid[i] == model.body("object").id}
         self.pusher_geom = gid("pusher")
         self.table_geom = gid("table")
+        self._obstacle_pairs(model)
+
+    def _obstacle_pairs(self, model) -> None:
+        """The (object geom, obstacle geom) and (tool geom, obstacle geom) pairs the clearance is read on.
+        The object's support pads are left out: they are invisible spheres under its footprint."""
+        obstacles = [i for i in range(model.ngeom) if model.body(model.geom_bodyid[i]).name.startswith("obstacle")]
+        shape = [g for g in sorted(self.object_geoms) if not model.geom(g).name.startswith("pad")]
+        self.object_obstacle_pairs = [(g, o) for g in shape for o in obstacles]
+        self.tool_obstacle_pairs = [(self.pusher_geom, o) for o in obstacles]
+
+    def obstacle_clearance(self, d, distmax: float = 1.0) -> tuple[float, float]:
+        """Smallest signed distances (m) from the object and from the pusher (the arm: its tip) to any
+        obstacle, negative when they overlap, at most ``distmax``; ``(inf, inf)`` without obstacles."""
+        import mujoco
+
+        def smallest(pairs):
+            return min((mujoco.mj_geomDistance(self.m, d, a, b, distmax, None) for a, b in pairs), default=math.inf)
+
+        return smallest(self.object_obstacle_pairs), smallest(self.tool_obstacle_pairs)
 
     def object_pose(self, d) -> list[float]:
         """The object's planar pose (x, y, yaw) from its free joint."""
@@ -276,6 +295,7 @@ class ArmSimState(SimState):
         self.object_geoms = {i for i in range(model.ngeom) if model.geom_bodyid[i] == model.body("object").id}
         self.pusher_geom = model.geom("tip").id
         self.table_geom = model.geom("table").id
+        self._obstacle_pairs(model)
         arm_bodies = {model.body(n).id for n in ("link1", "link2", "link3", "link4", "link5", "link6")}
         self.link_geoms = [i for i in range(model.ngeom) if model.geom_bodyid[i] in arm_bodies
                            and i != self.pusher_geom]
