@@ -96,6 +96,9 @@ def plot_sweep(rows, param: str, path: str, ylabel: str = "success (%)", scale: 
     for key in keys:
         pts = sorted((r["value"], r["success_rate"]) for r in rows if (r["task"], r["planner"]) == key)
         ax.plot([p[0] for p in pts], [scale * p[1] for p in pts], marker="o", label=f"{key[0]} / {key[1]}")
+    xs = [r["value"] for r in rows if isinstance(r["value"], (int, float))]
+    if xs and min(xs) > 0 and max(xs) / min(xs) >= 20:  # samples K from 4 to 512: even steps on a log axis
+        ax.set_xscale("log", base=2)
     ax.set_xlabel(param)
     ax.set_ylabel(ylabel)
     if ylim is not None:
