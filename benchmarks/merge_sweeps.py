@@ -17,8 +17,7 @@ from pathlib import Path
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from torchcontact.evaluate import summarize, summary_markdown, write_json, write_text  # noqa: E402
-from torchcontact.viz import plot_sweep  # noqa: E402
+from torchcontact.evaluate import plot_sweeps, summarize, summary_markdown, write_json, write_text  # noqa: E402
 
 
 def main(argv=None):
@@ -49,14 +48,7 @@ def main(argv=None):
     keys = ("task", "planner", a.param)
     rows = summarize(records, keys)
     write_text(out / "summary.md", f"# Sweep of {a.param}\n\n{summary_markdown(rows, keys)}")
-    name = a.param.replace(".", "_")
-    plot_sweep([dict(task=r["task"], planner=r["planner"], value=r[a.param], success_rate=r["success_rate"]) for r in rows],
-               a.param, str(out / f"success_vs_{name}.png"))
-    clear = [dict(task=r["task"], planner=r["planner"], value=r[a.param], success_rate=r["obstacle_clearance_min"])
-             for r in rows if "obstacle_clearance_min" in r]
-    if clear:
-        plot_sweep(clear, a.param, str(out / f"obstacle_clearance_vs_{name}.png"),
-                   ylabel="worst trial's closest approach to an obstacle (mm)", scale=1e3, ylim=None)
+    plot_sweeps(records, a.param, out)
     print((out / "summary.md").read_text())
 
 

@@ -146,17 +146,23 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
     keys = ("task", "planner") + tuple(names)
     rows = summarize(records, keys)
     write_text(outdir / "summary.md", f"# Benchmark\n\n{summary_markdown(rows, keys)}")
-    from .viz import plot_latency, plot_sweep
+    from .viz import plot_latency
 
     plot_latency(summarize(records, ("task", "planner")), str(outdir / "latency.png"))
     for k in names:
-        groups = summarize(records, ("task", "planner", k))
-        sweep_rows = [dict(task=r["task"], planner=r["planner"], value=r[k], success_rate=r["success_rate"])
-                      for r in groups]
-        plot_sweep(sweep_rows, k, str(outdir / f"success_vs_{k.replace('.', '_')}.png"))
-        clear = [dict(task=r["task"], planner=r["planner"], value=r[k], success_rate=r["obstacle_clearance_min"])
-                 for r in groups if "obstacle_clearance_min" in r]
-        if clear:
-            plot_sweep(clear, k, str(outdir / f"obstacle_clearance_vs_{k.replace('.', '_')}.png"),
-                       ylabel="worst trial's closest approach to an obstacle (mm)", scale=1e3, ylim=None)
+        plot_sweeps(records, k, outdir)
     return records
+
+
+def plot_sweeps(records: list[dict], param: str, outdir) -> None:
+    """``success_vs_<param>.png`` and, for tasks with obstacles, ``obstacle_clearance_vs_<param>.png`` (the
+    worst trial's closest approach) from records that carry ``param``."""
+    from .viz import plot_sweep
+
+    rows = summarize(records, ("task", "planner", param))
+    name = param.replace(".", "_")
+    plot_sweep(rows, param, str(Path(outdir) / f"success_vs_{name}.png"))
+    clear = [r for r in rows if "obstacle_clearance_min" in r]
+    if clear:
+        plot_sweep(clear, param, str(Path(outdir) / f"obstacle_clearance_vs_{name}.png"), metric="obstacle_clearance_min",
+                   ylabel="worst trial's closest approach to an obstacle (mm)", scale=1e3, ylim=None)

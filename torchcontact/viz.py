@@ -81,11 +81,10 @@ def _save(fig, path: str) -> str:
     return path
 
 
-def plot_sweep(rows, param: str, path: str, ylabel: str = "success (%)", scale: float = 100.0,
-               ylim=(-5, 105)) -> str:
-    """Success rate (or, with ``ylabel``/``scale``/``ylim``, another per-group figure held in the rows'
-    ``success_rate``) against a swept parameter, one line per task x planner. ``rows``: dicts with
-    task, planner, value, success_rate."""
+def plot_sweep(rows, param: str, path: str, metric: str = "success_rate", ylabel: str = "success (%)",
+               scale: float = 100.0, ylim=(-5, 105)) -> str:
+    """``metric`` (times ``scale``) against a swept parameter, one line per task x planner. ``rows``:
+    :func:`torchcontact.evaluate.summarize` rows grouped by task, planner and ``param``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -94,9 +93,9 @@ def plot_sweep(rows, param: str, path: str, ylabel: str = "success (%)", scale: 
     fig, ax = plt.subplots(figsize=(6, 4))
     keys = sorted({(r["task"], r["planner"]) for r in rows})
     for key in keys:
-        pts = sorted((r["value"], r["success_rate"]) for r in rows if (r["task"], r["planner"]) == key)
+        pts = sorted((r[param], r[metric]) for r in rows if (r["task"], r["planner"]) == key)
         ax.plot([p[0] for p in pts], [scale * p[1] for p in pts], marker="o", label=f"{key[0]} / {key[1]}")
-    xs = [r["value"] for r in rows if isinstance(r["value"], (int, float))]
+    xs = [r[param] for r in rows if isinstance(r[param], (int, float))]
     if xs and min(xs) > 0 and max(xs) / min(xs) >= 20:  # samples K from 4 to 512: even steps on a log axis
         ax.set_xscale("log", base=2)
     ax.set_xlabel(param)
