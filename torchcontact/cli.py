@@ -18,6 +18,12 @@ def _planner_args(p, multi=False):
     p.add_argument("--device", default="cpu")
 
 
+def _goal_args(p):
+    p.add_argument("--goals", default="task", choices=("task", "around"),
+                   help="task: the task's goal in every trial; around: trial i's goal is the task's goal turned "
+                        "by 360 i / trials deg about the object's start (same distance and turn)")
+
+
 def _print_records(records):
     cols = ["trial", "success", "time_to_goal", "final_position_error", "final_orientation_error",
             "peak_penetration", "latency_ms_p95"]
@@ -60,7 +66,8 @@ def cmd_validate(args) -> int:
 
     task = load_task(args.task)
     cfg = load_planner_config(args.planner, args.set)
-    records, history, frames = validate(task, cfg, args.trials, args.seed, render=args.render, device=args.device)
+    records, history, frames = validate(task, cfg, args.trials, args.seed, render=args.render, device=args.device,
+                                        goals=args.goals)
     _print_records(records)
     out = Path(args.out)
     write_json(out / "results.json", records)
@@ -76,7 +83,8 @@ def cmd_bench(args) -> int:
     from .tasks import load_task
 
     tasks = [load_task(t) for t in args.tasks]
-    records = bench(tasks, args.planner, args.trials, args.seed, args.out, args.set, device=args.device)
+    records = bench(tasks, args.planner, args.trials, args.seed, args.out, args.set, device=args.device,
+                    goals=args.goals)
     keys = ("task", "planner") + tuple(s.split("=", 1)[0] for s in args.set)
     print(summary_markdown(summarize(records, keys), keys))
     print(f"-> {Path(args.out) / 'results.json'}, {Path(args.out) / 'summary.md'}")
@@ -175,6 +183,7 @@ def main(argv=None) -> int:
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--out", default="out/validate")
     v.add_argument("--render", action="store_true", help="also write a GIF of trial 0")
+    _goal_args(v)
     _planner_args(v)
     v.set_defaults(fn=cmd_validate)
     b = sub.add_parser("bench", help="tasks x planners x swept values: results.json, summary.md, plots")
@@ -182,6 +191,7 @@ def main(argv=None) -> int:
     b.add_argument("--trials", type=int, default=20)
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--out", default="out/bench")
+    _goal_args(b)
     _planner_args(b, multi=True)
     b.set_defaults(fn=cmd_bench)
     ts = sub.add_parser("train-sdf", help="fit a neural SDF to a mesh (2D footprint or 3D)")

@@ -66,13 +66,17 @@ def plan(tasks: list[Task], cfg: PlannerConfig, iterations: int = 20, device: st
 
 
 def validate(task: Task, cfg: PlannerConfig, trials: int = 20, seed: int = 0, render: bool = False,
-             progress: bool = True, device: str = "cpu"):
-    """Closed loop in MuJoCo: ``(records, history, frames)``; see ``sim.runner.run_closed_loop``."""
+             progress: bool = True, device: str = "cpu", goals: str = "task"):
+    """Closed loop in MuJoCo: ``(records, history, frames)``; see ``sim.runner.run_closed_loop``.
+    ``goals``: "task" (the task's goal in every trial) or "around" (``sim.goals.goals_around``: the
+    goal turned about the start, a different direction per trial)."""
+    from .sim.goals import make_goals
     from .sim.runner import run_closed_loop
 
+    per_trial = None if goals == "task" else make_goals(task, trials, goals)  # bad goals fail before the planner
     planner = make_planner(task, cfg, device)
     return run_closed_loop(task, planner, cfg.name, trials=trials, seed=seed, render=render, progress=progress,
-                           device=device)
+                           device=device, goals=per_trial)
 
 
 def summarize(records: list[dict], keys=("task", "planner")) -> list[dict]:
@@ -125,9 +129,10 @@ def parse_sweeps(items) -> list[tuple[str, list]]:
 
 
 def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: str, sweeps=(), device="cpu",
-          progress=True) -> list[dict]:
+          progress=True, goals: str = "task") -> list[dict]:
     """Every task x planner x combination of swept values. Writes ``results.json``, ``summary.md``,
-    ``latency.png`` (planner latency per control step) and, per swept parameter, ``success_vs_<param>.png``."""
+    ``latency.png`` (planner latency per control step) and, per swept parameter, ``success_vs_<param>.png``.
+    ``goals``: as in :func:`validate`."""
     sweeps = parse_sweeps(sweeps)
     names = [k for k, _ in sweeps]
     records = []
@@ -138,7 +143,7 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
             for combo in combos:
                 ov = [f"{k}={v}" for k, v in zip(names, combo)]
                 cfg = load_planner_config(pname, ov)
-                recs, _, _ = validate(task, cfg, trials, seed, progress=progress, device=device)
+                recs, _, _ = validate(task, cfg, trials, seed, progress=progress, device=device, goals=goals)
                 for r in recs:
                     r.update({k: v for k, v in zip(names, combo)})
                 records.extend(recs)

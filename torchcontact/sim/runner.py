@@ -13,6 +13,7 @@ import torch
 from tqdm import tqdm
 
 from ..tasks import Task
+from .goals import check_goals
 from .scene import TIMESTEP, ArmSimState, SimState, build_scene
 
 HOLD_S = 0.5  # success: within tolerance for this long
@@ -46,10 +47,11 @@ def _wrap(a):
 
 
 def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int = 20, seed: int = 0,
-                    render: bool = False, progress: bool = True, device: str = "cpu"):
+                    render: bool = False, progress: bool = True, device: str = "cpu", goals=None):
     """Run ``trials`` closed-loop trials. Returns ``(records, history, frames)``: one metrics dict per
     trial, the planar states ``(steps+1, trials, 5)`` read from MuJoCo, and with ``render`` RGB frames
-    of trial 0 (``(H, W, 3)`` uint8, every other control step)."""
+    of trial 0 (``(H, W, 3)`` uint8, every other control step). ``goals``: ``(trials, 3)`` per-trial
+    goals (see :mod:`.goals`), or None for the task's goal in every trial."""
     import mujoco
 
     scene = build_scene(task)
@@ -62,8 +64,13 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
         io.set_planar(d, s)
         mujoco.mj_forward(m, d)
     planner.reset(trials, seeds=[seed * 1000 + i for i in range(trials)])
-    goal_np = np.asarray(task.goal, dtype=np.float64)
-    goal = torch.tensor(goal_np, dtype=torch.float32, device=device).expand(trials, 3)
+    if goals is None:
+        goal_np = np.tile(np.asarray(task.goal, dtype=np.float64), (trials, 1))
+    else:
+        goal_np = check_goals(task, goals)
+        if len(goal_np) != trials:
+            raise ValueError(f"goals: expected one per trial ({trials}), got {len(goal_np)}")
+    goal = torch.tensor(goal_np, dtype=torch.float32, device=device)
     n_sub = max(1, round(task.dt / TIMESTEP))
     steps = int(round(task.time_limit / task.dt))
     hold = int(math.ceil(HOLD_S / task.dt))
@@ -133,8 +140,8 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
             rob_path += np.where(active, np.linalg.norm(new[:, 3:] - state[:, 3:], axis=1), 0)
         state = new
         history.append(state)
-        pos_err = np.linalg.norm(state[:, :2] - goal_np[:2], axis=1)
-        ang_err = np.abs(_wrap(state[:, 2] - goal_np[2]))
+        pos_err = np.linalg.norm(state[:, :2] - goal_np[:, :2], axis=1)
+        ang_err = np.abs(_wrap(state[:, 2] - goal_np[:, 2]))
         ok = (pos_err < task.tolerance.position) & (ang_err < task.tolerance.orientation)
         inside = np.where(ok & active, inside + 1, 0)
         done = np.where(active & (inside >= hold), k + 1, done)
@@ -147,7 +154,7 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     for i in range(trials):
         n = max(1, done[i] if done[i] > 0 else steps)
         records.append(dict(
-            task=task.name, planner=planner_name, seed=seed, trial=i,
+            task=task.name, planner=planner_name, seed=seed, trial=i, goal=goal_np[i].tolist(),
             success=bool(done[i] > 0),
             # the goal was first entered hold steps before success was declared
             time_to_goal=float((done[i] - hold + 1) * task.dt) if done[i] > 0 else None,
