@@ -92,11 +92,18 @@ def test_integrator_reaches_the_known_optimum():
     assert torch.allclose(res.controls[0, :, 0], torch.full((N,), 0.5, dtype=D64), atol=1e-4)
 
 
-def test_push_box_from_zero_converges_to_a_feasible_contact_plan():
+@pytest.mark.parametrize("guess", ["zero", "behind"])
+def test_push_box_converges_to_a_feasible_contact_plan(guess):
+    # from all zeros (the paper's guess) on a goal 1.9 m away; a near goal from zeros is a local minimum
+    # (no force can act while the contact point sits inside the box, and the linearised complementarity
+    # -lambda gap >= 0 prices any force at mu gap), so there the guess is a push from behind, as the
+    # closed-loop planners start (benchmarks/crisp_near_goals.py: of 60 near goals PIQP reached 23 from
+    # zeros and 31 so, Clarabel 21 and 29)
     nlp = _box_nlp(dt=0.05)
     N = 20
-    goal = torch.tensor([[0.6, 0.2, 0.8]], dtype=D64)
-    res = CRISP(nlp, N).solve(torch.zeros(1, 3), {"goal": goal})
+    goal = torch.tensor([[1.8, 0.6, 0.8]] if guess == "zero" else [[0.6, 0.2, 0.8]], dtype=D64)
+    z0 = None if guess == "zero" else nlp.initial_guess(goal, N)
+    res = CRISP(nlp, N).solve(torch.zeros(1, 3), {"goal": goal}, z0=z0)
     assert res.status == ["converged"], res.status
     assert res.max_violation[0] < 1e-6
     xN = res.states[0, -1]
@@ -775,7 +782,8 @@ def test_qp_tolerance_default_follows_the_solver():
     value wins, and a non-positive one is refused."""
     assert CRISPConfig(qp_solver="piqp").qp_eps_abs == pytest.approx(1e-8)
     assert CRISPConfig(qp_solver="piqp", tolerance=1e-4).qp_eps_abs == pytest.approx(1e-6)
-    assert CRISPConfig().qp_eps_abs == 1e-6 and CRISPConfig(qp_solver="proxsuite").qp_eps_abs == 1e-6
+    assert CRISPConfig().qp_eps_abs == pytest.approx(1e-8)  # PIQP is the default
+    assert CRISPConfig(qp_solver="clarabel").qp_eps_abs == 1e-6 and CRISPConfig(qp_solver="proxsuite").qp_eps_abs == 1e-6
     assert CRISPConfig(qp_solver="piqp", qp_eps_abs=1e-5).qp_eps_abs == 1e-5
     with pytest.raises(ValueError, match="qp_eps_abs"):
         CRISPConfig(qp_eps_abs=0.0)
@@ -823,7 +831,7 @@ def test_exact_bounds_keep_the_push_box_forces_signed_and_shrink_its_qp():
     """From zeros, every force keeps its sign and every contact its face's range (to the QP's round-off,
     not to the NLP's tolerance, as penalised rows do), and the QP keeps 10 of the 18 inequality rows a step."""
     nlp, N = _box_nlp(dt=0.05), 20
-    goal = torch.tensor([[0.6, 0.2, 0.8]], dtype=D64)
+    goal = torch.tensor([[1.8, 0.6, 0.8]], dtype=D64)  # far enough to leave the all-zero local minimum
     solver = CRISP(nlp, N)
     res = solver.solve(torch.zeros(1, 3), {"goal": goal})
     assert res.status == ["converged"] and res.max_violation[0] < 1e-6
@@ -846,7 +854,7 @@ def test_near_feasible_stall_at_the_penalty_cap_goes_on_with_tighter_qps():
     """With every step 'tiny' (min_relative_step 0.5) and no room to raise the penalties, the first step's
     small violation used to end the solve penalty_maxed; now it goes on, QPs at a hundredth of the
     tolerance, until feasible. A violation far above tolerance still ends penalty_maxed at once."""
-    cfg = CRISPConfig(min_relative_step=0.5, penalty_max=10.0)
+    cfg = CRISPConfig(min_relative_step=0.5, penalty_max=10.0, qp_solver="clarabel")  # QPs at 1e-6 by default
     res = CRISP(SinIntegrator(), 10, cfg).solve(torch.zeros(1, 1), {"goal": torch.full((1, 1), 0.3)})
     assert res.status == ["converged"] and res.max_violation[0] < 1e-6
     assert res.qp_tolerance == [pytest.approx(1e-8)]

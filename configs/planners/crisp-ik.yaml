@@ -11,3 +11,4 @@ crisp:
   replan_every: 40
   crisp:                 # CRISPConfig: the bound rows penalised; with exact bounds crisp-ik did worse in
     exact_bounds: false  # MuJoCo (Tee 18/20 against 19/20, slower to the goal on 4 of 6 tasks; BENCHMARKS.md)
+    qp_solver: clarabel  # as validated in MuJoCo

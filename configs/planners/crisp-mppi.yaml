@@ -31,3 +31,5 @@ crisp:
   approach_under_plan: when_blocked  # J_SDF's approach term routes the pusher round the object to the plan's contact (BENCHMARKS.md)
   track: 10.0
   contact: 5.0
+  crisp:                 # CRISPConfig of the re-plans
+    qp_solver: clarabel  # as validated in MuJoCo (PIQP, the solver's default: 20/20 on five tasks, 19/20 on the cube)

@@ -58,3 +58,4 @@ gcs:
   crisp:                 # the rounding's CRISPConfig, as validated in MuJoCo (the bound rows penalised)
     max_iterations: 300
     exact_bounds: false
+    qp_solver: clarabel  # as validated in MuJoCo

@@ -41,3 +41,4 @@ crisp:
   contact: 5.0
   crisp:                 # CRISPConfig: validated with the bound rows penalised; exact bounds not re-run for the arm
     exact_bounds: false
+    qp_solver: clarabel  # as validated in MuJoCo

@@ -78,7 +78,9 @@ class CRISPPlanConfig:
     # 6-10 cm object 2-5 cm from its goal its pull is below the force term's and the l1 merit's
     # round-off, and plans stop 0.5-4 cm short (BENCHMARKS.md).
     goal_weight: float | None = None
-    crisp: dict = field(default_factory=dict)
+    # the re-plans' CRISPConfig. Clarabel, as every closed loop here was validated with (the solver's
+    # default is PIQP since; crisp-mppi with PIQP: the same 20/20 on five tasks, 19/20 on the cube)
+    crisp: dict = field(default_factory=lambda: {"qp_solver": "clarabel"})
 
 
 def crisp_tracking(obj: torch.Tensor, pusher: torch.Tensor, ref_obj: torch.Tensor, ref_contact: torch.Tensor,

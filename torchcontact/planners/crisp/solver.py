@@ -65,14 +65,16 @@ class CRISPConfig:
     # all-zero start the state jump otherwise hops step by step, one penalty round each);
     # "constraint": only the violated constraint's own penalty, the paper's literal rule
     penalty_update: str = "kind"
-    # "clarabel" (interior point: about 10 iterations whatever the penalties), "piqp" (proximal
-    # interior point with the trust region as variable bounds: 2.5x faster on CRISP's push box, but
-    # it stalls on some high-penalty QPs, where Clarabel takes over, and its SQP paths ended farther
-    # from the goal on closed-loop re-plans), "osqp" (ADMM: fast while the penalties are small, stalls
-    # once they grow), "proxsuite" (its sparse backend: 1.5-3.5 s per push-box QP with the rows in time-step
-    # order, 4.7-22 s before; an augmented-Lagrangian method, slow on this QP's LP-like slack part);
-    # BENCHMARKS.md has the measurements
-    qp_solver: str = "clarabel"
+    # "piqp" (proximal interior point, the trust region and the slacks' signs as variable bounds, its
+    # factorisation updated in place: 2.5-3x faster than Clarabel on CRISP's push box, converged on 7/7
+    # push T goals against 6/7, and as often out of the all-zero local minimum of a near goal: 23/60 near
+    # push-box goals reached against 21/60; where it stalls on a high-penalty QP, Clarabel takes that QP),
+    # "clarabel" (interior
+    # point, about 10 iterations whatever the penalties; every closed-loop config pins it, as validated),
+    # "osqp" (ADMM: fast while the penalties are small, stalls once they grow), "proxsuite" (its sparse
+    # backend: 1.5-3.5 s per push-box QP with the rows in time-step order, 60-150x the others; an
+    # augmented-Lagrangian method, slow on this QP's LP-like slack part); BENCHMARKS.md has the measurements
+    qp_solver: str = "piqp"
     # the QPs' absolute tolerance. None: 1e-6, and for PIQP a hundredth of ``tolerance``: PIQP's steps
     # are only as exact as its residuals, and at 1e-6 push T from zeros ended penalty_maxed at violations
     # of 1e-5-1e-4 on 2 of 7 goals (7/7 converged at 1e-8, median 2.9 s); Clarabel at 1e-8 was slower

@@ -160,8 +160,8 @@ class GCSConfig:
     ranked_solves: int = 40
     seed: int = 0
     # the rounding's CRISPConfig (exact bounds, as by default: 100 box pairs' mean gap 9.4 -> 8.9 %, one plan
-    # cheaper, none dearer; BENCHMARKS.md)
-    crisp: dict = field(default_factory=lambda: {"max_iterations": 300})
+    # cheaper, none dearer; BENCHMARKS.md), with Clarabel QPs as measured
+    crisp: dict = field(default_factory=lambda: {"max_iterations": 300, "qp_solver": "clarabel"})
 
     def __post_init__(self):
         if int(self.mode_copies) < 1:
