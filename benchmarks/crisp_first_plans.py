@@ -44,9 +44,8 @@ def main(argv=None):
     obstacles = np.array([ob.pose for ob in task.obstacles]).reshape(-1, 3)
     print("| trial | goal | status | iterations | plan's end from the goal | closest centre-to-obstacle centre |")
     print("|---|---|---|---|---|---|")
+    c, s = np.cos(task.start.object[2]), np.sin(task.start.object[2])  # the plans are in the start frame
     for j, i in enumerate(idx.tolist()):
-        # the plan is in the object's start frame
-        c, s = np.cos(task.start.object[2]), np.sin(task.start.object[2])
         rel = res.states[j].numpy()
         xy = np.asarray(task.start.object[:2]) + rel[:, :2] @ np.array([[c, s], [-s, c]])
         err = np.linalg.norm(xy[-1] - goals[i, :2].numpy())

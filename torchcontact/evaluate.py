@@ -73,7 +73,7 @@ def validate(task: Task, cfg: PlannerConfig, trials: int = 20, seed: int = 0, re
     from .sim.goals import make_goals
     from .sim.runner import run_closed_loop
 
-    per_trial = None if goals == "task" else make_goals(task, trials, goals)  # bad goals fail before the planner
+    per_trial = None if goals == "task" else make_goals(task, trials, goals)  # checked by run_closed_loop
     planner = make_planner(task, cfg, device)
     return run_closed_loop(task, planner, cfg.name, trials=trials, seed=seed, render=render, progress=progress,
                            device=device, goals=per_trial)

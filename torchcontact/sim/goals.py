@@ -20,8 +20,8 @@ GOAL_MODES = ("task", "around")
 def goals_around(task: Task, trials: int) -> np.ndarray:
     """``(trials, 3)`` goals (m, m, rad): trial ``i``'s is the task's goal turned by ``2 pi i / trials``
     about the object's start position, with the task's goal orientation (so the same turn from the
-    start). Trial 0's is the task's own goal. Every goal is checked as the task's is (on the table, and
-    for the arm within reach) and against the obstacles (see :func:`check_goals`)."""
+    start). Trial 0's is the task's own goal. Not checked here: ``run_closed_loop`` checks the goals it
+    is given once (:func:`check_goals`: on the table, within the arm's reach, clear of obstacles)."""
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     sx, sy = task.start.object[:2]
@@ -31,7 +31,6 @@ def goals_around(task: Task, trials: int) -> np.ndarray:
     dx, dy = gx - sx, gy - sy
     goals = np.stack((sx + c * dx - s * dy, sy + s * dx + c * dy, np.full(trials, float(gth))), axis=1)
     goals[0] = task.goal  # exactly, not through the rotation's round-off
-    check_goals(task, goals)
     return goals
 
 

@@ -13,7 +13,7 @@ import torch
 from tqdm import tqdm
 
 from ..tasks import Task
-from .goals import check_goals
+from .goals import check_goals, make_goals
 from .scene import TIMESTEP, ArmSimState, SimState, build_scene
 
 HOLD_S = 0.5  # success: within tolerance for this long
@@ -65,7 +65,7 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
         mujoco.mj_forward(m, d)
     planner.reset(trials, seeds=[seed * 1000 + i for i in range(trials)])
     if goals is None:
-        goal_np = np.tile(np.asarray(task.goal, dtype=np.float64), (trials, 1))
+        goal_np = make_goals(task, trials)
     else:
         goal_np = check_goals(task, goals)
         if len(goal_np) != trials:

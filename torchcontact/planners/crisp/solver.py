@@ -69,8 +69,8 @@ class CRISPConfig:
     # factorisation updated in place: 2.5-3x faster than Clarabel on CRISP's push box, converged on 7/7
     # push T goals against 6/7, and as often out of the all-zero local minimum of a near goal: 23/60 near
     # push-box goals reached against 21/60; where it stalls on a high-penalty QP, Clarabel takes that QP),
-    # "clarabel" (interior
-    # point, about 10 iterations whatever the penalties; every closed-loop config pins it, as validated),
+    # "clarabel" (interior point, about 10 iterations whatever the penalties; every closed-loop config
+    # pins it, as validated),
     # "osqp" (ADMM: fast while the penalties are small, stalls once they grow), "proxsuite" (its sparse
     # backend: 1.5-3.5 s per push-box QP with the rows in time-step order, 60-150x the others; an
     # augmented-Lagrangian method, slow on this QP's LP-like slack part); BENCHMARKS.md has the measurements
