@@ -264,6 +264,81 @@ def test_sdf_model_plans_the_pull_circle_from_behind():
     assert pushing.any() and (ref.contact[0, pushing, 0] > ref.obj[0, :-1][pushing, 0]).all()
 
 
+def test_path_guess_follows_the_path_with_pushes_along_it():
+    nlp = _box_nlp(dt=0.1)
+    N = 4
+    # +x, +x, +y in the world unturned, then +y turned a quarter (the object's own +x)
+    xy = torch.tensor([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.2, 0.1], [0.2, 0.2]], dtype=D64)
+    th = torch.tensor([0.0, 0.0, 0.0, math.pi / 2, math.pi / 2], dtype=D64)
+    path = torch.cat((xy, th[:, None]), -1)[None]
+    w = nlp.path_guess(path).reshape(1, N, -1)
+    assert torch.allclose(w[..., nlp.nu:], path[:, 1:])
+    fb = nlp.forces(w[..., :nlp.nu])[0][0]  # the body-frame force of each step's control
+    along = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 0.0]], dtype=D64)
+    assert (torch.nn.functional.cosine_similarity(fb, along, dim=-1) > 0.99).all()
+
+
+def test_detours_go_round_the_first_obstacle_on_the_line_and_the_best_plan_is_kept():
+    from torchcontact.planners.crisp.solver import CRISPResult
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_cube_with_cube.yaml")  # a circle r 4 cm at (0.18, 0.1), a box at (0.2, -0.12)
+    ref = CRISPReference(task, CRISPPlanConfig(detour_clearance=0.02), task.model())
+    r_obj, r_obs = ref._object_radius, ref._obstacle_radii
+    assert r_obj == pytest.approx(0.04 * math.sqrt(2), abs=1e-3) and float(r_obs[0]) == pytest.approx(0.04, abs=1e-3)
+    obstacles = ref.obstacle_poses[None].expand(4, -1, -1)
+    goal = torch.tensor([[0.36, 0.2, 0.0],    # through the circle
+                         [0.36, 0.2, 0.0],    # the same, but not started from the straight guess
+                         [0.35, 0.0, 0.0],    # between the two: clear
+                         [0.08, 0.05, 0.0]],  # stops short of the circle
+                        dtype=D64)
+    straight = torch.tensor([True, False, True, True])
+    owner, z = ref._detours(goal, obstacles, straight)
+    assert owner.tolist() == [0, 0]
+    states = z.reshape(2, ref.cfg.horizon, -1)[..., ref.nlp.nu:]
+    assert torch.allclose(states[:, -1], goal[0].expand(2, -1))
+    # the waypoint: the circle's centre moved sideways by both radii and the clearance, either way
+    e = goal[0, :2] / goal[0, :2].norm()
+    n = torch.stack((-e[1], e[0]))
+    side = ((states[..., :2] - ref.obstacle_poses[0, :2]) @ n)
+    far = side.abs().amax(-1)
+    assert far.tolist() == pytest.approx([float(r_obj + r_obs[0] + 0.02)] * 2, abs=0.02)
+    assert side[0].amax() > 0.1 and side[1].amin() < -0.1  # one left, one right
+    # the best of each problem's plans: the feasible one of least cost, the straight one on a tie
+    res = CRISPResult(z=torch.arange(5.0)[:, None], states=torch.zeros(5, 2, 3), controls=torch.zeros(5, 1, 6),
+                      status=["penalty_maxed", "converged", "converged", "converged", "converged"],
+                      iterations=[1, 2, 3, 4, 5], merit_history=[[]] * 5, max_violation=[1e-6, 1e-7, 0.5, 1e-7, 1e-7],
+                      cost=[4.0, 1.0, 0.1, 0.5, 1.0], time=[0.0] * 5, penalties=(np.arange(5)[:, None], np.zeros((5, 1))))
+    best = ref._best(res, torch.tensor([0, 1, 0, 0, 1]), 2)
+    assert best.z[:, 0].tolist() == [3.0, 1.0] and best.iterations == [4, 2] and best.penalties[0][:, 0].tolist() == [3, 1]
+    with pytest.raises(ValueError, match="detour_clearance"):
+        CRISPReference(task, CRISPPlanConfig(detour_clearance=-0.01), task.model())
+
+
+def test_a_goal_behind_an_obstacle_is_planned_round_it():
+    # from the straight push CRISP stops in front of the obstacle (penalty maxed, 25 cm short); the
+    # detours' plans reach the goal, clear of both obstacles
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_cube_with_cube.yaml")
+    goal = torch.tensor([[0.2832, 0.2057, 0.0]], dtype=D64)  # the task's goal turned 36 degrees: behind the circle
+    state = torch.tensor([task.start_state()], dtype=D64)
+    ends = {}
+    for clearance in (0.02, None):
+        ref = CRISPReference(task, CRISPPlanConfig(detour_clearance=clearance), task.model())
+        ref.reset(1)
+        ref.update(state, goal, task.dt)
+        ends[clearance] = float((ref.obj[0, -1, :2] - goal[0, :2]).norm())
+        if clearance is not None:
+            assert ref.last_status == ["converged"]
+            for ob in task.obstacles:
+                pose = torch.tensor(ob.pose, dtype=D64)
+                assert _clearance(ref.obj[0], task.object.sdf(), ob.sdf(), pose) > 0.01 - 3e-3
+    assert ends[0.02] < 0.005 and ends[None] > 0.1
+
+
 def test_penalties_carry_over_to_a_re_solve():
     nlp = _box_nlp(dt=0.05)
     solver = CRISP(nlp, 20)
@@ -565,7 +640,8 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     task = load_task("configs/tasks/push_box.yaml")
     base = ["crisp.horizon=8", "crisp.dt=0.25", "mppi.num_samples=16", "mppi.iterations=1"]
     planner = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.stall_steps=3",
-                                                                          "crisp.stall_progress=0.01"]))
+                                                                          "crisp.stall_progress=0.01",
+                                                                          "crisp.stall_replans=0"]))
     planner.reset(2, [0, 1])
     goal = torch.tensor([task.goal] * 2)
     x = torch.tensor([task.start_state()] * 2)
@@ -594,6 +670,49 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     for _ in range(5):
         plain._track_progress(x[:1], goal[:1])
     assert not plain.stalled.any()
+
+
+def test_a_stalled_problem_is_planned_afresh_before_the_handover():
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    base = ["crisp.horizon=8", "crisp.dt=0.25", "mppi.num_samples=16", "mppi.iterations=1", "crisp.stall_steps=3",
+            "crisp.replan_async=true", "crisp.replan_delay=3", "crisp.replan_min=0", "crisp.replan_every=1"]
+    planner = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.stall_replans=1"]))
+    planner.reset(2, [0, 1])
+    ref = planner.reference
+    goal = torch.tensor([task.goal] * 2)
+    x = torch.tensor([task.start_state()] * 2)
+    planner.act(x, goal)                # the first plans, then a re-plan of both in the background
+    planner.act(x, goal)
+    assert ref._pending is not None and ref._pending.idx == [0, 1]
+    ref.mu_eq[:] = 1e4                  # as if the plans had needed penalty rounds
+    planner._reset_progress(2)
+    seen = []
+    for k in range(7):
+        if k >= 1:                      # problem 1 keeps approaching its goal, problem 0 stands still
+            x[1, 0] += 0.02
+        planner._track_progress(x, goal)
+        seen.append((planner.stalled.tolist(), planner.fresh_plans.tolist()))
+    # three calls without progress: a fresh plan (not the handover), the counter started again; three
+    # more: the handover, for good
+    assert seen[2] == ([False, False], [0, 0]) and seen[3] == ([False, False], [1, 0])
+    assert seen[5] == ([False, False], [1, 0]) and seen[6] == ([True, False], [1, 0])
+    # the fresh plan is a first plan: planned at once from the base penalties; the pending re-plan,
+    # asked for before, is then not adopted for it (but is for problem 1)
+    assert int(ref.age[0]) >= 10 ** 8 and ref._pending.dropped == {0}
+    assert (ref.mu_eq[0] == ref.solver.cfg.penalty).all() and (ref.mu_eq[1] == 1e4).all()
+    plans = ref.plans
+    ref.update(x, goal, task.dt)
+    assert ref.plans == plans + 1 and int(ref.age[0]) == 0
+    first0 = ref.obj[0].clone()
+    while ref._pending is not None:
+        ref.tick()
+        ref.update(x, goal, task.dt)
+    assert ref.plans == plans + 2 and torch.equal(ref.obj[0], first0)
+    with pytest.raises(ValueError, match="stall_replans"):
+        make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.stall_replans=-1"]))
 
 
 # --- structural sparsity, deferred derivatives, constant Hessians ---------------------------------------------

@@ -25,9 +25,11 @@ crisp:
   handover_angle: 0.3
   stall_steps: 40        # control steps (2 s) without 1 cm of progress to the goal: J_SDF alone takes over (BENCHMARKS.md)
   stall_progress: 0.01
+  stall_replans: 1       # ... but first one fresh plan (straight and detour guesses) from where the object stands (BENCHMARKS.md)
   replan_iterations: 5   # a warm-started re-plan stops after 5 SQP iterations ...
   replan_async: true     # ... solved in the background, taken up 10 control steps after it was asked for
   replan_delay: 10
+  detour_clearance: 0.02  # m: a first plan blocked by an obstacle is also solved from guesses round it, either side (BENCHMARKS.md)
   approach_under_plan: when_blocked  # J_SDF's approach term routes the pusher round the object to the plan's contact (BENCHMARKS.md)
   track: 10.0
   contact: 5.0

@@ -57,6 +57,12 @@ class CRISPPlanConfig:
     # alone takes over for the rest of the episode. None: never.
     stall_steps: int | None = None
     stall_progress: float = 0.01    # m
+    # Before that handover a stalled problem gets this many fresh plans: planned as a first plan is
+    # (the straight push and the detours, the base penalties, no iteration cap) from where the object
+    # stands. The re-plans warm-started from the stalled plan keep its homotopy class: an object J_SDF
+    # pushed into an obstacle's shadow while the pusher went round to the plan's contact stays there,
+    # and so does J_SDF alone. Its stall counter starts again after each.
+    stall_replans: int = 0
     # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan
     # that pushes from elsewhere the two pull apart. "always" (or true): on; "never" (or false): off
     # until the handover; "until_engaged": on until the pusher first reaches a plan's contact, then
@@ -71,6 +77,12 @@ class CRISPPlanConfig:
     # the planned object keeps this clear of the task's obstacles at every knot (m); without it CRISP
     # plans straight through them and J_CRISP pulls the object into them. None: obstacles left to J_SDF
     obstacle_margin: float | None = 0.01
+    # A plan started from the straight push (a first plan, or one that no longer pushes) whose straight
+    # line to the goal runs into an obstacle is also solved from two guesses bent round that obstacle,
+    # one either side, through a waypoint this far (m) beyond the object's and the obstacle's bounding
+    # circles; the best of the three is kept (all in one batched solve). From the straight guess CRISP
+    # stops in front of the obstacle, a local minimum 20-25 cm short (BENCHMARKS.md). None: straight only
+    detour_clearance: float | None = 0.02
     contact_margin: float | None = None  # m, inset of face contacts from corners; None: the pusher's radius
     # The plan's terminal cost as the cost of a goal error equal to the task's tolerance:
     # w |x_N - x*|^2 becomes goal_weight (|p_N - p*| / tol_position)^2 + goal_weight (dtheta / tol_orientation)^2.
@@ -138,6 +150,7 @@ class _PendingPlan:
     idx: list
     context: tuple
     waited: int = 0
+    dropped: set = field(default_factory=set)  # problems planned afresh meanwhile: not adopted
 
 
 class CRISPReference:
@@ -148,6 +161,14 @@ class CRISPReference:
         self.nlp = object_nlp(task, cfg)
         self.obstacle_poses = torch.tensor([ob.pose for ob in task.obstacles] if self.nlp.obstacles else [],
                                            dtype=torch.float64).reshape(-1, 3)
+        # bounding radii (m) of the object and the obstacles about their frames' origins, for detours
+        self._object_radius = _bounding_radius(task.object.sdf())
+        self._obstacle_radii = torch.tensor([_bounding_radius(ob.sdf()) for ob in task.obstacles]
+                                            if self.nlp.obstacles else [], dtype=torch.float64)
+        if not (isinstance(cfg.stall_replans, int) and cfg.stall_replans >= 0):
+            raise ValueError(f"crisp.stall_replans must be an integer >= 0, got {cfg.stall_replans!r}")
+        if cfg.detour_clearance is not None and not cfg.detour_clearance >= 0:
+            raise ValueError(f"crisp.detour_clearance must be >= 0 m or null, got {cfg.detour_clearance!r}")
         self.solver = CRISP(self.nlp, cfg.horizon, from_dict(CRISPConfig, dict(cfg.crisp), "planner", "crisp.crisp"))
         self.B = 0
         self.plans = 0
@@ -227,6 +248,8 @@ class CRISPReference:
             if later and self._pending is None:
                 self._submit(later, st[later, :3], goal.detach().double().cpu()[later], t_now[later, 0])
         if idx:
+            if self._pending is not None:  # one solver: a fresh plan (restart) waits for the background solve
+                self._pending.future.result()
             self._plan(idx, st[idx, :3], goal.detach().double().cpu()[idx], t_now[idx, 0])
             self.age[idx] = 0
             self.since[idx] = 0
@@ -262,6 +285,18 @@ class CRISPReference:
         z0[first] = 0.0
         return z0
 
+    def restart(self, idx):
+        """Plan the problems ``idx`` afresh at the next :meth:`update`, as first plans are: the straight
+        guess (and the detours), the base penalties, no iteration cap. A pending re-plan of theirs is
+        dropped when it is taken up."""
+        if not len(idx):
+            return
+        self.age[idx] = 10 ** 9
+        self.mu_eq[idx] = self.solver.cfg.penalty
+        self.mu_in[idx] = self.solver.cfg.penalty
+        if self._pending is not None:
+            self._pending.dropped.update(int(i) for i in idx)
+
     def _plan(self, idx, pose, goal, t0):
         args, ctx = self._prepare(idx, pose, goal, t0)
         self._adopt(idx, self._solve(args, self.age[idx] >= 10 ** 8), *ctx)
@@ -283,16 +318,69 @@ class CRISPReference:
         # zero forces CRISP cannot start a push towards a near goal)
         u0 = z0.reshape(len(idx), self.cfg.horizon, -1)[..., :self.nlp.nu]
         idle = self.nlp.forces(u0)[2].abs().flatten(1).amax(-1) < 1e-3 * self.nlp.ls.f_max
-        z0 = torch.where((first | idle)[:, None], self.nlp.initial_guess(g_rel, self.cfg.horizon), z0)
+        straight = first | idle
+        z0 = torch.where(straight[:, None], self.nlp.initial_guess(g_rel, self.cfg.horizon), z0)
         # a re-plan starts from the penalties its previous plan ended with (reset() holds the base
         # penalty for a first plan): the penalty rounds that made that plan feasible are not repeated
         pen = (self.mu_eq[idx].copy(), self.mu_in[idx].copy())
         params = {"goal": g_rel}
+        owner = torch.arange(len(idx))
         if len(self.obstacle_poses):  # the obstacles in each plan's frame
             o = self.obstacle_poses[None]
             params["obstacles"] = torch.cat((world_to_body2d(o[..., :2], pose[:, None]),
                                              wrap_angle(o[..., 2:] - pose[:, None, 2:])), -1)
-        return (torch.zeros(len(idx), 3, dtype=torch.float64), params, z0, pen), (pose, c, s)
+            if self.cfg.detour_clearance is not None:
+                extra, z_extra = self._detours(g_rel, params["obstacles"], straight)
+                owner = torch.cat((owner, extra))
+                z0 = torch.cat((z0, z_extra))
+                params = {k: v[owner] for k, v in params.items()}
+                pen = tuple(p[owner.numpy()] for p in pen)
+        x0 = torch.zeros(len(owner), 3, dtype=torch.float64)
+        return (x0, params, z0, pen), (pose, c, s, owner)
+
+    def _detours(self, goal: torch.Tensor, obstacles: torch.Tensor, straight: torch.Tensor):
+        """Guesses round the first obstacle on each straight problem's line to its goal. ``goal (b, 3)``
+        and ``obstacles (b, n_obs, 3)`` in the plan frames, ``straight (b,)`` bool -> ``(owner (e,)``
+        the problem of each guess, ``z0 (e, n))``, two guesses (left, right) per blocked problem."""
+        N = self.cfg.horizon
+        dist = goal[:, :2].norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        e = goal[:, None, :2] / dist[..., None]                           # (b, 1, 2)
+        n = torch.stack((-e[..., 1], e[..., 0]), -1)
+        ahead = (obstacles[..., :2] * e).sum(-1)                          # (b, n_obs)
+        lateral = (obstacles[..., :2] * n).sum(-1)
+        reach = self._obstacle_radii + self._object_radius
+        hit = straight[:, None] & (ahead > 0) & (ahead < dist) & (lateral.abs() < reach)
+        first = torch.where(hit, ahead, torch.inf).argmin(-1)             # the nearest blocking obstacle
+        rows = hit.any(-1).nonzero().flatten()
+        if not len(rows):
+            return rows, torch.zeros(0, self.solver.dims[0], dtype=torch.float64)
+        k = first[rows]
+        centre = obstacles[rows, k, :2]
+        side = n[rows, 0] * (reach[k] + self.cfg.detour_clearance)[:, None]
+        owner = torch.cat((rows, rows))
+        waypoint = torch.cat((centre + side, centre - side))              # (2r, 2)
+        end = goal[owner]
+        # object poses along 0 -> waypoint -> goal at even spacing, the turn spread evenly over the path
+        L1, L2 = waypoint.norm(dim=-1), (end[:, :2] - waypoint).norm(dim=-1)
+        arc = torch.linspace(0, 1, N + 1, dtype=torch.float64)[None] * (L1 + L2)[:, None]   # (2r, N + 1)
+        f1 = (arc / L1[:, None].clamp_min(1e-9)).clamp(max=1)[..., None]
+        f2 = ((arc - L1[:, None]) / L2[:, None].clamp_min(1e-9)).clamp(0, 1)[..., None]
+        xy = f1 * waypoint[:, None] + f2 * (end[:, None, :2] - waypoint[:, None])
+        th = (arc / (L1 + L2)[:, None].clamp_min(1e-9)) * end[:, 2:]
+        return owner, self.nlp.path_guess(torch.cat((xy, th[..., None]), -1))
+
+    def _best(self, res, owner: torch.Tensor, b: int):
+        """The best plan of each of ``b`` problems among the solves ``res`` (``owner (n,)``: the problem
+        of each): the lowest cost among the feasible ones (violation <= 1e-3), else the least violation."""
+        if len(owner) == b:
+            return res
+        viol = torch.tensor(res.max_violation, dtype=torch.float64)
+        key = torch.where(viol <= 1e-3, torch.tensor(res.cost, dtype=torch.float64), 1e30 * (1 + viol))
+        best = torch.full((b,), torch.inf, dtype=torch.float64).scatter_reduce(0, owner, key, "amin")
+        # the first solve of each problem that attains its best (the straight one on a tie)
+        hit = (key == best[owner]).double() * torch.arange(len(owner), 0, -1, dtype=torch.float64)
+        pick = torch.zeros(b, dtype=torch.float64).scatter_reduce(0, owner, hit, "amax")
+        return res.take((len(owner) - pick).long().tolist())
 
     def _submit(self, idx, pose, goal, t0):
         from concurrent.futures import ThreadPoolExecutor
@@ -315,9 +403,15 @@ class CRISPReference:
             res = job.future.result()
         finally:
             sys.setswitchinterval(self._switch)
-        self._adopt(job.idx, res, *job.context)
-        self.age[job.idx] = self.pending_age[job.idx]
-        self.since[job.idx] = job.waited
+        *ctx, owner = job.context
+        res = self._best(res, owner, len(job.idx))
+        keep = [j for j, i in enumerate(job.idx) if i not in job.dropped]
+        if not keep:
+            return
+        idx = [job.idx[j] for j in keep]
+        self._adopt(idx, res.take(keep), *(v[keep] for v in ctx))
+        self.age[idx] = self.pending_age[idx]
+        self.since[idx] = job.waited
 
     def _drop_pending(self):
         if self._pending is not None:
@@ -327,7 +421,9 @@ class CRISPReference:
                 self._pending = None
                 sys.setswitchinterval(self._switch)
 
-    def _adopt(self, idx, res, pose, c, s):
+    def _adopt(self, idx, res, pose, c, s, owner=None):
+        if owner is not None:
+            res = self._best(res, owner, len(idx))
         self.mu_eq[idx], self.mu_in[idx] = res.penalties
         self.plans += len(idx)
         self.last_status = res.status
@@ -376,6 +472,11 @@ class CRISPReference:
         if self._pending is not None:
             self._pending.waited += 1
             self.pending_age += step
+
+
+def _bounding_radius(sdf, samples: int = 64) -> float:
+    """The radius (m) about the SDF's frame origin of the circle that holds the 2D shape."""
+    return float(sdf.boundary_points(samples).double().norm(dim=-1).max())
 
 
 class HybridObjective:

@@ -107,6 +107,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
         self._best = torch.full((B,), float("inf"), dtype=torch.float64)
         self._stalled_for = torch.zeros(B, dtype=torch.long)
         self.stalled = torch.zeros(B, dtype=torch.bool)  # (B,): handed over to J_SDF for good
+        self.fresh_plans = torch.zeros(B, dtype=torch.long)  # (B,): stall re-plans made
 
     def _track_progress(self, state, goal):
         """Count the control steps since each problem's goal error last fell ``stall_progress`` below
@@ -121,7 +122,14 @@ class CRISPMPPIPlanner(MPPIPlanner):
         better = err < self._best - c.stall_progress
         self._best = torch.where(better, err, self._best)
         self._stalled_for = torch.where(better, 0, self._stalled_for + 1)
-        self.stalled |= self._stalled_for >= c.stall_steps
+        stall = (self._stalled_for >= c.stall_steps) & ~self.stalled
+        fresh = stall & (self.fresh_plans < c.stall_replans)
+        if fresh.any():  # a fresh plan first, from where the object stands; its progress counted anew
+            self.reference.restart(fresh.nonzero().flatten().tolist())
+            self.fresh_plans += fresh.long()
+            self._stalled_for[fresh] = 0
+            self._best[fresh] = err[fresh]
+        self.stalled |= stall & ~fresh
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         planar = planar_state(self.model, state)

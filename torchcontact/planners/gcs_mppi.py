@@ -34,6 +34,9 @@ class GCSReference(CRISPReference):
         self.last_status: list[str] = []
         self.failures = 0
         self._pending = self._executor = None
+        if cfg.stall_replans:
+            raise ValueError("crisp.stall_replans is not supported by gcs-mppi (a stalled GCS plan is handed over "
+                             "to J_SDF at once)")
         if cfg.replan_async:
             raise ValueError("crisp.replan_async is not supported by gcs-mppi (GCS re-plans one problem at a "
                              "time, in the loop)")

@@ -114,6 +114,20 @@ class _PlanarPushNLP(TrajectoryNLP):
         w[..., :self.nu] = self.push_control(e)[:, None]
         return w.reshape(goal.shape[0], -1)
 
+    def path_guess(self, path: torch.Tensor) -> torch.Tensor:
+        """``path (B, N + 1, 3)`` object poses from x0 = 0 (m, rad) -> ``z0 (B, N (nu + nx))``: the
+        states along the path, each step's control a small push along that step's motion (in the
+        object's frame at the step). A guess for a plan of another homotopy class than the straight
+        push of :meth:`initial_guess`: round an obstacle on one side, say."""
+        d = path[:, 1:, :2] - path[:, :-1, :2]
+        th = path[:, :-1, 2]
+        c, s = torch.cos(th), torch.sin(th)
+        body = torch.stack((c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]), -1)
+        body = body / body.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        B, N = body.shape[:2]
+        u = self.push_control(body.reshape(B * N, 2)).reshape(B, N, -1)
+        return self.pack(path.to(u), u)
+
     def _seed_force(self) -> float:
         return 0.1 * (self.max_force if self.max_force is not None else self.ls.f_max)
 

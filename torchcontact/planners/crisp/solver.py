@@ -148,6 +148,15 @@ class CRISPResult:
     def success(self) -> list[bool]:
         return [s == CONVERGED for s in self.status]
 
+    def take(self, rows) -> "CRISPResult":
+        """The result of problems ``rows`` (a sequence of indices), in that order."""
+        rows = [int(r) for r in rows]
+        lists = {k: [getattr(self, k)[r] for r in rows] if len(getattr(self, k)) else []
+                 for k in ("status", "iterations", "merit_history", "max_violation", "cost", "time", "qp_failures",
+                           "qp_tolerance")}
+        pen = None if self.penalties is None else tuple(np.asarray(p)[rows] for p in self.penalties)
+        return CRISPResult(self.z[rows], self.states[rows], self.controls[rows], penalties=pen, **lists)
+
 
 def _violation(c_eq: np.ndarray, c_in: np.ndarray) -> np.ndarray:
     """Largest violation per problem, ``(B,)``."""
