@@ -181,7 +181,7 @@ def test_crisp_mppi_reference_alignment_and_planners():
     # synchronous, uncapped re-plans (the shipped config solves them in the background)
     cfg = load_planner_config("crisp-mppi", ["crisp.horizon=12", "crisp.dt=0.25", "crisp.replan_min=0", "mppi.num_samples=64",
                                              "mppi.iterations=1", "crisp.replan_async=false",
-                                             "crisp.replan_iterations=null"])
+                                             "crisp.replan_iterations=null", "crisp.window_waits=false"])
     planner = make_planner(task, cfg)
     planner.reset(2, [0, 1])
     state = torch.tensor([task.start_state()] * 2)
@@ -316,6 +316,17 @@ def test_detours_go_round_the_first_obstacle_on_the_line_and_the_best_plan_is_ke
         CRISPReference(task, CRISPPlanConfig(detour_clearance=-0.01), task.model())
 
 
+def test_crisp_mppi_plans_keep_j_sdf_s_obstacle_clearance():
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_cube_with_cube.yaml")
+    p = make_planner(task, load_planner_config("crisp-mppi", ["costs.d_safe=0.03"]))
+    assert p.plan_cfg.obstacle_margin == 0.03 and p.reference.nlp.obstacle_margin == 0.03
+    p = make_planner(task, load_planner_config("crisp-mppi", ["costs.d_safe=0.03", "crisp.obstacle_margin=0.01"]))
+    assert p.reference.nlp.obstacle_margin == 0.01
+
+
 def test_a_goal_behind_an_obstacle_is_planned_round_it():
     # from the straight push CRISP stops in front of the obstacle (penalty maxed, 25 cm short); the
     # detours' plans reach the goal, clear of both obstacles
@@ -374,6 +385,29 @@ def test_hybrid_objective_hands_over_to_the_sdf_terms_near_the_goal():
     for k in s:
         assert torch.allclose(h[k][0], 0.5 * s[k][0]) and torch.allclose(h[k][1], s[k][1])
     assert (h["crisp_track"][0] > 0).all() and (h["crisp_track"][1] == 0).all()
+
+
+def test_goal_term_can_wait_for_the_pusher_to_reach_the_plan():
+    # problem 0 under its plan with the pusher on its way: no goal term; problem 1 under its plan and
+    # engaged: the goal term at (1 - alpha)
+    from torchcontact.planners.costs import PushingObjective
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, HybridObjective
+    from torchcontact.tasks import load_task
+
+    sdf_obj = PushingObjective(load_task("configs/tasks/push_box.yaml").model())
+    states = torch.randn(2, 4, 6, 5) * 0.05
+    controls = torch.randn(2, 4, 5, 2) * 0.1
+    ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]), "crisp_on": torch.ones(2, 1),
+           "crisp_waiting": torch.tensor([[1.0], [0.0]])}
+    plain = sdf_obj(states, controls, ctx)
+    waits = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, goal_while_waiting=False))(states, controls, ctx)
+    assert (waits["goal"][0] == 0).all() and torch.allclose(waits["goal"][1], 0.5 * plain["goal"][1])
+    assert torch.allclose(waits["reach"], 0.5 * plain["reach"])  # the other terms as before
+    on = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5))(states, controls, ctx)
+    assert torch.allclose(on["goal"], 0.5 * plain["goal"])
+    ctx["crisp_on"] = torch.tensor([[0.0], [1.0]])  # handed over: J_SDF's goal term, whatever the pusher does
+    off = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, goal_while_waiting=False))(states, controls, ctx)
+    assert torch.allclose(off["goal"][0], plain["goal"][0])
 
 
 def test_approach_term_can_wait_for_the_handover():
@@ -670,6 +704,34 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     for _ in range(5):
         plain._track_progress(x[:1], goal[:1])
     assert not plain.stalled.any()
+
+
+def test_the_window_waits_for_the_pusher_to_reach_the_contact():
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    state = torch.tensor([task.start_state()] * 2, dtype=D64)
+    goal = torch.tensor([task.goal] * 2, dtype=D64)
+    windows = {}
+    for waits in (False, True):
+        ref = CRISPReference(task, CRISPPlanConfig(window_waits=waits), task.model())
+        ref.reset(2)
+        ref.update(state, goal, task.dt)          # plan
+        _, q, _ = ref._at(torch.zeros(2, 1, dtype=D64))
+        far = state.clone()
+        far[0, 3:5] = q[0, 0] + torch.tensor([0.0, -0.3 - 0.02], dtype=D64)  # 30 cm beyond the engage distance
+        far[1, 3:5] = q[1, 0]                                                  # at the contact
+        ref.update(far, goal, task.dt)
+        windows[waits] = ref.window(30, task.dt, torch.float64, "cpu")["crisp_obj"]
+        if waits:
+            assert ref.wait[0].item() == pytest.approx(0.3 / task.robot.max_speed, rel=1e-3) and ref.wait[1] == 0
+    held = int(0.3 / task.robot.max_speed / task.dt)  # control steps the pusher needs at top speed
+    w, plain = windows[True], windows[False]
+    # the waiting problem's reference holds the plan's start until the pusher can be there, then runs
+    assert torch.allclose(w[0, :held], w[0, :1].expand(held, -1)) and not torch.allclose(w[0, held + 1], w[0, 0])
+    assert torch.allclose(w[0, held:], plain[0, :30 - held], atol=1e-6)
+    assert torch.equal(w[1], plain[1])            # the engaged one is not held
 
 
 def test_a_stalled_problem_is_planned_afresh_before_the_handover():

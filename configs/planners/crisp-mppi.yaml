@@ -30,6 +30,8 @@ crisp:
   replan_async: true     # ... solved in the background, taken up 10 control steps after it was asked for
   replan_delay: 10
   detour_clearance: 0.02  # m: a first plan blocked by an obstacle is also solved from guesses round it, either side (BENCHMARKS.md)
+  window_waits: true     # MPPI's reference window waits for the pusher to reach the plan's contact (BENCHMARKS.md)
+  goal_while_waiting: false  # ... and J_SDF's goal term waits with it (BENCHMARKS.md)
   approach_under_plan: when_blocked  # J_SDF's approach term routes the pusher round the object to the plan's contact (BENCHMARKS.md)
   track: 10.0
   contact: 5.0

@@ -46,6 +46,15 @@ class CRISPPlanConfig:
     # does not need, and a closed loop at 20 Hz cannot wait seconds for it.
     replan_iterations: int | None = None
     engage_distance: float = 0.02   # m: the plan's clock waits until the pusher is this close to its contact
+    # While it waits, the reference over MPPI's horizon waits too: it holds the plan where it is for the
+    # time the pusher needs to reach the contact at top speed (straight-line distance), then runs. A
+    # window that runs on at once asks the pusher to be at the next 1.5 s of contacts together, faces
+    # apart after a switch, and the object ahead of where the pusher can have moved it
+    window_waits: bool = False
+    # false: under a plan, J_SDF's goal term is off while the pusher is on its way to the plan's contact.
+    # With it on, MPPI pushes the object goalwards from wherever the pusher meets it on the way (a cube
+    # pushed into an obstacle's shadow from its side, the plan's contact on top) and the plan is lost
+    goal_while_waiting: bool = True
     alpha: float = 0.5              # J = alpha J_CRISP + (1 - alpha) J_SDF
     # near the goal the plan has nothing left to add and its own residual (a local optimum, a force
     # bound) can hold the object just outside the tolerance: J_SDF alone finishes the push
@@ -158,6 +167,7 @@ class CRISPReference:
 
     def __init__(self, task, cfg: CRISPPlanConfig, model):
         self.cfg, self.model = cfg, model
+        self.max_speed = float(task.robot.max_speed)  # m/s, of the pusher or the arm's tip
         self.nlp = object_nlp(task, cfg)
         self.obstacle_poses = torch.tensor([ob.pose for ob in task.obstacles] if self.nlp.obstacles else [],
                                            dtype=torch.float64).reshape(-1, 3)
@@ -207,6 +217,7 @@ class CRISPReference:
         # engaged control steps since an asynchronous re-plan was asked for: the new plan's clock
         # starts there when it is taken up (the object moved under the old plan meanwhile)
         self.pending_age = torch.zeros(B, dtype=torch.long)
+        self.wait = torch.zeros(B, dtype=torch.float64)  # s the pusher needs to reach the plan's contact
 
     def _at(self, t: torch.Tensor, rows=slice(None)):
         """Reference of the plans ``rows`` (all by default) at plan times ``t (b, M)`` s: object
@@ -260,8 +271,10 @@ class CRISPReference:
         # planned contact, or while the plan does not push.
         t = (self.age.double() * dt_control)[:, None]
         _, q, act = self._at(t)
-        near = (st[:, 3:5] - q[:, 0]).norm(dim=-1) < self.cfg.engage_distance
+        gap = (st[:, 3:5] - q[:, 0]).norm(dim=-1)
+        near = gap < self.cfg.engage_distance
         self._engaged = near | (act[:, 0] == 0)
+        self.wait = torch.where(self._engaged, 0.0, (gap - cfg.engage_distance) / self.max_speed)
         self.ever_engaged |= near & (act[:, 0] > 0)
         # the object stands between the pusher and the planned contact: the straight way is blocked
         seg = st[:, None, 3:5] + torch.linspace(0, 1, 9, dtype=st.dtype)[None, :, None] * (q[:, :1] - st[:, None, 3:5])
@@ -456,8 +469,12 @@ class CRISPReference:
         return self.contact_body[torch.arange(self.B), k]
 
     def window(self, T: int, dt_control: float, dtype, device):
-        """The reference over the MPPI horizon: times age*dt + k*dt, k = 1..T."""
-        t = (self.age.double()[:, None] + torch.arange(1, T + 1, dtype=torch.float64)) * dt_control
+        """The reference over the MPPI horizon: times age*dt + k*dt, k = 1..T (with ``window_waits``,
+        ``age*dt + max(0, k*dt - wait)``)."""
+        ahead = torch.arange(1, T + 1, dtype=torch.float64) * dt_control
+        if self.cfg.window_waits:
+            ahead = (ahead - self.wait[:, None]).clamp_min(0)
+        t = self.age.double()[:, None] * dt_control + ahead
         obj, contact, active = self._at(t)
         return {"crisp_obj": obj.to(dtype=dtype, device=device), "crisp_contact": contact.to(dtype=dtype, device=device),
                 "crisp_active": active.to(dtype=dtype, device=device)}
@@ -498,6 +515,8 @@ class HybridObjective:
         if "crisp_on" in ctx:  # (B, 1): 0 for the problems handed over to J_SDF near their goal
             a = a * ctx["crisp_on"]
         terms = {k: (1 - a) * v for k, v in self.sdf_objective(states, controls, ctx).items()}
+        if not self.cfg.goal_while_waiting and "crisp_waiting" in ctx and "crisp_on" in ctx:
+            terms["goal"] = terms["goal"] * (1 - ctx["crisp_on"] * ctx["crisp_waiting"])
         if self.approach_mode != "always" and "approach" in terms and "crisp_on" in ctx:
             on = ctx["crisp_on"]
             if self.approach_mode == "when_blocked" and "crisp_blocked" in ctx:

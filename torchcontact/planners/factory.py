@@ -93,7 +93,12 @@ class CRISPMPPIPlanner(MPPIPlanner):
         from .crisp_mppi import CRISPPlanConfig, CRISPReference, HybridObjective
 
         super().__init__(task, cfg, device)
-        self.plan_cfg = from_dict(CRISPPlanConfig, dict(cfg.crisp), "planner", "crisp")
+        # the plan keeps the object as far from obstacles as J_SDF's clearance term asks (d_safe) unless
+        # the crisp section says otherwise: with CRISP's 1 cm against J_SDF's 2 cm, a plan through a gap
+        # J_SDF pays for held the two at odds and the object stalled in front of the obstacle
+        # (push_cube_with_cube, a goal behind the disk; BENCHMARKS.md)
+        plan = {"obstacle_margin": self.cost_cfg.d_safe, **dict(cfg.crisp)}
+        self.plan_cfg = from_dict(CRISPPlanConfig, plan, "planner", "crisp")
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
         self.objective = HybridObjective(self.objective, self.plan_cfg, slice(9, 11) if self.arm else slice(3, 5))
         self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
@@ -150,6 +155,8 @@ class CRISPMPPIPlanner(MPPIPlanner):
         # (B,): the object between the pusher and the plan's contact now (from update())
         ctx["crisp_blocked"] = self.reference.blocked.to(device=state.device, dtype=state.dtype)
         ctx["crisp_contact_body"] = self.reference.current_contact_body().to(device=state.device, dtype=state.dtype)
+        # (B,): the plan's clock waits for the pusher to reach its contact (from update())
+        ctx["crisp_waiting"] = (~self.reference._engaged).to(device=state.device, dtype=state.dtype)
         with torch.no_grad():
             self.last = self.mppi.command(state, ctx, diagnostics=False)
         self.reference.tick()

@@ -28,6 +28,7 @@ class GCSReference(CRISPReference):
 
     def __init__(self, task, cfg: CRISPPlanConfig, model, gcs_cfg: GCSConfig):
         self.cfg, self.model = cfg, model
+        self.max_speed = float(task.robot.max_speed)
         self.planner = GCSPlanner.from_task(task, gcs_cfg)
         self.B = 0
         self.plans = 0
