@@ -1,0 +1,92 @@
+"""One trial of a ``--goals around`` evaluation, run alone (B = 1) in MuJoCo, optionally traced.
+
+    python benchmarks/closed_loop_trial.py configs/tasks/push_cube_with_cube.yaml crisp-mppi 3,17
+        [--seeds 0,1] [--set crisp.window_waits=false ...] [--trace trace.json]
+
+Trial i gets the start of trial i of the 20-trial run (``perturbed_starts(task, 20, 0)[i]``) and its
+goal (``goals_around(task, 20)[i]``), so a miss of the batched evaluation is re-run in a minute or two
+instead of the whole batch. The MPPI seeds are not the batch's (a trial alone is seeded ``1000 * seed``),
+so a re-run is the same problem, not the same rollout. ``--trace`` writes, per control step, the state,
+the plan's contact now, whether the plan's clock runs (engaged), the wait for the contact, the stall
+handover, the plans made and their status (crisp-mppi and gcs-mppi).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import numpy as np
+import torch
+
+from torchcontact.planners.factory import load_planner_config, make_planner
+from torchcontact.sim.goals import goals_around
+from torchcontact.sim.runner import perturbed_starts, run_closed_loop
+from torchcontact.tasks import StartSpec, load_task
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("task")
+    ap.add_argument("planner")
+    ap.add_argument("trials", help="comma-separated trial numbers of the 20-trial run")
+    ap.add_argument("--of", type=int, default=20, help="trials of the evaluation the trial numbers refer to")
+    ap.add_argument("--seeds", default="0")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="planner override")
+    ap.add_argument("--trace", default=None, help="JSON file for the per-step trace (the last run's)")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    task = load_task(a.task)
+    starts = perturbed_starts(task, a.of, 0)
+    goals = np.asarray(goals_around(task, a.of))
+    print("| trial | seed | success | time to goal (s) | final error (cm, rad) | wall (s) |\n|---|---|---|---|---|---|")
+    for i in (int(x) for x in a.trials.split(",")):
+        st = starts[i]
+        alone = dataclasses.replace(task, start=StartSpec(tuple(map(float, st[:3])), tuple(map(float, st[3:5]))))
+        for seed in (int(x) for x in a.seeds.split(",")):
+            planner = make_planner(alone, load_planner_config(a.planner, a.set))
+            log = _traced(planner) if a.trace else None
+            t = time.perf_counter()
+            rec, _, _ = run_closed_loop(alone, planner, a.planner, trials=1, seed=seed, goals=goals[i:i + 1],
+                                        progress=False)
+            r = rec[0]
+            ttg = "-" if r["time_to_goal"] is None else f"{r['time_to_goal']:.2f}"
+            print(f"| {i} | {seed} | {r['success']} | {ttg} | {100 * r['final_position_error']:.1f}, "
+                  f"{r['final_orientation_error']:.3f} | {time.perf_counter() - t:.0f} |", flush=True)
+            if log is not None:
+                _write(a.trace, dict(trial=i, seed=seed, goal=goals[i].tolist(), log=log))
+
+
+def _traced(planner) -> list:
+    log, act = [], planner.act
+    ref = getattr(planner, "reference", None)
+
+    def traced(state, goal):
+        u = act(state, goal)
+        row = dict(state=state[0, :5].tolist(), action=u[0].tolist())
+        if ref is not None:
+            _, q, active = ref._at((ref.age.double() * planner.model.dt)[:, None])
+            row.update(contact=q[0, 0].tolist(), active=float(active[0, 0]), engaged=bool(ref._engaged[0]),
+                       wait=float(ref.wait[0]), plans=ref.plans, status=list(ref.last_status),
+                       plan_end=ref.obj[0, -1].tolist(), stalled=bool(getattr(planner, "stalled", torch.zeros(1))[0]))
+        log.append(row)
+        return u
+
+    planner.act = traced
+    return log
+
+
+def _write(path: str, data: dict):
+    import os
+    import tempfile
+
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f)
+    os.replace(tmp, path)
+
+
+if __name__ == "__main__":
+    main()
