@@ -327,6 +327,19 @@ def test_crisp_mppi_plans_keep_j_sdf_s_obstacle_clearance():
     assert p.reference.nlp.obstacle_margin == 0.01
 
 
+def test_with_obstacles_settings_apply_to_scenes_with_obstacles_only():
+    from torchcontact.config import ConfigError
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    cube, box = load_task("configs/tasks/push_cube_with_cube.yaml"), load_task("configs/tasks/push_box.yaml")
+    with_obs, plain = make_planner(cube, load_planner_config("crisp-mppi")), make_planner(box, load_planner_config("crisp-mppi"))
+    assert (with_obs.plan_cfg.stall_replans, with_obs.plan_cfg.window_waits, with_obs.plan_cfg.goal_while_waiting) == (1, True, False)
+    assert (plain.plan_cfg.stall_replans, plain.plan_cfg.window_waits, plain.plan_cfg.goal_while_waiting) == (0, False, True)
+    with pytest.raises(ConfigError, match="with_obstacles"):
+        make_planner(cube, load_planner_config("crisp-mppi", ["crisp.with_obstacles=3"]))
+
+
 def test_a_goal_behind_an_obstacle_is_planned_round_it():
     # from the straight push CRISP stops in front of the obstacle (penalty maxed, 25 cm short); the
     # detours' plans reach the goal, clear of both obstacles

@@ -25,15 +25,17 @@ crisp:
   handover_angle: 0.3
   stall_steps: 40        # control steps (2 s) without 1 cm of progress to the goal: J_SDF alone takes over (BENCHMARKS.md)
   stall_progress: 0.01
-  stall_replans: 1       # ... but first one fresh plan (straight and detour guesses) from where the object stands (BENCHMARKS.md)
   replan_iterations: 5   # a warm-started re-plan stops after 5 SQP iterations ...
   replan_async: true     # ... solved in the background, taken up 10 control steps after it was asked for
   replan_delay: 10
   detour_clearance: 0.02  # m: a first plan blocked by an obstacle is also solved from guesses round it, either side (BENCHMARKS.md)
-  window_waits: true     # MPPI's reference window waits for the pusher to reach the plan's contact (BENCHMARKS.md)
-  goal_while_waiting: false  # ... and J_SDF's goal term waits with it (BENCHMARKS.md)
   approach_under_plan: when_blocked  # J_SDF's approach term routes the pusher round the object to the plan's contact (BENCHMARKS.md)
   track: 10.0
   contact: 5.0
+  with_obstacles:        # in scenes with obstacles only (push_cube_with_cube 16/20 -> 18/20; without obstacles the
+                         # same settings measured push_box 17/20 against 20/20 and 1.6x slower, BENCHMARKS.md)
+    stall_replans: 1     # a stalled problem gets one fresh plan (straight and detour guesses) before J_SDF takes over
+    window_waits: true   # MPPI's reference waits for the pusher to reach the plan's contact ...
+    goal_while_waiting: false  # ... and J_SDF's goal term waits with it
   crisp:                 # CRISPConfig of the re-plans
     qp_solver: clarabel  # as validated in MuJoCo (PIQP, the solver's default: 20/20 on five tasks, 19/20 on the cube)

@@ -86,6 +86,16 @@ class MPPIPlanner:
         return ctx
 
 
+def plan_section(task, cfg: PlannerConfig) -> dict:
+    """The config's ``crisp`` section for ``task``: its ``with_obstacles`` subsection (settings for
+    scenes with obstacles) merged over the rest when the task has obstacles, dropped otherwise."""
+    plan = dict(cfg.crisp)
+    extra = plan.pop("with_obstacles", None) or {}
+    if not isinstance(extra, dict):
+        raise ConfigError(f"planner.crisp.with_obstacles must be a mapping of crisp settings, got {extra!r}")
+    return {**plan, **extra} if task.obstacles else plan
+
+
 class CRISPMPPIPlanner(MPPIPlanner):
     """MPPI with the hybrid reward J = alpha J_CRISP + (1 - alpha) J_SDF around a CRISP plan."""
 
@@ -97,7 +107,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
         # the crisp section says otherwise: with CRISP's 1 cm against J_SDF's 2 cm, a plan through a gap
         # J_SDF pays for held the two at odds and the object stalled in front of the obstacle
         # (push_cube_with_cube, a goal behind the disk; BENCHMARKS.md)
-        plan = {"obstacle_margin": self.cost_cfg.d_safe, **dict(cfg.crisp)}
+        plan = {"obstacle_margin": self.cost_cfg.d_safe, **plan_section(task, cfg)}
         self.plan_cfg = from_dict(CRISPPlanConfig, plan, "planner", "crisp")
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
         self.objective = HybridObjective(self.objective, self.plan_cfg, slice(9, 11) if self.arm else slice(3, 5))
@@ -193,7 +203,7 @@ class CRISPIKPlanner:
 
         self.model = task.model()
         self.arm = task.robot.kind == "xarm6"
-        self.plan_cfg = from_dict(CRISPPlanConfig, dict(cfg.crisp), "planner", "crisp")
+        self.plan_cfg = from_dict(CRISPPlanConfig, plan_section(task, cfg), "planner", "crisp")
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
         self.tracker = ContactTracker(self.reference, self.model, task.robot.max_speed, self.model.dt)
         if self.arm:
