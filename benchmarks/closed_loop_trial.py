@@ -1,7 +1,7 @@
 """One trial of a ``--goals around`` evaluation, run alone (B = 1) in MuJoCo, optionally traced.
 
     python benchmarks/closed_loop_trial.py configs/tasks/push_cube_with_cube.yaml crisp-mppi 3,17
-        [--seeds 0,1] [--set crisp.window_waits=false ...] [--trace trace.json]
+        [--seeds 0,1] [--set crisp.with_obstacles.window_waits=false ...] [--trace trace.json]
 
 Trial i gets the start of trial i of the 20-trial run (``perturbed_starts(task, 20, 0)[i]``) and its
 goal (``goals_around(task, 20)[i]``), so a miss of the batched evaluation is re-run in a minute or two
@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 
 import numpy as np
 import torch
 
+from torchcontact.evaluate import write_json
 from torchcontact.planners.factory import load_planner_config, make_planner
 from torchcontact.sim.goals import goals_around
 from torchcontact.sim.runner import perturbed_starts, run_closed_loop
@@ -55,7 +55,7 @@ def main(argv=None):
             print(f"| {i} | {seed} | {r['success']} | {ttg} | {100 * r['final_position_error']:.1f}, "
                   f"{r['final_orientation_error']:.3f} | {time.perf_counter() - t:.0f} |", flush=True)
             if log is not None:
-                _write(a.trace, dict(trial=i, seed=seed, goal=goals[i].tolist(), log=log))
+                write_json(a.trace, dict(trial=i, seed=seed, goal=goals[i].tolist(), log=log))
 
 
 def _traced(planner) -> list:
@@ -75,17 +75,6 @@ def _traced(planner) -> list:
 
     planner.act = traced
     return log
-
-
-def _write(path: str, data: dict):
-    import os
-    import tempfile
-
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f)
-    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

@@ -88,7 +88,9 @@ class MPPIPlanner:
 
 def plan_section(task, cfg: PlannerConfig) -> dict:
     """The config's ``crisp`` section for ``task``: its ``with_obstacles`` subsection (settings for
-    scenes with obstacles) merged over the rest when the task has obstacles, dropped otherwise."""
+    scenes with obstacles) merged over the rest when the task has obstacles, dropped otherwise. So in a
+    scene with obstacles a setting there wins over the same one outside it: override it as
+    ``crisp.with_obstacles.NAME=VALUE``."""
     plan = dict(cfg.crisp)
     extra = plan.pop("with_obstacles", None) or {}
     if not isinstance(extra, dict):
