@@ -747,6 +747,35 @@ def test_the_window_waits_for_the_pusher_to_reach_the_contact():
     assert torch.equal(w[1], plain[1])            # the engaged one is not held
 
 
+def test_engagement_can_be_tested_on_the_object_where_it_is():
+    from torchcontact.geometry import body_to_world2d
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    state = torch.tensor([task.start_state()], dtype=D64)
+    goal = torch.tensor([task.goal], dtype=D64)
+    engaged = {}
+    for frame in ("plan", "object"):
+        ref = CRISPReference(task, CRISPPlanConfig(engage_frame=frame), task.model())
+        ref.reset(1)
+        ref.update(state, goal, task.dt)
+        assert ref.active[0, 0] > 0
+        # the object stands 5 cm and 0.3 rad off the plan's start (a plan taken up late, an object that
+        # lags), the pusher at the plan's contact point of the body on the object where it is
+        moved = state.clone()
+        moved[0, :3] += torch.tensor([0.05, -0.03, 0.3], dtype=D64)
+        moved[0, 3:5] = body_to_world2d(ref.contact_body[0, 0], moved[0, :3])
+        ref.update(moved, goal, task.dt)
+        engaged[frame] = bool(ref._engaged[0])
+        age = int(ref.age[0])
+        ref.tick()
+        assert int(ref.age[0]) == age + engaged[frame]   # the plan's clock runs only when engaged
+    assert engaged == {"plan": False, "object": True}
+    with pytest.raises(ValueError, match="engage_frame"):
+        CRISPReference(task, CRISPPlanConfig(engage_frame="world"), task.model())
+
+
 def test_a_stalled_problem_is_planned_afresh_before_the_handover():
     from torchcontact.planners.factory import load_planner_config, make_planner
     from torchcontact.tasks import load_task

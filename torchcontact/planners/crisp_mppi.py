@@ -46,6 +46,12 @@ class CRISPPlanConfig:
     # does not need, and a closed loop at 20 Hz cannot wait seconds for it.
     replan_iterations: int | None = None
     engage_distance: float = 0.02   # m: the plan's clock waits until the pusher is this close to its contact
+    # where that contact is: "plan", on the plan's object at the plan's time; "object", the same point of
+    # the body on the object where it really is (as crisp-ik's tracker tests it). A plan taken up late
+    # (asynchronous re-plans) or an object that lags its plan puts the plan's contact centimetres off the
+    # real object, so a pusher pushing at the planned point of the body never counts as engaged there,
+    # the clock stands still and J_CRISP holds the object at the plan's start (BENCHMARKS.md)
+    engage_frame: str = "plan"
     # While it waits, the reference over MPPI's horizon waits too: it holds the plan where it is for the
     # time the pusher needs to reach the contact at top speed (straight-line distance), then runs. A
     # window that runs on at once asks the pusher to be at the next 1.5 s of contacts together, faces
@@ -177,6 +183,8 @@ class CRISPReference:
                                             if self.nlp.obstacles else [], dtype=torch.float64)
         if not (isinstance(cfg.stall_replans, int) and cfg.stall_replans >= 0):
             raise ValueError(f"crisp.stall_replans must be an integer >= 0, got {cfg.stall_replans!r}")
+        if cfg.engage_frame not in ("plan", "object"):
+            raise ValueError(f"crisp.engage_frame must be 'plan' or 'object', got {cfg.engage_frame!r}")
         if cfg.detour_clearance is not None and not cfg.detour_clearance >= 0:
             raise ValueError(f"crisp.detour_clearance must be >= 0 m or null, got {cfg.detour_clearance!r}")
         self.solver = CRISP(self.nlp, cfg.horizon, from_dict(CRISPConfig, dict(cfg.crisp), "planner", "crisp.crisp"))
@@ -271,6 +279,8 @@ class CRISPReference:
         # planned contact, or while the plan does not push.
         t = (self.age.double() * dt_control)[:, None]
         _, q, act = self._at(t)
+        if cfg.engage_frame == "object":
+            q = body_to_world2d(self.current_contact_body(), st[:, :3])[:, None]
         gap = (st[:, 3:5] - q[:, 0]).norm(dim=-1)
         near = gap < self.cfg.engage_distance
         self._engaged = near | (act[:, 0] == 0)
