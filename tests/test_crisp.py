@@ -776,6 +776,49 @@ def test_engagement_can_be_tested_on_the_object_where_it_is():
         CRISPReference(task, CRISPPlanConfig(engage_frame="world"), task.model())
 
 
+def test_contact_term_can_measure_the_planned_point_on_each_rollouts_object():
+    from torchcontact.geometry import body_to_world2d
+    from torchcontact.planners.costs import PushingObjective
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, HybridObjective
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    sdf_obj = PushingObjective(task.model())
+    B, K, T = 1, 3, 4
+    q_body = torch.tensor([-0.06, 0.01]).expand(B, T, 2)       # the plan pushes the left face
+    plan_obj = torch.tensor([0.0, 0.0, 0.0]).expand(B, T, 3)
+    # rollouts: the object turned by 0, 0.5, 1.0 rad off the plan; the pusher at the planned point of
+    # the body on rollouts 0 and 1, on the plan's object (world) on rollout 2
+    th = torch.tensor([0.0, 0.5, 1.0])
+    obj = torch.zeros(B, K, T + 1, 3)
+    obj[..., 2] = th[None, :, None]
+    pusher = body_to_world2d(q_body[:, None].expand(B, K, T, 2), obj[:, :, 1:])
+    pusher[0, 2] = q_body[0]
+    states = torch.cat((obj, torch.cat((pusher[:, :, :1], pusher), 2)), -1)
+    controls = torch.zeros(B, K, T, 2)
+    ctx = {"goal": torch.tensor([[[0.3, 0.0, 0.0]]]), "crisp_obj": plan_obj[:, None],
+           "crisp_contact": body_to_world2d(q_body, plan_obj)[:, None], "crisp_active": torch.ones(B, 1, T),
+           "crisp_contact_body_ahead": q_body[:, None]}
+    cfg = CRISPPlanConfig(alpha=0.5)
+    on_object = HybridObjective(sdf_obj, cfg)(states, controls, ctx)["crisp_contact"][0]
+    ctx.pop("crisp_contact_body_ahead")
+    in_world = HybridObjective(sdf_obj, cfg)(states, controls, ctx)["crisp_contact"][0]
+    assert on_object[:2].abs().max() < 1e-4 and on_object[2] > 0.01
+    assert in_world[0] < 1e-4 and in_world[1] > 0.01 and in_world[2] < 1e-4
+    # the reference carries the body-frame window only when asked for
+    from torchcontact.planners.crisp_mppi import CRISPReference
+
+    state = torch.tensor([task.start_state()], dtype=D64)
+    for frame in ("plan", "object"):
+        ref = CRISPReference(task, CRISPPlanConfig(contact_frame=frame), task.model())
+        ref.reset(1)
+        ref.update(state, torch.tensor([task.goal], dtype=D64), task.dt)
+        win = ref.window(5, task.dt, torch.float64, "cpu")
+        assert ("crisp_contact_body_ahead" in win) == (frame == "object")
+    # engaged at the plan's start: the body-frame window is the plan's contact of the first knot
+    assert torch.allclose(win["crisp_contact_body_ahead"][0, 0], ref.contact_body[0, 0])
+
+
 def test_a_stalled_problem_is_planned_afresh_before_the_handover():
     from torchcontact.planners.factory import load_planner_config, make_planner
     from torchcontact.tasks import load_task

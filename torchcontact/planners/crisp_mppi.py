@@ -52,6 +52,11 @@ class CRISPPlanConfig:
     # real object, so a pusher pushing at the planned point of the body never counts as engaged there,
     # the clock stands still and J_CRISP holds the object at the plan's start (BENCHMARKS.md)
     engage_frame: str = "plan"
+    # J_CRISP's contact term, the same choice: "plan", the distance of the pusher from the plan's contact
+    # on the plan's object (world frame); "object", from the plan's contact point of the body on each
+    # rollout's own object. With an object that lags a turning plan, the world-frame contact sweeps
+    # round the real object, onto the face the pusher already pushes, and pays it to stay there
+    contact_frame: str = "plan"
     # While it waits, the reference over MPPI's horizon waits too: it holds the plan where it is for the
     # time the pusher needs to reach the contact at top speed (straight-line distance), then runs. A
     # window that runs on at once asks the pusher to be at the next 1.5 s of contacts together, faces
@@ -183,8 +188,9 @@ class CRISPReference:
                                             if self.nlp.obstacles else [], dtype=torch.float64)
         if not (isinstance(cfg.stall_replans, int) and cfg.stall_replans >= 0):
             raise ValueError(f"crisp.stall_replans must be an integer >= 0, got {cfg.stall_replans!r}")
-        if cfg.engage_frame not in ("plan", "object"):
-            raise ValueError(f"crisp.engage_frame must be 'plan' or 'object', got {cfg.engage_frame!r}")
+        for name in ("engage_frame", "contact_frame"):
+            if getattr(cfg, name) not in ("plan", "object"):
+                raise ValueError(f"crisp.{name} must be 'plan' or 'object', got {getattr(cfg, name)!r}")
         if cfg.detour_clearance is not None and not cfg.detour_clearance >= 0:
             raise ValueError(f"crisp.detour_clearance must be >= 0 m or null, got {cfg.detour_clearance!r}")
         self.solver = CRISP(self.nlp, cfg.horizon, from_dict(CRISPConfig, dict(cfg.crisp), "planner", "crisp.crisp"))
@@ -486,8 +492,14 @@ class CRISPReference:
             ahead = (ahead - self.wait[:, None]).clamp_min(0)
         t = self.age.double()[:, None] * dt_control + ahead
         obj, contact, active = self._at(t)
-        return {"crisp_obj": obj.to(dtype=dtype, device=device), "crisp_contact": contact.to(dtype=dtype, device=device),
-                "crisp_active": active.to(dtype=dtype, device=device)}
+        out = {"crisp_obj": obj.to(dtype=dtype, device=device), "crisp_contact": contact.to(dtype=dtype, device=device),
+               "crisp_active": active.to(dtype=dtype, device=device)}
+        if self.cfg.contact_frame == "object":
+            N = self.cfg.horizon
+            k = (t / self.cfg.dt).floor().long().clamp(0, N - 1)
+            body = torch.gather(self.contact_body, 1, k[..., None].expand(-1, -1, 2))  # (B, T, 2)
+            out["crisp_contact_body_ahead"] = body.to(dtype=dtype, device=device)
+        return out
 
     def tick(self, engaged: torch.Tensor | None = None):
         """Advance the clocks of the engaged plans by one control step. ``engaged (B,)`` bool, if given,
@@ -549,6 +561,13 @@ class HybridObjective:
             ref_c = ctx["crisp_contact"].movedim(-1, 0)   # (2, B, 1, T)
             act = ctx["crisp_active"]                      # (B, 1, T)
             pose, contact = crisp_tracking(S[:3], S[self.pusher], ref_o, ref_c, act, self.cfg.orientation_scale, dim=0)
+            if "crisp_contact_body_ahead" in ctx:  # the planned point of the body, on each rollout's object
+                qb = ctx["crisp_contact_body_ahead"].movedim(-1, 0)  # (2, B, 1, T)
+                rel = S[self.pusher] - S[:2]
+                c, s = torch.cos(S[2]), torch.sin(S[2])
+                bx = c * rel[0] + s * rel[1] - qb[0]
+                by = -s * rel[0] + c * rel[1] - qb[1]
+                contact = act * (bx * bx + by * by + 1e-12).sqrt()
             terms["crisp_track"] = a * self.cfg.track * pose.mean(-1)
             terms["crisp_contact"] = a * self.cfg.contact * contact.mean(-1)
         return terms
