@@ -335,7 +335,11 @@ def test_with_obstacles_settings_apply_to_scenes_with_obstacles_only():
     cube, box = load_task("configs/tasks/push_cube_with_cube.yaml"), load_task("configs/tasks/push_box.yaml")
     with_obs, plain = make_planner(cube, load_planner_config("crisp-mppi")), make_planner(box, load_planner_config("crisp-mppi"))
     assert (with_obs.plan_cfg.stall_replans, with_obs.plan_cfg.window_waits, with_obs.plan_cfg.goal_while_waiting) == (1, True, False)
-    assert (plain.plan_cfg.stall_replans, plain.plan_cfg.window_waits, plain.plan_cfg.goal_while_waiting) == (0, False, True)
+    assert (plain.plan_cfg.stall_replans, plain.plan_cfg.window_waits, plain.plan_cfg.goal_while_waiting) == (0, True, False)
+    # a with_obstacles setting wins over the same setting outside it, in scenes with obstacles only
+    over = ["crisp.window_waits=false", "crisp.with_obstacles.window_waits=true"]
+    assert make_planner(cube, load_planner_config("crisp-mppi", over)).plan_cfg.window_waits
+    assert not make_planner(box, load_planner_config("crisp-mppi", over)).plan_cfg.window_waits
     with pytest.raises(ConfigError, match="with_obstacles"):
         make_planner(cube, load_planner_config("crisp-mppi", ["crisp.with_obstacles=3"]))
 

@@ -30,12 +30,13 @@ crisp:
   replan_delay: 10
   detour_clearance: 0.02  # m: a first plan blocked by an obstacle is also solved from guesses round it, either side (BENCHMARKS.md)
   approach_under_plan: when_blocked  # J_SDF's approach term routes the pusher round the object to the plan's contact (BENCHMARKS.md)
+  engage_frame: object   # the plan's contact is a point of the body, tested on the object where it is ...
+  contact_frame: object  # ... and J_CRISP's contact term measures it on each rollout's object (BENCHMARKS.md)
+  window_waits: true     # MPPI's reference waits for the pusher to reach the plan's contact ...
+  goal_while_waiting: false  # ... and J_SDF's goal term waits with it
   track: 10.0
   contact: 5.0
-  with_obstacles:        # in scenes with obstacles only (push_cube_with_cube 16/20 -> 18/20; without obstacles the
-                         # same settings measured push_box 17/20 against 20/20 and 1.6x slower, BENCHMARKS.md)
+  with_obstacles:        # in scenes with obstacles only (measured there alone, push_cube_with_cube; BENCHMARKS.md)
     stall_replans: 1     # a stalled problem gets one fresh plan (straight and detour guesses) before J_SDF takes over
-    window_waits: true   # MPPI's reference waits for the pusher to reach the plan's contact ...
-    goal_while_waiting: false  # ... and J_SDF's goal term waits with it
   crisp:                 # CRISPConfig of the re-plans
     qp_solver: clarabel  # as validated in MuJoCo (PIQP, the solver's default: 20/20 on five tasks, 19/20 on the cube)
