@@ -1178,3 +1178,23 @@ def test_no_second_order_correction_for_a_step_that_predicts_no_decrease():
     # rejected steps that predicted no decrease still count as iterations and repeat the merit
     hist = res.merit_history[0]
     assert len(hist) == res.iterations[0] and any(a == b for a, b in zip(hist, hist[1:]))
+
+
+def test_crisp_mppi_builds_for_a_learned_sdf_without_boundary_samples():
+    # the detours' bounding radius falls back to the bounding box for a neural SDF (it has no
+    # boundary samples); a regression made crisp-mppi raise NotImplementedError on such tasks
+    from torchcontact.planners.crisp_mppi import _bounding_radius
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box_neural.yaml")
+    sdf = task.object.sdf()
+    with pytest.raises(NotImplementedError):
+        sdf.boundary_points(8)
+    r = _bounding_radius(sdf)
+    assert 0.05 * math.sqrt(2) - 5e-3 <= r <= 0.1  # holds the 10 cm box, not far beyond its corners
+    planner = make_planner(task, load_planner_config("crisp-mppi", ["mppi.num_samples=16", "mppi.iterations=1",
+                                                                    "crisp.horizon=8", "crisp.dt=0.25"]))
+    planner.reset(1)
+    u = planner.act(torch.tensor([task.start_state()]), torch.tensor([task.goal]))
+    assert u.shape == (1, 2) and torch.isfinite(u).all()
