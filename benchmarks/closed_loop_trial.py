@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -34,12 +35,15 @@ def main(argv=None):
     ap.add_argument("--of", type=int, default=20, help="trials of the evaluation the trial numbers refer to")
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="planner override")
-    ap.add_argument("--trace", default=None, help="JSON file for the per-step trace (the last run's)")
+    ap.add_argument("--trace", default=None,
+                    help="JSON file for the per-step trace; with several trials or seeds, one file per run, "
+                         "named PATH-STEM.TRIAL.SEED.json")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     task = load_task(a.task)
     starts = perturbed_starts(task, a.of, 0)
     goals = np.asarray(goals_around(task, a.of))
+    several = len(a.trials.split(",")) * len(a.seeds.split(",")) > 1
     print("| trial | seed | success | time to goal (s) | final error (cm, rad) | wall (s) |\n|---|---|---|---|---|---|")
     for i in (int(x) for x in a.trials.split(",")):
         st = starts[i]
@@ -55,7 +59,14 @@ def main(argv=None):
             print(f"| {i} | {seed} | {r['success']} | {ttg} | {100 * r['final_position_error']:.1f}, "
                   f"{r['final_orientation_error']:.3f} | {time.perf_counter() - t:.0f} |", flush=True)
             if log is not None:
-                write_json(a.trace, dict(trial=i, seed=seed, goal=goals[i].tolist(), log=log))
+                write_json(_trace_path(a.trace, i, seed, several), dict(trial=i, seed=seed, goal=goals[i].tolist(), log=log))
+
+
+def _trace_path(path: str, trial: int, seed: int, several: bool) -> str:
+    if not several:
+        return path
+    p = Path(path)
+    return str(p.with_name(f"{p.stem}.{trial}.{seed}{p.suffix or '.json'}"))
 
 
 def _traced(planner) -> list:
