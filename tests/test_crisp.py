@@ -176,6 +176,13 @@ def test_crisp_mppi_reference_alignment_and_planners():
     ref = torch.tensor([[[0.1, 0.0, 0.2], [0.2, 0.0, 0.3]]])
     pose, contact = crisp_tracking(ref, torch.zeros(1, 2, 2), ref, torch.ones(1, 2, 2), torch.tensor([[1.0, 0.0]]), 0.1)
     assert pose.max() < 1e-5 and abs(float(contact[0, 0]) - math.sqrt(2)) < 1e-5 and float(contact[0, 1]) == 0.0
+    # in the body frame: the object at (1, 0) turned by pi/2, the pusher at world (1, 0.5) is body (0.5, 0)
+    obj = torch.tensor([[[1.0, 0.0, math.pi / 2]]])
+    _, on = crisp_tracking(obj, torch.tensor([[[1.0, 0.5]]]), obj, torch.tensor([[[0.5, 0.0]]]), torch.ones(1, 1), 0.1,
+                           in_body=True)
+    _, off = crisp_tracking(obj, torch.tensor([[[1.5, 0.0]]]), obj, torch.tensor([[[0.5, 0.0]]]), torch.ones(1, 1), 0.1,
+                            in_body=True)
+    assert float(on) < 1e-5 and abs(float(off) - math.sqrt(0.5)) < 1e-5
 
     task = load_task("configs/tasks/push_box.yaml")
     # synchronous, uncapped re-plans (the shipped config solves them in the background)

@@ -116,19 +116,25 @@ class CRISPPlanConfig:
 
 
 def crisp_tracking(obj: torch.Tensor, pusher: torch.Tensor, ref_obj: torch.Tensor, ref_contact: torch.Tensor,
-                   active: torch.Tensor, orientation_scale: float, dim: int = -1):
+                   active: torch.Tensor, orientation_scale: float, dim: int = -1, in_body: bool = False):
     """J_CRISP per step: object-pose distance and (while the plan pushes) pusher-to-contact distance.
 
     ``obj: (..., T, 3)``, ``pusher: (..., T, 2)``, ``ref_obj: (..., T, 3)``, ``ref_contact: (..., T, 2)``
     (world, m), ``active: (..., T)`` in [0, 1] -> ``(pose (..., T) m, contact (..., T) m)``. ``dim`` is
-    the component axis (0 for the fields-first layout).
+    the component axis (0 for the fields-first layout). ``in_body``: ``ref_contact`` is a point of the
+    body (object frame) and the pusher is measured from it on ``obj`` itself.
     """
     dx = obj.select(dim, 0) - ref_obj.select(dim, 0)
     dy = obj.select(dim, 1) - ref_obj.select(dim, 1)
     dth = wrap_angle(obj.select(dim, 2) - ref_obj.select(dim, 2)) * orientation_scale
     pose = (dx * dx + dy * dy + dth * dth + 1e-12).sqrt()
-    cx = pusher.select(dim, 0) - ref_contact.select(dim, 0)
-    cy = pusher.select(dim, 1) - ref_contact.select(dim, 1)
+    cx, cy = pusher.select(dim, 0), pusher.select(dim, 1)
+    if in_body:  # the pusher in each object's frame
+        rx, ry = cx - obj.select(dim, 0), cy - obj.select(dim, 1)
+        c, s = torch.cos(obj.select(dim, 2)), torch.sin(obj.select(dim, 2))
+        cx, cy = c * rx + s * ry, -s * rx + c * ry
+    cx = cx - ref_contact.select(dim, 0)
+    cy = cy - ref_contact.select(dim, 1)
     return pose, active * (cx * cx + cy * cy + 1e-12).sqrt()
 
 
@@ -238,7 +244,7 @@ class CRISPReference:
         ``(b, M, 3)``, contact ``(b, M, 2)``, active ``(b, M)``."""
         N, dt = self.cfg.horizon, self.cfg.dt
         u = (t / dt).clamp(0, N)
-        i = u.floor().long().clamp(max=N - 1)
+        i = self._knot(t)
         f = (u - i).unsqueeze(-1)
         plan_obj = self.obj[rows]
         a = torch.gather(plan_obj, 1, i[..., None].expand(-1, -1, 3))
@@ -247,9 +253,18 @@ class CRISPReference:
         d = torch.cat((d[..., :2], wrap_angle(d[..., 2:])), -1)
         obj = a + f * d
         # the knot's contact, on the object where the plan has it at t (not where it was at the knot)
-        contact = body_to_world2d(torch.gather(self.contact_body[rows], 1, i[..., None].expand(-1, -1, 2)), obj)
+        contact = body_to_world2d(self._contact_body_at(t, rows), obj)
         active = torch.gather(self.active[rows], 1, i) * (u < N)
         return obj, contact, active
+
+    def _knot(self, t: torch.Tensor) -> torch.Tensor:
+        """The plan's knot (long, same shape) at plan times ``t`` s, held at the last one past the end."""
+        return (t / self.cfg.dt).clamp_min(0).floor().long().clamp(max=self.cfg.horizon - 1)
+
+    def _contact_body_at(self, t: torch.Tensor, rows=slice(None)) -> torch.Tensor:
+        """The plan's contact (the pusher's centre, object frame, m) of the plans ``rows`` at plan times
+        ``t (b, M)`` s -> ``(b, M, 2)``."""
+        return torch.gather(self.contact_body[rows], 1, self._knot(t)[..., None].expand(-1, -1, 2))
 
     def update(self, state: torch.Tensor, goal: torch.Tensor, dt_control: float):
         """Re-plan the problems that need it. ``state (B, 5)``, ``goal (B, 3)``."""
@@ -286,7 +301,7 @@ class CRISPReference:
         t = (self.age.double() * dt_control)[:, None]
         _, q, act = self._at(t)
         if cfg.engage_frame == "object":
-            q = body_to_world2d(self.current_contact_body(), st[:, :3])[:, None]
+            q = body_to_world2d(self._contact_body_at(t), st[:, None, :3])
         gap = (st[:, 3:5] - q[:, 0]).norm(dim=-1)
         near = gap < self.cfg.engage_distance
         self._engaged = near | (act[:, 0] == 0)
@@ -480,9 +495,7 @@ class CRISPReference:
 
     def current_contact_body(self) -> torch.Tensor:
         """``(B, 2)`` the plan's contact now (the pusher's centre, object frame, m)."""
-        N = self.contact_body.shape[1]
-        k = (self.age.double() * self._dt_control / self.cfg.dt).floor().long().clamp(0, N - 1)
-        return self.contact_body[torch.arange(self.B), k]
+        return self._contact_body_at((self.age.double() * self._dt_control)[:, None])[:, 0]
 
     def window(self, T: int, dt_control: float, dtype, device):
         """The reference over the MPPI horizon: times age*dt + k*dt, k = 1..T (with ``window_waits``,
@@ -494,11 +507,8 @@ class CRISPReference:
         obj, contact, active = self._at(t)
         out = {"crisp_obj": obj.to(dtype=dtype, device=device), "crisp_contact": contact.to(dtype=dtype, device=device),
                "crisp_active": active.to(dtype=dtype, device=device)}
-        if self.cfg.contact_frame == "object":
-            N = self.cfg.horizon
-            k = (t / self.cfg.dt).floor().long().clamp(0, N - 1)
-            body = torch.gather(self.contact_body, 1, k[..., None].expand(-1, -1, 2))  # (B, T, 2)
-            out["crisp_contact_body_ahead"] = body.to(dtype=dtype, device=device)
+        if self.cfg.contact_frame == "object":  # (B, T, 2), the planned points of the body
+            out["crisp_contact_body_ahead"] = self._contact_body_at(t).to(dtype=dtype, device=device)
         return out
 
     def tick(self, engaged: torch.Tensor | None = None):
@@ -569,16 +579,13 @@ class HybridObjective:
         if self.cfg.alpha > 0 and "crisp_obj" in ctx:
             S = states[..., 1:, :].movedim(-1, 0)
             ref_o = ctx["crisp_obj"].movedim(-1, 0)       # (3, B, 1, T): MPPI added the sample axis
-            ref_c = ctx["crisp_contact"].movedim(-1, 0)   # (2, B, 1, T)
+            # (2, B, 1, T): the planned point of the body, measured on each rollout's object, or the
+            # plan's contact in the world
+            in_body = "crisp_contact_body_ahead" in ctx
+            ref_c = ctx["crisp_contact_body_ahead" if in_body else "crisp_contact"].movedim(-1, 0)
             act = ctx["crisp_active"]                      # (B, 1, T)
-            pose, contact = crisp_tracking(S[:3], S[self.pusher], ref_o, ref_c, act, self.cfg.orientation_scale, dim=0)
-            if "crisp_contact_body_ahead" in ctx:  # the planned point of the body, on each rollout's object
-                qb = ctx["crisp_contact_body_ahead"].movedim(-1, 0)  # (2, B, 1, T)
-                rel = S[self.pusher] - S[:2]
-                c, s = torch.cos(S[2]), torch.sin(S[2])
-                bx = c * rel[0] + s * rel[1] - qb[0]
-                by = -s * rel[0] + c * rel[1] - qb[1]
-                contact = act * (bx * bx + by * by + 1e-12).sqrt()
+            pose, contact = crisp_tracking(S[:3], S[self.pusher], ref_o, ref_c, act, self.cfg.orientation_scale, dim=0,
+                                           in_body=in_body)
             terms["crisp_track"] = a * self.cfg.track * pose.mean(-1)
             terms["crisp_contact"] = a * self.cfg.contact * contact.mean(-1)
         return terms
