@@ -5,8 +5,9 @@
 
 Trial i gets the start of trial i of the 20-trial run (``perturbed_starts(task, 20, 0)[i]``) and its
 goal (``goals_around(task, 20)[i]``), so a miss of the batched evaluation is re-run in a minute or two
-instead of the whole batch. The MPPI seeds are not the batch's (a trial alone is seeded ``1000 * seed``),
-so a re-run is the same problem, not the same rollout. ``--trace`` writes, per control step, the state,
+instead of the whole batch. The MPPI seeds are not the batch's (a trial alone is seeded ``1000 * seed``)
+unless ``--batch-seeds`` gives trial i the batch's ``1000 * seed + i``; even then a re-run is the same
+problem, not the same rollout (the batch's problems share one background re-plan at a time). ``--trace`` writes, per control step, the state,
 the plan's contact now, whether the plan's clock runs (engaged), the wait for the contact, the stall
 handover, the plans made and their status (crisp-mppi and gcs-mppi).
 """
@@ -34,6 +35,8 @@ def main(argv=None):
     ap.add_argument("trials", help="comma-separated trial numbers of the 20-trial run")
     ap.add_argument("--of", type=int, default=20, help="trials of the evaluation the trial numbers refer to")
     ap.add_argument("--seeds", default="0")
+    ap.add_argument("--batch-seeds", action="store_true",
+                    help="seed trial i's MPPI as the batch does (1000 * seed + i), not as a run of one")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="planner override")
     ap.add_argument("--trace", default=None,
                     help="JSON file for the per-step trace; with several trials or seeds, one file per run, "
@@ -51,6 +54,8 @@ def main(argv=None):
         for seed in (int(x) for x in a.seeds.split(",")):
             planner = make_planner(alone, load_planner_config(a.planner, a.set))
             log = _traced(planner) if a.trace else None
+            if a.batch_seeds:
+                _seed_as_in_batch(planner, 1000 * seed + i)
             t = time.perf_counter()
             rec, _, _ = run_closed_loop(alone, planner, a.planner, trials=1, seed=seed, goals=goals[i:i + 1],
                                         progress=False)
@@ -67,6 +72,15 @@ def _trace_path(path: str, trial: int, seed: int, several: bool) -> str:
         return path
     p = Path(path)
     return str(p.with_name(f"{p.stem}.{trial}.{seed}{p.suffix or '.json'}"))
+
+
+def _seed_as_in_batch(planner, mppi_seed: int):
+    reset = planner.reset
+
+    def seeded(batch_size, seeds=None):
+        return reset(batch_size, seeds=[mppi_seed] * batch_size)
+
+    planner.reset = seeded
 
 
 def _traced(planner) -> list:

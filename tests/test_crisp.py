@@ -10,7 +10,7 @@ import torch
 from torchcontact.dynamics.limit_surface import LimitSurface
 from torchcontact.planners.crisp import CRISP, CRISPConfig, PolygonFaceNLP, PushBoxNLP, SDFPushNLP, TrajectoryNLP
 from torchcontact.planners.crisp.nlp import SparsePattern, evaluate
-from torchcontact.sdf import Circle
+from torchcontact.sdf import Box2D, Circle
 
 D64 = torch.float64
 
@@ -1187,21 +1187,32 @@ def test_no_second_order_correction_for_a_step_that_predicts_no_decrease():
     assert len(hist) == res.iterations[0] and any(a == b for a, b in zip(hist, hist[1:]))
 
 
-def test_crisp_mppi_builds_for_a_learned_sdf_without_boundary_samples():
-    # the detours' bounding radius falls back to the bounding box for a neural SDF (it has no
-    # boundary samples); a regression made crisp-mppi raise NotImplementedError on such tasks
+def test_crisp_mppi_plans_round_obstacles_for_a_learned_sdf():
+    # a learned SDF has no closed-form boundary samples; the detours' bounding radius, CRISP's
+    # obstacle constraints and J_SDF's clearance term all need them (regressions: NotImplementedError
+    # from crisp-mppi on any neural object, and from both planners on one with obstacles). Here a
+    # neural box's straight line to its goal runs into the cube task's disk: the plan keeps clear
+    from torchcontact.geometry import body_to_world2d
     from torchcontact.planners.crisp_mppi import _bounding_radius
     from torchcontact.planners.factory import load_planner_config, make_planner
     from torchcontact.tasks import load_task
 
-    task = load_task("configs/tasks/push_box_neural.yaml")
+    neural = load_task("configs/tasks/push_box_neural.yaml")
+    task = replace(neural, obstacles=load_task("configs/tasks/push_cube_with_cube.yaml").obstacles)
     sdf = task.object.sdf()
-    with pytest.raises(NotImplementedError):
-        sdf.boundary_points(8)
     r = _bounding_radius(sdf)
-    assert 0.05 * math.sqrt(2) - 5e-3 <= r <= 0.1  # holds the 10 cm box, not far beyond its corners
-    planner = make_planner(task, load_planner_config("crisp-mppi", ["mppi.num_samples=16", "mppi.iterations=1",
-                                                                    "crisp.horizon=8", "crisp.dt=0.25"]))
-    planner.reset(1)
-    u = planner.act(torch.tensor([task.start_state()]), torch.tensor([task.goal]))
-    assert u.shape == (1, 2) and torch.isfinite(u).all()
+    assert 0.05 * math.sqrt(2) - 5e-3 <= r <= 0.05 * math.sqrt(2) + 2e-3  # the 10 cm box's corners
+    start, goal = torch.tensor([task.start_state()]), torch.tensor([task.goal])
+    small = ["mppi.num_samples=16", "mppi.iterations=1", "crisp.horizon=6", "crisp.dt=0.35"]
+    for name in ("mppi", "crisp-mppi"):
+        planner = make_planner(task, load_planner_config(name, small))
+        planner.reset(1)
+        u = planner.act(start, goal)
+        assert u.shape == (1, 2) and torch.isfinite(u).all()
+    ref = planner.reference
+    assert ref.last_status == ["converged"]
+    # (6 knots of 0.35 s: it ends within a few cm of the goal, 32 cm from the start)
+    assert (ref.obj[0, -1, :2] - torch.tensor(task.goal[:2], dtype=D64)).norm() < 0.08
+    box = body_to_world2d(Box2D([0.1, 0.1]).boundary_points(200)[None], ref.obj[0][:, None])  # the true outline
+    for ob in task.obstacles:
+        assert float(ob.sdf().posed(box, torch.tensor(ob.pose, dtype=D64)).min()) > 0.01

@@ -305,3 +305,36 @@ def test_wrap_angle_range_and_exact_inside():
         assert (k - k.round()).abs().max() < 1e-4
         inside = (th >= -math.pi) & (th < math.pi)
         assert torch.equal(w[inside], th[inside])  # no rounding noise on angles already wrapped
+
+
+@pytest.mark.parametrize("shape", [Tee(), Polygon([[0, 0], [0.1, 0], [0.1, 0.03], [0.03, 0.03], [0.03, 0.1], [0, 0.1]]),
+                                   Sphere(0.05)], ids=["tee", "l_bracket", "sphere"])
+def test_sampled_boundary_covers_concave_outlines_evenly(shape):
+    # the default boundary sampler (learned and gridded SDFs have no closed form): on the surface,
+    # spread over all of it (the Tee's and the L's inner corners included), n points, deterministic
+    from torchcontact.sdf.base import sampled_boundary
+
+    b = sampled_boundary(shape, 64)
+    assert b.shape == (64, shape.dim) and b.dtype == D64
+    assert shape(b).abs().max() < 1e-6
+    ref = shape.boundary_points(2000) if shape.dim == 2 else torch.nn.functional.normalize(
+        torch.randn(2000, 3, dtype=D64, generator=torch.Generator().manual_seed(0)), dim=-1) * 0.05
+    # every point of the outline has a sample near it: 64 evenly spread samples of a ~0.4 m outline
+    # are ~6 mm apart; the 3D sphere's 64 samples ~2.2 cm
+    cover = torch.cdist(ref, b).min(-1).values.max()
+    assert cover < (0.01 if shape.dim == 2 else 0.03)
+    assert torch.equal(b, sampled_boundary(shape, 64))
+
+
+def test_sampled_boundary_refuses_bad_input():
+    from torchcontact.sdf.base import sampled_boundary
+
+    with pytest.raises(ValueError, match="n must be an integer >= 1"):
+        sampled_boundary(Tee(), 0)
+
+    class Empty(Box2D):  # a shape whose bounds hold no surface
+        def bounds(self):
+            return (1.0, 1.0), (1.2, 1.2)
+
+    with pytest.raises(ValueError, match="no zero level set"):
+        sampled_boundary(Empty([0.1, 0.1]), 8)

@@ -525,18 +525,7 @@ class CRISPReference:
 
 def _bounding_radius(sdf, samples: int = 64) -> float:
     """The radius (m) about the SDF's frame origin of the circle that holds the 2D shape."""
-    try:
-        return float(sdf.boundary_points(samples).double().norm(dim=-1).max())
-    except NotImplementedError:
-        # no boundary samples (a learned SDF): sphere-trace rays in from its bounding box's farthest
-        # corner; the first surface hit from outside on each ray is that ray's farthest surface point
-        from .costs import support_distance
-
-        lo, hi = sdf.bounds()
-        outer = math.hypot(max(abs(lo[0]), abs(hi[0])), max(abs(lo[1]), abs(hi[1])))
-        a = torch.linspace(0.0, 2.0 * math.pi, samples + 1, dtype=torch.float64)[:-1]
-        rays = torch.stack((a.cos(), a.sin()), -1)
-        return float(support_distance(sdf, rays, outer, iterations=64).max())
+    return float(sdf.boundary_points(samples).double().norm(dim=-1).max())
 
 
 class HybridObjective:

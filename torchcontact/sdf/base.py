@@ -118,8 +118,15 @@ class SDF:
         return world_to_body3d(points, pose)
 
     def boundary_points(self, n: int) -> torch.Tensor:
-        """About ``n`` body-frame points on the surface, float64 ``(n', dim)`` (used for clearance costs)."""
-        raise NotImplementedError(f"{type(self).__name__} does not provide boundary samples")
+        """About ``n`` body-frame points on the surface, float64 ``(n', dim)`` (used for clearance costs).
+
+        This default works for any SDF with :meth:`bounds` (a learned or a gridded one, say): the grid
+        points of a fine lattice over the padded bounds that lie within a cell of the surface, projected
+        onto it by Newton steps along the gradient, thinned to ``n`` by farthest-point sampling. So it
+        covers concave outlines too (rays from the centre would see only the outermost surface), and the
+        samples are spread evenly along the surface. Shapes with a closed form override it.
+        """
+        return sampled_boundary(self, n)
 
     def __or__(self, other: "SDF") -> "Union":
         return Union([self, other])
@@ -209,3 +216,42 @@ class Union(SDF):
         pts = torch.cat([s.boundary_points(max(4, n // len(self.sdfs))) for s in self.sdfs])
         keep = self(pts) > -1e-9  # drop samples buried inside another child
         return pts[keep]
+
+
+def sampled_boundary(sdf: SDF, n: int, resolution: int | None = None, steps: int = 4) -> torch.Tensor:
+    """``n`` surface points of ``sdf`` (body frame, float64 ``(n, dim)``) found numerically, as
+    :meth:`SDF.boundary_points` describes. ``resolution``: lattice cells along the longest side of
+    the bounds (default: ``max(128, 4 n)`` in 2D, 64 in 3D)."""
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"n must be an integer >= 1, got {n!r}")
+    lo, hi = (torch.tensor(b, dtype=torch.float64) for b in sdf.bounds())
+    span = float((hi - lo).max())
+    if not span > 0:
+        raise ValueError(f"{type(sdf).__name__}.bounds() must enclose a shape, got {sdf.bounds()!r}")
+    lo, hi = lo - 0.05 * span, hi + 0.05 * span
+    res = resolution or (max(128, 4 * n) if sdf.dim == 2 else 64)
+    h = span / res
+    axes = [torch.arange(float(a), float(b) + h, h, dtype=torch.float64) for a, b in zip(lo, hi)]
+    grid = torch.cartesian_prod(*axes)
+    with torch.no_grad():
+        d = sdf(grid).double()
+    p = grid[d.abs() < h]
+    for _ in range(steps):  # Newton onto phi = 0
+        d, g = sdf.distance_and_gradient(p)
+        d, g = d.double().detach(), g.double().detach()
+        p = p - (d / (g * g).sum(-1).clamp_min(1e-12))[:, None] * g
+    d = sdf(p).double().detach()
+    p = p[d.abs() < 1e-3 * span]
+    if len(p) == 0:
+        raise ValueError(f"{type(sdf).__name__} has no zero level set inside its bounds {sdf.bounds()!r}")
+    if len(p) <= n:
+        return p
+    # farthest-point sampling, from the point farthest along +x (a deterministic start); n selections
+    # of one vectorised distance update each, at set-up time
+    pick = torch.empty(n, dtype=torch.long)
+    pick[0] = int(p[:, 0].argmax())
+    gap = (p - p[pick[0]]).norm(dim=-1)
+    for i in range(1, n):
+        pick[i] = int(gap.argmax())
+        gap = torch.minimum(gap, (p - p[pick[i]]).norm(dim=-1))
+    return p[pick]
