@@ -730,6 +730,53 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     assert not plain.stalled.any()
 
 
+def test_j_sdf_stalled_alone_near_the_goal_gets_the_plan_back_once():
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    base = ["crisp.horizon=8", "crisp.dt=0.25", "mppi.num_samples=16", "mppi.iterations=1", "crisp.stall_steps=3",
+            "crisp.stall_progress=0.01", "crisp.stall_replans=0", "crisp.replan_async=false"]
+    planner = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=1"]))
+    planner.reset(2, [0, 1])
+    ref = planner.reference
+    goal = torch.tensor([task.goal] * 2)
+    x = torch.tensor([task.start_state()] * 2)
+    x[:, :3] = goal
+    x[0, 0] -= 0.025  # inside the 3 cm handover, outside the 2 cm tolerance: J_SDF's alone
+    x[1, 0] -= 0.01   # inside the tolerance
+    x[:, 3:5] = x[:, :2] - torch.tensor([0.1, 0.0])
+    captured = {}
+    orig = planner.mppi.command
+
+    def spy(state, ctx, **kw):
+        captured.update(ctx)
+        return orig(state, ctx, **kw)
+
+    planner.mppi.command = spy
+    planner.act(x, goal)  # first plans; no progress from here on
+    assert captured["crisp_on"].tolist() == [0.0, 0.0]
+    seen = []
+    for k in range(9):
+        planner._track_progress(x, goal)
+        seen.append((planner.revived.tolist(), planner.stalled.tolist(), int(ref.age[0]) >= 10 ** 8))
+    # the act above set the best error: 3 calls without progress, and problem 0 gets a fresh plan and
+    # J_CRISP back; 3 more, and it is J_SDF's for good
+    assert seen[1] == ([False, False], [False, False], False)
+    assert seen[2] == ([True, False], [False, False], True)
+    assert seen[5] == ([False, False], [True, False], True)
+    assert seen[8] == ([False, False], [True, False], True)  # at most ``revivals`` times
+    assert planner.revivals.tolist() == [1, 0]  # problem 1 is inside the tolerance: never
+    planner._reset_progress(2)
+    for _ in range(4):  # the best error, then 3 without progress
+        planner._track_progress(x, goal)
+    assert planner.revived.tolist() == [True, False]
+    planner.act(x, goal)  # the fresh plan, and J_CRISP on near the goal for the revived problem
+    assert captured["crisp_on"].tolist() == [1.0, 0.0] and int(ref.age[0]) < 10 ** 8
+    with pytest.raises(ValueError, match="revivals"):
+        make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=-1"]))
+
+
 def test_the_window_waits_for_the_pusher_to_reach_the_contact():
     from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
     from torchcontact.tasks import load_task

@@ -83,6 +83,12 @@ class CRISPPlanConfig:
     # pushed into an obstacle's shadow while the pusher went round to the plan's contact stays there,
     # and so does J_SDF alone. Its stall counter starts again after each.
     stall_replans: int = 0
+    # A problem J_SDF has alone near the goal (within the handover distance and angle) that then stalls
+    # itself, outside the task's tolerance, gets the plan back this many times per episode: a fresh plan,
+    # and J_CRISP on near the goal, until that stalls too (then the stall handover latches it to J_SDF). J_SDF's pushing point (behind the object,
+    # seen from the goal) ignores the turn still to make; a rectangle 1.6 cm and 0.25 rad from its goal
+    # sat with the pusher beside it for 15 s while the plan's contact (the turn) went unused (BENCHMARKS.md)
+    revivals: int = 0
     # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan
     # that pushes from elsewhere the two pull apart. "always" (or true): on; "never" (or false): off
     # until the handover; "until_engaged": on until the pusher first reaches a plan's contact, then
@@ -192,8 +198,9 @@ class CRISPReference:
         self._object_radius = _bounding_radius(task.object.sdf())
         self._obstacle_radii = torch.tensor([_bounding_radius(ob.sdf()) for ob in task.obstacles]
                                             if self.nlp.obstacles else [], dtype=torch.float64)
-        if not (isinstance(cfg.stall_replans, int) and cfg.stall_replans >= 0):
-            raise ValueError(f"crisp.stall_replans must be an integer >= 0, got {cfg.stall_replans!r}")
+        for name in ("stall_replans", "revivals"):
+            if not (isinstance(getattr(cfg, name), int) and getattr(cfg, name) >= 0):
+                raise ValueError(f"crisp.{name} must be an integer >= 0, got {getattr(cfg, name)!r}")
         for name in ("engage_frame", "contact_frame"):
             if getattr(cfg, name) not in ("plan", "object"):
                 raise ValueError(f"crisp.{name} must be 'plan' or 'object', got {getattr(cfg, name)!r}")

@@ -112,6 +112,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
         plan = {"obstacle_margin": self.cost_cfg.d_safe, **plan_section(task, cfg)}
         self.plan_cfg = from_dict(CRISPPlanConfig, plan, "planner", "crisp")
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
+        self.task_tolerance = (float(task.tolerance.position), float(task.tolerance.orientation))  # m, rad
         self.objective = HybridObjective(self.objective, self.plan_cfg, slice(9, 11) if self.arm else slice(3, 5))
         self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
 
@@ -125,28 +126,52 @@ class CRISPMPPIPlanner(MPPIPlanner):
         self._stalled_for = torch.zeros(B, dtype=torch.long)
         self.stalled = torch.zeros(B, dtype=torch.bool)  # (B,): handed over to J_SDF for good
         self.fresh_plans = torch.zeros(B, dtype=torch.long)  # (B,): stall re-plans made
+        self.revived = torch.zeros(B, dtype=torch.bool)  # (B,): J_SDF stalled alone; the plan is back
+        self.revivals = torch.zeros(B, dtype=torch.long)  # (B,): times that happened
+
+    def _near(self, state, goal) -> torch.Tensor:
+        """``(B,)`` bool: within the handover distance and angle of the goal (J_SDF alone finishes)."""
+        c = self.plan_cfg
+        return ((state[:, :2] - goal[:, :2]).norm(dim=-1) < c.handover_distance) & (
+            wrap_angle(state[:, 2] - goal[:, 2]).abs() < c.handover_angle)
 
     def _track_progress(self, state, goal):
         """Count the control steps since each problem's goal error last fell ``stall_progress`` below
-        its best; latch the problems past ``stall_steps``. ``state (B, 5)``, ``goal (B, 3)``."""
+        its best; past ``stall_steps``, a problem under the plan gets a fresh plan (``stall_replans``)
+        or is latched to J_SDF, and one J_SDF has alone near the goal, outside the tolerance, gets the
+        plan back (``revivals``). ``state (B, 5)``, ``goal (B, 3)``."""
         c = self.plan_cfg
         if c.stall_steps is None:
             return
         if not hasattr(self, "_best") or self._best.shape[0] != state.shape[0]:
             self._reset_progress(state.shape[0])
         s, g = state.detach().double().cpu(), goal.detach().double().cpu()
-        err = (s[:, :2] - g[:, :2]).norm(dim=-1) + c.orientation_scale * wrap_angle(s[:, 2] - g[:, 2]).abs()
+        d_pos = (s[:, :2] - g[:, :2]).norm(dim=-1)
+        d_ang = wrap_angle(s[:, 2] - g[:, 2]).abs()
+        err = d_pos + c.orientation_scale * d_ang
         better = err < self._best - c.stall_progress
         self._best = torch.where(better, err, self._best)
         self._stalled_for = torch.where(better, 0, self._stalled_for + 1)
-        stall = (self._stalled_for >= c.stall_steps) & ~self.stalled
+        stall = self._stalled_for >= c.stall_steps
+        # J_SDF's alone now, near the goal (a problem latched by the stall handover stays J_SDF's: a
+        # switch back from there was measured and not kept, BENCHMARKS.md)
+        alone = self._near(s, g) & ~self.stalled & ~self.revived
+        tol = self.task_tolerance
+        outside = (d_pos >= tol[0]) | (d_ang >= tol[1])
+        revive = stall & alone & outside & (self.revivals < c.revivals)
+        back = stall & self.revived  # a revived plan stalled too: J_SDF's again, for good
+        stall = stall & ~alone & ~self.revived
         fresh = stall & (self.fresh_plans < c.stall_replans)
-        if fresh.any():  # a fresh plan first, from where the object stands; its progress counted anew
-            self.reference.restart(fresh.nonzero().flatten().tolist())
+        restart = fresh | revive
+        if restart.any():  # a fresh plan, from where the object stands; its progress counted anew
+            self.reference.restart(restart.nonzero().flatten().tolist())
             self.fresh_plans += fresh.long()
-            self._stalled_for[fresh] = 0
-            self._best[fresh] = err[fresh]
-        self.stalled |= stall & ~fresh
+            self.revivals += revive.long()
+        self.revived = (self.revived | revive) & ~back
+        self.stalled |= (stall & ~fresh) | back
+        reset = restart | back
+        self._stalled_for[reset] = 0
+        self._best[reset] = err[reset]
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         planar = planar_state(self.model, state)
@@ -155,10 +180,9 @@ class CRISPMPPIPlanner(MPPIPlanner):
         ctx = {**self._context(state, goal),
                **self.reference.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device)}
         c = self.plan_cfg
-        near = ((state[:, :2] - goal[:, :2]).norm(dim=-1) < c.handover_distance) & (
-            wrap_angle(state[:, 2] - goal[:, 2]).abs() < c.handover_angle)
+        near = self._near(state, goal)
         if c.stall_steps is not None:
-            near = near | self.stalled.to(near.device)
+            near = (near | self.stalled.to(near.device)) & ~self.revived.to(near.device)
         # a problem without a plan (a GCS plan that failed) is J_SDF's alone: tracking its resting
         # reference would hold the object where the planner gave up
         ctx["crisp_on"] = (~near & self.reference.planned.to(near.device)).to(state.dtype)
@@ -190,6 +214,7 @@ class GCSMPPIPlanner(CRISPMPPIPlanner):
         MPPIPlanner.__init__(self, task, cfg, device)
         self.plan_cfg = from_dict(CRISPPlanConfig, {**GCS_REFERENCE_DEFAULTS, **dict(cfg.crisp)}, "planner", "crisp")
         self.reference = GCSReference(task, self.plan_cfg, self.model, from_dict(GCSConfig, dict(cfg.gcs), "planner", "gcs"))
+        self.task_tolerance = (float(task.tolerance.position), float(task.tolerance.orientation))  # m, rad
         self.objective = HybridObjective(self.objective, self.plan_cfg)
         self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
 

@@ -38,6 +38,8 @@ class GCSReference(CRISPReference):
         if cfg.stall_replans:
             raise ValueError("crisp.stall_replans is not supported by gcs-mppi (a stalled GCS plan is handed over "
                              "to J_SDF at once)")
+        if cfg.revivals:
+            raise ValueError("crisp.revivals is not supported by gcs-mppi (a GCS plan is not restarted)")
         if cfg.replan_async:
             raise ValueError("crisp.replan_async is not supported by gcs-mppi (GCS re-plans one problem at a "
                              "time, in the loop)")
