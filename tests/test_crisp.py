@@ -730,21 +730,23 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     assert not plain.stalled.any()
 
 
-def test_j_sdf_stalled_alone_near_the_goal_gets_the_plan_back_once():
+def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
     from torchcontact.planners.factory import load_planner_config, make_planner
     from torchcontact.tasks import load_task
 
     task = load_task("configs/tasks/push_box.yaml")
     base = ["crisp.horizon=8", "crisp.dt=0.25", "mppi.num_samples=16", "mppi.iterations=1", "crisp.stall_steps=3",
-            "crisp.stall_progress=0.01", "crisp.stall_replans=0", "crisp.replan_async=false"]
-    planner = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=1"]))
-    planner.reset(2, [0, 1])
+            "crisp.stall_progress=0.01", "crisp.revive_progress=0.002", "crisp.stall_replans=0",
+            "crisp.replan_async=false"]
+    planner = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=2"]))
+    planner.reset(3, [0, 1, 2])
     ref = planner.reference
-    goal = torch.tensor([task.goal] * 2)
-    x = torch.tensor([task.start_state()] * 2)
+    goal = torch.tensor([task.goal] * 3)
+    x = torch.tensor([task.start_state()] * 3)
     x[:, :3] = goal
-    x[0, 0] -= 0.025  # inside the 3 cm handover, outside the 2 cm tolerance: J_SDF's alone
+    x[0, 0] -= 0.025  # inside the 3 cm handover, outside the 2 cm tolerance, idle: J_SDF's alone
     x[1, 0] -= 0.01   # inside the tolerance
+    x[2, 0] -= 0.029  # near and outside too, but closing in by 1.5 mm a step: slow, not idle
     x[:, 3:5] = x[:, :2] - torch.tensor([0.1, 0.0])
     captured = {}
     orig = planner.mppi.command
@@ -754,27 +756,30 @@ def test_j_sdf_stalled_alone_near_the_goal_gets_the_plan_back_once():
         return orig(state, ctx, **kw)
 
     planner.mppi.command = spy
-    planner.act(x, goal)  # first plans; no progress from here on
-    assert captured["crisp_on"].tolist() == [0.0, 0.0]
+    planner.act(x, goal)  # first plans (this counts one step of progress)
+    assert captured["crisp_on"].tolist() == [0.0, 0.0, 0.0]
     seen = []
-    for k in range(9):
+    for k in range(15):
+        x[2, 0] += 0.0015
         planner._track_progress(x, goal)
         seen.append((planner.revived.tolist(), planner.stalled.tolist(), int(ref.age[0]) >= 10 ** 8))
-    # the act above set the best error: 3 calls without progress, and problem 0 gets a fresh plan and
-    # J_CRISP back; 3 more, and it is J_SDF's for good
-    assert seen[1] == ([False, False], [False, False], False)
-    assert seen[2] == ([True, False], [False, False], True)
-    assert seen[5] == ([False, False], [True, False], True)
-    assert seen[8] == ([False, False], [True, False], True)  # at most ``revivals`` times
-    assert planner.revivals.tolist() == [1, 0]  # problem 1 is inside the tolerance: never
-    planner._reset_progress(2)
-    for _ in range(4):  # the best error, then 3 without progress
+    # 3 calls idle: problem 0 gets a fresh plan and J_CRISP back; 3 more without progress and it is
+    # latched to J_SDF; near the goal and idle again, a second revival (``revivals: 2``), then no more
+    assert seen[1][0] == [False, False, False] and seen[2] == ([True, False, False], [False, False, False], True)
+    assert seen[5][:2] == ([False, False, False], [True, False, False])
+    assert seen[8][:2] == ([True, False, False], [True, False, False])
+    assert seen[11][0] == [False, False, False] and seen[14][0] == [False, False, False]
+    assert planner.revivals.tolist() == [2, 0, 0]  # problem 1 inside the tolerance, problem 2 moving
+    planner._reset_progress(3)
+    for _ in range(4):  # the best error, then 3 idle
         planner._track_progress(x, goal)
-    assert planner.revived.tolist() == [True, False]
+    assert planner.revived.tolist() == [True, False, False]
     planner.act(x, goal)  # the fresh plan, and J_CRISP on near the goal for the revived problem
-    assert captured["crisp_on"].tolist() == [1.0, 0.0] and int(ref.age[0]) < 10 ** 8
+    assert captured["crisp_on"].tolist() == [1.0, 0.0, 0.0] and int(ref.age[0]) < 10 ** 8
     with pytest.raises(ValueError, match="revivals"):
         make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=-1"]))
+    with pytest.raises(ValueError, match="revive_progress"):
+        make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revive_progress=-0.1"]))
 
 
 def test_the_window_waits_for_the_pusher_to_reach_the_contact():

@@ -83,12 +83,17 @@ class CRISPPlanConfig:
     # pushed into an obstacle's shadow while the pusher went round to the plan's contact stays there,
     # and so does J_SDF alone. Its stall counter starts again after each.
     stall_replans: int = 0
-    # A problem J_SDF has alone near the goal (within the handover distance and angle) that then stalls
-    # itself, outside the task's tolerance, gets the plan back this many times per episode: a fresh plan,
-    # and J_CRISP on near the goal, until that stalls too (then the stall handover latches it to J_SDF). J_SDF's pushing point (behind the object,
+    # A problem J_SDF has alone near the goal (within the handover distance and angle, latched by the
+    # stall handover or not) that then sits idle there (``revive_progress``), outside the task's
+    # tolerance, gets the plan back this many times per episode: a fresh plan, and J_CRISP on near the
+    # goal, until that stalls too (then the stall handover latches it to J_SDF). J_SDF's pushing point (behind the object,
     # seen from the goal) ignores the turn still to make; a rectangle 1.6 cm and 0.25 rad from its goal
     # sat with the pusher beside it for 15 s while the plan's contact (the turn) went unused (BENCHMARKS.md)
     revivals: int = 0
+    # J_SDF counts as stalled there when the goal error has not fallen this far (m, with
+    # orientation_scale) below its best in ``stall_steps``: idle, not merely slow. With the stall
+    # handover's 1 cm, endgames J_SDF was finishing slowly were handed to fresh plans and took longer
+    revive_progress: float = 0.002
     # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan
     # that pushes from elsewhere the two pull apart. "always" (or true): on; "never" (or false): off
     # until the handover; "until_engaged": on until the pusher first reaches a plan's contact, then
@@ -204,6 +209,8 @@ class CRISPReference:
         for name in ("engage_frame", "contact_frame"):
             if getattr(cfg, name) not in ("plan", "object"):
                 raise ValueError(f"crisp.{name} must be 'plan' or 'object', got {getattr(cfg, name)!r}")
+        if not cfg.revive_progress >= 0:
+            raise ValueError(f"crisp.revive_progress must be >= 0 m, got {cfg.revive_progress!r}")
         if cfg.detour_clearance is not None and not cfg.detour_clearance >= 0:
             raise ValueError(f"crisp.detour_clearance must be >= 0 m or null, got {cfg.detour_clearance!r}")
         self.solver = CRISP(self.nlp, cfg.horizon, from_dict(CRISPConfig, dict(cfg.crisp), "planner", "crisp.crisp"))

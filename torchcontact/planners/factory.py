@@ -128,6 +128,8 @@ class CRISPMPPIPlanner(MPPIPlanner):
         self.fresh_plans = torch.zeros(B, dtype=torch.long)  # (B,): stall re-plans made
         self.revived = torch.zeros(B, dtype=torch.bool)  # (B,): J_SDF stalled alone; the plan is back
         self.revivals = torch.zeros(B, dtype=torch.long)  # (B,): times that happened
+        self._best_idle = torch.full((B,), float("inf"), dtype=torch.float64)  # as _best, revive_progress
+        self._idle_for = torch.zeros(B, dtype=torch.long)
 
     def _near(self, state, goal) -> torch.Tensor:
         """``(B,)`` bool: within the handover distance and angle of the goal (J_SDF alone finishes)."""
@@ -138,8 +140,8 @@ class CRISPMPPIPlanner(MPPIPlanner):
     def _track_progress(self, state, goal):
         """Count the control steps since each problem's goal error last fell ``stall_progress`` below
         its best; past ``stall_steps``, a problem under the plan gets a fresh plan (``stall_replans``)
-        or is latched to J_SDF, and one J_SDF has alone near the goal, outside the tolerance, gets the
-        plan back (``revivals``). ``state (B, 5)``, ``goal (B, 3)``."""
+        or is latched to J_SDF, and one J_SDF has alone near the goal, idle outside the tolerance for
+        ``stall_steps`` (``revive_progress``), gets the plan back (``revivals``). ``state (B, 5)``, ``goal (B, 3)``."""
         c = self.plan_cfg
         if c.stall_steps is None:
             return
@@ -153,12 +155,16 @@ class CRISPMPPIPlanner(MPPIPlanner):
         self._best = torch.where(better, err, self._best)
         self._stalled_for = torch.where(better, 0, self._stalled_for + 1)
         stall = self._stalled_for >= c.stall_steps
-        # J_SDF's alone now, near the goal (a problem latched by the stall handover stays J_SDF's: a
-        # switch back from there was measured and not kept, BENCHMARKS.md)
-        alone = self._near(s, g) & ~self.stalled & ~self.revived
+        moved = err < self._best_idle - c.revive_progress
+        self._best_idle = torch.where(moved, err, self._best_idle)
+        self._idle_for = torch.where(moved, 0, self._idle_for + 1)
+        # J_SDF's alone now, near the goal (latched by the stall handover or not: a problem latched far
+        # from the goal stays J_SDF's there, as a switch back from there was measured and not kept,
+        # BENCHMARKS.md)
+        alone = self._near(s, g) & ~self.revived
         tol = self.task_tolerance
         outside = (d_pos >= tol[0]) | (d_ang >= tol[1])
-        revive = stall & alone & outside & (self.revivals < c.revivals)
+        revive = (self._idle_for >= c.stall_steps) & alone & outside & (self.revivals < c.revivals)
         back = stall & self.revived  # a revived plan stalled too: J_SDF's again, for good
         stall = stall & ~alone & ~self.revived
         fresh = stall & (self.fresh_plans < c.stall_replans)
@@ -172,6 +178,8 @@ class CRISPMPPIPlanner(MPPIPlanner):
         reset = restart | back
         self._stalled_for[reset] = 0
         self._best[reset] = err[reset]
+        self._idle_for[reset] = 0
+        self._best_idle[reset] = err[reset]
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         planar = planar_state(self.model, state)
