@@ -790,8 +790,9 @@ def test_the_window_waits_for_the_pusher_to_reach_the_contact():
     state = torch.tensor([task.start_state()] * 2, dtype=D64)
     goal = torch.tensor([task.goal] * 2, dtype=D64)
     windows = {}
-    for waits in (False, True):
-        ref = CRISPReference(task, CRISPPlanConfig(window_waits=waits), task.model())
+    for waits in (False, True, 2.0):  # 2.0: window_wait_factor, twice the straight trip
+        cfg = CRISPPlanConfig(window_waits=bool(waits), window_wait_factor=float(waits) if waits is not True else 1.0)
+        ref = CRISPReference(task, cfg, task.model())
         ref.reset(2)
         ref.update(state, goal, task.dt)          # plan
         _, q, _ = ref._at(torch.zeros(2, 1, dtype=D64))
@@ -799,15 +800,19 @@ def test_the_window_waits_for_the_pusher_to_reach_the_contact():
         far[0, 3:5] = q[0, 0] + torch.tensor([0.0, -0.3 - 0.02], dtype=D64)  # 30 cm beyond the engage distance
         far[1, 3:5] = q[1, 0]                                                  # at the contact
         ref.update(far, goal, task.dt)
-        windows[waits] = ref.window(30, task.dt, torch.float64, "cpu")["crisp_obj"]
+        windows[waits] = ref.window(60, task.dt, torch.float64, "cpu")["crisp_obj"]
         if waits:
             assert ref.wait[0].item() == pytest.approx(0.3 / task.robot.max_speed, rel=1e-3) and ref.wait[1] == 0
     held = int(0.3 / task.robot.max_speed / task.dt)  # control steps the pusher needs at top speed
     w, plain = windows[True], windows[False]
     # the waiting problem's reference holds the plan's start until the pusher can be there, then runs
     assert torch.allclose(w[0, :held], w[0, :1].expand(held, -1)) and not torch.allclose(w[0, held + 1], w[0, 0])
-    assert torch.allclose(w[0, held:], plain[0, :30 - held], atol=1e-6)
+    assert torch.allclose(w[0, held:], plain[0, :60 - held], atol=1e-6)
     assert torch.equal(w[1], plain[1])            # the engaged one is not held
+    w2 = windows[2.0]
+    assert torch.allclose(w2[0, :2 * held], w2[0, :1].expand(2 * held, -1)) and torch.equal(w2[1], plain[1])
+    assert not torch.allclose(w2[0, 2 * held + 1], w2[0, 0])
+    assert torch.allclose(w2[0, 2 * held:], plain[0, :60 - 2 * held], atol=1e-6)
 
 
 def test_engagement_can_be_tested_on_the_object_where_it_is():

@@ -62,6 +62,8 @@ class CRISPPlanConfig:
     # window that runs on at once asks the pusher to be at the next 1.5 s of contacts together, faces
     # apart after a switch, and the object ahead of where the pusher can have moved it
     window_waits: bool = False
+    # the hold as a multiple of that straight-line trip (the way round the object is longer)
+    window_wait_factor: float = 1.0
     # false: under a plan, J_SDF's goal term is off while the pusher is on its way to the plan's contact.
     # With it on, MPPI pushes the object goalwards from wherever the pusher meets it on the way (a cube
     # pushed into an obstacle's shadow from its side, the plan's contact on top) and the plan is lost
@@ -209,6 +211,8 @@ class CRISPReference:
         for name in ("engage_frame", "contact_frame"):
             if getattr(cfg, name) not in ("plan", "object"):
                 raise ValueError(f"crisp.{name} must be 'plan' or 'object', got {getattr(cfg, name)!r}")
+        if not cfg.window_wait_factor >= 0:
+            raise ValueError(f"crisp.window_wait_factor must be >= 0, got {cfg.window_wait_factor!r}")
         if not cfg.revive_progress >= 0:
             raise ValueError(f"crisp.revive_progress must be >= 0 m, got {cfg.revive_progress!r}")
         if cfg.detour_clearance is not None and not cfg.detour_clearance >= 0:
@@ -516,7 +520,7 @@ class CRISPReference:
         ``age*dt + max(0, k*dt - wait)``)."""
         ahead = torch.arange(1, T + 1, dtype=torch.float64) * dt_control
         if self.cfg.window_waits:
-            ahead = (ahead - self.wait[:, None]).clamp_min(0)
+            ahead = (ahead - self.cfg.window_wait_factor * self.wait[:, None]).clamp_min(0)
         t = self.age.double()[:, None] * dt_control + ahead
         obj, contact, active = self._at(t)
         out = {"crisp_obj": obj.to(dtype=dtype, device=device), "crisp_contact": contact.to(dtype=dtype, device=device),
