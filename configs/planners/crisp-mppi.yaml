@@ -25,6 +25,7 @@ crisp:
   handover_angle: 0.3
   stall_steps: 40        # control steps (2 s) without 1 cm of progress to the goal: J_SDF alone takes over (BENCHMARKS.md)
   stall_progress: 0.01
+  revivals: 1            # J_SDF idle near the goal (2 mm in 2 s), outside the tolerance: one fresh plan, J_CRISP back (BENCHMARKS.md)
   replan_iterations: 5   # a warm-started re-plan stops after 5 SQP iterations ...
   replan_async: true     # ... solved in the background, taken up 10 control steps after it was asked for
   replan_delay: 10
@@ -33,6 +34,7 @@ crisp:
   engage_frame: object   # the plan's contact is a point of the body, tested on the object where it is ...
   contact_frame: object  # ... and J_CRISP's contact term measures it on each rollout's object (BENCHMARKS.md)
   window_waits: true     # MPPI's reference waits for the pusher to reach the plan's contact ...
+  window_wait_factor: 3  # ... for three times the straight trip at top speed: the way round is longer (BENCHMARKS.md)
   goal_while_waiting: false  # ... and J_SDF's goal term waits with it
   track: 10.0
   contact: 5.0
