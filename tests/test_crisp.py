@@ -691,6 +691,19 @@ def test_crisp_reference_places_a_cube_pusher_by_its_reach():
         p.model.pusher = cube
 
 
+def _capture_context(planner) -> dict:
+    """A dict that holds the context of the planner's latest MPPI command."""
+    captured = {}
+    orig = planner.mppi.command
+
+    def spy(state, ctx, **kw):
+        captured.update(ctx)
+        return orig(state, ctx, **kw)
+
+    planner.mppi.command = spy
+    return captured
+
+
 def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     from torchcontact.planners.factory import load_planner_config, make_planner
     from torchcontact.tasks import load_task
@@ -712,14 +725,7 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     # the first call sets the best error; three calls without 1 cm of progress latch the handover
     assert seen[2] == [False, False] and seen[3] == [True, False] and seen[5] == [True, False]
     # a latched problem has J_CRISP switched off in the hybrid reward, the other keeps it
-    captured = {}
-    orig = planner.mppi.command
-
-    def spy(state, ctx, **kw):
-        captured.update(ctx)
-        return orig(state, ctx, **kw)
-
-    planner.mppi.command = spy
+    captured = _capture_context(planner)
     planner.act(x, goal)
     assert captured["crisp_on"].tolist() == [0.0, 1.0]
     # off (null): the planner never latches
@@ -748,14 +754,7 @@ def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
     x[1, 0] -= 0.01   # inside the tolerance
     x[2, 0] -= 0.029  # near and outside too, but closing in by 1.5 mm a step: slow, not idle
     x[:, 3:5] = x[:, :2] - torch.tensor([0.1, 0.0])
-    captured = {}
-    orig = planner.mppi.command
-
-    def spy(state, ctx, **kw):
-        captured.update(ctx)
-        return orig(state, ctx, **kw)
-
-    planner.mppi.command = spy
+    captured = _capture_context(planner)
     planner.act(x, goal)  # first plans (this counts one step of progress)
     assert captured["crisp_on"].tolist() == [0.0, 0.0, 0.0]
     seen = []
