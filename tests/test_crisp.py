@@ -775,6 +775,12 @@ def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
     assert planner.revived.tolist() == [True, False, False]
     planner.act(x, goal)  # the fresh plan, and J_CRISP on near the goal for the revived problem
     assert captured["crisp_on"].tolist() == [1.0, 0.0, 0.0] and int(ref.age[0]) < 10 ** 8
+    # without revivals a stall near the goal latches the handover, as it always did
+    plain = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=0"]))
+    plain.reset(3, [0, 1, 2])
+    for _ in range(4):
+        plain._track_progress(x, goal)
+    assert plain.stalled.tolist() == [True, True, True] and not plain.revived.any()
     with pytest.raises(ValueError, match="revivals"):
         make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=-1"]))
     with pytest.raises(ValueError, match="revive_progress"):

@@ -166,7 +166,9 @@ class CRISPMPPIPlanner(MPPIPlanner):
         outside = (d_pos >= tol[0]) | (d_ang >= tol[1])
         revive = (self._idle_for >= c.stall_steps) & alone & outside & (self.revivals < c.revivals)
         back = stall & self.revived  # a revived plan stalled too: J_SDF's again, for good
-        stall = stall & ~alone & ~self.revived
+        # with revivals a problem near the goal is left to them, not latched (as measured, BENCHMARKS.md);
+        # without, the stall handover latches it as it always did
+        stall = stall & ~self.revived & (~alone if c.revivals else ~self.stalled)
         fresh = stall & (self.fresh_plans < c.stall_replans)
         restart = fresh | revive
         if restart.any():  # a fresh plan, from where the object stands; its progress counted anew
