@@ -7,9 +7,10 @@ Trial i gets the start of trial i of the 20-trial run (``perturbed_starts(task, 
 goal (``goals_around(task, 20)[i]``), so a miss of the batched evaluation is re-run in a minute or two
 instead of the whole batch. The MPPI seeds are not the batch's (a trial alone is seeded ``1000 * seed``)
 unless ``--batch-seeds`` gives trial i the batch's ``1000 * seed + i``; even then a re-run is the same
-problem, not the same rollout (the batch's problems share one background re-plan at a time). ``--trace`` writes, per control step, the state,
-the plan's contact now, whether the plan's clock runs (engaged), the wait for the contact, the stall
-handover, the plans made and their status (crisp-mppi and gcs-mppi).
+problem, not the same rollout (the batch's problems share one background re-plan at a time).
+``--trace`` writes, per control step, the state, the plan's contact now, whether the plan's clock runs
+(engaged), the wait for the contact, the stall handover, the plans made and their status (crisp-mppi
+and gcs-mppi).
 """
 from __future__ import annotations
 
@@ -64,7 +65,8 @@ def main(argv=None):
             print(f"| {i} | {seed} | {r['success']} | {ttg} | {100 * r['final_position_error']:.1f}, "
                   f"{r['final_orientation_error']:.3f} | {time.perf_counter() - t:.0f} |", flush=True)
             if log is not None:
-                write_json(_trace_path(a.trace, i, seed, several), dict(trial=i, seed=seed, goal=goals[i].tolist(), log=log))
+                write_json(_trace_path(a.trace, i, seed, several),
+                           dict(trial=i, seed=seed, goal=goals[i].tolist(), log=log))
 
 
 def _trace_path(path: str, trial: int, seed: int, several: bool) -> str:

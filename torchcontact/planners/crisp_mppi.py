@@ -88,9 +88,10 @@ class CRISPPlanConfig:
     # A problem J_SDF has alone near the goal (within the handover distance and angle, latched by the
     # stall handover or not) that then sits idle there (``revive_progress``), outside the task's
     # tolerance, gets the plan back this many times per episode: a fresh plan, and J_CRISP on near the
-    # goal, until that stalls too (then the stall handover latches it to J_SDF). J_SDF's pushing point (behind the object,
-    # seen from the goal) ignores the turn still to make; a rectangle 1.6 cm and 0.25 rad from its goal
-    # sat with the pusher beside it for 15 s while the plan's contact (the turn) went unused (BENCHMARKS.md)
+    # goal, until that stalls too (then the stall handover latches it to J_SDF). J_SDF's pushing point
+    # (behind the object, seen from the goal) ignores the turn still to make; a rectangle 1.6 cm and
+    # 0.25 rad from its goal sat with the pusher beside it for 15 s while the plan's contact (the turn)
+    # went unused (BENCHMARKS.md)
     revivals: int = 0
     # J_SDF counts as stalled there when the goal error has not fallen this far (m, with
     # orientation_scale) below its best in ``stall_steps``: idle, not merely slow. With the stall

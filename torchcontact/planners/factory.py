@@ -42,6 +42,7 @@ class MPPIPlanner:
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
         self.model = task.model()
+        self.task_tolerance = (float(task.tolerance.position), float(task.tolerance.orientation))  # m, rad
         arm = self.arm = task.robot.kind == "xarm6"
         if arm and device != "cpu":
             self.model.kin = task.robot.kinematics(device=device)
@@ -112,7 +113,6 @@ class CRISPMPPIPlanner(MPPIPlanner):
         plan = {"obstacle_margin": self.cost_cfg.d_safe, **plan_section(task, cfg)}
         self.plan_cfg = from_dict(CRISPPlanConfig, plan, "planner", "crisp")
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
-        self.task_tolerance = (float(task.tolerance.position), float(task.tolerance.orientation))  # m, rad
         self.objective = HybridObjective(self.objective, self.plan_cfg, slice(9, 11) if self.arm else slice(3, 5))
         self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
 
@@ -126,7 +126,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
         self._stalled_for = torch.zeros(B, dtype=torch.long)
         self.stalled = torch.zeros(B, dtype=torch.bool)  # (B,): handed over to J_SDF for good
         self.fresh_plans = torch.zeros(B, dtype=torch.long)  # (B,): stall re-plans made
-        self.revived = torch.zeros(B, dtype=torch.bool)  # (B,): J_SDF stalled alone; the plan is back
+        self.revived = torch.zeros(B, dtype=torch.bool)  # (B,): J_SDF sat idle alone; the plan is back
         self.revivals = torch.zeros(B, dtype=torch.long)  # (B,): times that happened
         self._best_idle = torch.full((B,), float("inf"), dtype=torch.float64)  # as _best, revive_progress
         self._idle_for = torch.zeros(B, dtype=torch.long)
@@ -151,13 +151,10 @@ class CRISPMPPIPlanner(MPPIPlanner):
         d_pos = (s[:, :2] - g[:, :2]).norm(dim=-1)
         d_ang = wrap_angle(s[:, 2] - g[:, 2]).abs()
         err = d_pos + c.orientation_scale * d_ang
-        better = err < self._best - c.stall_progress
-        self._best = torch.where(better, err, self._best)
-        self._stalled_for = torch.where(better, 0, self._stalled_for + 1)
+        self._best, self._stalled_for = _count_without_progress(err, self._best, self._stalled_for, c.stall_progress)
+        self._best_idle, self._idle_for = _count_without_progress(err, self._best_idle, self._idle_for,
+                                                                  c.revive_progress)
         stall = self._stalled_for >= c.stall_steps
-        moved = err < self._best_idle - c.revive_progress
-        self._best_idle = torch.where(moved, err, self._best_idle)
-        self._idle_for = torch.where(moved, 0, self._idle_for + 1)
         # J_SDF's alone now, near the goal (latched by the stall handover or not: a problem latched far
         # from the goal stays J_SDF's there, as a switch back from there was measured and not kept,
         # BENCHMARKS.md)
@@ -166,9 +163,11 @@ class CRISPMPPIPlanner(MPPIPlanner):
         outside = (d_pos >= tol[0]) | (d_ang >= tol[1])
         revive = (self._idle_for >= c.stall_steps) & alone & outside & (self.revivals < c.revivals)
         back = stall & self.revived  # a revived plan stalled too: J_SDF's again, for good
-        # with revivals a problem near the goal is left to them, not latched (as measured, BENCHMARKS.md);
-        # without, the stall handover latches it as it always did
-        stall = stall & ~self.revived & (~alone if c.revivals else ~self.stalled)
+        # a latched problem stalls no further; with revivals one near the goal is left to them, not
+        # latched (without, the stall handover latches it as it always did)
+        stall = stall & ~self.revived & ~self.stalled
+        if c.revivals:
+            stall = stall & ~alone
         fresh = stall & (self.fresh_plans < c.stall_replans)
         restart = fresh | revive
         if restart.any():  # a fresh plan, from where the object stands; its progress counted anew
@@ -224,7 +223,6 @@ class GCSMPPIPlanner(CRISPMPPIPlanner):
         MPPIPlanner.__init__(self, task, cfg, device)
         self.plan_cfg = from_dict(CRISPPlanConfig, {**GCS_REFERENCE_DEFAULTS, **dict(cfg.crisp)}, "planner", "crisp")
         self.reference = GCSReference(task, self.plan_cfg, self.model, from_dict(GCSConfig, dict(cfg.gcs), "planner", "gcs"))
-        self.task_tolerance = (float(task.tolerance.position), float(task.tolerance.orientation))  # m, rad
         self.objective = HybridObjective(self.objective, self.plan_cfg)
         self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
 
@@ -260,6 +258,13 @@ class CRISPIKPlanner:
         if self.arm:
             v = self.ik.joint_velocities(state[:, 3:9].detach().double().cpu(), v)
         return v.to(state)
+
+
+def _count_without_progress(err, best, count, margin: float):
+    """``(best, count)`` after one more control step: the best goal error ``err (B,)`` so far, and the
+    steps since it last fell ``margin`` (m) below the previous best."""
+    better = err < best - margin
+    return torch.where(better, err, best), torch.where(better, 0, count + 1)
 
 
 def planar_state(model, state: torch.Tensor) -> torch.Tensor:
