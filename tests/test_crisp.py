@@ -562,11 +562,53 @@ def test_crisp_mppi_asynchronous_replan_is_taken_up_after_its_delay():
     plans_sync, _, _, _ = run(["crisp.replan_async=false"])
     assert plans_sync[:3] == [2, 2, 4]
     ref.reset(2)  # nothing pending any more
-    assert ref._pending is None
+    assert ref._jobs == []
     with pytest.raises(ValueError, match="replan_delay"):
         make_planner(task, load_planner_config("crisp-mppi", ["crisp.replan_async=true", "crisp.replan_delay=0"]))
     with pytest.raises(ValueError, match="replan_iterations"):
         make_planner(task, load_planner_config("crisp-mppi", ["crisp.replan_iterations=0"]))
+
+
+def test_queued_replans_keep_each_problem_as_it_is_alone():
+    """With ``replan_queue`` a problem's asynchronous re-plans are asked for when it needs them, whatever
+    the batch's other problems have pending: its plans and actions in a batch are those it gets alone.
+    Without, its re-plan waits for another problem's to be taken up, and the batch changes its loop."""
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task("configs/tasks/push_box.yaml")
+    base = ["crisp.horizon=12", "crisp.dt=0.25", "crisp.replan_min=0", "crisp.replan_every=4", "mppi.num_samples=32",
+            "mppi.iterations=1", "crisp.replan_iterations=4", "crisp.replan_async=true", "crisp.replan_delay=5"]
+
+    def run(queue: bool, rows):
+        planner = make_planner(task, load_planner_config("crisp-mppi", base + [f"crisp.replan_queue={queue}"]))
+        planner.reset(len(rows), rows)  # each problem's MPPI seed is its row's
+        ref = planner.reference
+        x = torch.tensor([task.start_state()] * len(rows))
+        x[:, 1] += 0.01 * torch.tensor(rows)
+        goal = torch.tensor([task.goal] * len(rows))
+        us, objs, jobs = [], [], []
+        for k in range(32):
+            if k == 1:  # problem 1's object is knocked 4 cm: it asks for a re-plan at once
+                x[torch.tensor(rows) == 1, 1] += 0.04
+            u = planner.act(x, goal)
+            us.append(u[0])
+            objs.append(ref.obj[0].clone())
+            jobs.append(len(ref._jobs))
+            x = planner.model.step(x, u)
+        return torch.stack(us), torch.stack(objs), jobs
+
+    u_alone, obj_alone, _ = run(True, [0])
+    u_batch, obj_batch, jobs = run(True, [0, 1])
+    assert max(jobs) == 2  # both problems' re-plans pending at once
+    assert torch.equal(obj_batch, obj_alone) and torch.equal(u_batch, u_alone)
+    # one re-plan at a time: problem 0's waits for problem 1's, and its plans and actions change
+    u_one, obj_one, jobs = run(False, [0, 1])
+    assert max(jobs) == 1
+    assert not torch.equal(obj_one, obj_alone) and not torch.equal(u_one, u_alone)
+    # (alone the two rules are the same)
+    u_single, _, _ = run(False, [0])
+    assert torch.equal(u_single, u_alone)
 
 
 def test_crisp_iteration_limit_per_solve():
@@ -906,7 +948,7 @@ def test_a_stalled_problem_is_planned_afresh_before_the_handover():
     x = torch.tensor([task.start_state()] * 2)
     planner.act(x, goal)                # the first plans, then a re-plan of both in the background
     planner.act(x, goal)
-    assert ref._pending is not None and ref._pending.idx == [0, 1]
+    assert len(ref._jobs) == 1 and ref._jobs[0].idx == [0, 1]
     ref.mu_eq[:] = 1e4                  # as if the plans had needed penalty rounds
     planner._reset_progress(2)
     seen = []
@@ -921,13 +963,13 @@ def test_a_stalled_problem_is_planned_afresh_before_the_handover():
     assert seen[5] == ([False, False], [1, 0]) and seen[6] == ([True, False], [1, 0])
     # the fresh plan is a first plan: planned at once from the base penalties; the pending re-plan,
     # asked for before, is then not adopted for it (but is for problem 1)
-    assert int(ref.age[0]) >= 10 ** 8 and ref._pending.dropped == {0}
+    assert int(ref.age[0]) >= 10 ** 8 and ref._jobs[0].dropped == {0}
     assert (ref.mu_eq[0] == ref.solver.cfg.penalty).all() and (ref.mu_eq[1] == 1e4).all()
     plans = ref.plans
     ref.update(x, goal, task.dt)
     assert ref.plans == plans + 1 and int(ref.age[0]) == 0
     first0 = ref.obj[0].clone()
-    while ref._pending is not None:
+    while ref._jobs:
         ref.tick()
         ref.update(x, goal, task.dt)
     assert ref.plans == plans + 2 and torch.equal(ref.obj[0], first0)

@@ -41,6 +41,12 @@ class CRISPPlanConfig:
     # does not depend on how fast the machine is. A first plan is always solved at once.
     replan_async: bool = False
     replan_delay: int = 10          # control steps
+    # true: a problem's re-plan is asked for as soon as it needs one, while other problems' re-plans are
+    # still pending (the solves queue on the one solver thread), so each problem's closed loop is what
+    # it would be alone. false: it waits until the pending re-plan is taken up, up to ``replan_delay``
+    # steps, and its timing depends on the other problems of the batch (a rectangle trial that reached
+    # its goal alone missed it in the batch; BENCHMARKS.md)
+    replan_queue: bool = False
     # SQP iterations a re-plan may take (None: CRISP's own limit). A re-plan starts next to a solution
     # (the previous plan and its penalties); what it adds after a few iterations is precision MPPI
     # does not need, and a closed loop at 20 Hz cannot wait seconds for it.
@@ -222,7 +228,7 @@ class CRISPReference:
         self.B = 0
         self.plans = 0
         self.last_status: list[str] = []
-        self._pending: _PendingPlan | None = None
+        self._jobs: list[_PendingPlan] = []  # asynchronous re-plans, oldest first
         self._executor = None
         if cfg.replan_async and cfg.replan_delay < 1:
             raise ValueError(f"crisp.replan_delay must be >= 1 control step, got {cfg.replan_delay}")
@@ -298,21 +304,21 @@ class CRISPReference:
         first = self.age >= 10 ** 8
         need = first | (self.since >= cfg.replan_every) | (
             (self.since >= cfg.replan_min) & ((drift > cfg.replan_distance) | (turn > cfg.replan_angle)))
-        if self._pending is not None:
-            need[self._pending.idx] = first[self._pending.idx]
+        for job in self._jobs:
+            need[job.idx] = first[job.idx]
         idx = need.nonzero().flatten().tolist()
         if cfg.replan_async and idx:
             later = [i for i in idx if not first[i]]
             idx = [i for i in idx if first[i]]
-            if later and self._pending is None:
+            if later and (cfg.replan_queue or not self._jobs):
                 self._submit(later, st[later, :3], goal.detach().double().cpu()[later], t_now[later, 0])
         if idx:
-            if self._pending is not None:  # one solver: a fresh plan (restart) waits for the background solve
-                self._pending.future.result()
+            for job in self._jobs:  # one solver: a fresh plan (restart) waits for the background solves
+                job.future.result()
             self._plan(idx, st[idx, :3], goal.detach().double().cpu()[idx], t_now[idx, 0])
             self.age[idx] = 0
             self.since[idx] = 0
-        if self._pending is not None and self._pending.waited >= cfg.replan_delay:
+        while self._jobs and self._jobs[0].waited >= cfg.replan_delay:
             self._take_up()
         # The object-level plan does not know how long the pusher needs to reach its first contact
         # (around the object, say): its clock only runs while the pusher is engaged, i.e. near the
@@ -357,8 +363,8 @@ class CRISPReference:
         self.age[idx] = 10 ** 9
         self.mu_eq[idx] = self.solver.cfg.penalty
         self.mu_in[idx] = self.solver.cfg.penalty
-        if self._pending is not None:
-            self._pending.dropped.update(int(i) for i in idx)
+        for job in self._jobs:
+            job.dropped.update(int(i) for i in idx)
 
     def _plan(self, idx, pose, goal, t0):
         args, ctx = self._prepare(idx, pose, goal, t0)
@@ -453,19 +459,21 @@ class CRISPReference:
         args, ctx = self._prepare(idx, pose, goal, t0)
         # the control thread's compiled MPPI step takes the interpreter lock a few times per call and
         # would wait up to the default 5 ms switch interval each time while CRISP's Python runs
-        self._switch = sys.getswitchinterval()
-        sys.setswitchinterval(min(self._switch, 5e-4))
+        if not self._jobs:
+            self._switch = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._switch, 5e-4))
         fut = self._executor.submit(self._solve, args, torch.zeros(len(idx), dtype=torch.bool))
-        self._pending = _PendingPlan(fut, idx, ctx)
+        self._jobs.append(_PendingPlan(fut, idx, ctx))
         self.pending_age[idx] = 0
 
     def _take_up(self):
-        """Adopt the asynchronous re-plan (waiting for it if it is still running)."""
-        job, self._pending = self._pending, None
+        """Adopt the oldest asynchronous re-plan (waiting for it if it is still running)."""
+        job = self._jobs.pop(0)
         try:
             res = job.future.result()
         finally:
-            sys.setswitchinterval(self._switch)
+            if not self._jobs:
+                sys.setswitchinterval(self._switch)
         *ctx, owner = job.context
         res = self._best(res, owner, len(job.idx))
         keep = [j for j, i in enumerate(job.idx) if i not in job.dropped]
@@ -477,11 +485,12 @@ class CRISPReference:
         self.since[idx] = job.waited
 
     def _drop_pending(self):
-        if self._pending is not None:
+        if self._jobs:
             try:
-                self._pending.future.result()  # let the thread finish before the arrays change shape
+                for job in self._jobs:  # let the thread finish before the arrays change shape
+                    job.future.result()
             finally:
-                self._pending = None
+                self._jobs = []
                 sys.setswitchinterval(self._switch)
 
     def _adopt(self, idx, res, pose, c, s, owner=None):
@@ -537,9 +546,9 @@ class CRISPReference:
         step = (self._engaged if engaged is None else engaged).long()
         self.age += step
         self.since += 1
-        if self._pending is not None:
-            self._pending.waited += 1
-            self.pending_age += step
+        for job in self._jobs:
+            job.waited += 1
+        self.pending_age += step  # (read only for problems with a pending re-plan, reset when it is asked)
 
 
 def _bounding_radius(sdf, samples: int = 64) -> float:

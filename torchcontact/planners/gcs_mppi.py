@@ -34,7 +34,7 @@ class GCSReference(CRISPReference):
         self.plans = 0
         self.last_status: list[str] = []
         self.failures = 0
-        self._pending = self._executor = None
+        self._jobs, self._executor = [], None
         if cfg.stall_replans:
             raise ValueError("crisp.stall_replans is not supported by gcs-mppi (a stalled GCS plan is handed over "
                              "to J_SDF at once)")
