@@ -1,13 +1,16 @@
-"""One trial of a ``--goals around`` evaluation, run alone (B = 1) in MuJoCo, optionally traced.
+"""One trial of a ``torchcontact bench`` evaluation (``--goals around`` by default), run alone (B = 1)
+in MuJoCo, optionally traced.
 
     python benchmarks/closed_loop_trial.py configs/tasks/push_cube_with_cube.yaml crisp-mppi 3,17
         [--seeds 0,1] [--set crisp.with_obstacles.window_waits=false ...] [--trace trace.json]
 
 Trial i gets the start of trial i of the 20-trial run (``perturbed_starts(task, 20, 0)[i]``) and its
-goal (``goals_around(task, 20)[i]``), so a miss of the batched evaluation is re-run in a minute or two
-instead of the whole batch. The MPPI seeds are not the batch's (a trial alone is seeded ``1000 * seed``)
-unless ``--batch-seeds`` gives trial i the batch's ``1000 * seed + i``; even then a re-run is the same
-problem, not the same rollout (the batch's problems share one background re-plan at a time).
+goal (``goals_around(task, 20)[i]``; ``--goals task``: the task's goal), so a miss of the batched
+evaluation is re-run in a minute or two instead of the whole batch. The MPPI seeds are not the batch's
+(a trial alone is seeded ``1000 * seed``) unless ``--batch-seeds`` gives trial i the batch's
+``1000 * seed + i``. With that and ``crisp.replan_queue: true`` (the pusher's crisp-mppi.yaml) a re-run
+is the batch's trial step for step; with one re-plan at a time the batch's problems wait for one
+another's re-plans, and a re-run is the same problem, not the same rollout.
 ``--trace`` writes, per control step, the state, the plan's contact now, whether the plan's clock runs
 (engaged), the wait for the contact, the stall handover, the plans made and their status (crisp-mppi
 and gcs-mppi).
@@ -15,7 +18,6 @@ and gcs-mppi).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 from pathlib import Path
 
@@ -24,9 +26,9 @@ import torch
 
 from torchcontact.evaluate import write_json
 from torchcontact.planners.factory import load_planner_config, make_planner
-from torchcontact.sim.goals import goals_around
+from torchcontact.sim.goals import GOAL_MODES, make_goals
 from torchcontact.sim.runner import perturbed_starts, run_closed_loop
-from torchcontact.tasks import StartSpec, load_task
+from torchcontact.tasks import load_task
 
 
 def main(argv=None):
@@ -35,6 +37,8 @@ def main(argv=None):
     ap.add_argument("planner")
     ap.add_argument("trials", help="comma-separated trial numbers of the 20-trial run")
     ap.add_argument("--of", type=int, default=20, help="trials of the evaluation the trial numbers refer to")
+    ap.add_argument("--goals", choices=GOAL_MODES, default="around",
+                    help="the evaluation's goals: 'around' (bench --goals around) or 'task' (the task's own goal)")
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--batch-seeds", action="store_true",
                     help="seed trial i's MPPI as the batch does (1000 * seed + i), not as a run of one")
@@ -46,20 +50,20 @@ def main(argv=None):
     torch.set_num_threads(1)
     task = load_task(a.task)
     starts = perturbed_starts(task, a.of, 0)
-    goals = np.asarray(goals_around(task, a.of))
+    goals = np.asarray(make_goals(task, a.of, a.goals))
     several = len(a.trials.split(",")) * len(a.seeds.split(",")) > 1
     print("| trial | seed | success | time to goal (s) | final error (cm, rad) | wall (s) |\n|---|---|---|---|---|---|")
     for i in (int(x) for x in a.trials.split(",")):
-        st = starts[i]
-        alone = dataclasses.replace(task, start=StartSpec(tuple(map(float, st[:3])), tuple(map(float, st[3:5]))))
         for seed in (int(x) for x in a.seeds.split(",")):
-            planner = make_planner(alone, load_planner_config(a.planner, a.set))
+            planner = make_planner(task, load_planner_config(a.planner, a.set))
             log = _traced(planner) if a.trace else None
             if a.batch_seeds:
                 _seed_as_in_batch(planner, 1000 * seed + i)
             t = time.perf_counter()
-            rec, _, _ = run_closed_loop(alone, planner, a.planner, trials=1, seed=seed, goals=goals[i:i + 1],
-                                        progress=False)
+            # the task's own scene with trial i's start: a scene built round that start would round the
+            # poses differently, and the trial would drift from the batch's at the float32 round-off
+            rec, _, _ = run_closed_loop(task, planner, a.planner, trials=1, seed=seed, goals=goals[i:i + 1],
+                                        starts=starts[i:i + 1], progress=False)
             r = rec[0]
             ttg = "-" if r["time_to_goal"] is None else f"{r['time_to_goal']:.2f}"
             print(f"| {i} | {seed} | {r['success']} | {ttg} | {100 * r['final_position_error']:.1f}, "

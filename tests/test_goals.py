@@ -80,6 +80,38 @@ def test_each_trial_is_scored_against_its_own_goal(tmp_path):
         run_closed_loop(task, planner, "still", trials=3, seed=0, progress=False, goals=goals)
 
 
+class _Drift:
+    """A planner that pushes every problem the same way, at a speed set by its MPPI-style seed."""
+
+    def reset(self, trials, seeds=None):
+        self.speed = 0.05 + 0.01 * torch.tensor(seeds if seeds is not None else [0] * trials, dtype=torch.float32)
+
+    def act(self, state, goal):
+        return torch.stack((self.speed, 0.5 * self.speed), -1)
+
+
+def test_a_trial_given_its_batch_start_runs_as_in_the_batch(tmp_path):
+    from torchcontact.sim.runner import perturbed_starts, run_closed_loop
+
+    task = _task(tmp_path, "push_circle", time_limit=1.0)
+    starts = perturbed_starts(task, 3, seed=0)
+    _, batch, _ = run_closed_loop(task, _Drift(), "drift", trials=3, seed=0, progress=False)
+
+    class _AsTrial2(_Drift):
+        def reset(self, trials, seeds=None):
+            super().reset(trials, seeds=[2])
+
+    _, alone, _ = run_closed_loop(task, _AsTrial2(), "drift", trials=1, seed=0, progress=False, starts=starts[2:])
+    # the task's scene with trial 2's start: trial 2 of the batch, to the last bit
+    assert np.array_equal(alone[:, 0], batch[:, 2]) and not np.allclose(batch[0, 2], batch[0, 0])
+    with pytest.raises(ValueError, match=r"starts: expected shape \(2, 5\)"):
+        run_closed_loop(task, _Drift(), "drift", trials=2, seed=0, progress=False, starts=starts)
+    bad = starts[:2].copy()
+    bad[1, 3] = np.nan
+    with pytest.raises(ValueError, match="starts: trial 1 is not finite"):
+        run_closed_loop(task, _Drift(), "drift", trials=2, seed=0, progress=False, starts=bad)
+
+
 def test_bench_around_gives_every_trial_its_direction(tmp_path):
     from torchcontact.evaluate import bench
 

@@ -29,6 +29,7 @@ crisp:
   replan_iterations: 5   # a warm-started re-plan stops after 5 SQP iterations ...
   replan_async: true     # ... solved in the background, taken up 10 control steps after it was asked for
   replan_delay: 10
+  replan_queue: true     # a re-plan asked for when needed, others pending or not: a batch runs each trial as alone (BENCHMARKS.md)
   detour_clearance: 0.02  # m: a first plan blocked by an obstacle is also solved from guesses round it, either side (BENCHMARKS.md)
   approach_under_plan: when_blocked  # J_SDF's approach term routes the pusher round the object to the plan's contact (BENCHMARKS.md)
   engage_frame: object   # the plan's contact is a point of the body, tested on the object where it is ...

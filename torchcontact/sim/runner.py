@@ -46,12 +46,29 @@ def _wrap(a):
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
+def _check_starts(task: Task, starts, trials: int) -> np.ndarray:
+    """``starts (trials, d)`` as float64, or a ValueError naming what is wrong."""
+    out = np.asarray(starts, dtype=np.float64)
+    d = len(task.start_state())
+    if out.shape != (trials, d):
+        raise ValueError(f"starts: expected shape ({trials}, {d}) (one start state per trial, laid out as "
+                         f"task.start_state()), got {out.shape}")
+    bad = ~np.isfinite(out).all(axis=1)
+    if bad.any():
+        raise ValueError(f"starts: trial {int(bad.nonzero()[0][0])} is not finite: {out[bad][0].tolist()}")
+    return out
+
+
 def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int = 20, seed: int = 0,
-                    render: bool = False, progress: bool = True, device: str = "cpu", goals=None):
+                    render: bool = False, progress: bool = True, device: str = "cpu", goals=None, starts=None):
     """Run ``trials`` closed-loop trials. Returns ``(records, history, frames)``: one metrics dict per
     trial, the planar states ``(steps+1, trials, 5)`` read from MuJoCo, and with ``render`` RGB frames
     of trial 0 (``(H, W, 3)`` uint8, every other control step). ``goals``: ``(trials, 3)`` per-trial
-    goals (see :mod:`.goals`), or None for the task's goal in every trial."""
+    goals (see :mod:`.goals`), or None for the task's goal in every trial. ``starts``: ``(trials, d)``
+    per-trial start states laid out as ``task.start_state()`` (object pose, then the pusher's position
+    or the arm's joints), or None for :func:`perturbed_starts` (the task's start, then seeded noise).
+    The scene is the task's either way, so a trial given the start it had in a batch runs as it did
+    there (a scene built round another start rounds the poses differently)."""
     import mujoco
 
     scene = build_scene(task)
@@ -59,7 +76,7 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     datas = [mujoco.MjData(m) for _ in range(trials)]
     arm = task.robot.kind == "xarm6"
     io = ArmSimState(m, task) if arm else SimState(m, task)
-    starts = perturbed_starts(task, trials, seed)
+    starts = perturbed_starts(task, trials, seed) if starts is None else _check_starts(task, starts, trials)
     for d, s in zip(datas, starts):
         io.set_planar(d, s)
         mujoco.mj_forward(m, d)
