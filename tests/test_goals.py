@@ -118,3 +118,31 @@ def test_bench_around_gives_every_trial_its_direction(tmp_path):
     task = _task(tmp_path, "push_box", time_limit=0.2)
     records = bench([task], ["mppi"], trials=4, seed=0, out=str(tmp_path / "bench"), progress=False, goals="around")
     assert [r["goal"] for r in records] == goals_around(task, 4).tolist()
+
+
+def test_closed_loop_trial_script_reruns_a_batch_trial_alone(tmp_path):
+    """benchmarks/closed_loop_trial.py: trial i alone, with the batch's MPPI seed and start, is the
+    batch's trial i, state for state (its trace against the batch's history)."""
+    import importlib.util
+    import json
+
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.sim.runner import run_closed_loop
+
+    task = _task(tmp_path, "push_circle", time_limit=0.5)
+    sets = ["mppi.num_samples=16", "mppi.iterations=1"]
+    planner = make_planner(task, load_planner_config("mppi", sets))
+    _, history, _ = run_closed_loop(task, planner, "mppi", trials=3, seed=0, progress=False, goals=goals_around(task, 3))
+    spec = importlib.util.spec_from_file_location("closed_loop_trial", ROOT / "benchmarks" / "closed_loop_trial.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    base = [str(tmp_path / "push_circle_changed.yaml"), "mppi", "2", "--of", "3"] + [a for s in sets for a in ("--set", s)]
+
+    def states(extra):
+        trace = tmp_path / "trace.json"
+        script.main(base + extra + ["--trace", str(trace)])
+        return np.array([row["state"] for row in json.loads(trace.read_text())["log"]])
+
+    batch = history[:-1, 2].astype(np.float32)
+    assert np.array_equal(states(["--batch-seeds"]), batch)
+    assert not np.array_equal(states([]), batch)  # another MPPI seed: another rollout
