@@ -236,7 +236,7 @@ class CRISPReference:
             raise ValueError(f"crisp.replan_iterations must be >= 1 or null, got {cfg.replan_iterations}")
 
     def reset(self, B: int):
-        self._drop_pending()
+        self._drop_jobs()
         self.B = B
         N = self.cfg.horizon
         self.obj = torch.zeros(B, N + 1, 3, dtype=torch.float64)
@@ -484,7 +484,7 @@ class CRISPReference:
         self.age[idx] = self.pending_age[idx]
         self.since[idx] = job.waited
 
-    def _drop_pending(self):
+    def _drop_jobs(self):
         if self._jobs:
             try:
                 for job in self._jobs:  # let the thread finish before the arrays change shape
