@@ -4,13 +4,14 @@ in MuJoCo, optionally traced.
     python benchmarks/closed_loop_trial.py configs/tasks/push_cube_with_cube.yaml crisp-mppi 3,17
         [--seeds 0,1] [--set crisp.with_obstacles.window_waits=false ...] [--trace trace.json]
 
-Trial i gets the start of trial i of the 20-trial run (``perturbed_starts(task, 20, 0)[i]``) and its
-goal (``goals_around(task, 20)[i]``; ``--goals task``: the task's goal), so a miss of the batched
-evaluation is re-run in a minute or two instead of the whole batch. The MPPI seeds are not the batch's
-(a trial alone is seeded ``1000 * seed``) unless ``--batch-seeds`` gives trial i the batch's
-``1000 * seed + i``. With that and ``crisp.replan_queue: true`` (the pusher's crisp-mppi.yaml) a re-run
-is the batch's trial step for step; with one re-plan at a time the batch's problems wait for one
-another's re-plans, and a re-run is the same problem, not the same rollout.
+Trial i gets the start of trial i of the 20-trial run (``perturbed_starts(task, 20, 0)[i]``; with
+``--batch-seeds``, of the run with ``--seed`` each of ``--seeds``) and its goal
+(``goals_around(task, 20)[i]``; ``--goals task``: the task's goal), so a miss of the batched evaluation
+is re-run in a minute or two instead of the whole batch. The MPPI seeds are not the batch's (a trial
+alone is seeded ``1000 * seed``) unless ``--batch-seeds`` gives trial i the batch's ``1000 * seed + i``.
+With that and ``crisp.replan_queue: true`` (the pusher's crisp-mppi.yaml) a re-run is the batch's trial
+step for step; with one re-plan at a time the batch's problems wait for one another's re-plans, and a
+re-run is the same problem, not the same rollout.
 ``--trace`` writes, per control step, the state, the plan's contact now, whether the plan's clock runs
 (engaged), the wait for the contact, the stall handover, the plans made and their status (crisp-mppi
 and gcs-mppi).
@@ -49,7 +50,6 @@ def main(argv=None):
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     task = load_task(a.task)
-    starts = perturbed_starts(task, a.of, 0)
     goals = np.asarray(make_goals(task, a.of, a.goals))
     several = len(a.trials.split(",")) * len(a.seeds.split(",")) > 1
     print("| trial | seed | success | time to goal (s) | final error (cm, rad) | wall (s) |\n|---|---|---|---|---|---|")
@@ -59,11 +59,14 @@ def main(argv=None):
             log = _traced(planner) if a.trace else None
             if a.batch_seeds:
                 _seed_as_in_batch(planner, 1000 * seed + i)
+            # a run of --seed S draws its starts from S: with --batch-seeds trial i is that run's trial i;
+            # without, every seed re-runs the same problem (seed 0's start)
+            start = perturbed_starts(task, a.of, seed if a.batch_seeds else 0)[i:i + 1]
             t = time.perf_counter()
             # the task's own scene with trial i's start: a scene built round that start would round the
             # poses differently, and the trial would drift from the batch's at the float32 round-off
             rec, _, _ = run_closed_loop(task, planner, a.planner, trials=1, seed=seed, goals=goals[i:i + 1],
-                                        starts=starts[i:i + 1], progress=False)
+                                        starts=start, progress=False)
             r = rec[0]
             ttg = "-" if r["time_to_goal"] is None else f"{r['time_to_goal']:.2f}"
             print(f"| {i} | {seed} | {r['success']} | {ttg} | {100 * r['final_position_error']:.1f}, "

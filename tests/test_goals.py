@@ -146,3 +146,8 @@ def test_closed_loop_trial_script_reruns_a_batch_trial_alone(tmp_path):
     batch = history[:-1, 2].astype(np.float32)
     assert np.array_equal(states(["--batch-seeds"]), batch)
     assert not np.array_equal(states([]), batch)  # another MPPI seed: another rollout
+    # a run of --seed 1 (other starts, other MPPI seeds): its trial 2 with --seeds 1 --batch-seeds
+    planner = make_planner(task, load_planner_config("mppi", sets))
+    _, history1, _ = run_closed_loop(task, planner, "mppi", trials=3, seed=1, progress=False, goals=goals_around(task, 3))
+    assert not np.allclose(history1[0, 2], history[0, 2])
+    assert np.array_equal(states(["--seeds", "1", "--batch-seeds"]), history1[:-1, 2].astype(np.float32))
