@@ -254,6 +254,33 @@ def test_push_box_dynamics_is_the_face_model_of_the_dynamics_module():
     assert torch.allclose(circ.defect(s, {}), xn - sdf_normal_model_step(x, u, Circle(0.1), circ.ls, 0.05))
 
 
+def test_face_rows_are_crisps_written_out_formulas_to_the_bit():
+    """The push box's and the polygon's rows, and their rotation, are computed with selection matrices
+    (fewer ops to differentiate); they must stay CRISP's formulas written out, row by row."""
+    g = torch.Generator().manual_seed(3)
+    nlp = _box_nlp()
+    s = torch.randn(7, 5, 12, dtype=D64, generator=g)
+    x, u, xn = nlp.split(s)
+    cx, cy, lam = u[..., 0], u[..., 1], u[..., 2:]
+    mag = lam * torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=D64)
+    gap = torch.stack((cy + nlp.b, cx + nlp.a, nlp.b - cy, nlp.a - cx), -1)
+    excl = torch.stack([-mag[..., i] * mag[..., j] for i in range(4) for j in range(i + 1, 4)], -1)
+    assert torch.equal(nlp.inequalities(s, {}), torch.cat((mag, gap, -mag * gap, excl), -1))
+    fx, fy = lam[..., 1] + lam[..., 3], lam[..., 0] + lam[..., 2]
+    c, sn = torch.cos(x[..., 2]), torch.sin(x[..., 2])
+    step = torch.stack((c * fx - sn * fy, sn * fx + c * fy, (cx * fy - cy * fx) / nlp.ls.rho), -1) / nlp.ls.f_max
+    assert torch.equal(nlp.defect(s, {}), xn - (x + nlp.dt * step))
+    assert torch.equal(nlp.stage_cost(s, {}), nlp.w_force * (lam ** 2).sum(-1))
+    tee = PolygonFaceNLP([[0, 0], [0.2, 0], [0.2, 0.1], [0.1, 0.1], [0.1, 0.2], [0, 0.2]],
+                         LimitSurface(1.0, 0.5, 0.2), 0.05)
+    s = torch.randn(4, 3, 3 + tee.nu + 3, dtype=D64, generator=g)
+    lam = tee.split(s)[1][..., 2:]
+    rows = tee.inequalities(s, {})
+    pairs = [(i, j) for i in range(6) for j in range(i + 1, 6)]
+    assert rows.shape[-1] == 5 * 6 + len(pairs)
+    assert torch.equal(rows[..., 30:], torch.stack([-lam[..., i] * lam[..., j] for i, j in pairs], -1))
+
+
 def test_sdf_model_plans_the_pull_circle_from_behind():
     # the goal is on the pusher's side: the plan must push from the far side of the disk
     from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference

@@ -12,7 +12,6 @@ from __future__ import annotations
 import torch
 
 from .._checks import check_last_dim
-from ..geometry import rotate2d
 from ..sdf.base import SDF
 from .limit_surface import LimitSurface
 
@@ -20,10 +19,16 @@ from .limit_surface import LimitSurface
 ROTATIONS = ("paper", "limit_surface")
 
 
+_QUARTER_TURN = ((0.0, 1.0), (-1.0, 0.0))  # F @ this = (-F_y, F_x)
+
+
 def _euler(state: torch.Tensor, force_b: torch.Tensor, torque: torch.Tensor, ls: LimitSurface, dt: float,
            rotation: str = "paper"):
-    theta = state[..., 2]
-    v = rotate2d(force_b, torch.cos(theta), torch.sin(theta)) / ls.f_max
+    # R(theta) F as cos F + sin (-F_y, F_x): the same values, to the bit, as rotating component by
+    # component, in a third of the ops (CRISP differentiates this function at every SQP iteration,
+    # and each op's backward costs more than its forward)
+    theta = state[..., 2:]
+    v = (torch.cos(theta) * force_b + torch.sin(theta) * (force_b @ force_b.new_tensor(_QUARTER_TURN))) / ls.f_max
     w = torque / (ls.f_max * (ls.rho if rotation == "paper" else ls.rho ** 2))
     return state + dt * torch.cat((v, w[..., None]), dim=-1)
 

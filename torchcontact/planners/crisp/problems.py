@@ -23,6 +23,17 @@ from ...sdf.base import SDF
 from .nlp import TrajectoryNLP
 
 
+def _pair_index(pairs, faces):
+    """The faces of each exclusivity pair as two 0/1 selection matrices ``(faces, pairs)``: the
+    products -lambda_i lambda_j of all pairs in three ops instead of three per pair (a Tee has 28
+    pairs). Matrices, not index tensors: under CRISP's batched backward the gradient of an indexing
+    op runs once per output row."""
+    sel = torch.zeros(2, faces, len(pairs), dtype=torch.float64)
+    for k, (i, j) in enumerate(pairs):
+        sel[0, i, k] = sel[1, j, k] = 1.0
+    return sel[0], sel[1]
+
+
 class _PlanarPushNLP(TrajectoryNLP):
     constant_hessian = True  # w_goal |x_N - x*|^2 + w_force sum lambda^2, lambda a part of u
     nx = 3
@@ -144,8 +155,8 @@ class _PlanarPushNLP(TrajectoryNLP):
         return xn - _euler(x, fb, tau, self.ls, self.dt, self.rotation)
 
     def stage_cost(self, s, params):
-        _, u, _ = self.split(s)
-        return self.w_force * (self.forces(u)[2] ** 2).sum(-1)
+        # u = [c_x, c_y, force magnitudes] in every model here: the magnitudes without the forces
+        return self.w_force * (s[..., self.nx + 2:self.nx + self.nu] ** 2).sum(-1)
 
     def terminal_cost(self, x, params):
         e = x - params["goal"]
@@ -165,6 +176,12 @@ class PushBoxNLP(_PlanarPushNLP):
         self.a, self.b = 0.5 * float(size[0]), 0.5 * float(size[1])
         self.sign = torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=torch.float64)
         self.pairs = list(itertools.combinations(range(4), 2))
+        self._first, self._second = _pair_index(self.pairs, 4)
+        # F_b = lambda @ _to_force; the gaps = c @ _to_gap + (b, a, b, a): with 0/1 weights, the same
+        # values to the bit as the sums written out, in one op each
+        self._to_force = torch.tensor([[0.0, 1.0], [1.0, 0.0], [0.0, 1.0], [1.0, 0.0]], dtype=torch.float64)
+        self._to_gap = torch.tensor([[0.0, 1.0, 0.0, -1.0], [1.0, 0.0, -1.0, 0.0]], dtype=torch.float64)
+        self._gap0 = torch.tensor([self.b, self.a, self.b, self.a], dtype=torch.float64)
         if self.margin >= min(self.a, self.b):
             raise ValueError(f"contact_margin must be below half the shorter side ({min(self.a, self.b)} m), "
                              f"got {self.margin}")
@@ -175,7 +192,7 @@ class PushBoxNLP(_PlanarPushNLP):
 
     def forces(self, u):
         lam = u[..., 2:]
-        fb = torch.stack((lam[..., 1] + lam[..., 3], lam[..., 0] + lam[..., 2]), dim=-1)
+        fb = lam @ self._to_force.to(u)
         return fb, u[..., 0] * fb[..., 1] - u[..., 1] * fb[..., 0], lam
 
     def push_control(self, direction):
@@ -190,12 +207,12 @@ class PushBoxNLP(_PlanarPushNLP):
 
     def _contact_inequalities(self, s, params):
         _, u, _ = self.split(s)
-        cx, cy = u[..., 0], u[..., 1]
         mag = u[..., 2:] * self.sign.to(u)  # >= 0 when pushing
-        gap = torch.stack((cy + self.b, cx + self.a, self.b - cy, self.a - cx), dim=-1)
-        excl = torch.stack([-mag[..., i] * mag[..., j] for i, j in self.pairs], dim=-1)
+        gap = u[..., :2] @ self._to_gap.to(u) + self._gap0.to(u)
+        excl = -((mag @ self._first.to(u)) * (mag @ self._second.to(u)))
         out = self._bounded(torch.cat((mag, gap, -mag * gap, excl), dim=-1), mag)
         if self.margin > 0:
+            cx, cy = u[..., 0], u[..., 1]
             # a pushing face's contact at least margin from its ends: bottom/top along x, left/right along y
             along = torch.stack((cx, cy, cx, cy), dim=-1)
             half = torch.tensor([self.a, self.b, self.a, self.b], dtype=u.dtype) - self.margin
@@ -225,6 +242,7 @@ class PolygonFaceNLP(_PlanarPushNLP):
         F = len(v)
         self.nu = 2 + F
         self.pairs = list(itertools.combinations(range(F), 2))
+        self._first, self._second = _pair_index(self.pairs, F)
         if self.margin > 0 and 2 * self.margin >= float(L.min()):
             raise ValueError(f"contact_margin must be below half the shortest face ({float(L.min()) / 2:.4g} m), "
                              f"got {self.margin}")
@@ -248,7 +266,7 @@ class PolygonFaceNLP(_PlanarPushNLP):
         rel = c - self.a0.to(u)
         d = (rel * self.n_out.to(u)).sum(-1)
         along = (rel * self.t.to(u)).sum(-1)
-        excl = torch.stack([-lam[..., i] * lam[..., j] for i, j in self.pairs], dim=-1)
+        excl = -((lam @ self._first.to(u)) * (lam @ self._second.to(u)))
         m = self.margin
         return self._bounded(torch.cat((lam, lam * d, -lam * d, lam * (along - m), lam * (self.L.to(u) - m - along), excl),
                                        dim=-1), lam)
