@@ -1,6 +1,6 @@
 """CRISP against IPOPT on the same contact-implicit NLP, from the all-zero initial guess.
 
-    python benchmarks/crisp_vs_ipopt.py [--goals 18] [--tee [--tee-goals 6]] [--json out.json]
+    python benchmarks/crisp_vs_ipopt.py [--goals 18] [--tee [--tee-goals 6]] [--repeat 3] [--json out.json]
 
 Push box (CRISP's example): box 1.0 x 0.5 m, m = 1 kg, mu = 0.5, g = 9.8, c = 0.4, N = 100,
 dt = 0.02, goal 3 m away with a 240 deg turn, plus ``--goals`` more goals 3 m away in directions
@@ -152,6 +152,18 @@ def crisp(nlp, N, x0, goal, qp_solver="clarabel", qp_eps=None):
                 cost=res.cost[0], **goal_error(res.states[0, -1].numpy(), goal))
 
 
+def _median_run(runs):
+    """One row for the repeated solves of one problem by one solver: the median time, every time kept.
+    The solves are deterministic, so everything but the time must agree between repeats."""
+    keys = ("status", "iterations", "cost")
+    if any(tuple(r[k] for k in keys) != tuple(runs[0][k] for k in keys) for r in runs):
+        raise RuntimeError(f"repeated solves of one problem differ: {[tuple(r[k] for k in keys) for r in runs]}")
+    row = dict(runs[0])
+    row["times_s"] = [r["time_s"] for r in runs]
+    row["time_s"] = float(np.median(row["times_s"]))
+    return row
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--goals", type=int, default=18)
@@ -166,6 +178,8 @@ def main(argv=None):
                     help="CRISPConfig.qp_eps_abs, the QPs' absolute tolerance (default: the config's)")
     ap.add_argument("--batched", action="store_true",
                     help="also solve each group's goals (push box, push T) in one batched CRISP call per QP solver")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="solve every problem this many times with each solver, interleaved; report the median time")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     problems = []
@@ -189,8 +203,13 @@ def main(argv=None):
     for name, nlp, N, goal in problems:
         x0 = [0.0, 0.0, 0.0]
         check_same_nlp(nlp, N, x0, goal)
-        runs = [crisp(nlp, N, x0, goal, q, a.qp_eps) for q in a.qp_solvers.split(",")]
-        runs += [] if a.no_ipopt else [ipopt(nlp, N, x0, goal)]
+        solvers = [lambda q=q: crisp(nlp, N, x0, goal, q, a.qp_eps) for q in a.qp_solvers.split(",")]
+        solvers += [] if a.no_ipopt else [lambda: ipopt(nlp, N, x0, goal)]
+        runs = [[] for _ in solvers]
+        for _ in range(a.repeat):  # interleaved, so a slow spell of the machine hits every solver alike
+            for k, solve in enumerate(solvers):
+                runs[k].append(solve())
+        runs = [_median_run(rs) for rs in runs]
         for r in runs:
             r.update(problem=name, N=N, goal=goal)
             rows.append(r)
