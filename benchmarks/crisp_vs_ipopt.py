@@ -229,6 +229,15 @@ def main(argv=None):
                       f"{100 * np.median([r['goal_position_error'] for r in rs]):.1f} cm, worst "
                       f"{100 * max(r['goal_position_error'] for r in rs):.1f} cm and "
                       f"{max(r['goal_angle_error'] for r in rs):.2f} rad")
+    # paired by problem: the same NLP, so the ratio of each problem's times is the fairest comparison
+    times = {(r["problem"], r["solver"]): r["time_s"] for r in rows}
+    for solver in sorted({r["solver"] for r in rows} - {"ipopt"}):
+        for group in ("push_box", "push_t"):
+            ratio = np.array([t / times[(p, "ipopt")] for (p, sv), t in times.items()
+                              if sv == solver and (p, "ipopt") in times and p.startswith("push_t") == (group == "push_t")])
+            if len(ratio):
+                print(f"{solver:6s} {group:9s} time / IPOPT's, per problem: median {np.median(ratio):.2f}, "
+                      f"faster on {int((ratio < 1).sum())}/{len(ratio)}")
     batched = []
     if a.batched:
         for group in ("push_box", "push_t"):
