@@ -1347,3 +1347,20 @@ def test_crisp_mppi_plans_round_obstacles_for_a_learned_sdf():
     box = body_to_world2d(Box2D([0.1, 0.1]).boundary_points(200)[None], ref.obj[0][:, None])  # the true outline
     for ob in task.obstacles:
         assert float(ob.sdf().posed(box, torch.tensor(ob.pose, dtype=D64)).min()) > 0.01
+
+
+def test_crisp_vs_ipopt_repeats_report_the_median_and_refuse_differing_solves():
+    """benchmarks/crisp_vs_ipopt.py --repeat: a problem's repeated solves give one row with the median
+    time; repeats that disagree on anything but the time are an error, not a row."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "crisp_vs_ipopt.py"
+    spec = importlib.util.spec_from_file_location("crisp_vs_ipopt", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    run = dict(solver="crisp-piqp", status="converged", iterations=40, cost=9.2, success=True)
+    row = script._median_run([dict(run, time_s=t) for t in (0.9, 0.5, 0.6)])
+    assert row["time_s"] == 0.6 and row["times_s"] == [0.9, 0.5, 0.6] and row["iterations"] == 40
+    with pytest.raises(RuntimeError, match="differ"):
+        script._median_run([dict(run, time_s=0.5), dict(run, time_s=0.5, iterations=41)])
