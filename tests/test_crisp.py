@@ -1364,3 +1364,26 @@ def test_crisp_vs_ipopt_repeats_report_the_median_and_refuse_differing_solves():
     assert row["time_s"] == 0.6 and row["times_s"] == [0.9, 0.5, 0.6] and row["iterations"] == 40
     with pytest.raises(RuntimeError, match="differ"):
         script._median_run([dict(run, time_s=0.5), dict(run, time_s=0.5, iterations=41)])
+
+
+def test_near_feasible_rescue_takes_the_smallest_step_on_a_curved_surface():
+    """crisp-mppi's first plan of the circle (SDF-normal model, PIQP): without the proximal term the
+    rescue's steps slide contacts along the circle and the solve ends penalty_maxed at a violation of
+    8e-6; with it the plan converges to the same cost."""
+    from pathlib import Path
+
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, object_nlp
+    from torchcontact.tasks import load_task
+
+    task = load_task(Path(__file__).resolve().parents[1] / "configs" / "tasks" / "push_circle.yaml")
+    plan = CRISPPlanConfig()
+    nlp = object_nlp(task, plan)
+    goal = torch.tensor([[0.1 * math.cos(0.3), 0.1 * math.sin(0.3), 0.8]], dtype=D64)
+    x0, z0 = torch.zeros(1, 3, dtype=D64), nlp.initial_guess(goal, plan.horizon)
+    res = {eps: CRISP(nlp, plan.horizon, CRISPConfig(qp_solver="piqp", rescue_proximal=eps)).solve(
+        x0, {"goal": goal}, z0=z0) for eps in (0.0, 1.0)}
+    assert res[0.0].status == ["penalty_maxed"] and res[0.0].max_violation[0] > 1e-6
+    assert res[1.0].status == ["converged"] and res[1.0].max_violation[0] < 1e-6
+    assert abs(res[1.0].cost[0] - res[0.0].cost[0]) < 1e-3 * res[0.0].cost[0]
+    with pytest.raises(ValueError, match="rescue_proximal"):
+        CRISPConfig(rescue_proximal=-1.0)

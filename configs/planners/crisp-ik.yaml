@@ -12,3 +12,4 @@ crisp:
   crisp:                 # CRISPConfig: the bound rows penalised; with exact bounds crisp-ik did worse in
     exact_bounds: false  # MuJoCo (Tee 18/20 against 19/20, slower to the goal on 4 of 6 tasks; BENCHMARKS.md)
     qp_solver: clarabel  # as validated in MuJoCo
+    rescue_proximal: 0.0  # the rescue's proximal term not re-run in MuJoCo

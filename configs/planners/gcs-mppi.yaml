@@ -59,3 +59,4 @@ gcs:
     max_iterations: 300
     exact_bounds: false
     qp_solver: clarabel  # as validated in MuJoCo
+    rescue_proximal: 0.0  # the rescue's proximal term not re-run in MuJoCo

@@ -42,3 +42,4 @@ crisp:
   crisp:                 # CRISPConfig: validated with the bound rows penalised; exact bounds not re-run for the arm
     exact_bounds: false
     qp_solver: clarabel  # as validated in MuJoCo
+    rescue_proximal: 0.0  # the rescue's proximal term not re-run in MuJoCo

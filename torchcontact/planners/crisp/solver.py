@@ -102,6 +102,14 @@ class CRISPConfig:
     # a hundredth of the tolerance, stopping on a tiny step only once feasible, instead of ending
     # penalty_maxed (Clarabel's push T with exact bounds: 5/7 -> 6/7 converged; see the stopping rules)
     near_feasible_rescue: bool = True
+    # in that rescue the QPs also get (eps / 2) |p|^2, eps = ``rescue_proximal`` (0: off). What is left
+    # there is a violation of 1e-6-1e-3 that a small step removes, but the slack QP is degenerate in the
+    # free directions (a contact sliding along a curved surface costs nothing), and an interior-point
+    # solver's step goes to the trust region's edge in them: on the SDF-normal model that re-creates the
+    # violation through the surface's curvature until the radius is at its minimum. With the term, the
+    # step is the smallest one that restores feasibility (crisp-mppi's first plans of the circle, PIQP:
+    # 4 of 6 converged against 0 of 6; BENCHMARKS.md). Outside the rescue the QPs are the paper's
+    rescue_proximal: float = 1.0
     time_limit: float | None = None     # s, for the whole batch
 
     def __post_init__(self):
@@ -114,6 +122,8 @@ class CRISPConfig:
             check_positive(k, getattr(self, k))
         if self.qp_eps_abs is not None:
             check_positive("qp_eps_abs", self.qp_eps_abs)
+        if not self.rescue_proximal >= 0:
+            raise ValueError(f"rescue_proximal must be >= 0, got {self.rescue_proximal!r}")
         if self.penalty_update not in ("kind", "constraint"):
             raise ValueError(f"penalty_update must be 'kind' or 'constraint', got {self.penalty_update!r}")
         if self.qp_solver not in QP_SOLVERS:
@@ -252,6 +262,17 @@ class CRISP:
             out[k] = m
         return out["H"], out["Aeq"], out["Ain"], out["Hq"], out["A"], out["C"], out["G"]
 
+    def _proximal(self, Hq, eps: float):
+        """The QP's Hessian (upper triangle) plus ``eps`` on the step's diagonal (not the slacks'). The
+        result has the whole diagonal stored, the same structure at every call, as PIQP's in-place
+        updates need."""
+        n = self.dims[0]
+        d = np.zeros(Hq.shape[0])
+        d[:n] = eps
+        out = (Hq + sp.diags(d, format="csc")).tocsc()
+        out.sort_indices()
+        return out
+
     def probe(self, x0: torch.Tensor, params: dict):
         """Read the blocks' structural sparsity (and, with ``exact_bounds``, the bound rows) from the
         derivatives at random points: ``x0 (B, nx)`` and ``params`` as for :meth:`solve`."""
@@ -353,6 +374,8 @@ class CRISP:
             mats, steps, ok = {}, {}, {}
             for i in act:
                 H, Aeq, Ain, Hq, A, C, G = self._qp_matrices(cur["hess"][i], cur["jac_eq"][i], cur["jac_in"][i])
+                if rescue[i] and cfg.rescue_proximal > 0:
+                    Hq = self._proximal(Hq, cfg.rescue_proximal)
                 g, b, lo, hi = self._qp_vectors(cur["grad"][i], cur["c_eq"][i], cur["c_in"][i], mu_eq[i], mu_in[i],
                                                 delta[i])
                 mats[i] = (H, Aeq, Ain, Hq, g, A, b, C, lo, hi, G)
