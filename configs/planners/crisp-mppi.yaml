@@ -43,4 +43,4 @@ crisp:
     stall_replans: 1     # a stalled problem gets one fresh plan (straight and detour guesses) before J_SDF takes over
   crisp:                 # CRISPConfig of the re-plans
     qp_solver: clarabel  # as validated in MuJoCo (PIQP, the solver's default: 20/20 on five tasks, 19/20 on the cube)
-    rescue_proximal: 0.0  # the rescue's proximal term not re-run in MuJoCo
+    # rescue_proximal: CRISPConfig's 1.0, validated in MuJoCo (20/20 on five tasks, the cube 18 -> 19/20; BENCHMARKS.md)
