@@ -1372,6 +1372,8 @@ def test_near_feasible_rescue_takes_the_smallest_step_on_a_curved_surface():
     8e-6; with it the plan converges to the same cost."""
     from pathlib import Path
 
+    import scipy.sparse
+
     from torchcontact.planners.crisp_mppi import CRISPPlanConfig, object_nlp
     from torchcontact.tasks import load_task
 
@@ -1387,3 +1389,9 @@ def test_near_feasible_rescue_takes_the_smallest_step_on_a_curved_surface():
     assert abs(res[1.0].cost[0] - res[0.0].cost[0]) < 1e-3 * res[0.0].cost[0]
     with pytest.raises(ValueError, match="rescue_proximal"):
         CRISPConfig(rescue_proximal=-1.0)
+    # the term keeps the Hessian's stored zeros: one structure whatever the values (PIQP updates in place)
+    solver = CRISP(nlp, plan.horizon)
+    n = solver.dims[0]
+    Hq = scipy.sparse.csc_matrix(([0.0], ([0], [1])), shape=(n + 3, n + 3))  # a stored zero off the diagonal
+    P = solver._proximal(Hq, 0.5)
+    assert P.nnz == n + 1 and P[0, 1] == 0.0 and np.array_equal(P.diagonal(), [0.5] * n + [0.0] * 3)

@@ -263,13 +263,14 @@ class CRISP:
         return out["H"], out["Aeq"], out["Ain"], out["Hq"], out["A"], out["C"], out["G"]
 
     def _proximal(self, Hq, eps: float):
-        """The QP's Hessian (upper triangle) plus ``eps`` on the step's diagonal (not the slacks'). The
-        result has the whole diagonal stored, the same structure at every call, as PIQP's in-place
-        updates need."""
+        """The QP's Hessian (upper triangle) plus ``eps`` on the step's diagonal (not the slacks'), with
+        Hq's stored zeros kept (a sum of sparse matrices would drop them): the same structure at every
+        call, as PIQP's in-place updates need."""
         n = self.dims[0]
-        d = np.zeros(Hq.shape[0])
-        d[:n] = eps
-        out = (Hq + sp.diags(d, format="csc")).tocsc()
+        c = Hq.tocoo()
+        idx = np.arange(n)
+        out = sp.coo_matrix((np.concatenate((c.data, np.full(n, eps))),
+                             (np.concatenate((c.row, idx)), np.concatenate((c.col, idx)))), shape=Hq.shape).tocsc()
         out.sort_indices()
         return out
 
