@@ -1367,9 +1367,13 @@ def test_crisp_vs_ipopt_repeats_report_the_median_and_refuse_differing_solves():
 
 
 def test_near_feasible_rescue_takes_the_smallest_step_on_a_curved_surface():
-    """crisp-mppi's first plan of the circle (SDF-normal model, PIQP): without the proximal term the
-    rescue's steps slide contacts along the circle and the solve ends penalty_maxed at a violation of
-    8e-6; with it the plan converges to the same cost."""
+    """crisp-mppi's first plan of the circle (SDF-normal model, PIQP). The SQP's path depends on its
+    QPs' solutions to their tolerance, so on the last bits of the derivatives: torch's AVX2 and scalar
+    kernels differ by 2e-16 in one Jacobian entry here, and one plan then ends penalty_maxed on one CPU
+    and converged on another. So the claim is tested over copies whose initial guesses differ by 1e-10
+    (relative, seeded), a stand-in for any machine's rounding: with the proximal term every copy
+    converges; without, the rescue's steps slide contacts along the circle and most end penalty_maxed
+    just above the tolerance; the typical (median) cost is the same either way."""
     from pathlib import Path
 
     import scipy.sparse
@@ -1380,13 +1384,19 @@ def test_near_feasible_rescue_takes_the_smallest_step_on_a_curved_surface():
     task = load_task(Path(__file__).resolve().parents[1] / "configs" / "tasks" / "push_circle.yaml")
     plan = CRISPPlanConfig()
     nlp = object_nlp(task, plan)
-    goal = torch.tensor([[0.1 * math.cos(0.3), 0.1 * math.sin(0.3), 0.8]], dtype=D64)
-    x0, z0 = torch.zeros(1, 3, dtype=D64), nlp.initial_guess(goal, plan.horizon)
+    B = 8
+    goal = torch.tensor([[0.1 * math.cos(0.3), 0.1 * math.sin(0.3), 0.8]], dtype=D64).expand(B, 3).clone()
+    x0, z0 = torch.zeros(B, 3, dtype=D64), nlp.initial_guess(goal, plan.horizon)
+    noise = torch.randn(z0.shape, generator=torch.Generator().manual_seed(0), dtype=D64)
+    z0 = z0 * (1 + 1e-10 * noise)
     res = {eps: CRISP(nlp, plan.horizon, CRISPConfig(qp_solver="piqp", rescue_proximal=eps)).solve(
         x0, {"goal": goal}, z0=z0) for eps in (0.0, 1.0)}
-    assert res[0.0].status == ["penalty_maxed"] and res[0.0].max_violation[0] > 1e-6
-    assert res[1.0].status == ["converged"] and res[1.0].max_violation[0] < 1e-6
-    assert abs(res[1.0].cost[0] - res[0.0].cost[0]) < 1e-3 * res[0.0].cost[0]
+    assert res[1.0].status == ["converged"] * B and max(res[1.0].max_violation) < 1e-6
+    without = res[0.0]
+    assert sum(s == "penalty_maxed" for s in without.status) > B // 2
+    assert all(v < 1e-3 for v, s in zip(without.max_violation, without.status) if s == "penalty_maxed")
+    med = {eps: float(np.median(r.cost)) for eps, r in res.items()}
+    assert abs(med[1.0] - med[0.0]) < 1e-3 * med[0.0]
     with pytest.raises(ValueError, match="rescue_proximal"):
         CRISPConfig(rescue_proximal=-1.0)
     # the term keeps the Hessian's stored zeros: one structure whatever the values (PIQP updates in place)

@@ -65,6 +65,17 @@ def test_so2_geodesic_relaxation_is_tight():
     np.testing.assert_allclose(ang, np.linspace(0, th, d + 1), atol=1e-4)
 
 
+@pytest.fixture
+def tick_clock(monkeypatch):
+    """The GCS planner's clock advances 1 s per reading: its times count readings, not the machine's speed."""
+    import types
+
+    import torchcontact.planners.gcs.planner as planner_module
+
+    ticks = iter(range(10 ** 9))
+    monkeypatch.setattr(planner_module, "time", types.SimpleNamespace(perf_counter=lambda: float(next(ticks))))
+
+
 def _mode_constants():
     return ModeConstants(mass=1.0, f_max=F_MAX, tau_max=TAU_MAX, finger_radius=0.01, finger_friction=0.5,
                          inertia=PolygonGeometry(BOX).inertia(1.0), workspace=(-1, 1, -1, 1), force_max=10 * F_MAX,
@@ -161,7 +172,7 @@ def test_direct_clarabel_assembly_matches_cvxpy(subtour_cuts):
         assert vals["clarabel"][1][name] == pytest.approx(y, abs=2e-2)
 
 
-def test_pinned_start_pose_exposes_a_relaxation_feasible_only_by_mixing():
+def test_pinned_start_pose_exposes_a_relaxation_feasible_only_by_mixing(tick_clock):
     """One interval per push: every path's convex restriction is infeasible, so no plan exists. The
     graph's relaxation without the pinned start pose was still feasible (flow splitting in a
     non-collision mode hands its branches different poses that average to the start); with it the
@@ -183,7 +194,7 @@ def test_pinned_start_pose_exposes_a_relaxation_feasible_only_by_mixing():
         twice = p.plan(*problem)  # then two pushes are tried (GCSConfig.fallback_copies)
     assert status == {False: "optimal", True: "PrimalInfeasible"}
     assert not once.success and once.status == "relaxation status PrimalInfeasible" and once.layers == 1
-    assert twice.layers == 2 and twice.relaxation_time > once.relaxation_time * 0.5
+    assert twice.layers == 2 and twice.relaxation_time > once.relaxation_time  # the two graphs' times summed
 
 
 def test_pruned_graph_and_implied_copies_keep_the_bound(monkeypatch):
@@ -774,7 +785,7 @@ def test_polishing_rounds_the_best_path_again_only_past_the_gap_and_never_costs_
             GCSConfig(**bad)
 
 
-def test_fallback_graph_is_tried_once_when_no_candidate_rounds():
+def test_fallback_graph_is_tried_once_when_no_candidate_rounds(tick_clock):
     """With CRISP starved (2 iterations) and rounding from the graph's values alone (the restriction's
     start of this small problem is nearly feasible and converges in 2) nothing rounds: the one-layer
     graph's candidates fail, the two-layer graph is planned once (its candidates appended, the times
@@ -794,7 +805,7 @@ def test_fallback_graph_is_tried_once_when_no_candidate_rounds():
     assert twice.layers == 2 and [c["layers"] for c in twice.candidates] == [1, 2]
     assert all("#" in m for m in twice.candidates[1]["path"])  # the layered graph's mode names
     assert twice.candidates[0]["path"] == once.candidates[0]["path"]  # the first graph's attempt, carried over
-    assert twice.relaxation_time > once.relaxation_time * 0.5
+    assert twice.relaxation_time > once.relaxation_time  # the two graphs' times summed (tick_clock)
     # the deeper graph's bound is its own (lower: it holds every one-layer path)
     assert twice.relaxed_cost <= once.relaxed_cost * (1 + 1e-3)
     with pytest.raises(ValueError, match="fallback_copies"):

@@ -109,9 +109,39 @@ def test_mesh_task_sdfs_agree(kind, monkeypatch):
 
 def test_mesh_task_errors(monkeypatch):
     monkeypatch.chdir(Path(__file__).resolve().parents[1])
-    with pytest.raises(ConfigError, match="path 'nope.obj' does not exist"):
+    with pytest.raises(ConfigError, match=r"object.path: 'nope.obj' does not exist \(looked in .*, .*\)"):
         task_from_dict(dict(MESH_TASK, object=dict(MESH_TASK["object"], path="nope.obj")))
     with pytest.raises(ConfigError, match="needs the field 'checkpoint'"):
         task_from_dict(dict(MESH_TASK, object=dict(MESH_TASK["object"], sdf="neural")))
     with pytest.raises(ConfigError, match="sdf must be one of"):
         task_from_dict(dict(MESH_TASK, object=dict(MESH_TASK["object"], sdf="magic")))
+
+
+def test_relative_files_resolve_against_the_task_file_then_the_data_root(tmp_path, monkeypatch):
+    """A task file's mesh and checkpoint are found beside the file, whatever the current folder; then
+    under the project's data root; a missing one names the field and the folders searched."""
+    import shutil
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(tmp_path)
+    star = load_task(root / "configs" / "tasks" / "push_star.yaml")  # ../../data/... beside the file
+    assert Path(star.object.path).is_file() and Path(star.object.checkpoint).is_file()
+    (tmp_path / "mine").mkdir()
+    shutil.copy(root / "data" / "meshes" / "star.obj", tmp_path / "mine" / "plus.obj")
+    text = (root / "configs" / "tasks" / "push_star.yaml").read_text()
+    f = tmp_path / "mine" / "t.yaml"
+    f.write_text(text.replace("../../data/meshes/star.obj", "plus.obj").replace("../../data/sdf/star_2d.pt",
+                                                                                "data/sdf/star_2d.pt"))
+    monkeypatch.chdir(root / "tests")
+    t = load_task(f)  # plus.obj beside the file, the checkpoint under the data root
+    assert Path(t.object.path) == (tmp_path / "mine" / "plus.obj").resolve()
+    assert Path(t.object.checkpoint) == (root / "data" / "sdf" / "star_2d.pt").resolve()
+    f.write_text(text.replace("../../data/meshes/star.obj", "gone.obj"))
+    with pytest.raises(ConfigError) as e:
+        load_task(f)
+    msg = str(e.value)
+    assert str(f) in msg and "object.path: 'gone.obj' does not exist" in msg
+    assert str(tmp_path / "mine") in msg and str(root) in msg
+    f.write_text(text.replace("../../data/meshes/star.obj", "."))
+    with pytest.raises(ConfigError, match="is a folder, not a file"):
+        load_task(f)

@@ -14,7 +14,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from .config import from_dict, load_yaml
+from .config import ConfigError, from_dict, load_yaml
 from .dynamics import LimitSurface, PlanarPushing, Pusher
 from .sdf import SDF, Box2D, Circle, Ellipse, Polygon, Tee
 
@@ -362,13 +362,62 @@ def _rename_sdf_keys(data: dict) -> dict:
     return data
 
 
+# the folder that holds the shipped data/ (meshes, checkpoints): a relative path's second place to look
+DATA_ROOT = Path(__file__).resolve().parents[1]
+FILE_FIELDS = ("path", "checkpoint")  # shape fields that name files
+
+
+def resolve_file(value, field_name: str, base: Path, src: str) -> str:
+    """A file named in a task: absolute as given; relative, in the task file's folder ``base`` and
+    then under :data:`DATA_ROOT`. Raises :class:`ConfigError` naming the field and the folders searched."""
+    p = Path(str(value)).expanduser()
+    if p.is_absolute():
+        places = [p]
+    else:
+        places = [base / p, DATA_ROOT / p]
+    for q in places:
+        if q.is_file():
+            return str(q.resolve())
+    where = ", ".join(str(q.parent) for q in places)
+    what = "is a folder, not a file" if any(q.is_dir() for q in places) else "does not exist"
+    raise ConfigError(f"{src}: {field_name}: {value!r} {what} (looked in {where})")
+
+
+def _resolve_files(data: dict, base: Path, src: str) -> dict:
+    """``data`` with the object's and obstacles' file fields resolved by :func:`resolve_file`."""
+    out = dict(data)
+    shapes = [("object", out.get("object"))] + [(f"obstacles[{i}]", o) for i, o in enumerate(
+        out.get("obstacles") or [] if isinstance(out.get("obstacles"), list) else [])]
+    resolved = {}
+    for where, spec in shapes:
+        if not isinstance(spec, dict):
+            resolved[where] = spec
+            continue
+        spec = dict(spec)
+        for k in FILE_FIELDS:
+            if isinstance(spec.get(k), (str, Path)):
+                spec[k] = resolve_file(spec[k], f"{where}.{k}", base, src)
+        resolved[where] = spec
+    if "object" in out:
+        out["object"] = resolved["object"]
+    if isinstance(out.get("obstacles"), list):
+        out["obstacles"] = [resolved[f"obstacles[{i}]"] for i in range(len(out["obstacles"]))]
+    return out
+
+
 def load_task(path) -> Task:
-    """Load and validate a task YAML file."""
+    """Load and validate a task YAML file. Relative mesh and checkpoint paths are found in the file's
+    folder, then under :data:`DATA_ROOT`."""
+    path = Path(path)
     data = _rename_sdf_keys(dict(load_yaml(path)))
+    data = _resolve_files(data, path.resolve().parent, str(path))
     data.setdefault("source", str(path))
     return from_dict(Task, data, str(path))
 
 
-def task_from_dict(data: dict, src: str = "<dict>") -> Task:
+def task_from_dict(data: dict, src: str = "<dict>", base=None) -> Task:
+    """A task from a mapping; relative file paths are found in ``base`` (default: the current folder),
+    then under :data:`DATA_ROOT`."""
     data = _rename_sdf_keys(dict(data))
+    data = _resolve_files(data, Path(base) if base is not None else Path.cwd(), src)
     return from_dict(Task, dict(data, source=data.get("source", src)), src)
