@@ -10,14 +10,14 @@ when the records have one), as ``bench`` does.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from torchcontact.evaluate import plot_sweeps, summarize, summary_markdown, write_json, write_text  # noqa: E402
+from torchcontact.metadata import run_metadata  # noqa: E402
+from torchcontact.evaluate import plot_sweeps, read_records, summarize, summary_markdown, write_json, write_text  # noqa: E402
 
 
 def main(argv=None):
@@ -31,20 +31,20 @@ def main(argv=None):
     a = ap.parse_args(argv)
     records = []
     for f in a.results:
-        for r in json.loads(Path(f).read_text()):
+        for r in read_records(f):
             if a.param not in r:
                 raise SystemExit(f"{f}: a record without {a.param!r} (task {r.get('task')}, planner {r.get('planner')})")
             records.append(r)
     if a.shipped:
         value = yaml.safe_load(a.shipped[0])
         for f in a.shipped[1:]:
-            records += [dict(r, **{a.param: value}) for r in json.loads(Path(f).read_text())]
+            records += [dict(r, **{a.param: value}) for r in read_records(f)]
     if a.tasks:
         keep = set(a.tasks.split(","))
         records = [r for r in records if r["task"] in keep]
     out = Path(a.out)
     records.sort(key=lambda r: (r["task"], r["planner"], r[a.param], r["trial"]))
-    write_json(out / "results.json", records)
+    write_json(out / "results.json", dict(meta=run_metadata(), records=records))
     keys = ("task", "planner", a.param)
     rows = summarize(records, keys)
     write_text(out / "summary.md", f"# Sweep of {a.param}\n\n{summary_markdown(rows, keys)}")

@@ -38,3 +38,212 @@ def test_python_plan_api_batches_tasks():
     t2 = dataclasses.replace(t, goal=(0.2, -0.1, 0.0), name="push_box_b")
     out = plan([t, t2], load_planner_config("mppi", ["mppi.num_samples=64"]), iterations=2)
     assert [o["task"] for o in out] == ["push_box", "push_box_b"] and out[0]["batched_with"] == 2
+
+
+# --- through the console script, as a user runs it -------------------------------------------------
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+
+def _run(args, cwd, timeout=600):
+    """``torchcontact ARGS`` in a fresh process in ``cwd``: ``(returncode, stdout, stderr)``."""
+    exe = shutil.which("torchcontact") or sys.executable
+    cmd = [exe] + args if exe != sys.executable else [sys.executable, "-m", "torchcontact"] + args
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+    return p.returncode, p.stdout, p.stderr
+
+
+def _short_task(tmp_path, name="push_box.yaml", **fields):
+    import yaml
+
+    data = yaml.safe_load((ROOT / "configs" / "tasks" / name).read_text())
+    data.update(fields)
+    path = tmp_path / f"short_{name}"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_cli_plan_from_another_folder_with_a_mesh_task(tmp_path):
+    """A shipped mesh task planned from outside the repository: its files are found beside the task file."""
+    rc, out, err = _run(["plan", str(ROOT / "configs/tasks/push_star.yaml"), "--out", "p", "--iterations", "2",
+                         "--set", "mppi.num_samples=32"], cwd=tmp_path)
+    assert rc == 0, err
+    plan = json.loads((tmp_path / "p" / "plan.json").read_text())
+    assert plan["kind"] == "mppi" and len(plan["states"]) == 31 and plan["meta"]["versions"]["torch"]
+    assert "MPPI iterations" in err  # progress while it plans
+
+
+@pytest.mark.parametrize("planner", ["crisp", "crisp-mppi"])
+def test_cli_plan_writes_the_crisp_plan(tmp_path, planner):
+    rc, out, err = _run(["plan", str(ROOT / "configs/tasks/push_box.yaml"), "--planner", planner, "--out", "p",
+                         "--iterations", "2", "--set", "mppi.num_samples=32"], cwd=tmp_path)
+    assert rc == 0, err
+    plan = json.loads((tmp_path / "p" / "plan.json").read_text())
+    crisp = plan if planner == "crisp" else plan["reference"]
+    assert plan["planner"] == planner and crisp["solver"] == "crisp" and crisp["status"] == "converged"
+    assert len(crisp["object"]) == 31 and len(crisp["contact"]) == 30 and sum(crisp["active"]) > 0
+    assert crisp["max_violation"] < 1e-6 and "CRISP converged" in out
+    if planner == "crisp-mppi":  # MPPI's own plan beside it, not MPPI alone under the hybrid's name
+        assert len(plan["states"]) == 31 and "crisp_track" in plan["terms"]
+    assert (tmp_path / "p" / "plan.png").stat().st_size > 5000
+
+
+def test_cli_plan_gcs_writes_modes_bound_and_gap(tmp_path):
+    rc, out, err = _run(["plan", str(ROOT / "configs/tasks/push_box.yaml"), "--planner", "gcs", "--out", "p"],
+                        cwd=tmp_path)
+    assert rc == 0, err
+    plan = json.loads((tmp_path / "p" / "plan.json").read_text())
+    assert plan["kind"] == "gcs" and plan["success"] and plan["modes"][-1].startswith("contact")
+    assert plan["relaxed_cost"] <= plan["rounded_cost"] * (1 + 1e-3) and plan["gap"] >= -1e-3
+    assert len(plan["object"]) == len(plan["times"]) and "gap" in out
+
+
+def test_cli_refuses_what_a_command_cannot_honour(tmp_path):
+    task = str(ROOT / "configs/tasks/push_box.yaml")
+    rc, _, err = _run(["validate", task, "--planner", "crisp", "--trials", "1"], cwd=tmp_path)
+    assert rc == 2 and "crisp-mppi or crisp-ik" in err and "Traceback" not in err
+    rc, _, err = _run(["plan", task, "--planner", "mppi", "--planner", "crisp"], cwd=tmp_path)
+    assert rc == 2 and "--planner given twice" in err
+    rc, _, err = _run(["plan", task, "--device", "cuda"], cwd=tmp_path)
+    if not __import__("torch").cuda.is_available():
+        assert rc == 2 and "error: device 'cuda'" in err and "Traceback" not in err
+    rc, _, err = _run(["plan", task, "--device", "gpu"], cwd=tmp_path)
+    assert rc == 2 and "expected cpu, cuda, cuda:N or mps" in err and "Traceback" not in err
+    rc, _, err = _run(["validate", task, "--trials", "0"], cwd=tmp_path)
+    assert rc == 2 and "expected a whole number >= 1" in err
+    rc, _, err = _run(["plan", str(ROOT / "configs/tasks/xarm6_push_cube.yaml"), "--planner", "gcs"], cwd=tmp_path)
+    assert rc == 2 and "disk pusher" in err and "Traceback" not in err
+
+
+def test_cli_help_documents_every_option_with_an_example_and_a_version(tmp_path):
+    from torchcontact import __version__
+
+    rc, out, _ = _run(["--version"], cwd=tmp_path)
+    assert rc == 0 and out.strip() == f"torchcontact {__version__}"
+    import argparse
+
+    from torchcontact.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == {"demo", "plan", "validate", "bench", "train-sdf", "sdf-report", "gcs-tightness",
+                                "gcs-flipup", "view"}
+    for cmd, parser in sub.choices.items():
+        assert f"example:\n  torchcontact {cmd}" in parser.format_help()
+        for action in parser._actions:  # every option and argument says what it is
+            assert action.help and len(action.help) > 8, (cmd, action.dest)
+    rc, out, _ = _run(["plan", "--help"], cwd=tmp_path)
+    assert rc == 0 and "(default: 20)" in out and "example:" in out
+    _, out, _ = _run(["bench", "--help"], cwd=tmp_path)
+    assert "V1,V2" in out.replace(" ", "") or "comma list sweeps" in out
+    assert "--planner A --planner B" in out.replace("\n", " ").replace("  ", " ")
+    _, out, _ = _run(["gcs-tightness", "--help"], cwd=tmp_path)
+    assert "default: out/gcs_tightness" in out
+
+
+def test_cli_bench_takes_both_planner_forms_and_writes_results_fit_for_a_paper(tmp_path):
+    task = _short_task(tmp_path, time_limit=0.2)
+    rc, out, err = _run(["bench", str(task), "--planner", "mppi", "--planner", "mppi", "--trials", "2", "--out", "b",
+                         "--set", "mppi.num_samples=16,64"], cwd=tmp_path)
+    assert rc == 0, err
+    res = json.loads((tmp_path / "b" / "results.json").read_text())
+    assert len(res["records"]) == 2 * 2 * 2  # both --planner flags ran, each at both values
+    meta = res["meta"]
+    assert meta["commit"] and meta["machine"]["cores"] and meta["versions"]["mujoco"] and "bench" in meta["command"]
+    csv = (tmp_path / "b" / "results.csv").read_text().splitlines()
+    assert len(csv) == 1 + 8 and "final_position_error" in csv[0] and "contact_smoothness.switches" in csv[0]
+    summary = (tmp_path / "b" / "summary.md").read_text()
+    assert "| n | success (95 % CI) |" in summary and "position error (mm)" in summary and "[" in summary
+    assert "Wilson" in summary and "interquartile" in summary
+    for png in ("latency.png", "success_vs_mppi_num_samples.png"):
+        assert (tmp_path / "b" / png).stat().st_size > 1000
+
+
+def test_cli_validate_writes_a_picture_per_trial_and_a_readable_gif(tmp_path):
+    from PIL import Image
+
+    task = _short_task(tmp_path, time_limit=0.5)
+    rc, out, err = _run(["validate", str(task), "--trials", "2", "--render", "--out", "v",
+                         "--set", "mppi.num_samples=16"], cwd=tmp_path)
+    assert rc == 0, err
+    assert "pos. error mm" in out and "95 % CI" in out  # headers whole, with units
+    assert (tmp_path / "v" / "trial0.png").is_file() and (tmp_path / "v" / "trial1.png").is_file()
+    gif = Image.open(tmp_path / "v" / "trial0.gif")
+    assert gif.size == (640, 480) and gif.n_frames >= 2
+    res = json.loads((tmp_path / "v" / "results.json").read_text())
+    assert len(res["records"]) == 2 and res["meta"]["planner"]["name"] == "mppi"
+
+
+def test_cli_validate_runs_crisp_mppi_on_the_arm(tmp_path):
+    """A planner name serves the arm too: crisp-mppi on the xArm6 takes xarm6-crisp-mppi.yaml."""
+    task = _short_task(tmp_path, "xarm6_push_cube.yaml", time_limit=0.2)
+    rc, out, err = _run(["validate", str(task), "--planner", "crisp-mppi", "--trials", "1", "--out", "v",
+                         "--set", "mppi.num_samples=16"], cwd=tmp_path)
+    assert rc == 0, err
+    res = json.loads((tmp_path / "v" / "results.json").read_text())
+    assert res["meta"]["planner"]["source"].endswith("xarm6-crisp-mppi.yaml")
+
+
+def test_pusher_crisp_mppi_config_runs_on_the_arm():
+    """The pusher's crisp-mppi config (approach_under_plan: when_blocked) also works on the arm: the
+    routed approach term is the planar objective's, on the tip."""
+    import torch
+
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task(ROOT / "configs/tasks/xarm6_push_cube.yaml")
+    cfg = load_planner_config(str(ROOT / "configs/planners/crisp-mppi.yaml"), ["mppi.num_samples=16",
+                                                                                 "mppi.iterations=1"])
+    planner = make_planner(task, cfg)
+    planner.reset(1)
+    u = planner.act(torch.tensor([task.start_state()]), torch.tensor([task.goal]))
+    assert u.shape == (1, 6) and torch.isfinite(u).all()
+
+
+def test_threads_auto_follows_the_environment_and_the_load(monkeypatch):
+    import torch
+
+    from torchcontact.runtime import auto_threads, set_threads
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert auto_threads() == 3
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    monkeypatch.delenv("TORCHCONTACT_THREADS", raising=False)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.2, 0.0, 0.0))
+    assert auto_threads() == 4
+    monkeypatch.setattr(os, "getloadavg", lambda: (2.7, 0.0, 0.0))
+    assert auto_threads() == 1
+    monkeypatch.setattr(os, "getloadavg", lambda: (9.0, 0.0, 0.0))
+    assert auto_threads() == 1
+    before = torch.get_num_threads()
+    try:
+        assert set_threads(2) == 2 and torch.get_num_threads() == 2
+        with pytest.raises(ValueError, match="threads"):
+            set_threads(0)
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_wilson_interval_and_summary_columns():
+    from torchcontact.evaluate import summarize, summary_markdown, wilson_interval
+
+    lo, hi = wilson_interval(20, 20)  # the textbook value for 20/20
+    assert lo == pytest.approx(0.8389, abs=1e-4) and hi == 1.0
+    lo, hi = wilson_interval(10, 20)
+    assert lo == pytest.approx(0.2993, abs=1e-4) and hi == pytest.approx(0.7007, abs=1e-4)
+    recs = [dict(task="t", planner="p", success=i < 3, time_to_goal=float(i) if i < 3 else None,
+                 final_position_error=0.001 * i, final_orientation_error=0.5, orientation_goal=False,
+                 peak_penetration=0.0, latency_ms_p95=10.0, latency_ms_mean=5.0, object_path_length=0.1,
+                 robot_path_length=0.2) for i in range(4)]
+    row = summarize(recs)[0]
+    assert row["trials"] == 4 and row["successes"] == 3 and row["time_to_goal"] == 1.0
+    assert row["time_to_goal_q1"] == 0.5 and row["time_to_goal_q3"] == 1.5
+    assert row["final_orientation_error"] is None  # the goal has no orientation
+    md = summary_markdown([row], ("task", "planner"))
+    assert "| t | p | 4 | 3/4 = 75 % (30-95) | 1.00 [0.50, 1.50] |" in md

@@ -539,7 +539,7 @@ def test_approach_term_guides_the_pusher_until_it_engages():
     point = torch.tensor([[[-0.06, 0.0]], [[0.0, 0.06]]])
     h = hyb(states, controls, {**ctx, "crisp_blocked": torch.tensor([[1.0], [0.0]]), "crisp_contact_body": point})
     # blocked: routed to the plan's contact (not J_SDF's pushing point); not blocked: off
-    routed = sdf_obj.cfg.approach * sdf_obj._approach(states.movedim(-1, 0), ctx["goal"], point)
+    routed = sdf_obj.approach_to(states, ctx["goal"], point)
     assert torch.allclose(h["approach"][0], 0.5 * routed[0]) and not torch.allclose(routed[0], s["approach"][0])
     assert (h["approach"][1] == 0).all()
     with pytest.raises(ValueError, match="approach_under_plan"):

@@ -21,6 +21,6 @@ def test_demo_cli_runs_in_mujoco_and_writes_pictures(capsys, tmp_path):
     assert main(["demo", "--out", str(tmp_path)]) == 0  # succeeds in MuJoCo
     out = capsys.readouterr().out
     assert "success 1/1" in out
-    rec = json.loads((tmp_path / "results.json").read_text())[0]
+    rec = json.loads((tmp_path / "results.json").read_text())["records"][0]
     assert rec["success"] and rec["final_position_error"] < 0.02 and rec["peak_penetration"] < 0.005
     assert (tmp_path / "push_box.png").stat().st_size > 10_000 and (tmp_path / "push_box.gif").stat().st_size > 10_000

@@ -118,7 +118,7 @@ def test_bench_sweeps_write_tables_and_plots(tmp_path):
     records = bench([load_task(path)], ["mppi"], trials=2, seed=0, out=str(out),
                     sweeps=["mppi.num_samples=16,32"], progress=False)
     assert len(records) == 4 and sorted({r["mppi.num_samples"] for r in records}) == [16, 32]
-    assert json.loads((out / "results.json").read_text()) == records
+    assert json.loads((out / "results.json").read_text())["records"] == records
     summary = (out / "summary.md").read_text()
     assert summary.count("| push_box | mppi |") == 2
     for png in ("latency.png", "success_vs_mppi_num_samples.png"):
@@ -165,5 +165,5 @@ def test_bench_on_a_task_with_obstacles_reports_the_closest_approach(tmp_path):
         assert start - 0.02 < r["obstacle_clearance"] <= start + 0.01
         assert 0.0 < r["pusher_obstacle_clearance"] < 0.3
     summary = (out / "summary.md").read_text()
-    assert "obstacle_clearance_min" in summary and summary.count("| push_cube_with_cube | mppi |") == 2
+    assert "worst obstacle clearance (mm)" in summary and summary.count("| push_cube_with_cube | mppi |") == 2
     assert (out / "obstacle_clearance_vs_costs_d_safe.png").stat().st_size > 1000

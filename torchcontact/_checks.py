@@ -63,3 +63,26 @@ def check_last_dim(name: str, x: torch.Tensor, size: int, what: str = "") -> tor
     if x.ndim == 0 or x.shape[-1] != size:
         raise ValueError(f"{name} must have shape (..., {size}){what}, got {tuple(x.shape)}")
     return x
+
+
+def check_device(device) -> torch.device:
+    """``device`` as a :class:`torch.device` this torch build can use, else ``ValueError`` saying what to install."""
+    try:
+        d = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device {device!r} is not a device torch knows; expected cpu, cuda, cuda:N or mps") from None
+    if d.type == "cuda":
+        if not torch.backends.cuda.is_built():
+            raise ValueError(f"device {device!r}: this torch {torch.__version__} is a CPU build; install a CUDA "
+                             "build of torch (pytorch.org) to plan on a GPU, or use --device cpu")
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r}: torch was built with CUDA but finds no GPU (driver or "
+                             "CUDA_VISIBLE_DEVICES?); use --device cpu")
+        if d.index is not None and d.index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r}: there are {torch.cuda.device_count()} GPUs (cuda:0 to "
+                             f"cuda:{torch.cuda.device_count() - 1})")
+    elif d.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device {device!r}: MPS is not available on this machine; use --device cpu")
+    elif d.type not in ("cpu", "cuda", "mps"):
+        raise ValueError(f"device {device!r}: torchcontact plans on cpu, cuda or mps")
+    return d

@@ -6,16 +6,75 @@ import sys
 from pathlib import Path
 
 from .config import ConfigError
+from .metadata import run_metadata
+
+
+EXAMPLES = {
+    "demo": "torchcontact demo --out out/demo",
+    "plan": "torchcontact plan configs/tasks/push_tee.yaml --planner crisp-mppi --out out/plan\n"
+            "  torchcontact plan configs/tasks/push_box.yaml --planner gcs     # GCS alone: modes, bound, gap",
+    "validate": "torchcontact validate configs/tasks/push_box.yaml --trials 20 --goals around --render --out out/box",
+    "bench": "torchcontact bench configs/tasks/push_box.yaml configs/tasks/push_tee.yaml --planner mppi crisp-mppi \\\n"
+             "      --trials 20 --set mppi.num_samples=128,512,2048 --out out/bench",
+    "train-sdf": "torchcontact train-sdf data/meshes/star.obj --out out/star_2d.pt",
+    "sdf-report": "torchcontact sdf-report out/star_2d.pt data/meshes/star.obj --out out/star_report",
+    "gcs-tightness": "torchcontact gcs-tightness --out out/gcs_tightness",
+    "gcs-flipup": "torchcontact gcs-flipup --out out/gcs_flipup",
+    "view": "torchcontact view configs/tasks/push_tee.yaml",
+}
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults in the help, examples kept as written."""
+
+
+class _Once(argparse.Action):
+    """An option that may be given once: a second value is refused, not silently taken."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if getattr(namespace, "_given_" + self.dest, False):
+            parser.error(f"{option_string} given twice ({getattr(namespace, self.dest)!r} and {values!r}); "
+                         f"this command takes one")
+        setattr(namespace, "_given_" + self.dest, True)
+        setattr(namespace, self.dest, values)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {v}")
+    return v
+
+
+def _threads(text: str):
+    return "auto" if text == "auto" else _positive_int(text)
+
+
+def _runtime_args(p):
+    p.add_argument("--device", default="cpu", action=_Once,
+                   help="where the planner's tensors live: cpu, cuda, cuda:N (needs a CUDA build of torch) or mps")
+    p.add_argument("--threads", type=_threads, default="auto", metavar="N|auto",
+                   help="torch threads for this process; auto: see the README's 'Threads' section")
 
 
 def _planner_args(p, multi=False):
     if multi:
-        p.add_argument("--planner", nargs="+", default=["mppi"], help="planner names or config paths")
+        p.add_argument("--planner", nargs="+", action="extend", default=argparse.SUPPRESS, metavar="NAME",
+                       help="planner names (configs/planners/NAME.yaml) or config paths; '--planner A B' and "
+                            "'--planner A --planner B' both run A and B (default: mppi)")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=V[,V2,...]",
+                       help="override a planner field, e.g. --set mppi.num_samples=1024; a comma list sweeps it "
+                            "(every combination of the swept fields is run)")
     else:
-        p.add_argument("--planner", default="mppi", help="a name in configs/planners or a config path")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a planner field, e.g. --set planner.mppi.num_samples=1024")
-    p.add_argument("--device", default="cpu")
+        p.add_argument("--planner", default="mppi", action=_Once, metavar="NAME",
+                       help="a name in configs/planners (an xArm6 task takes xarm6-NAME.yaml where it exists) or a "
+                            "config path")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a planner field, e.g. --set mppi.num_samples=1024 --set crisp.alpha=0.3")
+    _runtime_args(p)
 
 
 def _goal_args(p):
@@ -24,14 +83,9 @@ def _goal_args(p):
                         "by 360 i / trials deg about the object's start (same distance and turn)")
 
 
-def _print_records(records):
-    cols = ["trial", "success", "time_to_goal", "final_position_error", "final_orientation_error",
-            "peak_penetration", "latency_ms_p95"]
-    print(" ".join(f"{c:>14.14}" for c in cols))
-    for r in records:
-        print(" ".join(f"{(f'{r[c]:.4g}' if isinstance(r[c], float) else str(r[c])):>14}" for c in cols))
-    ok = sum(r["success"] for r in records)
-    print(f"success {ok}/{len(records)} ({100 * ok / len(records):.0f} %)")
+def _trial_args(p, trials: int = 20):
+    p.add_argument("--trials", type=_positive_int, default=trials, help="closed-loop trials (seeded start noise)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the trials' start noise and the planners' samples")
 
 
 def cmd_demo(args) -> int:
@@ -41,40 +95,86 @@ def cmd_demo(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    from .evaluate import plan, write_json
+    from .evaluate import write_json
+    from .open_loop import plan
     from .planners.factory import load_planner_config
     from .tasks import load_task
     from .viz import plot_trajectory
     import numpy as np
 
     task = load_task(args.task)
-    cfg = load_planner_config(args.planner, args.set)
-    res = plan([task], cfg, iterations=args.iterations, device=args.device)[0]
+    cfg = load_planner_config(args.planner, args.set, robot=task.robot.kind)
+    res = plan([task], cfg, iterations=args.iterations, device=args.device, progress=True)[0]
     out = Path(args.out)
-    write_json(out / "plan.json", res)
-    png = plot_trajectory(task, np.asarray(res["states"]), str(out / "plan.png"), f"{task.name}: open-loop plan")
-    print(f"plan of {task.name} ({cfg.name}): cost {res['cost']:.4f}, {res['iterations']} iterations in "
-          f"{res['solve_time']:.2f} s -> {out / 'plan.json'}, {png}")
+    write_json(out / "plan.json", dict(res, meta=run_metadata(cfg, task)))
+    title = f"{task.name} / {cfg.name}: open-loop plan"
+    if res["kind"] == "mppi":
+        states = np.asarray(res["states"])
+        horizon = (len(states) - 1) * res["dt"]
+        ref = res.get("reference")
+        note = f"MPPI rollout: its {horizon:.2f} s horizon" + (
+            f"; {ref['solver'].upper()} plan dotted: {ref.get('horizon_s', float('nan')):.1f} s" if ref else "")
+        png = plot_trajectory(task, states, str(out / "plan.png"), title, dt=res["dt"], reference=ref, note=note)
+        line = f"cost {res['cost']:.4f}, {res['iterations']} iterations in {res['solve_time']:.2f} s"
+        if ref:
+            line += "; " + _reference_line(ref)
+    else:
+        states = _plan_states(res)
+        dt = res.get("dt")
+        png = None
+        if states is not None:
+            png = plot_trajectory(task, states, str(out / "plan.png"), title, dt=dt,
+                                  note=f"{res['solver'].upper()} plan: {res.get('horizon_s', float('nan')):.1f} s")
+        line = _reference_line(res)
+    print(f"plan of {task.name} ({cfg.name}): {line} -> {out / 'plan.json'}" + (f", {png}" if png else ""))
     return 0
 
 
+def _reference_line(r: dict) -> str:
+    """One line about a CRISP or GCS plan record."""
+    if r["solver"] == "crisp":
+        return (f"CRISP {r['status']} in {r['iterations']} iterations ({r['solve_time']:.2f} s), cost {r['cost']:.4g}, "
+                f"max violation {r['max_violation']:.2g}")
+    if not r.get("modes"):
+        return f"GCS {r['status']}"
+    return (f"GCS {r['status']}: modes {' -> '.join(r['modes'])}, relaxed cost {r['relaxed_cost']:.4g}, rounded "
+            f"{r['rounded_cost']:.4g}, gap {100 * r['gap']:.1f} %")
+
+
+def _plan_states(r: dict):
+    """``(M, 5)`` object pose and pusher of a CRISP or GCS plan record, or None without a plan."""
+    import numpy as np
+
+    if not r.get("object"):
+        return None
+    obj = np.asarray(r["object"])
+    pusher = np.asarray(r["contact"] if r["solver"] == "crisp" else r["finger"])
+    pusher = np.vstack((pusher, pusher[-1:]))[: len(obj)] if len(pusher) < len(obj) else pusher
+    return np.hstack((obj, pusher))
+
+
 def cmd_validate(args) -> int:
-    from .evaluate import validate, write_json
-    from .planners.factory import load_planner_config
+    from .evaluate import records_table, validate, write_json
+    from .planners.factory import load_planner_config, make_planner
     from .tasks import load_task
-    from .viz import plot_trajectory, write_gif
+    from .viz import plot_trial_pictures, write_gif
 
     task = load_task(args.task)
-    cfg = load_planner_config(args.planner, args.set)
-    records, history, frames = validate(task, cfg, args.trials, args.seed, render=args.render, device=args.device,
-                                        goals=args.goals)
-    _print_records(records)
+    cfg = load_planner_config(args.planner, args.set, robot=task.robot.kind)
+    planner = make_planner(task, cfg, args.device)
     out = Path(args.out)
-    write_json(out / "results.json", records)
-    plot_trajectory(task, history[:, 0], str(out / "trial0.png"), f"{task.name} / {cfg.name}: trial 0 in MuJoCo")
+    records, history, frames = validate(task, cfg, args.trials, args.seed, render=args.render, device=args.device,
+                                        goals=args.goals, planner=planner)
+    print(records_table(records))
+    write_json(out / "results.json", dict(meta=run_metadata(cfg, task), records=records))
+    first = getattr(getattr(planner, "reference", None), "first_plans", None)
+    pngs = plot_trial_pictures(task, cfg.name, records, history, out, first)
+    gif = None
     if frames:
-        write_gif(frames, str(out / "trial0.gif"))
-    print(f"-> {out / 'results.json'}, {out / 'trial0.png'}" + (f", {out / 'trial0.gif'}" if frames else ""))
+        gif = write_gif(frames, str(out / "trial0.gif"), dt=2 * task.dt, goal=records[0]["goal"],
+                        states=history[::2, 0], tolerance=(task.tolerance.position, task.tolerance.orientation))
+    print(f"-> {out / 'results.json'}, {pngs[0]}" + (f" (and {len(pngs) - 1} more trial pictures)" if len(pngs) > 1 else "")
+          + (f", {gif}" if gif else ""))
     return 0
 
 
@@ -83,11 +183,12 @@ def cmd_bench(args) -> int:
     from .tasks import load_task
 
     tasks = [load_task(t) for t in args.tasks]
-    records = bench(tasks, args.planner, args.trials, args.seed, args.out, args.set, device=args.device,
+    records = bench(tasks, getattr(args, "planner", None) or ["mppi"], args.trials, args.seed, args.out, args.set, device=args.device,
                     goals=args.goals)
     keys = ("task", "planner") + tuple(s.split("=", 1)[0] for s in args.set)
     print(summary_markdown(summarize(records, keys), keys))
-    print(f"-> {Path(args.out) / 'results.json'}, {Path(args.out) / 'summary.md'}")
+    out = Path(args.out)
+    print(f"-> {out / 'results.json'}, {out / 'results.csv'}, {out / 'summary.md'}")
     return 0
 
 
@@ -162,66 +263,91 @@ def cmd_view(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="torchcontact", description="Contact-rich planning in PyTorch, verified in MuJoCo")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    d = sub.add_parser("demo", help="push_box end to end: MPPI in closed loop in MuJoCo, metrics, PNG and GIF")
-    d.add_argument("--out", default="out/demo")
-    d.add_argument("--trials", type=int, default=1)
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--device", default="cpu")
-    d.set_defaults(fn=cmd_demo)
-    pl = sub.add_parser("plan", help="one open-loop plan in the torch model: plan.json and plan.png")
-    pl.add_argument("task")
-    pl.add_argument("--out", default="out/plan")
-    pl.add_argument("--iterations", type=int, default=20)
+def _command(sub, name: str, help: str, fn):
+    p = sub.add_parser(name, help=help, description=help[0].upper() + help[1:] + ".",
+                       epilog=f"example:\n  {EXAMPLES[name]}", formatter_class=_Formatter)
+    p.set_defaults(fn=fn)
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``torchcontact`` command line: one subcommand per job, each with its help and an example."""
+    from . import __version__
+
+    p = argparse.ArgumentParser(prog="torchcontact", description="Contact-rich planning in PyTorch, verified in MuJoCo",
+                                formatter_class=_Formatter,
+                                epilog="'torchcontact COMMAND --help' lists a command's options with an example")
+    p.add_argument("--version", action="version", version=f"torchcontact {__version__}")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    d = _command(sub, "demo", "push_box end to end: MPPI in closed loop in MuJoCo, metrics, PNG and GIF", cmd_demo)
+    d.add_argument("--out", default="out/demo", help="folder for results.json, push_box.png and push_box.gif")
+    _trial_args(d, trials=1)
+    _runtime_args(d)
+    pl = _command(sub, "plan", "one open-loop plan in the torch model (mppi, crisp, gcs, or a hybrid with the plan it "
+                               "follows): plan.json and plan.png", cmd_plan)
+    pl.add_argument("task", help="a task file (configs/tasks/*.yaml)")
+    pl.add_argument("--out", default="out/plan", help="folder for plan.json and plan.png")
+    pl.add_argument("--iterations", type=_positive_int, default=20,
+                    help="MPPI command calls (each runs the config's mppi.iterations); CRISP and GCS stop by their "
+                         "own rules")
     _planner_args(pl)
-    pl.set_defaults(fn=cmd_plan)
-    v = sub.add_parser("validate", help="closed loop in MuJoCo: metrics table and results.json")
-    v.add_argument("task")
-    v.add_argument("--trials", type=int, default=20)
-    v.add_argument("--seed", type=int, default=0)
-    v.add_argument("--out", default="out/validate")
-    v.add_argument("--render", action="store_true", help="also write a GIF of trial 0")
+    v = _command(sub, "validate", "closed loop in MuJoCo: metrics table, results.json and .csv, a picture per trial",
+                 cmd_validate)
+    v.add_argument("task", help="a task file (configs/tasks/*.yaml)")
+    _trial_args(v)
+    v.add_argument("--out", default="out/validate", help="folder for results.json, trial pictures and the GIF")
+    v.add_argument("--render", action="store_true", help="also write a GIF of trial 0 (MuJoCo, offscreen)")
     _goal_args(v)
     _planner_args(v)
-    v.set_defaults(fn=cmd_validate)
-    b = sub.add_parser("bench", help="tasks x planners x swept values: results.json, summary.md, plots")
-    b.add_argument("tasks", nargs="+")
-    b.add_argument("--trials", type=int, default=20)
-    b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--out", default="out/bench")
+    b = _command(sub, "bench", "tasks x planners x swept values in MuJoCo: results.json/.csv, summary.md, plots",
+                 cmd_bench)
+    b.add_argument("tasks", nargs="+", help="task files")
+    _trial_args(b)
+    b.add_argument("--out", default="out/bench", help="folder for results, summary.md and the plots")
     _goal_args(b)
     _planner_args(b, multi=True)
-    b.set_defaults(fn=cmd_bench)
-    ts = sub.add_parser("train-sdf", help="fit a neural SDF to a mesh (2D footprint or 3D)")
-    ts.add_argument("mesh")
-    ts.add_argument("--out", required=True)
-    ts.add_argument("--dim", type=int, default=2, choices=(2, 3))
-    ts.add_argument("--steps", type=int, default=None, help="default: 800 in 2D, 1300 in 3D")
-    ts.add_argument("--seed", type=int, default=0)
-    ts.set_defaults(fn=cmd_train_sdf)
-    sr = sub.add_parser("sdf-report", help="accuracy of a neural SDF against its mesh: JSON and slice PNG")
-    sr.add_argument("ckpt")
-    sr.add_argument("mesh")
-    sr.add_argument("--out", default="out/sdf_report")
-    sr.set_defaults(fn=cmd_sdf_report)
-    gt = sub.add_parser("gcs-tightness", help="the seed's tightness study of the SDP relaxation: table, JSON, PNG")
-    gt.add_argument("--out", default="benchmarks/results/gcs_tightness")
-    gt.set_defaults(fn=cmd_gcs_tightness)
-    gf = sub.add_parser("gcs-flipup", help="a box flipped up about a corner: the relaxation's plan executed in MuJoCo")
-    gf.add_argument("--out", default="benchmarks/results/gcs_flipup")
-    gf.add_argument("--no-gif", action="store_true")
-    gf.set_defaults(fn=cmd_gcs_flipup)
-    w = sub.add_parser("view", help="the scene in MuJoCo's interactive viewer (needs a display)")
-    w.add_argument("task")
-    w.set_defaults(fn=cmd_view)
-    args = p.parse_args(argv)
+    ts = _command(sub, "train-sdf", "fit a neural SDF to a mesh (2D footprint or 3D)", cmd_train_sdf)
+    ts.add_argument("mesh", help="a mesh file (.obj, .stl, .ply)")
+    ts.add_argument("--out", required=True, help="the checkpoint to write (.pt)")
+    ts.add_argument("--dim", type=int, default=2, choices=(2, 3), help="2: the footprint at the table; 3: the solid")
+    ts.add_argument("--steps", type=_positive_int, default=None, help="optimiser steps (default: 800 in 2D, 1300 in 3D)")
+    ts.add_argument("--seed", type=int, default=0, help="seed of the samples and the initial weights")
+    ts.add_argument("--threads", type=_threads, default="auto", metavar="N|auto", help="torch threads for this process")
+    sr = _command(sub, "sdf-report", "accuracy of a neural SDF against its mesh: JSON and slice PNG", cmd_sdf_report)
+    sr.add_argument("ckpt", help="a checkpoint from train-sdf")
+    sr.add_argument("mesh", help="the mesh it was trained on")
+    sr.add_argument("--out", default="out/sdf_report", help="folder for sdf_report.json and sdf_slices.png")
+    gt = _command(sub, "gcs-tightness", "the seed's tightness study of the SDP relaxation: table, JSON, PNG",
+                  cmd_gcs_tightness)
+    gt.add_argument("--out", default="out/gcs_tightness", help="folder for the table, JSON and PNG")
+    gf = _command(sub, "gcs-flipup", "a box flipped up about a corner: the relaxation's plan executed in MuJoCo",
+                  cmd_gcs_flipup)
+    gf.add_argument("--out", default="out/gcs_flipup", help="folder for the results, PNG and GIF")
+    gf.add_argument("--no-gif", action="store_true", help="skip the GIF")
+    w = _command(sub, "view", "the scene in MuJoCo's interactive viewer (needs a display)", cmd_view)
+    w.add_argument("task", help="a task file")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    import torch
+
+    from ._checks import check_device
+    from .runtime import set_threads
+
+    threads = torch.get_num_threads()
     try:
+        if hasattr(args, "device"):
+            check_device(args.device)
+        if hasattr(args, "threads"):
+            set_threads(args.threads)
         return args.fn(args)
     except (ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    finally:
+        torch.set_num_threads(threads)  # main() called from Python leaves the caller's setting as it was
 
 
 if __name__ == "__main__":

@@ -81,8 +81,8 @@ def main_mujoco(out: str = "out/demo", trials: int = 1, seed: int = 0, device: s
     """push_box end to end: closed loop in MuJoCo, metrics printed, PNG and GIF written."""
     from pathlib import Path
 
-    from .cli import _print_records
-    from .evaluate import validate, write_json
+    from .evaluate import records_table, validate, write_json
+    from .metadata import run_metadata
     from .planners.factory import load_planner_config
     from .tasks import task_from_dict
     from .viz import plot_trajectory, write_gif
@@ -92,10 +92,12 @@ def main_mujoco(out: str = "out/demo", trials: int = 1, seed: int = 0, device: s
     print(f"{task.name}: push a {task.object.size[0]} m box from {list(task.start.object)} to {list(task.goal)} "
           f"with MPPI (K={cfg.mppi['num_samples']}), verified in MuJoCo")
     records, history, frames = validate(task, cfg, trials, seed, render=True, device=device)
-    _print_records(records)
+    print(records_table(records))
     o = Path(out)
-    write_json(o / "results.json", records)
-    png = plot_trajectory(task, history[:, 0], str(o / "push_box.png"), "push_box / mppi in MuJoCo")
-    gif = write_gif(frames, str(o / "push_box.gif")) if frames else None
+    write_json(o / "results.json", dict(meta=run_metadata(cfg, task), records=records))
+    n = int(records[0]["steps"]) + 1
+    png = plot_trajectory(task, history[:n, 0], str(o / "push_box.png"), "push_box / mppi in MuJoCo", dt=task.dt)
+    gif = write_gif(frames, str(o / "push_box.gif"), dt=2 * task.dt, goal=records[0]["goal"], states=history[::2, 0],
+                    tolerance=(task.tolerance.position, task.tolerance.orientation)) if frames else None
     print(f"-> {o / 'results.json'}, {png}" + (f", {gif}" if gif else ""))
     return 0 if all(r["success"] for r in records) else 1

@@ -4,25 +4,36 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
-import torch
 
 from .config import ConfigError
+from .open_loop import plan  # noqa: F401  (the open-loop plans, with validate and bench)
 from .planners.factory import PlannerConfig, load_planner_config, make_planner
 from .tasks import Task
 
 
+def _json_ready(obj):
+    """``obj`` with NaN and infinities as None (JSON has neither) and tuples as lists."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_ready(v) for v in obj]
+    return obj
+
+
 def write_json(path, obj) -> None:
-    """Write to a temporary file beside ``path`` and rename: never a half-written file."""
+    """Write to a temporary file beside ``path`` and rename: never a half-written file. NaN and
+    infinities are written as null."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
-        json.dump(obj, f, indent=1)
+        json.dump(_json_ready(obj), f, indent=1, allow_nan=False)
         tmp = f.name
     os.chmod(tmp, 0o644)  # NamedTemporaryFile makes it private
     os.replace(tmp, path)
@@ -38,81 +49,173 @@ def write_text(path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def plan(tasks: list[Task], cfg: PlannerConfig, iterations: int = 20, device: str = "cpu") -> list[dict]:
-    """Open-loop plans in the torch model, no simulation. Tasks with the same object and robot share
-    one batched planner call. Returns per task: states ``(T+1, 5)``, controls ``(T, 2)``, and stats."""
-    groups: dict = {}
-    for i, t in enumerate(tasks):
-        key = (repr(t.object), repr(t.robot), repr(t.obstacles), t.dt)
-        groups.setdefault(key, []).append(i)
-    out: list = [None] * len(tasks)
-    for idx in groups.values():
-        planner = make_planner(tasks[idx[0]], cfg, device)
-        mppi = planner.mppi
-        x = torch.tensor([tasks[i].start_state() for i in idx], dtype=torch.float32, device=device)
-        goal = torch.tensor([list(tasks[i].goal) for i in idx], dtype=torch.float32, device=device)
-        mppi.reset(len(idx))
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            for _ in range(iterations):
-                res = mppi.command(x, {"goal": goal}, shift=False)
-        elapsed = time.perf_counter() - t0
-        for j, i in enumerate(idx):
-            out[i] = dict(task=tasks[i].name, planner=cfg.name, states=res.states[j].tolist(),
-                          controls=res.plan[j].tolist(), cost=float(res.cost[j]),
-                          terms={k: float(v[j]) for k, v in res.terms.items()}, iterations=iterations,
-                          solve_time=elapsed, batched_with=len(idx))
-    return out
-
-
 def validate(task: Task, cfg: PlannerConfig, trials: int = 20, seed: int = 0, render: bool = False,
-             progress: bool = True, device: str = "cpu", goals: str = "task"):
+             progress: bool = True, device: str = "cpu", goals: str = "task", planner=None):
     """Closed loop in MuJoCo: ``(records, history, frames)``; see ``sim.runner.run_closed_loop``.
     ``goals``: "task" (the task's goal in every trial) or "around" (``sim.goals.goals_around``: the
-    goal turned about the start, a different direction per trial)."""
+    goal turned about the start, a different direction per trial). ``planner``: one made by
+    ``make_planner(task, cfg, device)`` (to read its plans afterwards), else a new one."""
     from .sim.goals import make_goals
     from .sim.runner import run_closed_loop
 
+    if trials < 1:
+        raise ConfigError(f"trials must be >= 1, got {trials}")
     per_trial = None if goals == "task" else make_goals(task, trials, goals)  # checked by run_closed_loop
-    planner = make_planner(task, cfg, device)
+    planner = make_planner(task, cfg, device) if planner is None else planner
     return run_closed_loop(task, planner, cfg.name, trials=trials, seed=seed, render=render, progress=progress,
                            device=device, goals=per_trial)
 
 
+TABLE_COLUMNS = (("trial", "trial", None), ("success", "success", None), ("time_to_goal", "time to goal s", 1.0),
+                 ("final_position_error", "pos. error mm", 1e3), ("final_orientation_error", "orient. error deg", None),
+                 ("peak_penetration", "penetration mm", 1e3), ("latency_ms_p95", "latency p95 ms", 1.0))
+
+
+def records_table(records: list[dict]) -> str:
+    """Per-trial metrics as an aligned text table with units, and the success count."""
+    cols = [c for c in TABLE_COLUMNS if c[0] != "final_orientation_error" or any(r.get("orientation_goal", True)
+                                                                                 for r in records)]
+    head = [h for _, h, _ in cols]
+    rows = []
+    for r in records:
+        row = []
+        for key, _, scale in cols:
+            v = r.get(key)
+            if key == "final_orientation_error" and v is not None:
+                v = f"{math.degrees(v):.1f}"
+            elif isinstance(v, bool) or v is None or isinstance(v, int):
+                v = "-" if v is None else str(v)
+            else:
+                v = f"{v * scale:.1f}" if scale is not None else f"{v:.3g}"
+            row.append(v)
+        rows.append(row)
+    w = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+    lines = ["  ".join(h.rjust(w[i]) for i, h in enumerate(head))]
+    lines += ["  ".join(v.rjust(w[i]) for i, v in enumerate(r)) for r in rows]
+    ok = sum(r["success"] for r in records)
+    lo, hi = wilson_interval(ok, len(records))
+    lines.append(f"success {ok}/{len(records)} ({100 * ok / len(records):.0f} %, 95 % CI {100 * lo:.0f}-{100 * hi:.0f} %)")
+    return "\n".join(lines)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95 % by default): ``(low, high)`` in [0, 1]."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+METRICS = ("time_to_goal", "final_position_error", "final_orientation_error", "peak_penetration", "latency_ms_p95",
+           "object_path_length", "robot_path_length", "latency_ms_mean")
+
+
+def _quartiles(values):
+    """``(q1, median, q3)`` of a non-empty list (linear interpolation), or ``(None, None, None)``."""
+    if not values:
+        return None, None, None
+    import numpy as np
+
+    q = np.percentile(np.asarray(values, dtype=np.float64), [25, 50, 75])
+    return float(q[0]), float(q[1]), float(q[2])
+
+
 def summarize(records: list[dict], keys=("task", "planner")) -> list[dict]:
-    """Per group: success rate and medians of the metrics."""
+    """Per group: ``trials``, success rate with its 95 % Wilson interval (``success_ci_low``,
+    ``success_ci_high``), and per metric its median with ``<metric>_q1`` / ``<metric>_q3`` (time to goal over
+    successful trials; orientation error only where the goal has an orientation)."""
     groups: dict = {}
     for r in records:
         groups.setdefault(tuple(r.get(k) for k in keys), []).append(r)
     rows = []
     for key, rs in groups.items():
-        med = lambda f: statistics.median([r[f] for r in rs if r.get(f) is not None]) if any(r.get(f) is not None for r in rs) else None  # noqa: E731
-        row = dict(zip(keys, key), trials=len(rs), success_rate=sum(r["success"] for r in rs) / len(rs),
-                   time_to_goal=med("time_to_goal"), final_position_error=med("final_position_error"),
-                   final_orientation_error=med("final_orientation_error"),
-                   peak_penetration=med("peak_penetration"), latency_ms_p95=med("latency_ms_p95"),
-                   object_path_length=med("object_path_length"), robot_path_length=med("robot_path_length"),
-                   latency_ms_mean=med("latency_ms_mean"))
+        ok = sum(r["success"] for r in rs)
+        lo, hi = wilson_interval(ok, len(rs))
+        row = dict(zip(keys, key), trials=len(rs), successes=ok, success_rate=ok / len(rs), success_ci_low=lo,
+                   success_ci_high=hi)
+        for f in METRICS:
+            vals = [r[f] for r in rs if r.get(f) is not None
+                    and (f != "final_orientation_error" or r.get("orientation_goal", True))]
+            row[f + "_q1"], row[f], row[f + "_q3"] = _quartiles(vals)
         if any("obstacle_clearance" in r for r in rs):  # tasks with obstacles: the worst trial matters
-            row.update(obstacle_clearance=med("obstacle_clearance"),
-                       obstacle_clearance_min=min(r["obstacle_clearance"] for r in rs),
+            q = _quartiles([r["obstacle_clearance"] for r in rs])
+            row.update(obstacle_clearance=q[1], obstacle_clearance_min=min(r["obstacle_clearance"] for r in rs),
                        pusher_obstacle_clearance_min=min(r["pusher_obstacle_clearance"] for r in rs))
         rows.append(row)
     return rows
 
 
+# summary.md's columns: metric, header with unit, scale to that unit, digits
+SUMMARY_COLUMNS = (("time_to_goal", "time to goal (s)", 1.0, 2), ("final_position_error", "position error (mm)", 1e3, 1),
+                   ("final_orientation_error", "orientation error (deg)", 180 / math.pi, 1),
+                   ("peak_penetration", "peak penetration (mm)", 1e3, 2), ("latency_ms_mean", "latency mean (ms)", 1.0, 0),
+                   ("latency_ms_p95", "latency p95 (ms)", 1.0, 0))
+
+
 def summary_markdown(rows: list[dict], keys) -> str:
-    cols = list(keys) + ["trials", "success_rate", "time_to_goal", "final_position_error", "final_orientation_error",
-                         "peak_penetration", "latency_ms_p95"]
-    if any("obstacle_clearance" in r for r in rows):
-        cols += ["obstacle_clearance", "obstacle_clearance_min", "pusher_obstacle_clearance_min"]
-    fmt = lambda v: "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
+    """The rows as a Markdown table: n, success with its 95 % Wilson interval, and median [IQR] per metric
+    in the unit its header names."""
+    cols = list(keys) + ["n", "success (95 % CI)"] + [h for _, h, _, _ in SUMMARY_COLUMNS]
+    clear = any("obstacle_clearance" in r for r in rows)
+    if clear:
+        cols += ["obstacle clearance median (mm)", "worst obstacle clearance (mm)", "worst pusher clearance (mm)"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+
+    def cell(r, f, scale, digits):
+        if r.get(f) is None:
+            return "-"
+        med = f"{r[f] * scale:.{digits}f}"
+        if r.get(f + "_q1") is None:
+            return med
+        return f"{med} [{r[f + '_q1'] * scale:.{digits}f}, {r[f + '_q3'] * scale:.{digits}f}]"
+
     for r in rows:
-        lines.append("| " + " | ".join(f"{100 * r[c]:.0f} %" if c == "success_rate" else fmt(r.get(c)) for c in cols) + " |")
-    note = " `_min`: the worst trial's closest approach to an obstacle (< 0: overlap)." if "obstacle_clearance" in cols else ""
-    return ("\n".join(lines) + "\n\nMedians over trials (time to goal over successful trials)." + note
-            + " Units: s, m, rad, ms.\n")
+        vals = [str(r[k]) for k in keys] + [str(r["trials"]), f"{r['successes']}/{r['trials']} = {100 * r['success_rate']:.0f} % "
+                                            f"({100 * r['success_ci_low']:.0f}-{100 * r['success_ci_high']:.0f})"]
+        vals += [cell(r, f, sc, dg) for f, _, sc, dg in SUMMARY_COLUMNS]
+        if clear:
+            vals += [cell(r, "obstacle_clearance", 1e3, 1), cell(r, "obstacle_clearance_min", 1e3, 1),
+                     cell(r, "pusher_obstacle_clearance_min", 1e3, 1)]
+        lines.append("| " + " | ".join(vals) + " |")
+    note = ("Median [interquartile range] over trials; time to goal over the successful trials; orientation error "
+            "only for goals with an orientation (tolerance < pi); success interval: Wilson, 95 %.")
+    if clear:
+        note += " Clearances: the closest the object (or the pusher) came to an obstacle, < 0: overlap."
+    return "\n".join(lines) + "\n\n" + note + "\n"
+
+
+def write_csv(path, records: list[dict]) -> None:
+    """The records as CSV, one row per trial (nested fields flattened with dots), written atomically."""
+    import csv
+    import io
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            if isinstance(v, dict):
+                out.update(flat(v, f"{prefix}{k}."))
+            elif isinstance(v, (list, tuple)):
+                out[prefix + k] = " ".join(f"{x:.6g}" if isinstance(x, float) else str(x) for x in v)
+            else:
+                out[prefix + k] = v
+        return out
+
+    rows = [flat(r) for r in records]
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields)
+    w.writeheader()
+    w.writerows(rows)
+    write_text(path, buf.getvalue())
+
+
+def read_records(path) -> list[dict]:
+    """The trial records of a ``results.json`` (``{"meta": ..., "records": [...]}``, or an older bare list)."""
+    data = json.loads(Path(path).read_text())
+    return data["records"] if isinstance(data, dict) else data
 
 
 def parse_sweeps(items) -> list[tuple[str, list]]:
@@ -130,30 +233,49 @@ def parse_sweeps(items) -> list[tuple[str, list]]:
 
 def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: str, sweeps=(), device="cpu",
           progress=True, goals: str = "task") -> list[dict]:
-    """Every task x planner x combination of swept values. Writes ``results.json``, ``summary.md``,
-    ``latency.png`` (planner latency per control step) and, per swept parameter, ``success_vs_<param>.png``.
-    ``goals``: as in :func:`validate`."""
+    """Every task x planner x combination of swept values. Writes ``results.json`` (``meta``: commit,
+    machine, versions, configs; ``records``: one per trial) and ``results.csv`` after every cell,
+    ``summary.md``, ``latency.png`` (planner latency per control step, per swept value) and, per swept
+    parameter, ``success_vs_<param>.png``. A planner name resolves per task's robot (as in
+    :func:`~torchcontact.planners.factory.load_planner_config`). ``goals``: as in :func:`validate`."""
+    from .metadata import run_metadata
+    from .planners.factory import check_closed_loop
+
     sweeps = parse_sweeps(sweeps)
     names = [k for k, _ in sweeps]
-    records = []
     combos = list(itertools.product(*[v for _, v in sweeps])) or [()]
+    cells = [(task, pname, combo) for task in tasks for pname in planners for combo in combos]
+    configs = {}
+    for task, pname, combo in cells:  # every config checked before the first trial runs
+        ov = [f"{k}={v}" for k, v in zip(names, combo)]
+        cfg = load_planner_config(pname, ov, robot=task.robot.kind)
+        check_closed_loop(cfg, "bench")
+        configs[(task.name, pname, combo)] = cfg
+    meta = run_metadata(tasks=tasks)
+    meta["planners"] = {f"{pname} ({t.name})": dict(source=configs[(t.name, pname, combos[0])].source)
+                        for t in tasks for pname in planners}
+    meta["sweeps"] = {k: v for k, v in sweeps}
+    records = []
     outdir = Path(out)
-    for task in tasks:
-        for pname in planners:
-            for combo in combos:
-                ov = [f"{k}={v}" for k, v in zip(names, combo)]
-                cfg = load_planner_config(pname, ov)
-                recs, _, _ = validate(task, cfg, trials, seed, progress=progress, device=device, goals=goals)
-                for r in recs:
-                    r.update({k: v for k, v in zip(names, combo)})
-                records.extend(recs)
-                write_json(outdir / "results.json", records)  # partial results survive an interruption
+    for i, (task, pname, combo) in enumerate(cells):
+        cfg = configs[(task.name, pname, combo)]
+        if progress:
+            what = ", ".join(f"{k}={v}" for k, v in zip(names, combo))
+            print(f"[{i + 1}/{len(cells)}] {task.name} / {cfg.name}" + (f" ({what})" if what else ""), flush=True)
+        recs, _, _ = validate(task, cfg, trials, seed, progress=progress, device=device, goals=goals)
+        for r in recs:
+            r.update({k: v for k, v in zip(names, combo)})
+        records.extend(recs)
+        write_json(outdir / "results.json", dict(meta=meta, records=records))  # partial results survive
+        write_csv(outdir / "results.csv", records)
     keys = ("task", "planner") + tuple(names)
     rows = summarize(records, keys)
-    write_text(outdir / "summary.md", f"# Benchmark\n\n{summary_markdown(rows, keys)}")
+    write_text(outdir / "summary.md", f"# Benchmark\n\ncommit {meta['commit']}, {meta['machine']['cpu']} "
+                                       f"({meta['machine']['cores']} cores), torch {meta['versions']['torch']}, "
+                                       f"{meta['date']}\n\n{summary_markdown(rows, keys)}")
     from .viz import plot_latency
 
-    plot_latency(summarize(records, ("task", "planner")), str(outdir / "latency.png"))
+    plot_latency(rows, str(outdir / "latency.png"), keys=keys)
     for k in names:
         plot_sweeps(records, k, outdir)
     return records

@@ -6,6 +6,7 @@ re-centred at their centroid when loaded.
 """
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -346,6 +347,26 @@ class Task:
         if self.robot.kind == "xarm6":
             return list(self.start.object) + self.start_joints()
         return self.planar_start()
+
+    def goal_error(self, state, goal=None):
+        """Position (m) and orientation (rad, wrapped to [0, pi]) errors of the object poses in ``state
+        (..., >= 3)`` from ``goal (..., 3)`` (default the task's): ``(position (...), orientation (...))``."""
+        s = torch.as_tensor(state, dtype=torch.float64)
+        g = torch.as_tensor(self.goal if goal is None else goal, dtype=torch.float64)
+        pos = (s[..., :2] - g[..., :2]).norm(dim=-1)
+        d = s[..., 2] - g[..., 2]
+        ang = torch.atan2(torch.sin(d), torch.cos(d)).abs()
+        return pos, ang
+
+    def at_goal(self, state, goal=None) -> torch.Tensor:
+        """``(...)`` bool: the object poses in ``state (..., >= 3)`` within the task's tolerance of ``goal``
+        (default the task's); an orientation tolerance >= pi leaves the orientation free. (A trial's
+        success also needs the object held there for 0.5 s; see ``sim.runner``.)"""
+        pos, ang = self.goal_error(state, goal)
+        ok = pos < self.tolerance.position
+        if self.tolerance.orientation < math.pi:
+            ok = ok & (ang < self.tolerance.orientation)
+        return ok
 
     def obstacle_list(self):
         from .planners import Obstacle

@@ -22,19 +22,26 @@ def _footprint(outline: np.ndarray, pose) -> np.ndarray:
     return np.vstack((w, w[:1]))
 
 
-def plot_trajectory(task, states: np.ndarray, path: str, title: str | None = None, every: int | None = None) -> str:
-    """Object footprints over time, the pusher path, obstacles and the goal. ``states (T, 5)``, or
-    ``(T, 9)`` for the arm (object pose, joints: the tip's path is drawn, and the arm's base)."""
+def plot_trajectory(task, states: np.ndarray, path: str, title: str | None = None, every: int | None = None,
+                    dt: float | None = None, reference: dict | None = None, note: str | None = None) -> str:
+    """Object footprints over time (coloured by time, with a colour bar in s when ``dt`` is given), the
+    pusher path, obstacles and the goal. ``states (T, 5)``, or ``(T, 9)`` / ``(T, 12)`` for the arm (object
+    pose, joints: the tip's path is drawn, and the arm's base). ``reference``: a CRISP or GCS plan
+    record (``object (M, 3)``, ``contact`` or ``finger`` ``(M', 2)`` world, m) drawn dashed beneath;
+    ``note``: a line under the title (what the picture covers)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     outline = task.object.outline(64)
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig, ax = plt.subplots(figsize=(6.4, 5))
     n = len(states)
     every = every or max(1, n // 12)
     cmap = plt.get_cmap("viridis")
+    t_end = (n - 1) * dt if dt else max(n - 1, 1)
+    if reference is not None and reference.get("object"):
+        _draw_reference(ax, outline, reference)
     for i in list(range(0, n, every)) + [n - 1]:
         f = _footprint(outline, states[i, :3])
         ax.plot(f[:, 0], f[:, 1], color=cmap(i / max(n - 1, 1)), lw=1.0)
@@ -55,19 +62,93 @@ def plot_trajectory(task, states: np.ndarray, path: str, title: str | None = Non
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(title or task.name)
+    ax.legend(loc="best", fontsize=7)
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, t_end))
+    fig.colorbar(sm, ax=ax, fraction=0.04, pad=0.02, label="time (s)" if dt else "step")
+    ax.set_title((title or task.name) + (f"\n{note}" if note else ""), fontsize=9 if note else None)
     return _save(fig, path)
 
 
-def write_gif(frames, path: str, fps: int = 10) -> str:
-    from PIL import Image
+def _draw_reference(ax, outline, ref: dict) -> None:
+    """A CRISP or GCS plan beneath a rollout: its object footprints dashed, its contacts as dots."""
+    obj = np.asarray(ref["object"])
+    m = len(obj)
+    for i in list(range(0, m, max(1, m // 8))) + [m - 1]:
+        f = _footprint(outline, obj[i])
+        ax.plot(f[:, 0], f[:, 1], color="0.55", lw=0.8, ls=":")
+    label = f"{ref.get('solver', 'plan')} plan ({ref.get('status', '?')}, {ref.get('horizon_s', float('nan')):.1f} s)"
+    ax.plot(obj[:, 0], obj[:, 1], color="0.4", lw=1.0, ls=":", label=label)
+    if ref.get("contact") is not None and ref.get("active") is not None:
+        c, a = np.asarray(ref["contact"]), np.asarray(ref["active"]) > 0
+        if a.any():
+            ax.plot(c[a, 0], c[a, 1], ".", color="tab:orange", ms=4, label="planned contacts")
+    elif ref.get("finger") is not None:
+        f = np.asarray(ref["finger"])
+        ax.plot(f[:, 0], f[:, 1], color="tab:orange", lw=0.8, ls=":", label="planned finger")
 
-    imgs = [Image.fromarray(np.asarray(f)) for f in frames]
+
+def write_gif(frames, path: str, fps: int = 10, dt: float | None = None, goal=None, states=None,
+              tolerance=None, scale: int = 2) -> str:
+    """Frames ``(H, W, 3)`` uint8 as a looping GIF, each enlarged ``scale`` times. With ``dt`` (s per
+    frame) each frame shows its time, and with ``goal (3,)`` and ``states (F, >=3)`` (the object's pose at
+    each frame) its position (mm) and orientation (deg) error, green once within ``tolerance (m, rad)``."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    try:
+        font = ImageFont.load_default(size=8 * scale + 2)
+    except TypeError:  # Pillow < 10.1: its one bitmap size
+        font = ImageFont.load_default()
+    imgs = []
+    for k, f in enumerate(frames):
+        im = Image.fromarray(np.asarray(f))
+        if scale != 1:
+            im = im.resize((im.width * scale, im.height * scale), Image.NEAREST)
+        if dt is not None:
+            text = f"t = {k * dt:5.2f} s"
+            colour = (255, 255, 255)
+            if goal is not None and states is not None and k < len(states):
+                e = np.asarray(states[k][:3], dtype=np.float64) - np.asarray(goal, dtype=np.float64)
+                pos = float(np.hypot(e[0], e[1]))
+                ang = float(abs((e[2] + np.pi) % (2 * np.pi) - np.pi))
+                text += f"   error {1e3 * pos:5.1f} mm, {np.degrees(ang):5.1f} deg"
+                if tolerance is not None and pos < tolerance[0] and ang < tolerance[1]:
+                    colour = (120, 255, 120)
+            draw = ImageDraw.Draw(im)
+            draw.rectangle((0, 0, im.width, 10 * scale + 6), fill=(0, 0, 0))
+            draw.text((6, 2), text, fill=colour, font=font)
+        imgs.append(im)
     tmp = _atomic_path(path)
     imgs[0].save(tmp, format="GIF", save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
     os.replace(tmp, path)
     return path
+
+
+def plot_trial_pictures(task, planner: str, records: list[dict], history: np.ndarray, out, first_plans=None,
+                        most: int = 20) -> list[str]:
+    """``trial<i>.png`` for the first ``most`` trials: the trial in MuJoCo (``history (steps+1, trials, d)``)
+    cut at its end, with the planner's first plan of that trial beneath where it has one (``first_plans``:
+    per trial a CRISP or GCS record, or None)."""
+    from pathlib import Path
+
+    paths = []
+    for i, r in enumerate(records[:most]):
+        n = int(r.get("steps", len(history) - 1)) + 1
+        ref = first_plans[i] if first_plans is not None and i < len(first_plans) else None
+        ok = "success" if r["success"] else "missed"
+        ttg = f" at {r['time_to_goal']:.2f} s" if r.get("time_to_goal") is not None else ""
+        note = (f"trial {i}: {ok}{ttg}; final error {1e3 * r['final_position_error']:.1f} mm, "
+                f"{np.degrees(r['final_orientation_error']):.1f} deg")
+        t = _with_goal(task, r["goal"])
+        paths.append(plot_trajectory(t, history[:n, i], str(Path(out) / f"trial{i}.png"),
+                                     f"{task.name} / {planner} in MuJoCo", dt=task.dt, reference=ref, note=note))
+    return paths
+
+
+def _with_goal(task, goal):
+    """``task`` with another goal (a trial's own, ``--goals around``), for drawing."""
+    import dataclasses
+
+    return dataclasses.replace(task, goal=tuple(goal)) if tuple(goal) != tuple(task.goal) else task
 
 
 def _save(fig, path: str) -> str:
@@ -81,25 +162,55 @@ def _save(fig, path: str) -> str:
     return path
 
 
+MARKERS = "osD^vPX*"
+LINES = ("-", "--", "-.", ":")
+
+
 def plot_sweep(rows, param: str, path: str, metric: str = "success_rate", ylabel: str = "success (%)",
                scale: float = 100.0, ylim=(-5, 105)) -> str:
-    """``metric`` (times ``scale``) against a swept parameter, one line per task x planner. ``rows``:
+    """``metric`` (times ``scale``) against a swept parameter, one series per task x planner, each with
+    its own marker and line style (and a small offset, so equal values stay apart); success rates carry
+    their 95 % Wilson interval as error bars and n in the legend. A positive numeric parameter spanning a
+    factor of 8 or more (sample counts, say) gets a log axis. ``rows``:
     :func:`torchcontact.evaluate.summarize` rows grouped by task, planner and ``param``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
     keys = sorted({(r["task"], r["planner"]) for r in rows})
-    for key in keys:
-        pts = sorted((r[param], r[metric]) for r in rows if (r["task"], r["planner"]) == key)
-        ax.plot([p[0] for p in pts], [scale * p[1] for p in pts], marker="o", label=f"{key[0]} / {key[1]}")
-    xs = [r[param] for r in rows if isinstance(r[param], (int, float))]
-    if xs and min(xs) > 0 and max(xs) / min(xs) >= 20:  # samples K from 4 to 512: even steps on a log axis
+    xs = [r[param] for r in rows if isinstance(r[param], (int, float)) and not isinstance(r[param], bool)]
+    log = bool(xs) and len(xs) == len(rows) and min(xs) > 0 and max(xs) / min(xs) >= 8
+    numeric = bool(xs) and len(xs) == len(rows)
+    labels = sorted({str(r[param]) for r in rows}) if not numeric else None
+    for j, key in enumerate(keys):
+        pts = sorted(((r[param] if numeric else labels.index(str(r[param]))), r) for r in rows
+                     if (r["task"], r["planner"]) == key)
+        off = (j - (len(keys) - 1) / 2) * 0.03
+        x = [p * (2 ** off) if log else p + off * (1 if not numeric else 0) for p, _ in pts]
+        if numeric and not log and len(pts) > 1:
+            span = (max(xs) - min(xs)) or 1.0
+            x = [p + off * span for p, _ in pts]
+        y = [scale * r[metric] for _, r in pts]
+        n = sorted({r["trials"] for _, r in pts})
+        label = f"{key[0]} / {key[1]} (n = {n[0] if len(n) == 1 else n})"
+        if metric == "success_rate" and all("success_ci_low" in r for _, r in pts):
+            err = [[scale * (r[metric] - r["success_ci_low"]) for _, r in pts],
+                   [scale * (r["success_ci_high"] - r[metric]) for _, r in pts]]
+            ax.errorbar(x, y, yerr=err, marker=MARKERS[j % len(MARKERS)], ls=LINES[j % len(LINES)], capsize=3,
+                        label=label)
+        else:
+            ax.plot(x, y, marker=MARKERS[j % len(MARKERS)], ls=LINES[j % len(LINES)], label=label)
+    if log:
         ax.set_xscale("log", base=2)
-    ax.set_xlabel(param)
-    ax.set_ylabel(ylabel)
+        ticks = sorted(set(xs))
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.minorticks_off()
+    elif labels is not None:
+        ax.set_xticks(range(len(labels)), labels)
+    ax.set_xlabel(param + (" (log scale)" if log else ""))
+    ax.set_ylabel(ylabel + (" with 95 % Wilson interval" if metric == "success_rate" else ""))
     if ylim is not None:
         ax.set_ylim(*ylim)
     ax.grid(alpha=0.3)
@@ -107,28 +218,38 @@ def plot_sweep(rows, param: str, path: str, metric: str = "success_rate", ylabel
     return _save(fig, path)
 
 
-def plot_latency(rows, path: str) -> str:
-    """Planner latency per control step, grouped bars per task: mean and p95 for every planner.
-    ``rows``: dicts with task, planner, latency_ms_mean, latency_ms_p95 (ms)."""
+def plot_latency(rows, path: str, keys=("task", "planner")) -> str:
+    """Planner latency per control step: a bar (mean) and a tick (p95) per task x planner x swept value, on
+    a log axis spanning the data. ``rows``: :func:`torchcontact.evaluate.summarize` rows grouped by ``keys``
+    (task, planner, then any swept parameters), with latency_ms_mean and latency_ms_p95 (ms)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    extra = list(keys[2:])
     tasks = sorted({r["task"] for r in rows})
-    planners = sorted({r["planner"] for r in rows})
-    w = 0.8 / max(1, len(planners))
-    fig, ax = plt.subplots(figsize=(max(6, 1.4 * len(tasks)), 4))
-    for j, p in enumerate(planners):
-        mean = [next((r["latency_ms_mean"] for r in rows if r["task"] == t and r["planner"] == p), np.nan) for t in tasks]
-        p95 = [next((r["latency_ms_p95"] for r in rows if r["task"] == t and r["planner"] == p), np.nan) for t in tasks]
-        x = np.arange(len(tasks)) + (j - (len(planners) - 1) / 2) * w
-        bars = ax.bar(x, mean, w, label=f"{p} (mean)")
-        ax.scatter(x, p95, marker="_", s=200, color=bars.patches[0].get_facecolor() if bars.patches else None,
-                   label=f"{p} (p95)")
+    series = sorted({(r["planner"],) + tuple(str(r.get(k)) for k in extra) for r in rows})
+    w = 0.8 / max(1, len(series))
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(tasks) * max(1, len(series) / 3)), 4.2))
+    cmap = plt.get_cmap("tab10" if len(series) <= 10 else "tab20")
+    vals = []
+    for j, sk in enumerate(series):
+        def pick(t, f):
+            return next((r[f] for r in rows if r["task"] == t and (r["planner"],) + tuple(str(r.get(k)) for k in extra)
+                         == sk and r.get(f) is not None), np.nan)
+        mean = [pick(t, "latency_ms_mean") for t in tasks]
+        p95 = [pick(t, "latency_ms_p95") for t in tasks]
+        vals += [v for v in mean + p95 if np.isfinite(v)]
+        x = np.arange(len(tasks)) + (j - (len(series) - 1) / 2) * w
+        name = sk[0] + "".join(f", {k}={v}" for k, v in zip(extra, sk[1:]))
+        ax.bar(x, mean, w, color=cmap(j % cmap.N), label=f"{name} (mean)")
+        ax.scatter(x, p95, marker="_", s=200, color="k", zorder=3, label="p95" if j == 0 else None)
     ax.set_xticks(np.arange(len(tasks)), tasks, rotation=20, fontsize=8)
     ax.set_ylabel("planner latency per control step (ms)")
     ax.set_yscale("log")
+    if vals:
+        ax.set_ylim(min(vals) / 1.5, max(vals) * 1.5)
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=7)
     return _save(fig, path)

@@ -55,6 +55,11 @@ class ArmObjective:
         self._links = torch.arange(len(self.kin.capsule_radius) - 1)
         self._moving = (self.kin.capsule_link > 0).nonzero().flatten()
 
+    def approach_to(self, states: torch.Tensor, goal: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
+        """The planar objective's approach term towards ``point`` for the tip: ``states (B, K, T+1, 12)``,
+        ``goal (B, 1, 3)``, ``point (B, 1, 2)`` m (object frame) -> ``(B, K)``."""
+        return self.planar.approach_to(self.model.planar_states(states), goal, point)
+
     def __call__(self, states: torch.Tensor, controls: torch.Tensor, ctx: Mapping[str, torch.Tensor]):
         c = self.cfg
         dt = self.model.dt

@@ -219,6 +219,12 @@ class PushingObjective:
             terms["obstacle_penetration"] = c.penetration * pen.sum(-1)
         return terms
 
+    def approach_to(self, states: torch.Tensor, goal: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
+        """The weighted approach term towards ``point`` (object frame, a plan's contact) instead of the
+        pushing point behind the object. ``states (B, K, T+1, 5)``, ``goal (B, 1, 3)``, ``point (B, 1, 2)``
+        m -> ``(B, K)``."""
+        return self.cfg.approach * self._approach(states.movedim(-1, 0), goal, point)
+
     def _approach(self, S, goal, point=None):
         """Mean distance of the pusher from the pushing point: behind the object, seen from the goal,
         at the start of the horizon (or ``point``, given in the object's frame: a plan's contact); the

@@ -21,7 +21,7 @@ from ..config import from_dict
 from ..dynamics.limit_surface import LimitSurface
 from ..geometry import body_to_world2d, rotate2d, world_to_body2d, wrap_angle
 from .contact_tracking import pusher_reach
-from .crisp import CRISP, CRISPConfig, PolygonFaceNLP, PushBoxNLP, SDFPushNLP
+from .crisp import CRISP, CRISPConfig, CRISPResult, PolygonFaceNLP, PushBoxNLP, SDFPushNLP
 
 
 @dataclass
@@ -187,6 +187,16 @@ def object_nlp(task, cfg: CRISPPlanConfig):
     return nlp
 
 
+# what a CRISP status means, for a reader of a plan record
+CRISP_STATUS = {
+    "converged": "a feasible local optimum (constraint violation below the tolerance)",
+    "penalty_maxed": "the penalties reached their cap with constraints still violated (max_violation)",
+    "iteration_limit": "stopped at the iteration limit before converging",
+    "qp_failure": "the QP solver failed repeatedly (qp_failures)",
+    "time_limit": "stopped at the time limit before converging",
+}
+
+
 @dataclass
 class _PendingPlan:
     """An asynchronous re-plan: its solve, the problems it is for, what adopting it needs, and the
@@ -249,6 +259,8 @@ class CRISPReference:
         self.mu_eq = np.full((B, me), self.solver.cfg.penalty)  # the plans' final CRISP penalties
         self.mu_in = np.full((B, mi), self.solver.cfg.penalty)
         self.plans = 0
+        self.results: list[CRISPResult | None] = [None] * B  # each problem's plan in force, as CRISP returned it
+        self.first_plans: list[dict | None] = [None] * B  # each problem's first plan of the episode (record())
 
     def _reset_clocks(self, B: int):
         self.age = torch.full((B,), 10 ** 9, dtype=torch.long)  # control steps since the plan; huge: none yet
@@ -499,6 +511,8 @@ class CRISPReference:
         self.mu_eq[idx], self.mu_in[idx] = res.penalties
         self.plans += len(idx)
         self.last_status = res.status
+        for j, i in enumerate(idx):
+            self.results[i] = res.take([j])
         states = res.states  # (b, N + 1, 3) in the start frame
         wp = rotate2d(states[..., :2], c[:, None], s[:, None]) + pose[:, None, :2]
         obj = torch.cat((wp, states[..., 2:] + pose[:, None, 2:]), -1)
@@ -520,6 +534,22 @@ class CRISPReference:
         self.obj[idx], self.contact[idx], self.active[idx], self.u[idx] = obj, q, active, u
         self.planned[idx] = True
         self.contact_body[idx] = q_body
+        for i in idx:
+            if self.first_plans[i] is None:
+                self.first_plans[i] = self.record(i)
+
+    def record(self, i: int) -> dict:
+        """Problem ``i``'s plan in force, JSON-ready, world frame: CRISP's ``status`` (and ``why``),
+        ``iterations``, ``cost``, ``max_violation``, ``solve_time`` s; ``object (N+1, 3)`` poses,
+        ``contact (N, 2)`` pusher centres m, ``active (N,)`` pushing or not, ``controls``, ``dt`` s."""
+        res = self.results[i]
+        status = res.status[0]
+        return dict(solver="crisp", status=status, converged=status == "converged", why=CRISP_STATUS.get(status, status),
+                    iterations=res.iterations[0], cost=res.cost[0], max_violation=res.max_violation[0],
+                    solve_time=res.time[0], dt=self.cfg.dt, horizon_s=self.cfg.horizon * self.cfg.dt,
+                    object=self.obj[i].tolist(), contact=self.contact[i].tolist(), active=self.active[i].tolist(),
+                    contact_body=self.contact_body[i].tolist(), controls=res.controls[0].tolist(),
+                    qp_failures=res.qp_failures[0] if res.qp_failures else [])
 
     def current_contact_body(self) -> torch.Tensor:
         """``(B, 2)`` the plan's contact now (the pusher's centre, object frame, m)."""
@@ -585,8 +615,7 @@ class HybridObjective:
                 blocked = ctx["crisp_blocked"]
                 routed = terms["approach"] * 0.0
                 if "crisp_contact_body" in ctx:
-                    routed = (1 - a) * self.sdf_objective.cfg.approach * self.sdf_objective._approach(
-                        states.movedim(-1, 0), ctx["goal"], ctx["crisp_contact_body"])
+                    routed = (1 - a) * self.sdf_objective.approach_to(states, ctx["goal"], ctx["crisp_contact_body"])
                 terms["approach"] = terms["approach"] * (1 - on) + routed * on * blocked
             else:
                 off = on

@@ -25,6 +25,10 @@ DEFAULT_CONFIGS = {"mppi": {"name": "mppi", "mppi": dict(num_samples=512, horizo
 DEFAULT_CONFIGS["crisp-mppi"] = {**DEFAULT_CONFIGS["mppi"], "name": "crisp-mppi", "crisp": {}}
 DEFAULT_CONFIGS["crisp-ik"] = {"name": "crisp-ik", "crisp": {}}
 DEFAULT_CONFIGS["gcs-mppi"] = {**DEFAULT_CONFIGS["mppi"], "name": "gcs-mppi", "crisp": {}, "gcs": {}}
+DEFAULT_CONFIGS["crisp"] = {"name": "crisp", "crisp": {}}
+DEFAULT_CONFIGS["gcs"] = {"name": "gcs", "gcs": {}}
+# planners that make one open-loop plan (torchcontact plan), with the closed-loop planners that follow theirs
+OPEN_LOOP = {"crisp": ("crisp-mppi", "crisp-ik"), "gcs": ("gcs-mppi",)}
 
 
 @dataclass
@@ -35,6 +39,7 @@ class PlannerConfig:
     crisp: dict = field(default_factory=dict)  # CRISPPlanConfig fields, for crisp-mppi and crisp-ik
     arm_costs: dict = field(default_factory=dict)  # ArmCostConfig fields, for tasks with the xArm6
     gcs: dict = field(default_factory=dict)  # GCSConfig fields, for gcs-mppi
+    source: str = ""  # the file it was read from (set by load_planner_config)
 
 
 class MPPIPlanner:
@@ -73,10 +78,11 @@ class MPPIPlanner:
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            self.last = self.mppi.command(state, self._context(state, goal), diagnostics=False)
+            self.last = self.mppi.command(state, self.context(state, goal), diagnostics=False)
         return self.last.action
 
-    def _context(self, state, goal) -> dict:
+    def context(self, state: torch.Tensor, goal: torch.Tensor) -> dict:
+        """MPPI's context at ``state (B, nx)``: the goal ``(B, 3)`` and, for the arm, the joint noise map."""
         ctx = {"goal": goal}
         if self.arm:
             # joint noise on the directions that keep the tip's height and the stick vertical: random
@@ -99,19 +105,28 @@ def plan_section(task, cfg: PlannerConfig) -> dict:
     return {**plan, **extra} if task.obstacles else plan
 
 
+def crisp_plan_config(task, cfg: PlannerConfig, obstacle_margin: float | None = None):
+    """The :class:`~torchcontact.planners.crisp_mppi.CRISPPlanConfig` of ``cfg``'s ``crisp`` section for
+    ``task``. The plan keeps the object ``obstacle_margin`` (m; default J_SDF's ``d_safe``) from obstacles
+    unless the section sets its own."""
+    from .crisp_mppi import CRISPPlanConfig
+
+    margin = PushingCostConfig().d_safe if obstacle_margin is None else obstacle_margin
+    return from_dict(CRISPPlanConfig, {"obstacle_margin": margin, **plan_section(task, cfg)}, "planner", "crisp")
+
+
 class CRISPMPPIPlanner(MPPIPlanner):
     """MPPI with the hybrid reward J = alpha J_CRISP + (1 - alpha) J_SDF around a CRISP plan."""
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
-        from .crisp_mppi import CRISPPlanConfig, CRISPReference, HybridObjective
+        from .crisp_mppi import CRISPReference, HybridObjective
 
         super().__init__(task, cfg, device)
         # the plan keeps the object as far from obstacles as J_SDF's clearance term asks (d_safe) unless
         # the crisp section says otherwise: with CRISP's 1 cm against J_SDF's 2 cm, a plan through a gap
         # J_SDF pays for held the two at odds and the object stalled in front of the obstacle
         # (push_cube_with_cube, a goal behind the disk; BENCHMARKS.md)
-        plan = {"obstacle_margin": self.cost_cfg.d_safe, **plan_section(task, cfg)}
-        self.plan_cfg = from_dict(CRISPPlanConfig, plan, "planner", "crisp")
+        self.plan_cfg = crisp_plan_config(task, cfg, self.cost_cfg.d_safe)
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
         self.objective = HybridObjective(self.objective, self.plan_cfg, slice(9, 11) if self.arm else slice(3, 5))
         self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
@@ -183,10 +198,20 @@ class CRISPMPPIPlanner(MPPIPlanner):
         self._best_idle[reset] = err[reset]
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        ctx = self.context(state, goal)
+        with torch.no_grad():
+            self.last = self.mppi.command(state, ctx, diagnostics=False)
+        self.reference.tick()
+        return self.last.action
+
+    def context(self, state: torch.Tensor, goal: torch.Tensor) -> dict:
+        """Re-plan the problems that need it and return MPPI's context at ``state (B, nx)``, ``goal
+        (B, 3)``: the goal, the plan's reference window over the horizon and the hand-over masks. The
+        plans' clocks advance in :meth:`act`, not here."""
         planar = planar_state(self.model, state)
         self.reference.update(planar, goal, self.model.dt)
         self._track_progress(planar, goal)
-        ctx = {**self._context(state, goal),
+        ctx = {**super().context(state, goal),
                **self.reference.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device)}
         c = self.plan_cfg
         near = self._near(state, goal)
@@ -202,10 +227,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
         ctx["crisp_contact_body"] = self.reference.current_contact_body().to(device=state.device, dtype=state.dtype)
         # (B,): the plan's clock waits for the pusher to reach its contact (from update())
         ctx["crisp_waiting"] = (~self.reference._engaged).to(device=state.device, dtype=state.dtype)
-        with torch.no_grad():
-            self.last = self.mppi.command(state, ctx, diagnostics=False)
-        self.reference.tick()
-        return self.last.action
+        return ctx
 
 
 class GCSMPPIPlanner(CRISPMPPIPlanner):
@@ -279,16 +301,20 @@ def planar_state(model, state: torch.Tensor) -> torch.Tensor:
 PLANNERS = {"mppi": MPPIPlanner, "crisp-mppi": CRISPMPPIPlanner, "crisp-ik": CRISPIKPlanner, "gcs-mppi": GCSMPPIPlanner}
 
 
-def load_planner_config(name_or_path: str = "mppi", overrides=()) -> PlannerConfig:
-    """A planner config by name (``configs/planners/NAME.yaml``) or path, with ``--set`` overrides
-    written ``planner.FIELD=VALUE`` or ``FIELD=VALUE`` (``mppi.num_samples=512``)."""
+def load_planner_config(name_or_path: str = "mppi", overrides=(), robot: str | None = None) -> PlannerConfig:
+    """A planner config by name (``configs/planners/NAME.yaml``; for ``robot="xarm6"``,
+    ``xarm6-NAME.yaml`` where it exists) or path, with ``--set`` overrides written ``planner.FIELD=VALUE``
+    or ``FIELD=VALUE`` (``mppi.num_samples=512``)."""
     p = Path(name_or_path)
+    names = sorted(set(PLANNERS) | set(OPEN_LOOP))
     if not p.suffix:
         p = CONFIG_DIR / f"{name_or_path}.yaml"
+        if robot is not None and robot != "pusher" and (CONFIG_DIR / f"{robot}-{name_or_path}.yaml").is_file():
+            p = CONFIG_DIR / f"{robot}-{name_or_path}.yaml"  # the config validated for that robot
         if not p.is_file() and name_or_path in DEFAULT_CONFIGS:
             data = DEFAULT_CONFIGS[name_or_path]
         elif not p.is_file():
-            raise ConfigError(f"unknown planner '{name_or_path}': no {p}; expected one of {sorted(PLANNERS)} or a path")
+            raise ConfigError(f"unknown planner '{name_or_path}': no {p}; expected one of {names} or a path")
         else:
             data = _extended(load_yaml(p), p)
     else:
@@ -296,9 +322,18 @@ def load_planner_config(name_or_path: str = "mppi", overrides=()) -> PlannerConf
     ov = [_route(o.split("planner.", 1)[1] if o.startswith("planner.") else o) for o in overrides]
     data = apply_overrides(data, ov, "--set")
     cfg = from_dict(PlannerConfig, data, str(p))
-    if cfg.name not in PLANNERS:
-        raise ConfigError(f"{p}: unknown planner name '{cfg.name}'; expected one of {sorted(PLANNERS)}")
+    if cfg.name not in PLANNERS and cfg.name not in OPEN_LOOP:
+        raise ConfigError(f"{p}: unknown planner name '{cfg.name}'; expected one of {names}")
+    cfg.source = str(p)
     return cfg
+
+
+def check_closed_loop(cfg: PlannerConfig, command: str = "validate") -> None:
+    """Refuse an open-loop planner (``crisp``, ``gcs``) where a closed loop runs, naming the ones that follow it."""
+    if cfg.name in OPEN_LOOP:
+        raise ConfigError(f"planner '{cfg.name}' makes one open-loop plan (torchcontact plan TASK --planner "
+                          f"{cfg.name}); '{command}' runs a closed loop: use {' or '.join(OPEN_LOOP[cfg.name])}, which "
+                          f"follow its plans")
 
 
 def _extended(data: dict, path: Path, depth: int = 0) -> dict:
@@ -340,4 +375,6 @@ def _route(item: str) -> str:
 
 
 def make_planner(task, cfg: PlannerConfig, device: str = "cpu"):
+    """The closed-loop planner of ``cfg`` for ``task`` (``reset(B, seeds)``, ``act(state, goal)``)."""
+    check_closed_loop(cfg)
     return PLANNERS[cfg.name](task, cfg, device)

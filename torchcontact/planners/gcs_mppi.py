@@ -15,7 +15,7 @@ import torch
 
 from ..geometry import body_to_world2d
 from .crisp_mppi import CRISPPlanConfig, CRISPReference
-from .gcs import GCSConfig, GCSPlanner
+from .gcs import GCSConfig, GCSPlan, GCSPlanner
 
 # The reference a GCS plan fills: 8 s of 0.1 s knots by default (a plan is a few modes of 1-2 s), and
 # re-plans at most every 2 s and at least every 5 s.
@@ -54,6 +54,9 @@ class GCSReference(CRISPReference):
         self._reset_clocks(B)
         self.plans = 0
         self.failures = 0
+        self.gcs_plans: list[GCSPlan | None] = [None] * B  # each problem's last GCS plan (None: none, or it raised)
+        self.messages: list[str] = ["not planned"] * B  # each problem's last plan status, or why it raised
+        self.first_plans: list[dict | None] = [None] * B  # each problem's first plan of the episode (record())
 
     def update(self, state: torch.Tensor, goal: torch.Tensor, dt_control: float):
         self._state = state.detach().double().cpu()
@@ -86,6 +89,9 @@ class GCSReference(CRISPReference):
                 msg = plan.status
             status.append(msg)
             self.plans += 1
+            self.gcs_plans[i], self.messages[i] = plan, msg
+            if self.first_plans[i] is None:
+                self.first_plans[i] = self.record(i)
             if plan is None or not plan.success:
                 self.failures += 1
                 # no plan: J_SDF alone drives this problem until a re-plan succeeds (the planner
@@ -107,3 +113,23 @@ class GCSReference(CRISPReference):
             self.contact[i] = body_to_world2d(self.contact_body[i], self.obj[i, :-1])
             self.active[i] = torch.as_tensor(act)
         self.last_status = status
+
+    def record(self, i: int) -> dict:
+        """Problem ``i``'s last GCS plan as :func:`gcs_plan_record` gives it."""
+        return gcs_plan_record(self.gcs_plans[i], self.messages[i])
+
+
+def gcs_plan_record(p: GCSPlan | None, message: str = "") -> dict:
+    """A GCS plan, JSON-ready, world frame: ``status`` (``message`` without a plan), ``modes``,
+    ``step_modes``, ``relaxed_cost``, ``rounded_cost``, ``gap``, times (s) and, with a plan, ``times
+    (N+1,)``, ``object (N+1, 3)``, ``finger (N+1, 2)`` m, ``controls (N, 2)`` N."""
+    if p is None:
+        return dict(solver="gcs", status=message, success=False)
+    out = dict(solver="gcs", status=p.status, success=p.success, solver_status=p.solver_status, modes=list(p.modes),
+               step_modes=list(p.step_modes), relaxed_cost=p.relaxed_cost, rounded_cost=p.rounded_cost, gap=p.gap,
+               relaxation_time=p.relaxation_time, rounding_time=p.rounding_time, layers=p.layers,
+               candidates=len(p.candidates))
+    if p.states is not None:
+        out.update(times=p.times.tolist(), object=p.object_poses().tolist(), finger=p.finger_world().tolist(),
+                   controls=p.controls.tolist(), horizon_s=float(p.times[-1]))
+    return out

@@ -11,7 +11,7 @@ from typing import Callable, Mapping, Sequence
 
 import torch
 
-from .._checks import check_finite, check_last_dim, check_positive
+from .._checks import check_device, check_finite, check_last_dim, check_positive
 from .noise import gaussian, hash_constants
 from .splines import KINDS, ControlSpline
 
@@ -111,7 +111,7 @@ class MPPI:
         self.model, self.objective = model, objective
         self.nu = int(model.nu)
         self.dtype = getattr(torch, cfg.dtype)
-        self.device = torch.device(cfg.device)
+        self.device = check_device(cfg.device)
         self.spline = ControlSpline(cfg.spline, cfg.horizon, cfg.num_knots, cfg.dt)
         kw = dict(dtype=self.dtype, device=self.device)
         self.sigma = _per_dim("noise_sigma", cfg.noise_sigma, self.nu, positive=True, **kw)

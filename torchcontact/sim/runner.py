@@ -116,11 +116,18 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     state = np.stack([io.planar(d) for d in datas])
     tips = np.stack([io.tip(d) for d in datas]) if arm else None
     history = [state]
+    pos_err = np.linalg.norm(state[:, :2] - goal_np[:, :2], axis=1)
+    ang_err = np.abs(_wrap(state[:, 2] - goal_np[:, 2]))
     t_start = time.perf_counter()
-    for k in tqdm(range(steps), desc=f"{task.name} / {planner_name}", disable=not progress, leave=False):
+    # the bar counts control steps up to the time limit; it ends where the last trial ends
+    bar = tqdm(total=steps, desc=f"{task.name} / {planner_name}", unit="step", disable=not progress, leave=False)
+    for k in range(steps):
         active = done < 0
         if not active.any():
+            bar.total = k
             break
+        bar.set_postfix_str(f"{int((done > 0).sum())}/{trials} at goal", refresh=False)
+        bar.update(1)
         t0 = time.perf_counter()
         u = planner.act(torch.tensor(state, dtype=torch.float32, device=device), goal)
         u = u.detach().cpu().numpy().astype(np.float64)
@@ -157,14 +164,14 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
             rob_path += np.where(active, np.linalg.norm(new[:, 3:] - state[:, 3:], axis=1), 0)
         state = new
         history.append(state)
-        pos_err = np.linalg.norm(state[:, :2] - goal_np[:, :2], axis=1)
-        ang_err = np.abs(_wrap(state[:, 2] - goal_np[:, 2]))
-        ok = (pos_err < task.tolerance.position) & (ang_err < task.tolerance.orientation)
+        pos_err, ang_err = (e.numpy() for e in task.goal_error(state, goal_np))
+        ok = task.at_goal(state, goal_np).numpy()
         inside = np.where(ok & active, inside + 1, 0)
         done = np.where(active & (inside >= hold), k + 1, done)
         if renderer is not None and k % 2 == 0:
             renderer.update_scene(datas[0], camera="top")
             frames.append(renderer.render().copy())
+    bar.close()
     wall = time.perf_counter() - t_start
     lat = np.asarray(lat) if lat else np.zeros(1)
     records = []
@@ -172,7 +179,7 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
         n = max(1, done[i] if done[i] > 0 else steps)
         records.append(dict(
             task=task.name, planner=planner_name, seed=seed, trial=i, goal=goal_np[i].tolist(),
-            success=bool(done[i] > 0),
+            orientation_goal=bool(task.tolerance.orientation < math.pi), success=bool(done[i] > 0),
             # the goal was first entered hold steps before success was declared
             time_to_goal=float((done[i] - hold + 1) * task.dt) if done[i] > 0 else None,
             final_position_error=float(pos_err[i]), final_orientation_error=float(ang_err[i]),

@@ -671,17 +671,23 @@ class GCSPlanner:
         relaxation is infeasible (no path of its pushes reaches the goal), the graph of
         ``GCSConfig.fallback_copies`` layers is tried once (``GCSPlan.layers`` says which gave the plan;
         its times include the first graph's, its candidates both graphs')."""
-        plan = self._plan(start, finger_start, goal, finger_goal)
+        say = _progress_printer(progress)
         cfg = self.cfg
+        say(f"gcs: {int(cfg.mode_copies)}-layer mode graph, relaxation and up to {cfg.candidates} candidate roundings ...")
+        plan = self._plan(start, finger_start, goal, finger_goal)
+        say(f"gcs: {plan.status} (relaxation {plan.relaxation_time:.1f} s, rounding {plan.rounding_time:.1f} s, "
+            f"{len(plan.candidates)} candidates; bound {plan.relaxed_cost:.4g}, plan {plan.rounded_cost:.4g})")
         infeasible = plan.solver_status in ("PrimalInfeasible", "AlmostPrimalInfeasible", "infeasible")
         if (plan.status != "rounding_failed" and not infeasible) or int(cfg.fallback_copies) <= int(cfg.mode_copies):
             return plan
+        say(f"gcs: no candidate rounded; planning once more on the {int(cfg.fallback_copies)}-layer graph ...")
         deeper = copy.copy(self)  # the same object and finger; only the graph's layers change
         deeper.cfg = replace(cfg, mode_copies=int(cfg.fallback_copies), fallback_copies=0)
         second = deeper._plan(start, finger_start, goal, finger_goal)
         second.relaxation_time += plan.relaxation_time
         second.rounding_time += plan.rounding_time
         second.candidates = plan.candidates + second.candidates
+        say(f"gcs: {second.status} on the {second.layers}-layer graph")
         return second
 
     @contextlib.contextmanager
@@ -1056,3 +1062,12 @@ def _point(name, v) -> np.ndarray:
     if a.shape != (2,) or not np.all(np.isfinite(a)):
         raise ValueError(f"{name} must be a finite (x, y) point, got {v!r}")
     return a
+
+
+def _progress_printer(progress: bool):
+    """A function that prints a stage line to stderr when ``progress``, else does nothing."""
+    import sys
+
+    if not progress:
+        return lambda msg: None
+    return lambda msg: print(msg, file=sys.stderr, flush=True)
