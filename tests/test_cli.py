@@ -101,6 +101,7 @@ def test_cli_plan_gcs_writes_modes_bound_and_gap(tmp_path):
     assert plan["kind"] == "gcs" and plan["success"] and plan["modes"][-1].startswith("contact")
     assert plan["relaxed_cost"] <= plan["rounded_cost"] * (1 + 1e-3) and plan["gap"] >= -1e-3
     assert len(plan["object"]) == len(plan["times"]) and "gap" in out
+    assert "gcs: 1-layer mode graph" in err and "gcs: ok" in err  # progress by stage
 
 
 def test_cli_refuses_what_a_command_cannot_honour(tmp_path):

@@ -223,7 +223,7 @@ def cmd_sdf_report(args) -> int:
               f"vs {h[:12]}...)", file=sys.stderr)
     acc = accuracy(model, gt, surface)
     out = Path(args.out)
-    write_json(out / "sdf_report.json", dict(checkpoint=str(args.ckpt), mesh=str(args.mesh), **acc))
+    write_json(out / "sdf_report.json", dict(checkpoint=str(args.ckpt), mesh=str(args.mesh), **acc, meta=run_metadata()))
     png = slice_figure(model, gt, str(out / "sdf_slices.png"))
     for k, v in acc.items():
         print(f"{k:>26}: {v:.6g}" if isinstance(v, float) else f"{k:>26}: {v}")
