@@ -63,8 +63,11 @@ def plot_trajectory(task, states: np.ndarray, path: str, title: str | None = Non
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.legend(loc="best", fontsize=7)
+    from mpl_toolkits.axes_grid1 import make_axes_locatable
+
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, t_end))
-    fig.colorbar(sm, ax=ax, fraction=0.04, pad=0.02, label="time (s)" if dt else "step")
+    cax = make_axes_locatable(ax).append_axes("right", size="4%", pad=0.08)  # as tall as the map
+    fig.colorbar(sm, cax=cax, label="time (s)" if dt else "step")
     ax.set_title((title or task.name) + (f"\n{note}" if note else ""), fontsize=9 if note else None)
     return _save(fig, path)
 
@@ -181,7 +184,7 @@ def plot_sweep(rows, param: str, path: str, metric: str = "success_rate", ylabel
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     keys = sorted({(r["task"], r["planner"]) for r in rows})
     xs = [r[param] for r in rows if isinstance(r[param], (int, float)) and not isinstance(r[param], bool)]
-    log = bool(xs) and len(xs) == len(rows) and min(xs) > 0 and max(xs) / min(xs) >= 8
+    log = bool(xs) and len(xs) == len(rows) and min(xs) > 0 and _geometric(sorted(set(xs)))
     numeric = bool(xs) and len(xs) == len(rows)
     labels = sorted({str(r[param]) for r in rows}) if not numeric else None
     for j, key in enumerate(keys):
@@ -218,6 +221,23 @@ def plot_sweep(rows, param: str, path: str, metric: str = "success_rate", ylabel
     return _save(fig, path)
 
 
+def _geometric(xs) -> bool:
+    """Sorted positive values that grow by a factor of 1.5 or more at every step (within 25 %), or span 8x."""
+    if len(xs) < 2:
+        return False
+    r = [b / a for a, b in zip(xs, xs[1:])]
+    return xs[-1] / xs[0] >= 8 or (min(r) >= 1.5 and max(r) <= 1.25 * min(r))
+
+
+def _plain_log_ticks(axis) -> None:
+    """Tick labels of a log axis as plain numbers (70, 80, 100), not powers of ten."""
+    from matplotlib.ticker import FuncFormatter
+
+    fmt = FuncFormatter(lambda v, _: f"{v:g}")
+    axis.set_major_formatter(fmt)
+    axis.set_minor_formatter(fmt)
+
+
 def plot_latency(rows, path: str, keys=("task", "planner")) -> str:
     """Planner latency per control step: a bar (mean) and a tick (p95) per task x planner x swept value, on
     a log axis spanning the data. ``rows``: :func:`torchcontact.evaluate.summarize` rows grouped by ``keys``
@@ -250,6 +270,7 @@ def plot_latency(rows, path: str, keys=("task", "planner")) -> str:
     ax.set_yscale("log")
     if vals:
         ax.set_ylim(min(vals) / 1.5, max(vals) * 1.5)
+    _plain_log_ticks(ax.yaxis)
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=7)
     return _save(fig, path)
