@@ -155,6 +155,7 @@ def test_cli_bench_takes_both_planner_forms_and_writes_results_fit_for_a_paper(t
     assert len(res["records"]) == 2 * 2 * 2  # both --planner flags ran, each at both values
     meta = res["meta"]
     assert meta["commit"] and meta["machine"]["cores"] and meta["versions"]["mujoco"] and "bench" in meta["command"]
+    assert meta["planners"]["mppi (push_box)"]["mppi"]["horizon"] == 30 and meta["sweeps"]["mppi.num_samples"] == [16, 64]
     csv = (tmp_path / "b" / "results.csv").read_text().splitlines()
     assert len(csv) == 1 + 8 and "final_position_error" in csv[0] and "contact_smoothness.switches" in csv[0]
     summary = (tmp_path / "b" / "summary.md").read_text()
@@ -177,6 +178,7 @@ def test_cli_validate_writes_a_picture_per_trial_and_a_readable_gif(tmp_path):
     assert gif.size == (640, 480) and gif.n_frames >= 2
     res = json.loads((tmp_path / "v" / "results.json").read_text())
     assert len(res["records"]) == 2 and res["meta"]["planner"]["name"] == "mppi"
+    assert len((tmp_path / "v" / "results.csv").read_text().splitlines()) == 3
 
 
 def test_cli_validate_runs_crisp_mppi_on_the_arm(tmp_path):

@@ -154,7 +154,7 @@ def _plan_states(r: dict):
 
 
 def cmd_validate(args) -> int:
-    from .evaluate import records_table, validate, write_json
+    from .evaluate import records_table, validate, write_csv, write_json
     from .planners.factory import load_planner_config, make_planner
     from .tasks import load_task
     from .viz import plot_trial_pictures, write_gif
@@ -167,13 +167,14 @@ def cmd_validate(args) -> int:
                                         goals=args.goals, planner=planner)
     print(records_table(records))
     write_json(out / "results.json", dict(meta=run_metadata(cfg, task), records=records))
+    write_csv(out / "results.csv", records)
     first = getattr(getattr(planner, "reference", None), "first_plans", None)
     pngs = plot_trial_pictures(task, cfg.name, records, history, out, first)
     gif = None
     if frames:
         gif = write_gif(frames, str(out / "trial0.gif"), dt=2 * task.dt, goal=records[0]["goal"],
                         states=history[::2, 0], tolerance=(task.tolerance.position, task.tolerance.orientation))
-    print(f"-> {out / 'results.json'}, {pngs[0]}" + (f" (and {len(pngs) - 1} more trial pictures)" if len(pngs) > 1 else "")
+    print(f"-> {out / 'results.json'}, {out / 'results.csv'}, {pngs[0]}" + (f" (and {len(pngs) - 1} more trial pictures)" if len(pngs) > 1 else "")
           + (f", {gif}" if gif else ""))
     return 0
 

@@ -2,6 +2,7 @@
 MuJoCo, and benchmarks over tasks x planners x parameter values. Results are written atomically."""
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -252,8 +253,8 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
         check_closed_loop(cfg, "bench")
         configs[(task.name, pname, combo)] = cfg
     meta = run_metadata(tasks=tasks)
-    meta["planners"] = {f"{pname} ({t.name})": dict(source=configs[(t.name, pname, combos[0])].source)
-                        for t in tasks for pname in planners}
+    meta["planners"] = {f"{pname} ({t.name})": dataclasses.asdict(configs[(t.name, pname, combos[0])])
+                        for t in tasks for pname in planners}  # before the swept values
     meta["sweeps"] = {k: v for k, v in sweeps}
     records = []
     outdir = Path(out)
