@@ -98,6 +98,7 @@ class PlanarPushing:
         self.ls = limit_surface
         self.pusher = pusher
         self.mu_p = check_positive("pusher_friction", pusher_friction, allow_zero=True)
+        self.rho = self.ls.rho  # m, tau_max / f_max: the only limit-surface ratio the motion depends on
         self.dt = check_positive("dt", dt)
         self.max_speed = check_positive("max_speed", max_speed)
         self.max_substep = check_positive("max_substep", max_substep if max_substep is not None else pusher.radius)
@@ -117,9 +118,43 @@ class PlanarPushing:
         key = (ref.device, ref.dtype)
         if key not in self._consts:
             t = lambda v: torch.tensor(v, dtype=ref.dtype, device=ref.device)  # noqa: E731
-            self._consts[key] = dict(r=t(self.pusher.radius), k=t(self._k), mu=t(self.mu_p), inv_k=t(1.0 / self._k),
+            k = self._k if self._k is not None else 1.0  # (tensor parameters: _physics computes k)
+            mu = self.mu_p if not torch.is_tensor(self.mu_p) else 0.0
+            self._consts[key] = dict(r=t(self.pusher.radius), k=t(k), mu=t(mu), inv_k=t(1.0 / k),
                                      eps=t(_EPS), zero=t(0.0), one=t(1.0), half=t(0.5))
         return self._consts[key]
+
+    # --- physical parameters ---------------------------------------------------------------------
+    def with_params(self, rho=None, pusher_friction=None) -> "PlanarPushing":
+        """This model with other physical parameters, as tensors that may require grad and may differ
+        per problem: ``rho`` m (tau_max / f_max of the limit surface) and ``pusher_friction``, each a
+        float or a tensor that broadcasts against the batch dims of the states it steps (``(B, 1)`` for
+        MPPI's ``(B, K)`` rollouts of B problems, ``(B,)`` for B states). The SDF, pusher and dt are shared."""
+        import copy
+
+        out = copy.copy(self)
+        out._consts, out._offsets, out._substep_compiled = {}, {}, None
+        if rho is not None:
+            out.rho = _check_param("rho", rho, positive=True)
+            out._k = 1.0 / out.rho ** 2 if not torch.is_tensor(out.rho) else None
+        if pusher_friction is not None:
+            out.mu_p = _check_param("pusher_friction", pusher_friction, positive=False)
+        return out
+
+    @property
+    def params(self) -> dict:
+        """``{"rho": m, "pusher_friction": -}``: floats, or the tensors :meth:`with_params` set."""
+        return {"rho": self.rho, "pusher_friction": self.mu_p}
+
+    def _physics(self, ref):
+        """``(k = 1/rho^2, mu, 1/k)`` for the sub-step: the cached constants, or the parameter tensors."""
+        if not (torch.is_tensor(self.rho) or torch.is_tensor(self.mu_p)):
+            C = self._c(ref)
+            return C["k"], C["mu"], C["inv_k"]
+        rho = torch.as_tensor(self.rho, dtype=ref.dtype, device=ref.device)
+        mu = torch.as_tensor(self.mu_p, dtype=ref.dtype, device=ref.device)
+        inv_k = rho * rho
+        return 1.0 / inv_k, mu, inv_k
 
     def _offsets_like(self, ref):
         key = (ref.device, ref.dtype)
@@ -173,8 +208,9 @@ class PlanarPushing:
         return self._contact(c * rx + s * ry, c * ry - s * rx, c, s) + (c, s)
 
     # --- one sub-step on coordinates --------------------------------------------------------------
-    def _substep(self, ox, oy, th, px, py, dx, dy):
-        """Advance the object given the pusher's end position ``(px, py)`` and move ``(dx, dy)``; all ``(...)``."""
+    def _substep(self, ox, oy, th, px, py, dx, dy, k, mu, inv_k):
+        """Advance the object given the pusher's end position ``(px, py)`` and move ``(dx, dy)``; all ``(...)``;
+        ``k, mu, inv_k``: :meth:`_physics`."""
         c, s = torch.cos(th), torch.sin(th)
         rx, ry = px - ox, py - oy
         bx, by = c * rx + s * ry, c * ry - s * rx
@@ -192,7 +228,7 @@ class PlanarPushing:
         depth = (-gap).clamp_min(C["zero"])
         extra = depth + frac * vg
         vx, vy = vx * frac - extra * gx, vy * frac - extra * gy
-        fx, fy, dth = self._motion_cone_xy(cx, cy, gx, gy, vx, vy, depth)
+        fx, fy, dth = self._motion_cone_xy(cx, cy, gx, gy, vx, vy, depth, k, mu, inv_k)
         # Second-order term of the rotation: the contact point moves by (R(dth) - I) c, not dth c_perp;
         # the difference, -dth^2 c / 2, would open an overlap along the normal. Cancel its normal part.
         corr = (dth * dth * C["half"]) * (cx * gx + cy * gy)
@@ -210,7 +246,7 @@ class PlanarPushing:
             oy = oy - depth * (s * gx + c * gy)
         return ox, oy, th
 
-    def _motion_cone_xy(self, cx, cy, gx, gy, vx, vy, vn):
+    def _motion_cone_xy(self, cx, cy, gx, gy, vx, vy, vn, k, mu, inv_k):
         """Object displacement for a contact point (cx, cy) with outward normal g moved by v (body frame).
 
         Returns body-frame translation (fx, fy) m and rotation rad. With k = 1/rho^2 the contact point
@@ -218,8 +254,7 @@ class PlanarPushing:
         (Sherman-Morrison); sliding puts f on the friction-cone edge and matches the normal motion vn.
         """
         C = self._c(cx)
-        k, mu = C["k"], C["mu"]
-        coef = (cx * vy - cy * vx) / (cx * cx + cy * cy + C["inv_k"])
+        coef = (cx * vy - cy * vx) / (cx * cx + cy * cy + inv_k)
         fsx, fsy = vx + coef * cy, vy - coef * cx
         fn = -(fsx * gx + fsy * gy)
         ft = fsx * gy - fsy * gx  # along t = (-n_y, n_x) = (g_y, -g_x)
@@ -240,7 +275,7 @@ class PlanarPushing:
         """
         vn = (vc * n).sum(-1)
         fx, fy, dth = self._motion_cone_xy(c[..., 0], c[..., 1], -n[..., 0], -n[..., 1], vc[..., 0], vc[..., 1],
-                                           vn.clamp_min(0.0))
+                                           vn.clamp_min(0.0), *self._physics(c))
         return torch.stack((fx, fy), dim=-1), dth
 
     # --- public stepping ------------------------------------------------------------------------
@@ -253,9 +288,10 @@ class PlanarPushing:
         ox, oy, th, px, py = state.unbind(-1)
         h = self.dt / self.substeps
         dx, dy = control[..., 0] * h, control[..., 1] * h
+        phys = self._physics(state)
         for _ in range(self.substeps):
             px, py = px + dx, py + dy
-            ox, oy, th = self._substep(ox, oy, th, px, py, dx, dy)
+            ox, oy, th = self._substep(ox, oy, th, px, py, dx, dy, *phys)
         return torch.stack((ox, oy, th, px, py), dim=-1)
 
     def rollout(self, state: torch.Tensor, controls: torch.Tensor, validate: bool = True) -> torch.Tensor:
@@ -281,11 +317,12 @@ class PlanarPushing:
         pxs = x0[..., 3:4] + torch.cumsum(dxs.repeat_interleave(S, dim=-1), dim=-1)  # (..., T*S)
         pys = x0[..., 4:5] + torch.cumsum(dys.repeat_interleave(S, dim=-1), dim=-1)
         step = self._substep_compiled if self._substep_compiled is not None else self._substep
+        phys = self._physics(controls)
         xs, ys, ths = [ox], [oy], [th]
         for t in range(T):
             for j in range(S):
                 i = t * S + j
-                ox, oy, th = step(ox, oy, th, pxs[..., i], pys[..., i], dxs[..., t], dys[..., t])
+                ox, oy, th = step(ox, oy, th, pxs[..., i], pys[..., i], dxs[..., t], dys[..., t], *phys)
             xs.append(ox)
             ys.append(oy)
             ths.append(th)
@@ -305,3 +342,15 @@ class PlanarPushing:
         kwargs.setdefault("dynamic", False)
         self._substep_compiled = torch.compile(self._substep, **kwargs)
         return self
+
+
+def _check_param(name: str, value, positive: bool):
+    """A physical parameter as given (float or tensor), checked finite and > 0 (``positive``) or >= 0."""
+    if torch.is_tensor(value):
+        v = value.detach()
+        bad = ~torch.isfinite(v) | ((v <= 0) if positive else (v < 0))
+        if bad.any():
+            raise ValueError(f"{name} must be finite and {'> 0' if positive else '>= 0'} everywhere, got "
+                             f"{v[bad].flatten()[0].item()!r} (at index {bad.nonzero()[0].tolist()})")
+        return value
+    return check_positive(name, value, allow_zero=not positive)

@@ -255,13 +255,30 @@ class MPPI:
         return torch.einsum("bk,bkhu->bhu", w, knots), w, cost
 
     def command(self, state: torch.Tensor, context: Mapping[str, torch.Tensor] | None = None,
-                shift: bool = True, diagnostics: bool = True) -> MPPIResult:
+                shift: bool = True, diagnostics: bool = True, differentiable: bool = False) -> MPPIResult:
         """Plan from ``state (B, nx)`` and return the first control ``(B, nu)`` with the plan and diagnostics.
 
         ``diagnostics=False`` skips the rollout of the final plan (``states``, ``terms`` and ``cost``
         are then None): on a CPU that rollout of B x 1 costs about as much as one of B x K, since
         per-op overhead, not arithmetic, bounds it.
+
+        ``differentiable=True``: the result (action, plan, states, terms, cost) is a differentiable
+        function of ``state``, the context's tensors (the goal, say), tensors the objective holds and
+        the model's parameters (``PlanarPushing.with_params``), with the noise held fixed: the gradient
+        of the reparameterised weighted average of the samples, through the weights and the rollouts.
+        The warm start (the previous call's plan) is a constant of this call. Without it no graph is kept.
         """
+        if not differentiable:
+            with torch.no_grad():
+                return self._command(state, context, shift, diagnostics)
+        with torch.enable_grad():
+            if self.mean is not None:
+                self.mean = self.mean.detach()
+            res = self._command(state, context, shift, diagnostics)
+        self.mean, self.u_prev = self.mean.detach(), self.u_prev.detach()  # the next call starts from constants
+        return res
+
+    def _command(self, state, context, shift: bool, diagnostics: bool) -> MPPIResult:
         state, ctx = self._prepare(state, context)
         if shift and self._started:
             self.mean = self.spline.shift(self.mean)

@@ -42,9 +42,16 @@ class SDF:
         check_points("points", points, self.dim)
         return self.autograd_distance_and_gradient(points)
 
+    def parameters_require_grad(self) -> bool:
+        """Whether the SDF has parameters that require grad (a neural SDF being fitted, say)."""
+        return isinstance(self, torch.nn.Module) and any(p.requires_grad for p in self.parameters())
+
     def autograd_distance_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Distance and its gradient by autograd; differentiable again if ``points`` requires grad."""
-        if points.requires_grad and torch.is_grad_enabled():
+        """Distance and its gradient by autograd; differentiable again (to the points and to the SDF's
+        parameters) if ``points`` or the parameters require grad."""
+        if torch.is_grad_enabled() and (points.requires_grad or self.parameters_require_grad()):
+            if not points.requires_grad:
+                points = points.detach().requires_grad_(True)
             d = self._distance(points)
             (g,) = torch.autograd.grad(d.sum(), points, create_graph=True)
             return d, g

@@ -111,7 +111,9 @@ class NeuralSDF(nn.Module, SDF):
         # Beyond the trained box [-1, 1]^d the network would extrapolate its Fourier features; use
         # phi(clamp(x)) + |x - clamp(x)| instead: positive, growing, never an underestimate.
         xc = x.clamp(-1.0, 1.0)
-        out = self.net(torch.cat((xc, self._encode(xc)), dim=-1)).squeeze(-1) + ((x - xc) * self.axis_scale).norm(dim=-1)
+        e = (x - xc) * self.axis_scale
+        # |e| smoothed by 1e-15 at 0, as the column query does: norm()'s second derivative is NaN at 0
+        out = self.net(torch.cat((xc, self._encode(xc)), dim=-1)).squeeze(-1) + torch.sqrt((e * e).sum(-1) + 1e-30)
         return (out * self.scale).to(points.dtype)
 
     def _encode(self, xc: torch.Tensor) -> torch.Tensor:
@@ -238,7 +240,7 @@ class NeuralSDF(nn.Module, SDF):
         """
         check_points("points", points, self.dim)
         n = points[..., 0].numel()
-        if (points.requires_grad and torch.is_grad_enabled()) or n <= QUERY_BLOCK:
+        if (torch.is_grad_enabled() and (points.requires_grad or self.parameters_require_grad())) or n <= QUERY_BLOCK:
             return self.autograd_distance_and_gradient(points)
         flat = points.reshape(n, self.dim)
         d, g = zip(*(self.autograd_distance_and_gradient(flat[i:i + QUERY_BLOCK]) for i in range(0, n, QUERY_BLOCK)))
