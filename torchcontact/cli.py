@@ -19,6 +19,9 @@ EXAMPLES = {
     "train-sdf": "torchcontact train-sdf data/meshes/star.obj --out out/star_2d.pt",
     "sdf-report": "torchcontact sdf-report out/star_2d.pt data/meshes/star.obj --out out/star_report",
     "gcs-tightness": "torchcontact gcs-tightness --out out/gcs_tightness",
+    "record": "torchcontact record configs/tasks/push_box.yaml --pushes 50 --seed 0 --out out/box_pushes.npz",
+    "fit-model": "torchcontact fit-model configs/tasks/push_box.yaml out/box_pushes.npz --out out/box_model.json \\\n"
+                 "      --heldout out/box_heldout.npz --report out/box_fit",
     "gcs-flipup": "torchcontact gcs-flipup --out out/gcs_flipup",
     "view": "torchcontact view configs/tasks/push_tee.yaml",
 }
@@ -232,6 +235,54 @@ def cmd_sdf_report(args) -> int:
     return 0
 
 
+def cmd_record(args) -> int:
+    import numpy as np
+
+    from .sysid import record
+    from .tasks import load_task
+
+    task = load_task(args.task)
+    log = record(task, args.pushes, seed=args.seed, duration=args.duration, progress=True)
+    log.save(args.out)
+    moved = 1e3 * float(np.linalg.norm(log.object[:, -1, :2] - log.object[:, 0, :2], axis=-1).mean())
+    print(f"recorded {args.pushes} pushes of {args.duration:g} s of {task.name} in MuJoCo (objects moved {moved:.1f} mm "
+          f"on average) -> {args.out}")
+    return 0
+
+
+def cmd_fit_model(args) -> int:
+    from .evaluate import write_json
+    from .sysid import fit, load_log, save_params
+    from .tasks import load_task
+    from .viz import plot_fit
+
+    task = load_task(args.task)
+    log = load_log(args.log, task)
+    heldout = load_log(args.heldout, task) if args.heldout else None
+    res = fit(task, log, heldout, steps=args.steps, window=args.window, progress=True)
+    report = Path(args.report) if args.report else Path(args.out).with_suffix("")
+    write_json(report / "fit.json", dict(dataclasses_asdict(res), meta=run_metadata(tasks=task), log=str(args.log),
+                                         heldout=str(args.heldout) if args.heldout else "a fifth of the log"))
+    if res.status == "diverged":
+        print(f"error: the fit diverged (loss {res.losses[-1] if res.losses else float('nan'):.3g}); no parameter file "
+              f"written; report -> {report / 'fit.json'}", file=sys.stderr)
+        return 1
+    save_params(args.out, task, res)
+    png = plot_fit(task, log if heldout is None else heldout, res, str(report / "fit.png"))
+    print(f"fitted {task.name} to {res.pushes_fit} pushes in {res.fit_seconds:.1f} s ({res.status}): rho "
+          f"{1e3 * res.rho_task:.1f} -> {1e3 * res.rho:.1f} mm, pusher friction {res.pusher_friction_task:.3f} -> "
+          f"{res.pusher_friction:.3f}; held-out final position error {res.heldout_position_error_mm_before:.1f} -> "
+          f"{res.heldout_position_error_mm_after:.1f} mm ({res.pushes_heldout} pushes)")
+    print(f"-> {args.out} (name it as 'model: {args.out}' in a task file), {report / 'fit.json'}, {png}")
+    return 0
+
+
+def dataclasses_asdict(obj) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(obj)
+
+
 def cmd_gcs_tightness(args) -> int:
     from .planners.gcs.tightness import main
 
@@ -318,6 +369,24 @@ def build_parser() -> argparse.ArgumentParser:
     sr.add_argument("ckpt", help="a checkpoint from train-sdf")
     sr.add_argument("mesh", help="the mesh it was trained on")
     sr.add_argument("--out", default="out/sdf_report", help="folder for sdf_report.json and sdf_slices.png")
+    rc = _command(sub, "record", "random pushes in the task's MuJoCo scene, logged for fit-model (.npz: time, "
+                                 "pusher, object)", cmd_record)
+    rc.add_argument("task", help="a task file with a pusher or cube pusher")
+    rc.add_argument("--pushes", type=_positive_int, default=50, help="pushes to record")
+    rc.add_argument("--seed", type=int, default=0, help="seed of the pushes' sides, aims and speeds")
+    rc.add_argument("--duration", type=float, default=1.0, help="s per push")
+    rc.add_argument("--out", required=True, help="the log to write (.npz)")
+    rc.add_argument("--threads", type=_threads, default="auto", metavar="N|auto", help="torch threads for this process")
+    fm = _command(sub, "fit-model", "fit the pushing model's rho and pusher friction to logged pushes: a parameter "
+                                    "file a task names as 'model:', a report", cmd_fit_model)
+    fm.add_argument("task", help="the task file whose model is fitted")
+    fm.add_argument("log", help="a push log (.npz, from torchcontact record or a robot)")
+    fm.add_argument("--out", required=True, help="the parameter file to write (.json)")
+    fm.add_argument("--heldout", help="a second log to measure on (default: a seeded fifth of LOG, not fitted)")
+    fm.add_argument("--report", help="folder for fit.json and fit.png (default: OUT without its suffix)")
+    fm.add_argument("--steps", type=_positive_int, default=150, help="Adam steps at most")
+    fm.add_argument("--window", type=_positive_int, default=5, help="control steps per multiple-shooting window")
+    fm.add_argument("--threads", type=_threads, default="auto", metavar="N|auto", help="torch threads for this process")
     gt = _command(sub, "gcs-tightness", "the seed's tightness study of the SDP relaxation: table, JSON, PNG",
                   cmd_gcs_tightness)
     gt.add_argument("--out", default="out/gcs_tightness", help="folder for the table, JSON and PNG")

@@ -268,6 +268,8 @@ class Task:
     obstacles: list[ObstacleSpec] = field(default_factory=list)
     table: TableSpec = field(default_factory=TableSpec)
     dt: float = 0.05  # control period, s (20 Hz)
+    # YAML key 'model': a parameter file from torchcontact fit-model, whose values the planners' model uses
+    model_params: Optional[str] = None
     source: str = "<task>"
 
     def __post_init__(self):
@@ -280,6 +282,11 @@ class Task:
                          ("start.robot", self.start.robot)):
             if abs(xy[0]) > hx or abs(xy[1]) > hy:
                 raise ValueError(f"{what} {list(xy)} is outside the table (|x| <= {hx}, |y| <= {hy} m)")
+        self._params = None
+        if self.model_params is not None:
+            from .sysid import load_params
+
+            self._params = load_params(self.model_params, self)
         if self.robot.kind == "xarm6":
             self._check_reach()
         gap = float(self.planar_model().contact(torch.tensor(self.planar_start(), dtype=torch.float64))[0])
@@ -289,14 +296,22 @@ class Task:
 
     # --- the torch side ---------------------------------------------------------------------------
     def limit_surface(self) -> LimitSurface:
-        return LimitSurface(self.object.mass, self.object.friction, radius=self.object.pressure_radius(), c=1.0)
+        """The planners' limit surface: rho = tau_max / f_max from the footprint's pressure (uniform), or the
+        fitted one of the task's ``model:`` file."""
+        rho = self._params["rho"] if getattr(self, "_params", None) else self.object.pressure_radius()
+        return LimitSurface(self.object.mass, self.object.friction, radius=rho, c=1.0)
+
+    @property
+    def pusher_friction(self) -> float:
+        """Pusher-object friction of the planners' model: ``robot.friction``, or the fitted one of ``model:``."""
+        return self._params["pusher_friction"] if getattr(self, "_params", None) else self.robot.friction
 
     def planar_model(self, **kw) -> PlanarPushing:
         """The quasi-static pusher model (for the arm: of its tip)."""
         kw.setdefault("dt", self.dt)
         kw.setdefault("max_speed", self.robot.max_speed)
         return PlanarPushing(self.object.sdf(), self.limit_surface(), self.robot.pusher(),
-                             pusher_friction=self.robot.friction, **kw)
+                             pusher_friction=self.pusher_friction, **kw)
 
     def model(self, **kw):
         """The planners' model: :class:`PlanarPushing` for a pusher, :class:`~torchcontact.dynamics.ArmPushing`
@@ -380,6 +395,8 @@ def _rename_sdf_keys(data: dict) -> dict:
         if isinstance(data.get(key), dict) and "sdf" in data[key]:
             data[key] = dict(data[key])
             data[key]["sdf_kind"] = data[key].pop("sdf")
+    if "model" in data:  # the YAML key 'model' (Task.model() builds the torch model) becomes model_params
+        data["model_params"] = data.pop("model")
     return data
 
 
@@ -419,6 +436,8 @@ def _resolve_files(data: dict, base: Path, src: str) -> dict:
             if isinstance(spec.get(k), (str, Path)):
                 spec[k] = resolve_file(spec[k], f"{where}.{k}", base, src)
         resolved[where] = spec
+    if isinstance(out.get("model_params"), (str, Path)):
+        out["model_params"] = resolve_file(out["model_params"], "model", base, src)
     if "object" in out:
         out["object"] = resolved["object"]
     if isinstance(out.get("obstacles"), list):

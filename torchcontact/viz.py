@@ -274,3 +274,37 @@ def plot_latency(rows, path: str, keys=("task", "planner")) -> str:
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=7)
     return _save(fig, path)
+
+
+def plot_fit(task, log, result, path: str, most: int = 12) -> str:
+    """Logged object paths against open-loop rollouts of the task file's model and of the fitted one,
+    for up to ``most`` pushes of ``log`` (held out, say), with the mean final errors in the title."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    base = task.planar_model()
+    fitted = base.with_params(rho=result.rho, pusher_friction=result.pusher_friction)
+    x0 = torch.tensor(log.states()[:most, 0])
+    u = torch.tensor(log.controls()[:most])
+    with torch.no_grad():
+        a, b = base.rollout(x0, u).numpy(), fitted.rollout(x0, u).numpy()
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    outline = task.object.outline(64)
+    for i in range(len(x0)):
+        f = _footprint(outline, log.object[i, 0])
+        ax.plot(f[:, 0], f[:, 1], color="0.8", lw=0.6)
+        ax.plot(log.object[i, :, 0], log.object[i, :, 1], color="k", lw=1.2, label="logged" if i == 0 else None)
+        ax.plot(a[i, :, 0], a[i, :, 1], color="tab:red", lw=1.0, ls="--", label="task file's model" if i == 0 else None)
+        ax.plot(b[i, :, 0], b[i, :, 1], color="tab:blue", lw=1.0, ls=":", label="fitted model" if i == 0 else None)
+        ax.plot(*log.object[i, -1, :2], "k.", ms=4)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(f"{task.name}: object centre over {len(x0)} pushes\nmean final error (held out) "
+                 f"{result.heldout_position_error_mm_before:.1f} mm -> {result.heldout_position_error_mm_after:.1f} mm",
+                 fontsize=9)
+    return _save(fig, path)

@@ -285,7 +285,7 @@ class GCSPlanner:
             raise ValueError(f"the gcs planner needs a polygonal object, task {task.name!r} has shape "
                              f"{task.object.shape!r}")
         ls = task.limit_surface()
-        return cls(v, task.object.mass, ls.f_max, ls.tau_max, task.robot.radius, task.robot.friction, config)
+        return cls(v, task.object.mass, ls.f_max, ls.tau_max, task.robot.radius, task.pusher_friction, config)
 
     # --- the graph ------------------------------------------------------------------------------
     def constants(self, start, goal, finger_body=None) -> ModeConstants:
