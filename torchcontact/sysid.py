@@ -213,6 +213,8 @@ class FitResult:
     heldout_position_error_mm_after: float
     fit_position_error_mm_before: float
     fit_position_error_mm_after: float
+    heldout_orientation_error_deg_before: float
+    heldout_orientation_error_deg_after: float
     losses: list
     fit_seconds: float
     status: str  # "converged", "iteration_limit" or "diverged"
@@ -220,13 +222,16 @@ class FitResult:
     pushes_heldout: int
 
 
-def final_errors(model, log: PushLog) -> np.ndarray:
-    """``(N,)`` m: each logged push's final object position error of an open-loop rollout of ``model``
-    from the push's logged start with its logged pusher velocities."""
+def final_errors(model, log: PushLog, orientation: bool = False) -> np.ndarray:
+    """``(N,)`` m: each logged push's final object position error (with ``orientation``, the wrapped
+    orientation error, rad) of an open-loop rollout of ``model`` from the push's logged start with its
+    logged pusher velocities."""
     with torch.no_grad():
         x0 = torch.tensor(log.states()[:, 0])
         u = torch.tensor(log.controls())
         pred = model.rollout(x0, u)[:, -1].numpy()
+    if orientation:
+        return np.abs((pred[:, 2] - log.object[:, -1, 2] + np.pi) % (2 * np.pi) - np.pi)
     return np.linalg.norm(pred[:, :2] - log.object[:, -1, :2], axis=1)
 
 
@@ -245,7 +250,8 @@ def _windows(log: PushLog, window: int):
 def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, window: int = 5, lr: float = 0.05,
         progress: bool = False) -> FitResult:
     """Fit ``rho`` and the pusher friction of ``task``'s model to ``log`` (Adam on their logarithms, the
-    windows' squared pose errors, angles weighted by the object's size), and measure the final
+    windows' squared pose errors, angles weighted by the object's size where the task's goal has an
+    orientation, else positions alone), and measure the final
     position error on ``heldout`` (default: a seeded fifth of ``log``). Stops early when the loss no
     longer falls; a loss that becomes NaN or grows 100-fold is ``diverged``."""
     from tqdm import tqdm
@@ -257,7 +263,8 @@ def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, wi
     base = task.planar_model()
     rho0, mu0 = float(base.rho), float(base.mu_p)
     x0, u, y = _windows(log, window)
-    scale = float(max(abs(v) for v in sum(task.object.sdf().bounds(), ())))  # m: the angle's weight
+    # m: the angle's weight, the object's size; 0 where the goal has no orientation (a disk, say)
+    scale = float(max(abs(v) for v in sum(task.object.sdf().bounds(), ()))) if task.tolerance.orientation < math.pi else 0.0
     a = torch.tensor([math.log(rho0), math.log(max(mu0, 1e-3))], dtype=torch.float64, requires_grad=True)
     opt = torch.optim.Adam([a], lr=lr)
     losses, status = [], "iteration_limit"
@@ -293,6 +300,8 @@ def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, wi
                      heldout_position_error_mm_after=1e3 * float(final_errors(fitted, heldout).mean()),
                      fit_position_error_mm_before=1e3 * float(final_errors(base, log).mean()),
                      fit_position_error_mm_after=1e3 * float(final_errors(fitted, log).mean()),
+                     heldout_orientation_error_deg_before=float(np.degrees(final_errors(base, heldout, True).mean())),
+                     heldout_orientation_error_deg_after=float(np.degrees(final_errors(fitted, heldout, True).mean())),
                      losses=losses, fit_seconds=seconds, status=status, pushes_fit=len(log.time),
                      pushes_heldout=len(heldout.time))
 

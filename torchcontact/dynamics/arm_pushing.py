@@ -66,12 +66,13 @@ class ArmPushing:
         # the tip reaches the object's side only below its top face (plus the sphere's radius)
         low = (tip[..., 2] < self.height + self.pusher.radius).movedim(-1, 0).contiguous()
         ox, oy, th = (obj0[..., i].contiguous() for i in range(3))
+        phys = P.physics(ox)
         xs, ys, ths = [ox], [oy], [th]
         for t in range(X.shape[0] - 1):
             dx, dy = (X[t + 1] - X[t]) / S, (Y[t + 1] - Y[t]) / S
             nx, ny, nth = ox, oy, th
             for j in range(S):
-                nx, ny, nth = P._substep(nx, ny, nth, X[t] + dx * (j + 1), Y[t] + dy * (j + 1), dx, dy)
+                nx, ny, nth = P.substep(nx, ny, nth, X[t] + dx * (j + 1), Y[t] + dy * (j + 1), dx, dy, *phys)
             on = low[t + 1]
             ox, oy, th = torch.where(on, nx, ox), torch.where(on, ny, oy), torch.where(on, nth, th)
             xs.append(ox)

@@ -118,7 +118,7 @@ class PlanarPushing:
         key = (ref.device, ref.dtype)
         if key not in self._consts:
             t = lambda v: torch.tensor(v, dtype=ref.dtype, device=ref.device)  # noqa: E731
-            k = self._k if self._k is not None else 1.0  # (tensor parameters: _physics computes k)
+            k = self._k if self._k is not None else 1.0  # (tensor parameters: physics() computes k)
             mu = self.mu_p if not torch.is_tensor(self.mu_p) else 0.0
             self._consts[key] = dict(r=t(self.pusher.radius), k=t(k), mu=t(mu), inv_k=t(1.0 / k),
                                      eps=t(_EPS), zero=t(0.0), one=t(1.0), half=t(0.5))
@@ -146,8 +146,9 @@ class PlanarPushing:
         """``{"rho": m, "pusher_friction": -}``: floats, or the tensors :meth:`with_params` set."""
         return {"rho": self.rho, "pusher_friction": self.mu_p}
 
-    def _physics(self, ref):
-        """``(k = 1/rho^2, mu, 1/k)`` for the sub-step: the cached constants, or the parameter tensors."""
+    def physics(self, ref):
+        """``(k = 1/rho^2, mu, 1/k)`` as tensors like ``ref`` for :meth:`substep`: the cached constants, or
+        the parameter tensors of :meth:`with_params`."""
         if not (torch.is_tensor(self.rho) or torch.is_tensor(self.mu_p)):
             C = self._c(ref)
             return C["k"], C["mu"], C["inv_k"]
@@ -208,9 +209,9 @@ class PlanarPushing:
         return self._contact(c * rx + s * ry, c * ry - s * rx, c, s) + (c, s)
 
     # --- one sub-step on coordinates --------------------------------------------------------------
-    def _substep(self, ox, oy, th, px, py, dx, dy, k, mu, inv_k):
+    def substep(self, ox, oy, th, px, py, dx, dy, k, mu, inv_k):
         """Advance the object given the pusher's end position ``(px, py)`` and move ``(dx, dy)``; all ``(...)``;
-        ``k, mu, inv_k``: :meth:`_physics`."""
+        ``k, mu, inv_k``: :meth:`physics`."""
         c, s = torch.cos(th), torch.sin(th)
         rx, ry = px - ox, py - oy
         bx, by = c * rx + s * ry, c * ry - s * rx
@@ -275,7 +276,7 @@ class PlanarPushing:
         """
         vn = (vc * n).sum(-1)
         fx, fy, dth = self._motion_cone_xy(c[..., 0], c[..., 1], -n[..., 0], -n[..., 1], vc[..., 0], vc[..., 1],
-                                           vn.clamp_min(0.0), *self._physics(c))
+                                           vn.clamp_min(0.0), *self.physics(c))
         return torch.stack((fx, fy), dim=-1), dth
 
     # --- public stepping ------------------------------------------------------------------------
@@ -288,10 +289,10 @@ class PlanarPushing:
         ox, oy, th, px, py = state.unbind(-1)
         h = self.dt / self.substeps
         dx, dy = control[..., 0] * h, control[..., 1] * h
-        phys = self._physics(state)
+        phys = self.physics(state)
         for _ in range(self.substeps):
             px, py = px + dx, py + dy
-            ox, oy, th = self._substep(ox, oy, th, px, py, dx, dy, *phys)
+            ox, oy, th = self.substep(ox, oy, th, px, py, dx, dy, *phys)
         return torch.stack((ox, oy, th, px, py), dim=-1)
 
     def rollout(self, state: torch.Tensor, controls: torch.Tensor, validate: bool = True) -> torch.Tensor:
@@ -316,8 +317,8 @@ class PlanarPushing:
         dys = (controls[..., 1] * h).expand(batch + (T,))
         pxs = x0[..., 3:4] + torch.cumsum(dxs.repeat_interleave(S, dim=-1), dim=-1)  # (..., T*S)
         pys = x0[..., 4:5] + torch.cumsum(dys.repeat_interleave(S, dim=-1), dim=-1)
-        step = self._substep_compiled if self._substep_compiled is not None else self._substep
-        phys = self._physics(controls)
+        step = self._substep_compiled if self._substep_compiled is not None else self.substep
+        phys = self.physics(controls)
         xs, ys, ths = [ox], [oy], [th]
         for t in range(T):
             for j in range(S):
@@ -340,7 +341,7 @@ class PlanarPushing:
         The first rollout after this pays the compilation (tens of seconds on a 2-core CPU).
         """
         kwargs.setdefault("dynamic", False)
-        self._substep_compiled = torch.compile(self._substep, **kwargs)
+        self._substep_compiled = torch.compile(self.substep, **kwargs)
         return self
 
 
