@@ -131,8 +131,8 @@ def test_cli_help_documents_every_option_with_an_example_and_a_version(tmp_path)
     from torchcontact.cli import build_parser
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    assert set(sub.choices) == {"demo", "plan", "validate", "bench", "train-sdf", "sdf-report", "gcs-tightness",
-                                "gcs-flipup", "view"}
+    assert set(sub.choices) == {"demo", "plan", "validate", "bench", "train-sdf", "sdf-report", "record", "fit-model",
+                                "gcs-tightness", "gcs-flipup", "view"}
     for cmd, parser in sub.choices.items():
         assert f"example:\n  torchcontact {cmd}" in parser.format_help()
         for action in parser._actions:  # every option and argument says what it is

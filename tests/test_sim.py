@@ -12,7 +12,7 @@ from torchcontact.sim import SimState, build_scene
 from torchcontact.sim.scene import ArmSimState
 from torchcontact.sim.decompose import convex_pieces
 from torchcontact.sdf import tee_vertices
-from torchcontact.tasks import load_task
+from torchcontact.tasks import load_task, task_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 # the shipped tasks and the unseen ones of benchmarks/unseen_tasks (a polygon, an ellipse, a mesh)
@@ -167,3 +167,33 @@ def test_bench_on_a_task_with_obstacles_reports_the_closest_approach(tmp_path):
     summary = (out / "summary.md").read_text()
     assert "worst obstacle clearance (mm)" in summary and summary.count("| push_cube_with_cube | mppi |") == 2
     assert (out / "obstacle_clearance_vs_costs_d_safe.png").stat().st_size > 1000
+
+
+def test_sim_perturb_draws_seeded_worlds_per_trial_and_records_them():
+    import yaml
+
+    from torchcontact.config import ConfigError
+    from torchcontact.evaluate import validate
+    from torchcontact.planners.factory import load_planner_config
+    from torchcontact.sim.perturb import parse_perturb, perturbed_tasks
+
+    task = load_task(ROOT / "configs" / "tasks" / "push_box.yaml")
+    spec = parse_perturb("friction=0.3, pusher_friction=0.3,mass=0.2")
+    tasks, drawn = perturbed_tasks(task, 4, spec, seed=3)
+    assert drawn == perturbed_tasks(task, 4, spec, seed=3)[1] and drawn != perturbed_tasks(task, 4, spec, seed=4)[1]
+    for t, d in zip(tasks, drawn):
+        assert 0.35 <= t.object.friction == d["friction"] <= 0.65 and 0.8 <= t.object.mass <= 1.2
+        assert t.robot.friction == d["pusher_friction"] and t.model().rho == task.model().rho  # the planner's model stays
+    assert len({d["friction"] for d in drawn}) == 4
+    for bad, match in (("friction", "expected FIELD=FRACTION"), ("mass=1.5", r"fraction in \[0, 1\)"),
+                       ("gravity=0.1", "unknown field 'gravity'")):
+        with pytest.raises(ConfigError, match=match):
+            parse_perturb(bad)
+    data = yaml.safe_load((ROOT / "configs" / "tasks" / "push_box.yaml").read_text())
+    data["time_limit"] = 0.5
+    short = task_from_dict(data)
+    cfg = load_planner_config("mppi", ["mppi.num_samples=16"])
+    plain, h0, _ = validate(short, cfg, 2, 0, progress=False)
+    pert, h1, _ = validate(short, cfg, 2, 0, progress=False, sim_perturb="friction=0.5,pusher_friction=0.5")
+    assert "sim" not in plain[0] and set(pert[0]["sim"]) == {"friction", "pusher_friction"}
+    assert not np.allclose(h0, h1)  # the worlds differ, so the trials do

@@ -86,6 +86,13 @@ def _goal_args(p):
                         "by 360 i / trials deg about the object's start (same distance and turn)")
 
 
+def _perturb_args(p):
+    p.add_argument("--sim-perturb", default="", metavar="FIELD=FRACTION,...",
+                   help="the MuJoCo scene differs from the planner's model: each trial's (each push's) scene scales "
+                        "friction (object-table), pusher_friction and mass by factors drawn uniformly in [1 - f, 1 + f], "
+                        "seeded, recorded with the trial; e.g. friction=0.3,pusher_friction=0.3")
+
+
 def _trial_args(p, trials: int = 20):
     p.add_argument("--trials", type=_positive_int, default=trials, help="closed-loop trials (seeded start noise)")
     p.add_argument("--seed", type=int, default=0, help="seed of the trials' start noise and the planners' samples")
@@ -167,7 +174,7 @@ def cmd_validate(args) -> int:
     planner = make_planner(task, cfg, args.device)
     out = Path(args.out)
     records, history, frames = validate(task, cfg, args.trials, args.seed, render=args.render, device=args.device,
-                                        goals=args.goals, planner=planner)
+                                        goals=args.goals, planner=planner, sim_perturb=args.sim_perturb)
     print(records_table(records))
     write_json(out / "results.json", dict(meta=run_metadata(cfg, task), records=records))
     write_csv(out / "results.csv", records)
@@ -187,8 +194,8 @@ def cmd_bench(args) -> int:
     from .tasks import load_task
 
     tasks = [load_task(t) for t in args.tasks]
-    records = bench(tasks, getattr(args, "planner", None) or ["mppi"], args.trials, args.seed, args.out, args.set, device=args.device,
-                    goals=args.goals)
+    records = bench(tasks, getattr(args, "planner", None) or ["mppi"], args.trials, args.seed, args.out, args.set,
+                    device=args.device, goals=args.goals, sim_perturb=args.sim_perturb)
     keys = ("task", "planner") + tuple(s.split("=", 1)[0] for s in args.set)
     print(summary_markdown(summarize(records, keys), keys))
     out = Path(args.out)
@@ -242,7 +249,7 @@ def cmd_record(args) -> int:
     from .tasks import load_task
 
     task = load_task(args.task)
-    log = record(task, args.pushes, seed=args.seed, duration=args.duration, progress=True)
+    log = record(task, args.pushes, seed=args.seed, duration=args.duration, progress=True, sim_perturb=args.sim_perturb)
     log.save(args.out)
     moved = 1e3 * float(np.linalg.norm(log.object[:, -1, :2] - log.object[:, 0, :2], axis=-1).mean())
     print(f"recorded {args.pushes} pushes of {args.duration:g} s of {task.name} in MuJoCo (objects moved {moved:.1f} mm "
@@ -350,6 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", default="out/validate", help="folder for results.json, trial pictures and the GIF")
     v.add_argument("--render", action="store_true", help="also write a GIF of trial 0 (MuJoCo, offscreen)")
     _goal_args(v)
+    _perturb_args(v)
     _planner_args(v)
     b = _command(sub, "bench", "tasks x planners x swept values in MuJoCo: results.json/.csv, summary.md, plots",
                  cmd_bench)
@@ -357,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     _trial_args(b)
     b.add_argument("--out", default="out/bench", help="folder for results, summary.md and the plots")
     _goal_args(b)
+    _perturb_args(b)
     _planner_args(b, multi=True)
     ts = _command(sub, "train-sdf", "fit a neural SDF to a mesh (2D footprint or 3D)", cmd_train_sdf)
     ts.add_argument("mesh", help="a mesh file (.obj, .stl, .ply)")
@@ -376,6 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--seed", type=int, default=0, help="seed of the pushes' sides, aims and speeds")
     rc.add_argument("--duration", type=float, default=1.0, help="s per push")
     rc.add_argument("--out", required=True, help="the log to write (.npz)")
+    _perturb_args(rc)
     rc.add_argument("--threads", type=_threads, default="auto", metavar="N|auto", help="torch threads for this process")
     fm = _command(sub, "fit-model", "fit the pushing model's rho and pusher friction to logged pushes: a parameter "
                                     "file a task names as 'model:', a report", cmd_fit_model)

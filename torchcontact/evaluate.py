@@ -51,11 +51,12 @@ def write_text(path, text: str) -> None:
 
 
 def validate(task: Task, cfg: PlannerConfig, trials: int = 20, seed: int = 0, render: bool = False,
-             progress: bool = True, device: str = "cpu", goals: str = "task", planner=None):
+             progress: bool = True, device: str = "cpu", goals: str = "task", planner=None, sim_perturb=None):
     """Closed loop in MuJoCo: ``(records, history, frames)``; see ``sim.runner.run_closed_loop``.
     ``goals``: "task" (the task's goal in every trial) or "around" (``sim.goals.goals_around``: the
     goal turned about the start, a different direction per trial). ``planner``: one made by
-    ``make_planner(task, cfg, device)`` (to read its plans afterwards), else a new one."""
+    ``make_planner(task, cfg, device)`` (to read its plans afterwards), else a new one. ``sim_perturb``:
+    ``"friction=0.3,..."`` or its parsed dict (:mod:`~torchcontact.sim.perturb`)."""
     from .sim.goals import make_goals
     from .sim.runner import run_closed_loop
 
@@ -63,8 +64,11 @@ def validate(task: Task, cfg: PlannerConfig, trials: int = 20, seed: int = 0, re
         raise ConfigError(f"trials must be >= 1, got {trials}")
     per_trial = None if goals == "task" else make_goals(task, trials, goals)  # checked by run_closed_loop
     planner = make_planner(task, cfg, device) if planner is None else planner
+    from .sim.perturb import parse_perturb
+
+    spec = parse_perturb(sim_perturb) if not isinstance(sim_perturb, dict) else sim_perturb
     return run_closed_loop(task, planner, cfg.name, trials=trials, seed=seed, render=render, progress=progress,
-                           device=device, goals=per_trial)
+                           device=device, goals=per_trial, sim_perturb=spec)
 
 
 TABLE_COLUMNS = (("trial", "trial", None), ("success", "success", None), ("time_to_goal", "time to goal s", 1.0),
@@ -233,12 +237,13 @@ def parse_sweeps(items) -> list[tuple[str, list]]:
 
 
 def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: str, sweeps=(), device="cpu",
-          progress=True, goals: str = "task") -> list[dict]:
+          progress=True, goals: str = "task", sim_perturb=None) -> list[dict]:
     """Every task x planner x combination of swept values. Writes ``results.json`` (``meta``: commit,
     machine, versions, configs; ``records``: one per trial) and ``results.csv`` after every cell,
     ``summary.md``, ``latency.png`` (planner latency per control step, per swept value) and, per swept
     parameter, ``success_vs_<param>.png``. A planner name resolves per task's robot (as in
-    :func:`~torchcontact.planners.factory.load_planner_config`). ``goals``: as in :func:`validate`."""
+    :func:`~torchcontact.planners.factory.load_planner_config`). ``goals``, ``sim_perturb``: as in
+    :func:`validate` (the same scenes for every planner)."""
     from .metadata import run_metadata
     from .planners.factory import check_closed_loop
 
@@ -256,6 +261,10 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
     meta["planners"] = {f"{pname} ({t.name})": dataclasses.asdict(configs[(t.name, pname, combos[0])])
                         for t in tasks for pname in planners}  # before the swept values
     meta["sweeps"] = {k: v for k, v in sweeps}
+    from .sim.perturb import parse_perturb
+
+    perturb = parse_perturb(sim_perturb) if not isinstance(sim_perturb, dict) else sim_perturb
+    meta["sim_perturb"] = perturb
     records = []
     outdir = Path(out)
     for i, (task, pname, combo) in enumerate(cells):
@@ -263,7 +272,8 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
         if progress:
             what = ", ".join(f"{k}={v}" for k, v in zip(names, combo))
             print(f"[{i + 1}/{len(cells)}] {task.name} / {cfg.name}" + (f" ({what})" if what else ""), flush=True)
-        recs, _, _ = validate(task, cfg, trials, seed, progress=progress, device=device, goals=goals)
+        recs, _, _ = validate(task, cfg, trials, seed, progress=progress, device=device, goals=goals,
+                              sim_perturb=perturb)
         for r in recs:
             r.update({k: v for k, v in zip(names, combo)})
         records.extend(recs)

@@ -166,13 +166,17 @@ def random_pushes(task, n: int, rng: np.random.Generator):
     return np.stack(starts), np.stack(vels)
 
 
-def record(task, pushes: int, seed: int = 0, duration: float = 1.0, progress: bool = False) -> PushLog:
+def record(task, pushes: int, seed: int = 0, duration: float = 1.0, progress: bool = False,
+           sim_perturb=None) -> PushLog:
     """``pushes`` random pushes of ``duration`` s (:func:`random_pushes`) executed in the task's MuJoCo
-    scene, logged at every control step. A disk or cube pusher only (the arm's tip is not logged yet)."""
+    scene, logged at every control step. A disk or cube pusher only (the arm's tip is not logged yet).
+    ``sim_perturb``: ``"friction=0.3,..."`` (:mod:`~torchcontact.sim.perturb`): one world for all the
+    pushes, its frictions and mass drawn once from ``seed`` (a robot's table, say)."""
     import mujoco
     from tqdm import tqdm
 
     from .sim import SimState, build_scene
+    from .sim.perturb import parse_perturb, perturbed_tasks
 
     if task.robot.kind == "xarm6":
         raise ConfigError(f"record: task {task.name!r} has robot.kind xarm6; recording drives a pusher (pusher or "
@@ -180,7 +184,8 @@ def record(task, pushes: int, seed: int = 0, duration: float = 1.0, progress: bo
     if pushes < 1:
         raise ConfigError(f"record: pushes must be >= 1, got {pushes}")
     starts, vels = random_pushes(task, pushes, np.random.default_rng(seed))
-    m = build_scene(task).model()
+    world = perturbed_tasks(task, 1, parse_perturb(sim_perturb), seed)[0][0]
+    m = build_scene(world).model()
     io = SimState(m, task)
     sub = max(1, int(round(task.dt / m.opt.timestep)))
     steps = max(1, int(round(duration / task.dt)))

@@ -60,7 +60,8 @@ def _check_starts(task: Task, starts, trials: int) -> np.ndarray:
 
 
 def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int = 20, seed: int = 0,
-                    render: bool = False, progress: bool = True, device: str = "cpu", goals=None, starts=None):
+                    render: bool = False, progress: bool = True, device: str = "cpu", goals=None, starts=None,
+                    sim_perturb: dict | None = None):
     """Run ``trials`` closed-loop trials. Returns ``(records, history, frames)``: one metrics dict per
     trial, the planar states ``(steps+1, trials, 5)`` read from MuJoCo, and with ``render`` RGB frames
     of trial 0 (``(H, W, 3)`` uint8, every other control step). ``goals``: ``(trials, 3)`` per-trial
@@ -68,18 +69,24 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     per-trial start states laid out as ``task.start_state()`` (object pose, then the pusher's position
     or the arm's joints), or None for :func:`perturbed_starts` (the task's start, then seeded noise).
     The scene is the task's either way, so a trial given the start it had in a batch runs as it did
-    there (a scene built round another start rounds the poses differently)."""
+    there (a scene built round another start rounds the poses differently). ``sim_perturb``: ``{field:
+    fraction}`` (:func:`~torchcontact.sim.perturb.parse_perturb`): each trial's scene gets its own
+    frictions and mass, drawn from ``seed`` (the planner keeps the task's model); the values go into the
+    records as ``sim``."""
     import mujoco
 
-    scene = build_scene(task)
-    m = scene.model()
-    datas = [mujoco.MjData(m) for _ in range(trials)]
+    from .perturb import perturbed_tasks
+
+    scene_tasks, drawn = perturbed_tasks(task, trials, sim_perturb or {}, seed)
+    m = build_scene(task).model()
+    models = [build_scene(t).model() for t in scene_tasks] if sim_perturb else [m] * trials
+    datas = [mujoco.MjData(mi) for mi in models]
     arm = task.robot.kind == "xarm6"
     io = ArmSimState(m, task) if arm else SimState(m, task)
     starts = perturbed_starts(task, trials, seed) if starts is None else _check_starts(task, starts, trials)
-    for d, s in zip(datas, starts):
+    for d, s, mi in zip(datas, starts, models):
         io.set_planar(d, s)
-        mujoco.mj_forward(m, d)
+        mujoco.mj_forward(mi, d)
     planner.reset(trials, seeds=[seed * 1000 + i for i in range(trials)])
     if goals is None:
         goal_np = make_goals(task, trials)
@@ -138,7 +145,7 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
                 continue
             d.ctrl[:] = u[i]
             for _ in range(n_sub):
-                mujoco.mj_step(m, d)
+                mujoco.mj_step(models[i], d)
             pp, po, f = io.contacts(d)
             pen[i] = max(pen[i], pp, po)
             if has_obstacles:
@@ -190,6 +197,8 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
             latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
             wall_time=float(wall), steps=int(n),
         ))
+        if sim_perturb:
+            records[-1]["sim"] = drawn[i]
         if has_obstacles:
             records[-1].update(obstacle_clearance=float(clear_obj[i]), pusher_obstacle_clearance=float(clear_tool[i]))
         if arm:
