@@ -170,8 +170,8 @@ def record(task, pushes: int, seed: int = 0, duration: float = 1.0, progress: bo
            sim_perturb=None) -> PushLog:
     """``pushes`` random pushes of ``duration`` s (:func:`random_pushes`) executed in the task's MuJoCo
     scene, logged at every control step. A disk or cube pusher only (the arm's tip is not logged yet).
-    ``sim_perturb``: ``"friction=0.3,..."`` (:mod:`~torchcontact.sim.perturb`): one world for all the
-    pushes, its frictions and mass drawn once from ``seed`` (a robot's table, say)."""
+    ``sim_perturb``: ``"friction=0.3,..."`` (:mod:`~torchcontact.sim.perturb`): each push's scene draws its
+    own frictions and mass from ``seed`` (as each trial of ``validate --sim-perturb`` does)."""
     import mujoco
     from tqdm import tqdm
 
@@ -184,21 +184,23 @@ def record(task, pushes: int, seed: int = 0, duration: float = 1.0, progress: bo
     if pushes < 1:
         raise ConfigError(f"record: pushes must be >= 1, got {pushes}")
     starts, vels = random_pushes(task, pushes, np.random.default_rng(seed))
-    world = perturbed_tasks(task, 1, parse_perturb(sim_perturb), seed)[0][0]
-    m = build_scene(world).model()
+    spec = parse_perturb(sim_perturb)
+    m = build_scene(task).model()
+    worlds = [build_scene(t).model() for t in perturbed_tasks(task, pushes, spec, seed)[0]] if spec else [m] * pushes
     io = SimState(m, task)
     sub = max(1, int(round(task.dt / m.opt.timestep)))
     steps = max(1, int(round(duration / task.dt)))
     traj = np.zeros((pushes, steps + 1, 5))
     for i in tqdm(range(pushes), desc=f"record {task.name}", disable=not progress, leave=False):
-        d = mujoco.MjData(m)
+        w = worlds[i]
+        d = mujoco.MjData(w)
         io.set_planar(d, starts[i])
-        mujoco.mj_forward(m, d)
+        mujoco.mj_forward(w, d)
         traj[i, 0] = io.planar(d)
         d.ctrl[:] = vels[i]
         for k in range(steps):
             for _ in range(sub):
-                mujoco.mj_step(m, d)
+                mujoco.mj_step(w, d)
             traj[i, k + 1] = io.planar(d)
     t = np.broadcast_to(np.arange(steps + 1) * task.dt, (pushes, steps + 1)).copy()
     return PushLog(t, traj[..., 3:5].copy(), traj[..., :3].copy(), task.name, object_fingerprint(task))
