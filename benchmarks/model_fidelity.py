@@ -22,36 +22,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine, write_json  # noqa: E402
 
 from torchcontact.sim import SimState, build_scene  # noqa: E402
+from torchcontact.sysid import random_pushes  # noqa: E402  (the protocol, shared with torchcontact record)
 from torchcontact.tasks import load_task  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def random_pushes(task, n, rng):
-    """Start states ``(n, 5)`` and constant pusher velocities ``(n, 2)``."""
-    model = task.model()
-    sdf = task.object.sdf()
-    o = np.asarray(task.start.object, dtype=np.float64)
-    starts, vels = [], []
-    lo, hi = sdf.bounds()
-    R = max(abs(v) for v in lo + hi) + task.robot.radius * 2 + 0.05
-    while len(starts) < n:
-        a = rng.uniform(0, 2 * math.pi)
-        # march in from outside along a random ray until 5 mm from the surface
-        d = np.array([math.cos(a), math.sin(a)])
-        p = d * R
-        for _ in range(40):
-            s = np.concatenate((o, o[:2] + p))
-            gap = float(model.contact(torch.tensor(s))[0])
-            p = p - d * (gap - 0.005)
-        if abs(gap - 0.005) > 1e-4:
-            continue
-        aim = rng.uniform(-0.5, 0.5, 2) * np.array([hi[0] - lo[0], hi[1] - lo[1]]) * 0.5
-        v = aim - p
-        v = v / np.linalg.norm(v) * rng.uniform(0.05, 0.2)
-        starts.append(np.concatenate((o, o[:2] + p)))
-        vels.append(v)
-    return np.stack(starts), np.stack(vels)
 
 
 def main(argv=None):
