@@ -39,6 +39,8 @@ def main(argv=None):
     rows = []
     for path in sorted(glob.glob(str(ROOT / "configs" / "tasks" / "*.yaml"))):
         task = load_task(path)
+        if task.robot.kind == "xarm6":  # the pusher model's fidelity (the arm's tip is another study)
+            continue
         rng = np.random.default_rng(args.seed)
         starts, vels = random_pushes(task, args.pushes, rng)
         model = task.model()
