@@ -133,7 +133,7 @@ def cmd_plan(args) -> int:
         dt = res.get("dt")
         png = None
         if states is not None:
-            png = plot_trajectory(task, states, str(out / "plan.png"), title, dt=dt,
+            png = plot_trajectory(task, states, str(out / "plan.png"), title, dt=dt, times=res.get("times"),
                                   note=f"{res['solver'].upper()} plan: {res.get('horizon_s', float('nan')):.1f} s")
         line = _reference_line(res)
     print(f"plan of {task.name} ({cfg.name}): {line} -> {out / 'plan.json'}" + (f", {png}" if png else ""))

@@ -23,12 +23,14 @@ def _footprint(outline: np.ndarray, pose) -> np.ndarray:
 
 
 def plot_trajectory(task, states: np.ndarray, path: str, title: str | None = None, every: int | None = None,
-                    dt: float | None = None, reference: dict | None = None, note: str | None = None) -> str:
+                    dt: float | None = None, reference: dict | None = None, note: str | None = None,
+                    times=None) -> str:
     """Object footprints over time (coloured by time, with a colour bar in s when ``dt`` is given), the
     pusher path, obstacles and the goal. ``states (T, 5)``, or ``(T, 9)`` / ``(T, 12)`` for the arm (object
     pose, joints: the tip's path is drawn, and the arm's base). ``reference``: a CRISP or GCS plan
     record (``object (M, 3)``, ``contact`` or ``finger`` ``(M', 2)`` world, m) drawn dashed beneath;
-    ``note``: a line under the title (what the picture covers)."""
+    ``note``: a line under the title (what the picture covers); ``times (T,)`` s: each state's time where
+    the steps are uneven (a GCS plan's knots), instead of ``dt``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -39,12 +41,13 @@ def plot_trajectory(task, states: np.ndarray, path: str, title: str | None = Non
     n = len(states)
     every = every or max(1, n // 12)
     cmap = plt.get_cmap("viridis")
-    t_end = (n - 1) * dt if dt else max(n - 1, 1)
+    t = np.asarray(times, dtype=np.float64) if times is not None else (np.arange(n) * dt if dt else np.arange(n))
+    t_end = float(t[-1]) if n > 1 and t[-1] > 0 else 1.0
     if reference is not None and reference.get("object"):
         _draw_reference(ax, outline, reference)
     for i in list(range(0, n, every)) + [n - 1]:
         f = _footprint(outline, states[i, :3])
-        ax.plot(f[:, 0], f[:, 1], color=cmap(i / max(n - 1, 1)), lw=1.0)
+        ax.plot(f[:, 0], f[:, 1], color=cmap(t[i] / t_end), lw=1.0)
     g = _footprint(outline, task.goal)
     ax.fill(g[:, 0], g[:, 1], color="tab:green", alpha=0.25, label="goal")
     for ob in task.obstacles:
@@ -67,7 +70,7 @@ def plot_trajectory(task, states: np.ndarray, path: str, title: str | None = Non
 
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, t_end))
     cax = make_axes_locatable(ax).append_axes("right", size="4%", pad=0.08)  # as tall as the map
-    fig.colorbar(sm, cax=cax, label="time (s)" if dt else "step")
+    fig.colorbar(sm, cax=cax, label="time (s)" if (dt or times is not None) else "step")
     ax.set_title((title or task.name) + (f"\n{note}" if note else ""), fontsize=9 if note else None)
     return _save(fig, path)
 
