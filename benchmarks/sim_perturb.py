@@ -68,6 +68,7 @@ def main(argv=None) -> int:
                 r = rows[-1]
                 print(f"{name} / {planner} / {label}: {ok}/{len(recs)}, time to goal "
                       f"{r['time_to_goal_median'] if ttg else float('nan'):.2f} s", flush=True)
+                write_json(a.json, dict(meta=run_metadata(), perturb=a.perturb, rows=rows))  # kept if cut short
     print(f"\n| task | planner | condition | success (95 % CI) | median time to goal (s) |\n|---|---|---|---|---|")
     for r in rows:
         t = "-" if r["time_to_goal_median"] is None else f"{r['time_to_goal_median']:.2f}"
