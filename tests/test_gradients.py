@@ -138,3 +138,33 @@ def test_mppi_plan_is_differentiable_with_the_noise_held_fixed():
     mppi.reset(2, seeds=[0, 1])
     plain = mppi.command(x0, {"goal": goal})
     assert not plain.plan.requires_grad and torch.allclose(plain.plan, p.detach())
+
+
+def test_arm_rollout_is_differentiable_in_the_pushing_parameters():
+    """The xArm6's tip pushes the cube off centre: the object's final pose against central differences
+    in rho and the tip-object friction, through ArmPushing.with_params."""
+    from pathlib import Path
+
+    from torchcontact.tasks import load_task
+
+    task = load_task(Path(__file__).resolve().parents[1] / "configs" / "tasks" / "xarm6_push_cube.yaml")
+    m = task.model()
+    kin = task.robot.kinematics(D64)
+    q = torch.tensor(task.start_state()[3:], dtype=D64)
+    qd = []
+    v = torch.tensor([0.2, 0.03, 0.0, 0.0, 0.0, 0.0], dtype=D64)[:, None]  # tip velocity, m/s: in, slightly sideways
+    for _ in range(15):
+        qd.append(torch.linalg.lstsq(kin.jacobian(q), v).solution[:, 0])
+        q = kin.clamp(q + m.dt * qd[-1])
+    u = torch.stack(qd)
+    x0 = torch.tensor(task.start_state(), dtype=D64)
+    m.kin = kin
+
+    def final(rho=torch.tensor(m.planar.rho, dtype=D64), mu=torch.tensor(m.planar.mu_p, dtype=D64)):
+        return m.with_params(rho=rho, pusher_friction=mu).rollout(x0, u)[-1, :3]
+
+    assert (final() - x0[:3]).abs().max() > 0.01  # the tip pushed the cube
+    for f, x in ((lambda r: final(rho=r), torch.tensor(m.planar.rho, dtype=D64)),
+                 (lambda f_: final(mu=f_), torch.tensor(m.planar.mu_p, dtype=D64))):
+        J, N = _jacobian(f, x), _central(f, x)
+        assert J.abs().max() > 0 and torch.allclose(J, N, atol=1e-6, rtol=1e-4), (J, N)

@@ -29,6 +29,11 @@ class ArmPushing:
         self.height = float(object_height)
         self.sdf, self.pusher, self.ls = planar.sdf, planar.pusher, planar.ls
 
+    def with_params(self, **params) -> "ArmPushing":
+        """This model with the planar model's physical parameters replaced
+        (:meth:`PlanarPushing.with_params`: ``rho``, ``pusher_friction``, tensors allowed)."""
+        return ArmPushing(self.planar.with_params(**params), self.kin, self.height)
+
     def tip(self, q: torch.Tensor) -> torch.Tensor:
         """``q (..., 6) -> (..., 3)`` m, world."""
         return self.kin.tip(q)
