@@ -28,7 +28,7 @@ def test_bad_task_file_exits_with_message(tmp_path, capsys):
 
 
 def test_python_plan_api_batches_tasks():
-    from torchcontact.evaluate import plan
+    from torchcontact.open_loop import plan
     from torchcontact.planners.factory import load_planner_config
     from torchcontact.tasks import load_task
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -268,7 +269,7 @@ def cmd_fit_model(args) -> int:
     heldout = load_log(args.heldout, task) if args.heldout else None
     res = fit(task, log, heldout, steps=args.steps, window=args.window, progress=True)
     report = Path(args.report) if args.report else Path(args.out).with_suffix("")
-    write_json(report / "fit.json", dict(dataclasses_asdict(res), meta=run_metadata(tasks=task), log=str(args.log),
+    write_json(report / "fit.json", dict(dataclasses.asdict(res), meta=run_metadata(tasks=task), log=str(args.log),
                                          heldout=str(args.heldout) if args.heldout else "a fifth of the log"))
     if res.status == "diverged":
         print(f"error: the fit diverged (loss {res.losses[-1] if res.losses else float('nan'):.3g}); no parameter file "
@@ -282,12 +283,6 @@ def cmd_fit_model(args) -> int:
           f"{res.heldout_position_error_mm_after:.1f} mm ({res.pushes_heldout} pushes)")
     print(f"-> {args.out} (name it as 'model: {args.out}' in a task file), {report / 'fit.json'}, {png}")
     return 0
-
-
-def dataclasses_asdict(obj) -> dict:
-    import dataclasses
-
-    return dataclasses.asdict(obj)
 
 
 def cmd_gcs_tightness(args) -> int:

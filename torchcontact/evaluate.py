@@ -12,7 +12,6 @@ from pathlib import Path
 
 
 from .config import ConfigError
-from .open_loop import plan  # noqa: F401  (the open-loop plans, with validate and bench)
 from .planners.factory import PlannerConfig, load_planner_config, make_planner
 from .tasks import Task
 
@@ -66,13 +65,15 @@ def validate(task: Task, cfg: PlannerConfig, trials: int = 20, seed: int = 0, re
     planner = make_planner(task, cfg, device) if planner is None else planner
     from .sim.perturb import parse_perturb
 
-    spec = parse_perturb(sim_perturb) if not isinstance(sim_perturb, dict) else sim_perturb
+    spec = parse_perturb(sim_perturb)
     return run_closed_loop(task, planner, cfg.name, trials=trials, seed=seed, render=render, progress=progress,
                            device=device, goals=per_trial, sim_perturb=spec)
 
 
+# records_table's columns: metric, header with unit, scale to that unit (None: not a number)
 TABLE_COLUMNS = (("trial", "trial", None), ("success", "success", None), ("time_to_goal", "time to goal s", 1.0),
-                 ("final_position_error", "pos. error mm", 1e3), ("final_orientation_error", "orient. error deg", None),
+                 ("final_position_error", "pos. error mm", 1e3),
+                 ("final_orientation_error", "orient. error deg", 180 / math.pi),
                  ("peak_penetration", "penetration mm", 1e3), ("latency_ms_p95", "latency p95 ms", 1.0))
 
 
@@ -86,13 +87,7 @@ def records_table(records: list[dict]) -> str:
         row = []
         for key, _, scale in cols:
             v = r.get(key)
-            if key == "final_orientation_error" and v is not None:
-                v = f"{math.degrees(v):.1f}"
-            elif isinstance(v, bool) or v is None or isinstance(v, int):
-                v = "-" if v is None else str(v)
-            else:
-                v = f"{v * scale:.1f}" if scale is not None else f"{v:.3g}"
-            row.append(v)
+            row.append("-" if v is None else str(v) if scale is None else f"{v * scale:.1f}")
         rows.append(row)
     w = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
     lines = ["  ".join(h.rjust(w[i]) for i, h in enumerate(head))]
@@ -263,7 +258,7 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
     meta["sweeps"] = {k: v for k, v in sweeps}
     from .sim.perturb import parse_perturb
 
-    perturb = parse_perturb(sim_perturb) if not isinstance(sim_perturb, dict) else sim_perturb
+    perturb = parse_perturb(sim_perturb)
     meta["sim_perturb"] = perturb
     records = []
     outdir = Path(out)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 import time
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -13,6 +14,7 @@ from ._checks import check_device
 from .config import ConfigError, from_dict
 from .planners.factory import PlannerConfig, crisp_plan_config, make_planner, plan_section
 from .tasks import Task
+
 
 def plan(tasks: list[Task], cfg: PlannerConfig, iterations: int = 20, device: str = "cpu",
          progress: bool = False) -> list[dict]:
@@ -103,8 +105,6 @@ def _gcs_plan(task, cfg, progress) -> dict:
         raise ConfigError(f"the gcs planner plans for a disk pusher; task {task.name!r} has robot.kind "
                           f"{task.robot.kind!r}")
     planner = GCSPlanner.from_task(task, from_dict(GCSConfig, dict(cfg.gcs), "planner", "gcs"))
-    import numpy as np
-
     p = planner.plan(np.asarray(task.start.object, dtype=np.float64), np.asarray(task.start.robot, dtype=np.float64),
                      np.asarray(task.goal, dtype=np.float64), progress=progress)
     return dict(task=task.name, planner=cfg.name, kind="gcs", **gcs_plan_record(p))

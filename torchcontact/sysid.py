@@ -69,8 +69,10 @@ class PushLog:
     def split(self, fraction: float, seed: int = 0) -> tuple["PushLog", "PushLog"]:
         """``(fit, held out)``: a seeded random ``fraction`` of the pushes held out."""
         n = len(self.time)
+        if n < 2:
+            raise ConfigError(f"a log of {n} push(es) cannot be split into fitted and held-out pushes (give a --heldout log)")
         idx = np.random.default_rng(seed).permutation(n)
-        k = max(1, int(round(fraction * n))) if n > 1 else 0
+        k = min(n - 1, max(1, int(round(fraction * n))))
         take = lambda i: PushLog(self.time[i], self.pusher[i], self.object[i], self.task, self.fingerprint)  # noqa: E731
         return take(np.sort(idx[k:])), take(np.sort(idx[:k]))
 

@@ -422,26 +422,20 @@ def resolve_file(value, field_name: str, base: Path, src: str) -> str:
 
 
 def _resolve_files(data: dict, base: Path, src: str) -> dict:
-    """``data`` with the object's and obstacles' file fields resolved by :func:`resolve_file`."""
-    out = dict(data)
-    shapes = [("object", out.get("object"))] + [(f"obstacles[{i}]", o) for i, o in enumerate(
-        out.get("obstacles") or [] if isinstance(out.get("obstacles"), list) else [])]
-    resolved = {}
-    for where, spec in shapes:
+    """``data`` with the object's, the obstacles' and the ``model`` file fields resolved by :func:`resolve_file`."""
+    def fix(spec, where):
         if not isinstance(spec, dict):
-            resolved[where] = spec
-            continue
-        spec = dict(spec)
-        for k in FILE_FIELDS:
-            if isinstance(spec.get(k), (str, Path)):
-                spec[k] = resolve_file(spec[k], f"{where}.{k}", base, src)
-        resolved[where] = spec
+            return spec
+        return {k: resolve_file(v, f"{where}.{k}", base, src) if k in FILE_FIELDS and isinstance(v, (str, Path)) else v
+                for k, v in spec.items()}
+
+    out = dict(data)
+    if "object" in out:
+        out["object"] = fix(out["object"], "object")
+    if isinstance(out.get("obstacles"), list):
+        out["obstacles"] = [fix(o, f"obstacles[{i}]") for i, o in enumerate(out["obstacles"])]
     if isinstance(out.get("model_params"), (str, Path)):
         out["model_params"] = resolve_file(out["model_params"], "model", base, src)
-    if "object" in out:
-        out["object"] = resolved["object"]
-    if isinstance(out.get("obstacles"), list):
-        out["obstacles"] = [resolved[f"obstacles[{i}]"] for i in range(len(out["obstacles"]))]
     return out
 
 

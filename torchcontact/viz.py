@@ -193,11 +193,9 @@ def plot_sweep(rows, param: str, path: str, metric: str = "success_rate", ylabel
     for j, key in enumerate(keys):
         pts = sorted(((r[param] if numeric else labels.index(str(r[param]))), r) for r in rows
                      if (r["task"], r["planner"]) == key)
-        off = (j - (len(keys) - 1) / 2) * 0.03
-        x = [p * (2 ** off) if log else p + off * (1 if not numeric else 0) for p, _ in pts]
-        if numeric and not log and len(pts) > 1:
-            span = (max(xs) - min(xs)) or 1.0
-            x = [p + off * span for p, _ in pts]
+        off = (j - (len(keys) - 1) / 2) * 0.03  # each series a little apart: a factor on a log axis, else a shift
+        span = ((max(xs) - min(xs)) or 1.0) if numeric else 1.0
+        x = [p * 2 ** off if log else p + off * span for p, _ in pts]
         y = [scale * r[metric] for _, r in pts]
         n = sorted({r["trials"] for _, r in pts})
         label = f"{key[0]} / {key[1]} (n = {n[0] if len(n) == 1 else n})"

@@ -108,7 +108,6 @@ class PlanarPushing:
         self.project = int(project) if project is not None else (0 if sdf.convex else 1)
         if self.project < 0:
             raise ValueError(f"project must be the number of projection passes (>= 0), got {project!r}")
-        self._k = 1.0 / self.ls.rho**2
         self._offsets: dict = {}
         self._consts: dict = {}
         self._substep_compiled = None
@@ -118,10 +117,7 @@ class PlanarPushing:
         key = (ref.device, ref.dtype)
         if key not in self._consts:
             t = lambda v: torch.tensor(v, dtype=ref.dtype, device=ref.device)  # noqa: E731
-            k = self._k if self._k is not None else 1.0  # (tensor parameters: physics() computes k)
-            mu = self.mu_p if not torch.is_tensor(self.mu_p) else 0.0
-            self._consts[key] = dict(r=t(self.pusher.radius), k=t(k), mu=t(mu), inv_k=t(1.0 / k),
-                                     eps=t(_EPS), zero=t(0.0), one=t(1.0), half=t(0.5))
+            self._consts[key] = dict(r=t(self.pusher.radius), eps=t(_EPS), zero=t(0.0), one=t(1.0), half=t(0.5))
         return self._consts[key]
 
     # --- physical parameters ---------------------------------------------------------------------
@@ -136,7 +132,6 @@ class PlanarPushing:
         out._consts, out._offsets, out._substep_compiled = {}, {}, None
         if rho is not None:
             out.rho = _check_param("rho", rho, positive=True)
-            out._k = 1.0 / out.rho ** 2 if not torch.is_tensor(out.rho) else None
         if pusher_friction is not None:
             out.mu_p = _check_param("pusher_friction", pusher_friction, positive=False)
         return out
@@ -149,8 +144,12 @@ class PlanarPushing:
     def physics(self, ref):
         """``(k = 1/rho^2, mu, 1/k)`` as tensors like ``ref`` for :meth:`substep`: the cached constants, or
         the parameter tensors of :meth:`with_params`."""
-        if not (torch.is_tensor(self.rho) or torch.is_tensor(self.mu_p)):
+        if not (torch.is_tensor(self.rho) or torch.is_tensor(self.mu_p)):  # floats: cached 0-dim tensors
             C = self._c(ref)
+            if "k" not in C:
+                t = lambda v: torch.tensor(v, dtype=ref.dtype, device=ref.device)  # noqa: E731
+                k = 1.0 / self.rho ** 2
+                C.update(k=t(k), mu=t(self.mu_p), inv_k=t(1.0 / k))
             return C["k"], C["mu"], C["inv_k"]
         rho = torch.as_tensor(self.rho, dtype=ref.dtype, device=ref.device)
         mu = torch.as_tensor(self.mu_p, dtype=ref.dtype, device=ref.device)

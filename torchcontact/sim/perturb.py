@@ -12,9 +12,11 @@ from ..config import ConfigError
 FIELDS = {"friction": ("object", "friction"), "pusher_friction": ("robot", "friction"), "mass": ("object", "mass")}
 
 
-def parse_perturb(spec: str | None) -> dict[str, float]:
-    """``"friction=0.3,pusher_friction=0.3,mass=0.2"`` -> ``{field: fraction}``: each field is scaled by a
-    factor drawn uniformly from [1 - fraction, 1 + fraction]. ``None`` or ``""``: no perturbation."""
+def parse_perturb(spec: str | dict | None) -> dict[str, float]:
+    """``"friction=0.3,pusher_friction=0.3,mass=0.2"`` (or such a dict) -> ``{field: fraction}``: each field
+    is scaled by a factor drawn uniformly from [1 - fraction, 1 + fraction]. ``None`` or ``""``: none."""
+    if isinstance(spec, dict):
+        spec = ",".join(f"{k}={v}" for k, v in spec.items())
     out: dict[str, float] = {}
     for item in (spec or "").split(","):
         item = item.strip()
