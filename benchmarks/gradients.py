@@ -4,9 +4,14 @@
 
 Rollouts: the push box (B x K x T = 8 x 64 x 30), float64, gradient of the final poses' sum to the
 controls and the parameters (rho, pusher friction). MPPI: ``command(differentiable=True)`` for B = 4,
-K = 64, T = 20, gradient of the plan's sum to the goal, x0 and rho, the noise held fixed. Each record:
-``what``, ``forward_ms``, ``backward_ms`` (medians of ``--repeat``), ``fd_rel_error`` (largest relative
-difference of a few gradient entries to central differences, step 1e-6).
+K = 64, T = 20, gradient of the plan's sum to the goal, x0 and rho, the noise held fixed. CRISP: one
+plan of crisp-mppi's problem (30 knots) on the push box, the Tee and the circle (SDF-normal model),
+``solve(differentiable=True)``: forward is the plain solve; backward is what differentiability adds,
+the Newton polish and KKT factorisation at the solve plus the adjoint at ``backward()`` (each also
+recorded), for a random functional of the whole plan to the goal, x0 and rho; the finite differences
+re-solve the KKT conditions at the perturbed values. Each record: ``what``, ``forward_ms``,
+``backward_ms`` (medians of ``--repeat``), ``fd_rel_error`` (largest relative difference of a few
+gradient entries to central differences, step 1e-6).
 """
 from __future__ import annotations
 
@@ -107,12 +112,62 @@ def main(argv=None) -> int:
                             backward_ms=max(tot - fwd, 0.0), fd_rel_error=err))
         print(records[-1], flush=True)
     mppi.model = base
+    records += _crisp_records(a.repeat)
     print("\n| what | forward ms | backward ms | largest relative difference to central differences |\n|---|---|---|---|")
     for r in records:
         print(f"| {r['what']} | {r['forward_ms']:.1f} | {r['backward_ms']:.1f} | {r['fd_rel_error']:.1e} |")
     write_json(a.json, dict(meta=run_metadata(), records=records))
     print(f"-> {a.json}")
     return 0
+
+
+def _crisp_records(repeat: int) -> list[dict]:
+    from torchcontact.planners.crisp import CRISP, CRISPConfig
+    from torchcontact.planners.crisp.sensitivity import polish
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, object_nlp
+    from torchcontact.tasks import load_task
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "tasks"
+    out = []
+    for name, goal in (("push_box", (0.2, 0.05, 0.5)), ("push_tee", (0.1, 0.05, 0.3)), ("push_circle", (0.2, 0.05, 0.0))):
+        pc = CRISPPlanConfig()
+        nlp = object_nlp(load_task(root / f"{name}.yaml"), pc)
+        solver = CRISP(nlp, pc.horizon, CRISPConfig())
+        theta = {"goal": torch.tensor([goal], dtype=D64), "x0": torch.zeros(1, 3, dtype=D64),
+                 "rho": torch.tensor([nlp.ls.rho], dtype=D64)}
+        z0 = nlp.initial_guess(theta["goal"], pc.horizon)
+        params = {"goal": theta["goal"], "rho": theta["rho"]}
+        solver.solve(theta["x0"], params, z0=z0)  # probes the sparsity once
+        fwd, res = _timed(lambda: solver.solve(theta["x0"], params, z0=z0), repeat)
+        if res.status != ["converged"]:
+            print(f"crisp {name}: {res.status}, skipped", flush=True)
+            continue
+        tol = solver.cfg.tolerance
+        pol, _ = _timed(lambda: polish(nlp, pc.horizon, res.z, theta["x0"], params, 10 * tol, tol), repeat)
+        g = torch.Generator().manual_seed(0)
+        ws = torch.randn(pc.horizon + 1, 3, generator=g, dtype=D64)
+        wc = torch.randn(pc.horizon, nlp.nu, generator=g, dtype=D64)
+        leaves = {k: v.clone().requires_grad_(True) for k, v in theta.items()}
+        diff = solver.solve(leaves["x0"], {"goal": leaves["goal"], "rho": leaves["rho"]}, z0=z0, differentiable=True)
+
+        def loss(states, controls):
+            return (states[0] * ws).sum() + (controls[0] * wc).sum()
+
+        adj, grads = _timed(lambda: torch.autograd.grad(loss(diff.states, diff.controls), list(leaves.values()),
+                                                        retain_graph=True), repeat)
+        z_star = diff.z.detach()
+
+        def resolved(v, key):
+            t = {**theta, key: v}
+            z, _ = polish(nlp, pc.horizon, z_star, t["x0"], {"goal": t["goal"], "rho": t["rho"]}, 10 * tol, tol)
+            return loss(*nlp.unpack(z, t["x0"]))
+
+        err = max(_fd_rel_error(lambda v, k=k: resolved(v, k), theta[k], gr) for k, gr in zip(leaves, grads))
+        out.append(dict(what=f"crisp {name} N={pc.horizon}, d plan / d goal, x0, rho", forward_ms=fwd,
+                        backward_ms=pol + adj, polish_ms=pol, adjoint_ms=adj, fd_rel_error=err,
+                        kkt_residual=diff.kkt_residual[0], iterations=res.iterations[0]))
+        print(out[-1], flush=True)
+    return out
 
 
 if __name__ == "__main__":

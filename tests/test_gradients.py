@@ -168,3 +168,139 @@ def test_arm_rollout_is_differentiable_in_the_pushing_parameters():
                  (lambda f_: final(mu=f_), torch.tensor(m.planar.mu_p, dtype=D64))):
         J, N = _jacobian(f, x), _central(f, x)
         assert J.abs().max() > 0 and torch.allclose(J, N, atol=1e-6, rtol=1e-4), (J, N)
+
+
+def test_mppi_plan_is_differentiable_in_per_problem_cost_weights():
+    from torchcontact.planners.costs import PushingCostConfig
+
+    m = _model()
+    cfg = MPPIConfig(num_samples=32, horizon=8, noise_sigma=0.1, u_min=-0.3, u_max=0.3, spline="linear", num_knots=4,
+                     iterations=2, temperature=0.5, dtype="float64")
+    x0 = torch.tensor([[0.0, 0.0, 0.0, -0.07, 0.0], [0.0, 0.0, 0.2, -0.07, 0.02]], dtype=D64)
+    goal = torch.tensor([[0.2, 0.05, 0.3], [0.15, -0.05, 0.0]], dtype=D64)
+
+    def plan(w):  # (B, 3): the goal, effort and approach weights of each problem
+        c = PushingCostConfig(goal=w[:, :1], effort=w[:, 1:2], approach=w[:, 2:3])
+        mppi = MPPI(m, PushingObjective(m, c), cfg)
+        mppi.reset(2, seeds=[0, 1])
+        return mppi.command(x0, {"goal": goal}, differentiable=True).plan
+
+    w = torch.tensor([[1.0, 0.01, 5.0], [2.0, 0.02, 3.0]], dtype=D64)
+    J, N = _jacobian(plan, w), _central(plan, w)
+    assert J.abs().max() > 1e-3
+    assert torch.allclose(J, N, atol=1e-7, rtol=1e-4), (J - N).abs().max()
+    # a problem's plan does not depend on another problem's weights
+    assert J.reshape(2, -1, 2, 3)[0, :, 1].abs().max() == 0 and J.reshape(2, -1, 2, 3)[1, :, 0].abs().max() == 0
+    with pytest.raises(ValueError, match="effort must be finite and >= 0"):
+        PushingCostConfig(effort=torch.tensor([[-1.0]]))
+    with pytest.raises(ValueError, match="d_near must be a number"):
+        PushingCostConfig(d_near=torch.tensor(0.03))
+
+
+# --- CRISP: implicit differentiation of converged plans -------------------------------------------------
+
+def _crisp_problem(task_name, goal, horizon=12):
+    from torchcontact.planners.crisp import CRISP, CRISPConfig
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, object_nlp
+    from torchcontact.tasks import load_task
+
+    nlp = object_nlp(load_task(f"configs/tasks/{task_name}.yaml"), CRISPPlanConfig(horizon=horizon))
+    solver = CRISP(nlp, horizon, CRISPConfig())
+    theta = {"goal": torch.tensor([goal], dtype=D64), "x0": torch.zeros(1, 3, dtype=D64),
+             "rho": torch.tensor([nlp.ls.rho], dtype=D64)}
+    return nlp, solver, theta
+
+
+CRISP_CASES = [("push_box", (0.12, 0.04, 0.4)), ("push_tee", (0.08, 0.04, 0.3)), ("push_circle", (0.12, 0.04, 0.0))]
+
+
+@pytest.mark.parametrize("task_name,goal", CRISP_CASES, ids=["box", "tee", "sdf_normal"])
+def test_crisp_plan_gradients_match_finite_differences_of_re_solved_plans(task_name, goal):
+    """A converged plan's states and controls, as functions of the goal, x0 and rho, against central
+    differences of the plan re-solved at perturbed values: by Newton on the KKT conditions from the plan
+    (every entry), and by CRISP itself warm-started from it (the goal), where that re-solve stays on the
+    plan's branch (a KKT point near it)."""
+    from torchcontact.planners.crisp.sensitivity import polish
+
+    nlp, solver, theta = _crisp_problem(task_name, goal)
+    N = solver.N
+    g = torch.Generator().manual_seed(0)
+    ws = torch.randn(N + 1, 3, generator=g, dtype=D64)
+    wc = torch.randn(N, nlp.nu, generator=g, dtype=D64)
+
+    def loss(states, controls):  # a fixed random functional of the whole plan
+        return (states[0] * ws).sum() + (controls[0] * wc).sum()
+
+    leaves = {k: v.clone().requires_grad_(True) for k, v in theta.items()}
+    z0 = nlp.initial_guess(theta["goal"], N)
+    res = solver.solve(leaves["x0"], {"goal": leaves["goal"], "rho": leaves["rho"]}, z0=z0, differentiable=True)
+    assert res.status == ["converged"] and res.differentiable == [True] and res.kkt_residual[0] < 1e-10
+    assert res.max_violation[0] < 1e-9  # polished onto its active constraints
+    plain = solver.solve(theta["x0"], {"goal": theta["goal"], "rho": theta["rho"]}, z0=z0)
+    assert not plain.z.requires_grad and res.cost[0] <= plain.cost[0] + 1e-9  # a local optimum, not a saddle
+    grads = dict(zip(leaves, torch.autograd.grad(loss(res.states, res.controls), list(leaves.values()))))
+    z_star = res.z.detach()
+    # moving x0 and the goal together by d (x, y) moves every state by d: the gradients sum to the states' weights
+    scale = float(grads["x0"].abs().max())
+    assert torch.allclose(grads["x0"][:, :2] + grads["goal"][:, :2], ws[:, :2].sum(0)[None], atol=1e-6 * scale)
+
+    def at(name, delta):
+        t = {k: (v + delta if k == name else v) for k, v in theta.items()}
+        return t
+
+    h = 1e-6
+    for name, v in theta.items():
+        fd = torch.zeros_like(v)
+        for j in range(v.numel()):
+            e = torch.zeros_like(v).flatten()
+            e[j] = h
+            vals = []
+            for sign in (1, -1):
+                t = at(name, sign * e.reshape(v.shape))
+                z, f = polish(nlp, N, z_star, t["x0"], {"goal": t["goal"], "rho": t["rho"]}, 10 * solver.cfg.tolerance,
+                              solver.cfg.tolerance)
+                assert f.residual[0] < 1e-10 and f.violation[0] < 1e-10, (name, j, sign)
+                vals.append(float(loss(*nlp.unpack(z, t["x0"]))))
+            fd.flatten()[j] = (vals[0] - vals[1]) / (2 * h)
+        assert torch.allclose(grads[name], fd, atol=1e-5 * max(1.0, float(fd.abs().max())), rtol=1e-4), \
+            (name, grads[name], fd)
+    # CRISP's own re-solves, warm-started at the plan with its penalties
+    checked = 0
+    for j in range(3):
+        e = torch.zeros(1, 3, dtype=D64)
+        e[0, j] = h
+        vals = []
+        for sign in (1, -1):
+            t = at("goal", sign * e)
+            q = solver.solve(t["x0"], {"goal": t["goal"], "rho": t["rho"]}, z0=z_star, penalties=res.penalties,
+                             differentiable=True)
+            if q.status == ["converged"] and q.kkt_residual[0] < 1e-10 and float((q.z - z_star).abs().max()) < 1e-3:
+                vals.append(float(loss(q.states, q.controls)))
+        if len(vals) == 2:
+            checked += 1
+            fd = (vals[0] - vals[1]) / (2 * h)
+            assert abs(float(grads["goal"][0, j]) - fd) <= 1e-4 * max(1.0, abs(fd)), (j, grads["goal"], fd)
+    assert checked >= 2
+
+
+def test_crisp_plans_that_did_not_converge_are_detached_and_say_so():
+    nlp, solver, theta = _crisp_problem("push_box", (0.12, 0.04, 0.4))
+    goal = theta["goal"].repeat(2, 1).requires_grad_(True)
+    z0 = nlp.initial_guess(goal.detach(), solver.N)
+    with pytest.warns(UserWarning, match=r"problems \[0, 1\] did not converge \(iteration_limit"):
+        res = solver.solve(torch.zeros(2, 3, dtype=D64), {"goal": goal}, z0=z0, max_iterations=2, differentiable=True)
+    assert res.differentiable == [False, False]
+    (dg,) = torch.autograd.grad(res.states[:, -1].sum(), goal)
+    assert torch.equal(dg, torch.zeros_like(dg))
+    # a batch: each converged plan's gradient is that of its own solve
+    goals = torch.tensor([[0.12, 0.04, 0.4], [0.1, -0.05, -0.2]], dtype=D64, requires_grad=True)
+    res = solver.solve(torch.zeros(2, 3, dtype=D64), {"goal": goals}, z0=nlp.initial_guess(goals.detach(), solver.N),
+                       differentiable=True)
+    assert res.status == ["converged"] * 2
+    (dg,) = torch.autograd.grad(res.states[:, -1].sum(), goals)
+    for i in range(2):
+        gi = goals[i:i + 1].detach().clone().requires_grad_(True)
+        one = solver.solve(torch.zeros(1, 3, dtype=D64), {"goal": gi}, z0=nlp.initial_guess(gi.detach(), solver.N),
+                           differentiable=True)
+        (d1,) = torch.autograd.grad(one.states[:, -1].sum(), gi)
+        assert torch.allclose(dg[i], d1[0], atol=1e-6), (i, dg[i], d1)

@@ -23,13 +23,18 @@ _QUARTER_TURN = ((0.0, 1.0), (-1.0, 0.0))  # F @ this = (-F_y, F_x)
 
 
 def _euler(state: torch.Tensor, force_b: torch.Tensor, torque: torch.Tensor, ls: LimitSurface, dt: float,
-           rotation: str = "paper"):
+           rotation: str = "paper", rho=None, f_max=None):
+    """One explicit-Euler step; ``rho`` m and ``f_max`` N (floats or tensors broadcasting against the
+    batch dims, as differentiable parameters) replace the limit surface's where given."""
     # R(theta) F as cos F + sin (-F_y, F_x): the same values, to the bit, as rotating component by
     # component, in a third of the ops (CRISP differentiates this function at every SQP iteration,
     # and each op's backward costs more than its forward)
     theta = state[..., 2:]
-    v = (torch.cos(theta) * force_b + torch.sin(theta) * (force_b @ force_b.new_tensor(_QUARTER_TURN))) / ls.f_max
-    w = torque / (ls.f_max * (ls.rho if rotation == "paper" else ls.rho ** 2))
+    rho = ls.rho if rho is None else rho
+    f_max = ls.f_max if f_max is None else f_max
+    f_vec = f_max[..., None] if torch.is_tensor(f_max) else f_max  # over the force's components
+    v = (torch.cos(theta) * force_b + torch.sin(theta) * (force_b @ force_b.new_tensor(_QUARTER_TURN))) / f_vec
+    w = torque / (f_max * (rho if rotation == "paper" else rho ** 2))
     return state + dt * torch.cat((v, w[..., None]), dim=-1)
 
 

@@ -105,9 +105,15 @@ def around_distance(px, py, tx, ty):
     return (dr * dr + (rt * ang) ** 2).sqrt()
 
 
+# the weights, which may be tensors (a scalar, or (B, 1) per problem) that require grad
+WEIGHTS = ("goal", "goal_terminal", "effort", "smoothness", "speed", "reach", "approach", "alignment", "clearance",
+           "penetration")
+
+
 @dataclass
 class PushingCostConfig:
-    """Weights and shape parameters of the pushing objective (lengths m, speeds m/s)."""
+    """Weights and shape parameters of the pushing objective (lengths m, speeds m/s). The weights
+    (``WEIGHTS``) may be tensors, a scalar or ``(B, 1)`` per problem, whose gradients reach a plan."""
 
     goal: float = 1.0
     goal_terminal: float = 20.0
@@ -136,8 +142,20 @@ class PushingCostConfig:
         if self.approach_path not in APPROACH_PATHS:
             raise ValueError(f"approach_path must be one of {APPROACH_PATHS}, got {self.approach_path!r}")
         for k, v in self.__dict__.items():
-            if k != "approach_path":
+            if k == "approach_path":
+                continue
+            if torch.is_tensor(v):  # a weight to differentiate: a scalar, or (B, 1) per problem
+                if k not in WEIGHTS:
+                    raise ValueError(f"{k} must be a number (only the weights {WEIGHTS} may be tensors), got a tensor")
+                if not bool(torch.isfinite(v).all() and (v >= 0).all()):
+                    raise ValueError(f"{k} must be finite and >= 0 everywhere, got {v!r}")
+            else:
                 check_positive(k, v, allow_zero=k not in ("tau", "v_far"))
+
+
+def _on(weight) -> bool:
+    """Whether a term is computed: a tensor weight always (its gradient may be wanted), a number if not 0."""
+    return torch.is_tensor(weight) or weight != 0
 
 
 @dataclass
@@ -187,19 +205,19 @@ class PushingObjective:
         u_prev = ctx.get("u_prev")
         u_prev = None if u_prev is None else u_prev.movedim(-1, 0).expand(U.shape[:-1])
         terms["smoothness"] = c.smoothness * smoothness(U, u_prev, dim=0).sum(-1)
-        if c.speed or c.reach or c.alignment or c.penetration:
+        if _on(c.speed) or _on(c.reach) or _on(c.alignment) or _on(c.penetration):
             gap, gx, gy, _, _, cos, sin = self.model.contact_fields(states[..., :-1, :])
-            if c.speed:
+            if _on(c.speed):
                 speed = effort(U, dim=0).sqrt()
                 terms["speed"] = c.speed * speed_cap(speed, gap, c.v_near, c.v_far, c.d_near, c.tau).sum(-1)
-            if c.reach:
+            if _on(c.reach):
                 terms["reach"] = c.reach * gap.clamp_min(0.0).mean(-1)
-            if c.alignment:
+            if _on(c.alignment):
                 n_w = -torch.stack((cos * gx - sin * gy, sin * gx + cos * gy))  # inward, world frame
                 terms["alignment"] = c.alignment * contact_alignment(U, n_w, gap, c.d_near, c.tau, dim=0).sum(-1)
-            if c.penetration:
+            if _on(c.penetration):
                 terms["penetration"] = c.penetration * penetration(gap).sum(-1)
-        if c.approach:
+        if _on(c.approach):
             terms["approach"] = c.approach * self._approach(S, ctx["goal"], ctx.get("approach_point"))
         if self.obstacles:
             obj = states[..., 1:, :3]

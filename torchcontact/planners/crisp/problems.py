@@ -7,7 +7,8 @@ contact forces (ellipsoidal limit surface, explicit Euler), complementarity writ
 - :class:`SDFPushNLP`: any SDF shape, one force along the inward SDF normal at c.
 
 Every problem has x = (p_x m, p_y m, theta rad), cost w_goal |x_N - x*|^2 + w_force sum lambda^2
-(the paper's 100 and 1e-3) and params ``{"goal": (B, 3)}``.
+(the paper's 100 and 1e-3) and params ``{"goal": (B, 3)}``, optionally ``"rho" (B,)`` m and ``"f_max"
+(B,)`` N in place of the limit surface's (per problem, differentiable: see ``sensitivity``).
 """
 from __future__ import annotations
 
@@ -152,7 +153,7 @@ class _PlanarPushNLP(TrajectoryNLP):
     def defect(self, s, params):
         x, u, xn = self.split(s)
         fb, tau, _ = self.forces(u)
-        return xn - _euler(x, fb, tau, self.ls, self.dt, self.rotation)
+        return xn - _euler(x, fb, tau, self.ls, self.dt, self.rotation, params.get("rho"), params.get("f_max"))
 
     def stage_cost(self, s, params):
         # u = [c_x, c_y, force magnitudes] in every model here: the magnitudes without the forces

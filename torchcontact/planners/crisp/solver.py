@@ -153,6 +153,10 @@ class CRISPResult:
     # the QP tolerance each problem ended with: the config's, or a hundredth of ``tolerance`` where the
     # solve stalled near-feasible at the penalty cap and went on with tighter QPs
     qp_tolerance: list[float] = field(default_factory=list)
+    # with ``solve(differentiable=True)``: whether each plan carries its implicit gradient (converged
+    # ones only; the others are detached), and how nearly it is a KKT point, |grad L| / max(|grad J|, 1)
+    differentiable: list[bool] = field(default_factory=list)
+    kkt_residual: list[float] = field(default_factory=list)
 
     @property
     def success(self) -> list[bool]:
@@ -163,7 +167,7 @@ class CRISPResult:
         rows = [int(r) for r in rows]
         lists = {k: [getattr(self, k)[r] for r in rows] if len(getattr(self, k)) else []
                  for k in ("status", "iterations", "merit_history", "max_violation", "cost", "time", "qp_failures",
-                           "qp_tolerance")}
+                           "qp_tolerance", "differentiable", "kkt_residual")}
         pen = None if self.penalties is None else tuple(np.asarray(p)[rows] for p in self.penalties)
         return CRISPResult(self.z[rows], self.states[rows], self.controls[rows], penalties=pen, **lists)
 
@@ -295,11 +299,19 @@ class CRISP:
 
     # --- main loop ------------------------------------------------------------------------------
     def solve(self, x0: torch.Tensor, params: dict | None = None, z0: torch.Tensor | None = None,
-              progress: bool = False, penalties=None, max_iterations: int | None = None) -> CRISPResult:
+              progress: bool = False, penalties=None, max_iterations: int | None = None,
+              differentiable: bool = False) -> CRISPResult:
         """``x0: (B, nx)``; ``z0: (B, n)`` initial guess (default all zeros, as in the paper);
         ``penalties``: ``(mu_eq (B, N nx), mu_in (B, N m))`` to start from (a previous result's
         ``penalties`` when re-solving a similar problem), default ``penalty`` everywhere;
-        ``max_iterations``: this solve's iteration limit instead of the config's."""
+        ``max_iterations``: this solve's iteration limit instead of the config's.
+
+        ``differentiable``: the result's ``z``, ``states`` and ``controls`` are differentiable functions
+        of ``x0`` and the tensors in ``params`` (goal, rho, f_max, obstacle poses) by implicit
+        differentiation of the KKT conditions at each converged plan (``sensitivity``), after Newton
+        steps on those conditions with the plan's active set held polish it into a KKT point to
+        round-off (``result.kkt_residual``); plans that did not converge are detached (zero gradient,
+        ``result.differentiable`` False, with a warning)."""
         from tqdm import tqdm
 
         cfg, nlp = self.cfg, self.nlp
@@ -307,13 +319,14 @@ class CRISP:
         max_it = cfg.max_iterations if max_iterations is None else int(max_iterations)
         if max_it < 1:
             raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
-        x0 = torch.as_tensor(x0, dtype=torch.float64)
+        x0_in, params_in = x0, dict(params or {})
+        x0 = torch.as_tensor(x0, dtype=torch.float64).detach()
         if x0.dim() != 2 or x0.shape[1] != nlp.nx:
             raise ValueError(f"x0 must have shape (B, {nlp.nx}), got {tuple(x0.shape)}")
         check_finite("x0", x0)
         B = x0.shape[0]
-        params = {k: (torch.as_tensor(v, dtype=torch.float64) if not isinstance(v, (str, type(None))) else v)
-                  for k, v in (params or {}).items()}
+        params = {k: (torch.as_tensor(v, dtype=torch.float64).detach() if not isinstance(v, (str, type(None))) else v)
+                  for k, v in params_in.items()}
         for k, v in params.items():
             if torch.is_tensor(v):
                 check_finite(f"params[{k!r}]", v)
@@ -484,10 +497,50 @@ class CRISP:
             if status[i] == RUNNING:
                 status[i], t_done[i] = ITERATION_LIMIT, time.perf_counter() - t_start
         states, controls = nlp.unpack(z, x0)
-        return CRISPResult(z=z, states=states, controls=controls, status=status, iterations=iters,
-                           merit_history=hist, max_violation=_violation(cur["c_eq"], cur["c_in"]).tolist(),
-                           cost=cur["cost"].tolist(), time=t_done, qp_failures=failures,
-                           penalties=(mu_eq, mu_in), qp_tolerance=self._eps.tolist())
+        res = CRISPResult(z=z, states=states, controls=controls, status=status, iterations=iters,
+                          merit_history=hist, max_violation=_violation(cur["c_eq"], cur["c_in"]).tolist(),
+                          cost=cur["cost"].tolist(), time=t_done, qp_failures=failures,
+                          penalties=(mu_eq, mu_in), qp_tolerance=self._eps.tolist())
+        if differentiable:
+            self._attach(res, x0_in, params_in, x0, params)
+        return res
+
+    def _attach(self, res: CRISPResult, x0_in, params_in: dict, x0: torch.Tensor, params: dict):
+        """Make ``res``'s plans functions of ``x0_in`` and ``params_in``'s tensors (see :meth:`solve`)."""
+        import warnings
+
+        from .sensitivity import ImplicitPlan, polish
+
+        rows = torch.tensor([i for i, s in enumerate(res.status) if s == CONVERGED], dtype=torch.long)
+        names = [k for k, v in params_in.items() if torch.is_tensor(v)]
+        fixed = {k: v for k, v in params.items() if k not in names}
+        values = [torch.as_tensor(params_in[k], dtype=torch.float64) for k in names]
+        x0g = torch.as_tensor(x0_in, dtype=torch.float64)
+        residual = [float("nan")] * len(res.status)
+        f, z = None, res.z.detach().clone()
+        if len(rows):
+            sub = {k: (v[rows] if torch.is_tensor(v) else v) for k, v in params.items()}
+            # rows within ten tolerances of their bound count as active
+            z[rows], f = polish(self.nlp, self.N, z[rows], x0[rows], sub, 10 * self.cfg.tolerance, self.cfg.tolerance)
+            ev = evaluate(self.nlp, z[rows], x0[rows], sub, derivatives=False)
+            viol = _violation(ev.c_eq, ev.c_in)
+            for j, i in enumerate(rows.tolist()):
+                residual[i] = float(f.residual[j])
+                res.cost[i], res.max_violation[i] = float(ev.cost[j]), float(viol[j])
+        z = ImplicitPlan.apply((self.nlp, f, names, fixed, rows), z, x0g, *values)
+        res.z = z
+        res.states, res.controls = self.nlp.unpack(z, x0g)
+        res.differentiable = [s == CONVERGED for s in res.status]
+        res.kkt_residual = residual
+        lost = [i for i, s in enumerate(res.status) if s != CONVERGED]
+        if lost:
+            warnings.warn(f"CRISP: problems {lost} did not converge ({', '.join(res.status[i] for i in lost)}): "
+                          f"their plans are detached (zero gradient)", stacklevel=3)
+        rough = [i for i in rows.tolist() if not residual[i] <= 1e-6]
+        if rough:
+            warnings.warn(f"CRISP: the converged plans {rough} did not polish into KKT points (stationarity residual "
+                          f"{', '.join(f'{residual[i]:.1e}' for i in rough)}): their gradients are approximate",
+                          stacklevel=3)
 
     def _covered(self, ev):
         """``ev``, after growing the sparsity pattern if one of its derivatives lies outside it (the
