@@ -129,7 +129,7 @@ def _crisp_records(repeat: int) -> list[dict]:
 
     root = Path(__file__).resolve().parents[1] / "configs" / "tasks"
     out = []
-    for name, goal in (("push_box", (0.2, 0.05, 0.5)), ("push_tee", (0.1, 0.05, 0.3)), ("push_circle", (0.2, 0.05, 0.0))):
+    for name, goal in (("push_box", (0.2, 0.05, 0.5)), ("push_tee", (0.1, 0.1, -0.3)), ("push_circle", (0.2, 0.05, 0.0))):
         pc = CRISPPlanConfig()
         nlp = object_nlp(load_task(root / f"{name}.yaml"), pc)
         solver = CRISP(nlp, pc.horizon, CRISPConfig())

@@ -178,13 +178,12 @@ def newton_step(f: KKTFactor) -> torch.Tensor:
 
 def polish(nlp: TrajectoryNLP, N: int, z: torch.Tensor, x0: torch.Tensor, params: dict, active_tol: float,
            tolerance: float, iterations: int = 6, rounds: int = 3, target: float = 1e-12):
-    """Newton steps on the KKT conditions of converged plans ``z (B, n)`` with their active sets held
-    (quadratic convergence: CRISP's SQP, with the objective's Hessian only, stops at a stationarity
-    residual of about 1e-4), so that the plans are KKT points to round-off and their implicit gradients
-    exact. Where the Newton point violates an inactive row (a contact point sliding past a face's end,
-    say), that row joins the active set and Newton starts again from ``z``, up to ``rounds`` times. A
-    problem keeps its polished plan where every row is then within ``tolerance`` and the larger of
-    residual and violation fell (or is at round-off); else its plan as given. Returns ``(z, factor at z)``."""
+    """Newton steps on the KKT conditions of converged plans ``z (B, n)`` with their active sets held, so
+    that the plans are KKT points to round-off and their implicit gradients exact (CRISP's SQP stops
+    short of that: ``docs/design/gradients.md``). Where the Newton point crosses an inactive row, that
+    row joins the active set and Newton starts again from ``z``, up to ``rounds`` times. A problem keeps
+    its polished plan where every row is then within ``tolerance`` and the larger of residual and
+    violation fell (or is at round-off); else its plan as given. Returns ``(z, factor at z)``."""
     z0 = z.detach()
     f0 = factor(nlp, N, z0, x0, params, active_tol)
     active = f0.active
