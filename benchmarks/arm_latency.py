@@ -1,6 +1,6 @@
 """Planner latency per control step for the xArm6 (one problem, as a 20 Hz closed loop runs it).
 
-    python benchmarks/arm_latency.py [--steps 80] [--planners configs/planners/xarm6-mppi.yaml,...]
+    python benchmarks/arm_latency.py [--steps 80] [--planners torchcontact/configs/planners/xarm6-mppi.yaml,...]
         [--threads 1,2] [--set KEY=VALUE ...] [--json out.json]
 
 Each planner drives the torch model of ``configs/tasks/xarm6_push_cube.yaml`` from its start for
@@ -49,7 +49,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default="configs/tasks/xarm6_push_cube.yaml")
     ap.add_argument("--steps", type=int, default=80)
-    ap.add_argument("--planners", default="configs/planners/xarm6-mppi.yaml,crisp-ik,configs/planners/xarm6-crisp-mppi.yaml")
+    ap.add_argument("--planners", default="torchcontact/configs/planners/xarm6-mppi.yaml,crisp-ik,torchcontact/configs/planners/xarm6-crisp-mppi.yaml")
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--json")

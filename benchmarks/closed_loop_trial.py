@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchcontact.evaluate import write_json
+from torchcontact.files import write_json
 from torchcontact.planners.factory import load_planner_config, make_planner
 from torchcontact.sim.goals import GOAL_MODES, make_goals
 from torchcontact.sim.runner import perturbed_starts, run_closed_loop

@@ -51,7 +51,7 @@ def _fd_rel_error(f, x, grad, entries=4, eps=1e-6):
 def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from torchcontact import MPPI, MPPIConfig, PushingObjective
-    from torchcontact.evaluate import write_json
+    from torchcontact.files import write_json
     from torchcontact.metadata import run_metadata
     from torchcontact.tasks import load_task
 

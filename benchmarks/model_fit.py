@@ -19,7 +19,7 @@ TASKS = ("push_box", "push_rectangle", "push_tee", "push_cube_with_cube", "push_
 
 def main(argv=None) -> int:
     sys.path.insert(0, str(ROOT))
-    from torchcontact.evaluate import write_json
+    from torchcontact.files import write_json
     from torchcontact.metadata import run_metadata
     from torchcontact.sysid import fit, record
     from torchcontact.tasks import load_task

@@ -1,5 +1,5 @@
 """The planar push rollout (K samples x T steps, eager) with each kind of object SDF: the analytic
-shape, its trained neural SDF through autograd and through the generated C kernel (``sdf.native()``,
+shape, its trained neural SDF through autograd and through the generated C kernel (``NativeSDF(sdf)``,
 what a task file with ``sdf: neural`` now plans with), and a 256^2 grid of it, both ways.
 
     python benchmarks/sdf_in_rollout.py [--task configs/tasks/push_tee_neural.yaml] [--K 1024] [--T 30]
@@ -44,7 +44,7 @@ def main(argv=None):
                 "neural, native (the task's)": sdf}
     grid = GridSDF(variants["neural, autograd"], 256)
     variants["grid 256^2 of it, torch"] = grid
-    variants["grid 256^2 of it, native"] = grid.native()
+    variants["grid 256^2 of it, native"] = NativeSDF(grid)
     g = torch.Generator().manual_seed(0)
     x0 = torch.tensor(task.planar_start(), dtype=torch.float32)
     x = x0.expand(a.K, 5).contiguous()

@@ -5,8 +5,8 @@
 The Push-T block: analytic ``Tee`` (polygon), the trained ``data/sdf/tee_2d.pt`` and ``tee_3d.pt``, a 256^2
 ``GridSDF`` of it, and exact mesh distances of ``data/meshes/tee.obj`` (libigl, and trimesh's
 ``signed_distance`` at 1e4 points when rtree is installed). The neural and grid SDFs also through
-``sdf.compiled()`` (``torch.compile`` of the closed-form column query; compile time reported, not
-timed) and ``sdf.native()`` (the generated C kernel; its build is not timed either). Median of the
+``CompiledSDF(sdf)`` (``torch.compile`` of the closed-form column query; compile time reported, not
+timed) and ``NativeSDF(sdf)`` (the generated C kernel; its build is not timed either). Median of the
 repeats; the last column is each SDF's throughput over trimesh's at 1e4 points in the same run.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine, median_ms, write_json  # noqa: E402
 
-from torchcontact.sdf import GridSDF, MeshSDF, NeuralSDF, Tee  # noqa: E402
+from torchcontact.sdf import CompiledSDF, GridSDF, MeshSDF, NativeSDF, NeuralSDF, Tee  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,10 +36,10 @@ def main(argv=None):
     neural3 = NeuralSDF.load(ROOT / "data" / "sdf" / "tee_3d.pt")
     grid = GridSDF(tee, 256)
     mesh = MeshSDF(ROOT / "data" / "meshes" / "tee.obj")
-    compiled = {"neural 2D (compiled)": neural.compiled(), "neural 3D (compiled)": neural3.compiled(),
-                "grid 256^2 (compiled)": grid.compiled()}
-    native = {"neural 2D (native)": neural.native(), "neural 3D (native)": neural3.native(),
-              "grid 256^2 (native)": grid.native()}
+    compiled = {"neural 2D (compiled)": CompiledSDF(neural), "neural 3D (compiled)": CompiledSDF(neural3),
+                "grid 256^2 (compiled)": CompiledSDF(grid)}
+    native = {"neural 2D (native)": NativeSDF(neural), "neural 3D (native)": NativeSDF(neural3),
+              "grid 256^2 (native)": NativeSDF(grid)}
     rows, compile_s = [], {}
     for n in (10_000, 100_000, 1_000_000):
         g = torch.Generator().manual_seed(0)

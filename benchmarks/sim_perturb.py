@@ -26,7 +26,8 @@ def main(argv=None) -> int:
     from torchcontact.evaluate import validate, wilson_interval, write_json
     from torchcontact.metadata import run_metadata
     from torchcontact.planners.factory import load_planner_config
-    from torchcontact.sysid import fit, record, save_params
+    from torchcontact.model_params import save_params
+    from torchcontact.sysid import fit, record
     from torchcontact.tasks import load_task
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -53,7 +53,7 @@ def measure(threads: int, policy: str, task: str, batch: int, acts: int) -> floa
 
 def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from torchcontact.evaluate import write_json
+    from torchcontact.files import write_json
     from torchcontact.metadata import run_metadata
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

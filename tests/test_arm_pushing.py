@@ -55,7 +55,7 @@ def test_the_tip_pushes_the_cube_only_at_the_cube(task):
 def test_arm_costs_see_height_tilt_table_and_limits(task):
     from torchcontact.planners.factory import load_planner_config, make_planner
 
-    planner = make_planner(task, load_planner_config("configs/planners/xarm6-mppi.yaml"))
+    planner = make_planner(task, load_planner_config("torchcontact/configs/planners/xarm6-mppi.yaml"))
     obj, m = planner.objective, planner.model
     x0 = torch.tensor(task.start_state())
     goal = torch.tensor(task.goal)[None, None]
@@ -122,7 +122,7 @@ def test_mujoco_scene_state_and_a_short_closed_loop(task):
     import dataclasses
 
     short = dataclasses.replace(task, time_limit=0.5)
-    cfg = load_planner_config("configs/planners/xarm6-mppi.yaml", ["mppi.num_samples=32", "mppi.iterations=1"])
+    cfg = load_planner_config("torchcontact/configs/planners/xarm6-mppi.yaml", ["mppi.num_samples=32", "mppi.iterations=1"])
     records, history, _ = validate(short, cfg, trials=2, seed=0, progress=False)
     assert history.shape == (11, 2, 9)
     for r in records:
@@ -131,7 +131,7 @@ def test_mujoco_scene_state_and_a_short_closed_loop(task):
     assert np.abs(tips[:, 2] - task.push_height).max() < 0.01  # the servos hold the tip at pushing height
 
 
-@pytest.mark.parametrize("planner", ["crisp-ik", "configs/planners/xarm6-crisp-mppi.yaml"])
+@pytest.mark.parametrize("planner", ["crisp-ik", "torchcontact/configs/planners/xarm6-crisp-mppi.yaml"])
 def test_crisp_planners_drive_the_arm(task, planner):
     from torchcontact.planners.factory import load_planner_config, make_planner
 
@@ -178,8 +178,8 @@ def test_resolved_rate_follows_tip_commands_and_stops_at_limits(task):
 def test_realtime_arm_config_is_the_crisp_mppi_config_compiled():
     from torchcontact.planners.factory import load_planner_config
 
-    base = load_planner_config("configs/planners/xarm6-crisp-mppi.yaml")
-    rt = load_planner_config("configs/planners/xarm6-crisp-mppi-realtime.yaml")
+    base = load_planner_config("torchcontact/configs/planners/xarm6-crisp-mppi.yaml")
+    rt = load_planner_config("torchcontact/configs/planners/xarm6-crisp-mppi-realtime.yaml")
     assert rt.mppi.pop("compile") is True and "compile" not in base.mppi
     assert rt.mppi == base.mppi and rt.crisp == base.crisp and rt.costs == base.costs and rt.name == base.name
     assert rt.crisp["replan_async"] and rt.crisp["replan_iterations"] == 5

@@ -200,7 +200,7 @@ def test_pusher_crisp_mppi_config_runs_on_the_arm():
     from torchcontact.tasks import load_task
 
     task = load_task(ROOT / "configs/tasks/xarm6_push_cube.yaml")
-    cfg = load_planner_config(str(ROOT / "configs/planners/crisp-mppi.yaml"), ["mppi.num_samples=16",
+    cfg = load_planner_config(str(ROOT / "torchcontact/configs/planners/crisp-mppi.yaml"), ["mppi.num_samples=16",
                                                                                  "mppi.iterations=1"])
     planner = make_planner(task, cfg)
     planner.reset(1)

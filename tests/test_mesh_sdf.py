@@ -71,7 +71,7 @@ def test_footprint_of_an_extruded_tee_is_the_tee():
     tee = Tee()
     v = tee.vertices.numpy()
     # extrude the outline into a prism: triangulated caps + side quads
-    from torchcontact.sim.decompose import triangulate
+    from torchcontact.polygons import triangulate
 
     n = len(v)
     V = np.vstack((np.column_stack((v, np.zeros(n))), np.column_stack((v, np.full(n, 0.04)))))

@@ -63,7 +63,7 @@ def test_shipped_checkpoints_and_grids_match_their_eager_queries():
         m = NeuralSDF.load(ROOT / "data" / "sdf" / f"{name}.pt")
         p = (torch.rand(3, 3000, m.dim, generator=torch.Generator().manual_seed(1)) * 2 - 1) * 0.15
         d0, g0 = m.distance_and_gradient(p)
-        d1, g1 = m.native().distance_and_gradient(p)
+        d1, g1 = NativeSDF(m).distance_and_gradient(p)
         assert d1.shape == d0.shape and g1.shape == g0.shape
         assert torch.allclose(d1, d0, atol=2e-7) and torch.allclose(g1, g0, atol=1e-4)
     p = (torch.rand(5000, 2, generator=torch.Generator().manual_seed(2)) * 2 - 1) * 0.3  # past the grid too
@@ -71,7 +71,7 @@ def test_shipped_checkpoints_and_grids_match_their_eager_queries():
         for dtype in (torch.float32, torch.float64):
             q = p.to(dtype)
             d0, g0 = grid.distance_and_gradient(q)
-            d1, g1 = grid.native().distance_and_gradient(q)
+            d1, g1 = NativeSDF(grid).distance_and_gradient(q)
             tol = 1e-12 if dtype == torch.float64 else 1e-6
             assert torch.allclose(d1, d0, atol=tol) and torch.allclose(g1, g0, atol=tol * 10)
     from torchcontact.sdf import Box
@@ -79,7 +79,7 @@ def test_shipped_checkpoints_and_grids_match_their_eager_queries():
     g3 = GridSDF(Box([0.1, 0.06, 0.04]), 24)
     q = (torch.rand(4000, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64) * 2 - 1) * 0.12
     d0, g0 = g3.distance_and_gradient(q)
-    d1, g1 = g3.native().distance_and_gradient(q)
+    d1, g1 = NativeSDF(g3).distance_and_gradient(q)
     assert torch.allclose(d1, d0, atol=1e-12) and torch.allclose(g1, g0, atol=1e-10)
 
 
@@ -112,7 +112,7 @@ def test_nan_stays_nan_and_graphs_take_the_wrapped_path():
     d, g = nat.distance_and_gradient(p)
     assert torch.isnan(d[[0, 2]]).all() and torch.isnan(g[[0, 2]]).all()
     assert torch.isfinite(d[1]) and torch.isfinite(g[1]).all()
-    grid = GridSDF(Tee(), 32).native()
+    grid = NativeSDF(GridSDF(Tee(), 32))
     dg, gg = grid.distance_and_gradient(p)
     assert torch.isnan(dg[[0, 2]]).all() and torch.isnan(gg[[0, 2]]).all() and torch.isfinite(dg[1])
     # points that require grad: the wrapped SDF's autograd path, differentiable again

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchcontact.sdf import Circle, NeuralSDF
+from torchcontact.sdf import Circle, CompiledSDF, NeuralSDF
 from torchcontact.sdf.report import accuracy
 from training.train_sdf import ground_truth, train
 
@@ -104,7 +104,7 @@ def test_compiled_neural_and_grid_sdfs_match_eager():
     with torch.no_grad():
         for G in m.grids:
             G.normal_(0, 0.1)
-    c = m.compiled(block=700)  # three blocks, the last ragged
+    c = CompiledSDF(m, block=700)  # three blocks, the last ragged
     p = (torch.rand(4, 400, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1) * 0.15
     d0, g0 = m.distance_and_gradient(p)
     d1, g1 = c.distance_and_gradient(p)
@@ -115,7 +115,7 @@ def test_compiled_neural_and_grid_sdfs_match_eager():
     q = p[0, :5].clone().requires_grad_(True)
     _, gq = c.distance_and_gradient(q)
     assert gq.requires_grad
-    grid = GridSDF(Tee(), 64).compiled()
+    grid = CompiledSDF(GridSDF(Tee(), 64))
     x, y = p[..., 0], p[..., 1]
     e = grid.sdf.distance_and_gradient_xy(x, y)
     for a, b in zip(grid.distance_and_gradient_xy(x, y), e):
@@ -128,8 +128,6 @@ def test_compiled_neural_and_grid_sdfs_match_eager():
         dc, *gc = sdf.value_and_gradient_columns(q.unbind(-1))
         assert torch.allclose(dc, dq, atol=1e-7) and torch.allclose(torch.stack(gc, -1), gq, atol=1e-6)
     with pytest.raises(TypeError, match="wraps an SDF"):
-        from torchcontact.sdf import CompiledSDF
-
         CompiledSDF(lambda p: p)
 
 
@@ -143,7 +141,7 @@ def test_every_compiled_sdf_compiles_its_own_graph():
     p = torch.rand(50, 2, generator=torch.Generator().manual_seed(0)) * 0.1
     with torch._dynamo.config.patch(recompile_limit=1):
         for m in nets:
-            d, g = m.compiled(backend=counter).distance_and_gradient(p)
+            d, g = CompiledSDF(m, backend=counter).distance_and_gradient(p)
             assert torch.allclose(d, m(p), atol=1e-6)
     assert counter.frame_count == 3  # shared, the second and third would have run eager
 

@@ -26,3 +26,22 @@ def test_public_api_is_documented():
     readme = (ROOT / "README.md").read_text()
     for name in torchcontact.__all__:
         assert f"`{name}" in readme or f"{name}(" in readme, name
+
+
+def test_planner_configs_ship_inside_the_package():
+    """Every planner config is package data (found through importlib.resources, none embedded in code),
+    so an installed package plans without the repository."""
+    import fnmatch
+    import tomllib
+
+    from torchcontact.planners import factory
+
+    pkg_dir = ROOT / "torchcontact" / "configs" / "planners"
+    assert factory.CONFIG_DIR == pkg_dir
+    globs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["torchcontact"]
+    names = sorted(p.name for p in pkg_dir.glob("*.yaml"))
+    assert names and all(any(fnmatch.fnmatch(f"configs/planners/{n}", g) for g in globs) for n in names)
+    for n in names:
+        cfg = factory.load_planner_config(n[:-5])
+        assert Path(cfg.source) == pkg_dir / n
+    assert not hasattr(factory, "DEFAULT_CONFIGS")

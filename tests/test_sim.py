@@ -10,7 +10,7 @@ import torch
 
 from torchcontact.sim import SimState, build_scene
 from torchcontact.sim.scene import ArmSimState
-from torchcontact.sim.decompose import convex_pieces
+from torchcontact.polygons import convex_pieces
 from torchcontact.sdf import tee_vertices
 from torchcontact.tasks import load_task, task_from_dict
 
@@ -96,7 +96,7 @@ def test_perturbed_starts_are_seeded_and_collision_free():
 
 
 def test_results_are_written_atomically(tmp_path):
-    from torchcontact.evaluate import write_json
+    from torchcontact.files import write_json
 
     write_json(tmp_path / "r" / "results.json", [{"a": 1}])
     assert [p.name for p in (tmp_path / "r").iterdir()] == ["results.json"]

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from torchcontact.config import ConfigError
-from torchcontact.sysid import PushLog, fit, load_log, load_params, object_fingerprint, random_pushes, save_params
+from torchcontact.model_params import load_params, object_fingerprint, save_params
+from torchcontact.sysid import PushLog, fit, load_log, random_pushes
 from torchcontact.tasks import load_task
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -4,7 +4,7 @@ The public API (see the README):
 
 - ``torchcontact.sdf``: signed distance functions (``Box2D``, ``Circle``, ``Ellipse``, ``Polygon``,
   ``Tee``, ``Union``, ``Box``, ``Sphere``, ``Cylinder``, ``Capsule``, ``MeshSDF``, ``NeuralSDF``,
-  ``GridSDF``; ``sdf.native()`` for the fastest CPU queries), phi > 0 outside.
+  ``GridSDF``; ``NativeSDF(sdf)`` for the fastest CPU queries), phi > 0 outside.
 - ``PlanarPushing``, ``Pusher``, ``LimitSurface``: the quasi-static pusher-slider model.
 - ``MPPI``, ``MPPIConfig``: batched sampling MPC; ``PushingObjective``, ``PushingCostConfig``,
   ``Obstacle``: the seed's SDF-based pushing costs.

@@ -67,14 +67,14 @@ def _runtime_args(p):
 def _planner_args(p, multi=False):
     if multi:
         p.add_argument("--planner", nargs="+", action="extend", default=argparse.SUPPRESS, metavar="NAME",
-                       help="planner names (configs/planners/NAME.yaml) or config paths; '--planner A B' and "
+                       help="planner names (torchcontact/configs/planners/NAME.yaml) or config paths; '--planner A B' and "
                             "'--planner A --planner B' both run A and B (default: mppi)")
         p.add_argument("--set", action="append", default=[], metavar="KEY=V[,V2,...]",
                        help="override a planner field, e.g. --set mppi.num_samples=1024; a comma list sweeps it "
                             "(every combination of the swept fields is run)")
     else:
         p.add_argument("--planner", default="mppi", action=_Once, metavar="NAME",
-                       help="a name in configs/planners (an xArm6 task takes xarm6-NAME.yaml where it exists) or a "
+                       help="a name in torchcontact/configs/planners (an xArm6 task takes xarm6-NAME.yaml where it exists) or a "
                             "config path")
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a planner field, e.g. --set mppi.num_samples=1024 --set crisp.alpha=0.3")
@@ -106,7 +106,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    from .evaluate import write_json
+    from .files import write_json
     from .open_loop import plan
     from .planners.factory import load_planner_config
     from .tasks import load_task
@@ -224,7 +224,7 @@ def cmd_train_sdf(args) -> int:
 def cmd_sdf_report(args) -> int:
     from training.train_sdf import ground_truth
 
-    from .evaluate import write_json
+    from .files import write_json
     from .sdf.neural import NeuralSDF
     from .sdf.report import accuracy, slice_figure
 
@@ -259,8 +259,9 @@ def cmd_record(args) -> int:
 
 
 def cmd_fit_model(args) -> int:
-    from .evaluate import write_json
-    from .sysid import fit, load_log, save_params
+    from .files import write_json
+    from .model_params import save_params
+    from .sysid import fit, load_log
     from .tasks import load_task
     from .viz import plot_fit
 
@@ -286,16 +287,16 @@ def cmd_fit_model(args) -> int:
 
 
 def cmd_gcs_tightness(args) -> int:
-    from .planners.gcs.tightness import main
+    from .studies import gcs_tightness
 
-    main(args.out)
+    gcs_tightness(args.out)
     return 0
 
 
 def cmd_gcs_flipup(args) -> int:
-    from .sim.flipup import main
+    from .studies import gcs_flipup
 
-    return 0 if main(args.out, gif=not args.no_gif)["run"]["success"] else 1
+    return 0 if gcs_flipup(args.out, gif=not args.no_gif)["run"]["success"] else 1
 
 
 def cmd_view(args) -> int:

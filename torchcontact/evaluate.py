@@ -6,47 +6,13 @@ import dataclasses
 import itertools
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 
 from .config import ConfigError
+from .files import write_json, write_text
 from .planners.factory import PlannerConfig, load_planner_config, make_planner
 from .tasks import Task
-
-
-def _json_ready(obj):
-    """``obj`` with NaN and infinities as None (JSON has neither) and tuples as lists."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_ready(v) for v in obj]
-    return obj
-
-
-def write_json(path, obj) -> None:
-    """Write to a temporary file beside ``path`` and rename: never a half-written file. NaN and
-    infinities are written as null."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
-        json.dump(_json_ready(obj), f, indent=1, allow_nan=False)
-        tmp = f.name
-    os.chmod(tmp, 0o644)  # NamedTemporaryFile makes it private
-    os.replace(tmp, path)
-
-
-def write_text(path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
-        f.write(text)
-        tmp = f.name
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
 
 
 def validate(task: Task, cfg: PlannerConfig, trials: int = 20, seed: int = 0, render: bool = False,

@@ -17,13 +17,13 @@ import torch
 
 from .config import ConfigError, from_dict, load_yaml
 from .dynamics import LimitSurface, PlanarPushing, Pusher
-from .sdf import SDF, Box2D, Circle, Ellipse, Polygon, Tee
+from .sdf import SDF, Box2D, Circle, Ellipse, NativeSDF, Polygon, Tee
 
 def _native(sdf: SDF) -> SDF:
-    """``sdf.native()``: the same function, 3-10x faster on a CPU (BENCHMARKS.md); CUDA tensors and
+    """``NativeSDF(sdf)``: the same function, faster on a CPU (BENCHMARKS.md); CUDA tensors and
     points that need a graph still take ``sdf``'s own path. Without a C compiler, ``sdf`` with a warning."""
     try:
-        return sdf.native()
+        return NativeSDF(sdf)
     except (RuntimeError, OSError) as e:  # no compiler, or nowhere to put its output
         warnings.warn(f"NativeSDF unavailable ({e}); planning with the torch query instead", RuntimeWarning, stacklevel=3)
         return sdf
@@ -284,7 +284,7 @@ class Task:
                 raise ValueError(f"{what} {list(xy)} is outside the table (|x| <= {hx}, |y| <= {hy} m)")
         self._params = None
         if self.model_params is not None:
-            from .sysid import load_params
+            from .model_params import load_params
 
             self._params = load_params(self.model_params, self)
         if self.robot.kind == "xarm6":

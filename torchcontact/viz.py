@@ -2,18 +2,10 @@
 from __future__ import annotations
 
 import os
-import tempfile
 
 import numpy as np
 
-
-def _atomic_path(path: str) -> str:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(path)[1])
-    os.close(fd)
-    os.chmod(tmp, 0o644)  # mkstemp makes it private
-    return tmp
+from .files import atomic_path
 
 
 def _footprint(outline: np.ndarray, pose) -> np.ndarray:
@@ -123,7 +115,7 @@ def write_gif(frames, path: str, fps: int = 10, dt: float | None = None, goal=No
             draw.rectangle((0, 0, im.width, 10 * scale + 6), fill=(0, 0, 0))
             draw.text((6, 2), text, fill=colour, font=font)
         imgs.append(im)
-    tmp = _atomic_path(path)
+    tmp = atomic_path(path)
     imgs[0].save(tmp, format="GIF", save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
     os.replace(tmp, path)
     return path
@@ -161,7 +153,7 @@ def _save(fig, path: str) -> str:
     """Write a figure to a temporary file beside ``path`` and rename it: never a half-written PNG."""
     import matplotlib.pyplot as plt
 
-    tmp = _atomic_path(path)
+    tmp = atomic_path(path)
     fig.savefig(tmp, dpi=110, bbox_inches="tight")
     plt.close(fig)
     os.replace(tmp, path)

@@ -11,7 +11,6 @@ a point pusher the inverse kinematics is the identity), the seed's baseline.
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -469,11 +468,6 @@ class CRISPReference:
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="crisp-replan")
         args, ctx = self._prepare(idx, pose, goal, t0)
-        # the control thread's compiled MPPI step takes the interpreter lock a few times per call and
-        # would wait up to the default 5 ms switch interval each time while CRISP's Python runs
-        if not self._jobs:
-            self._switch = sys.getswitchinterval()
-            sys.setswitchinterval(min(self._switch, 5e-4))
         fut = self._executor.submit(self._solve, args, torch.zeros(len(idx), dtype=torch.bool))
         self._jobs.append(_PendingPlan(fut, idx, ctx))
         self.pending_age[idx] = 0
@@ -481,11 +475,7 @@ class CRISPReference:
     def _take_up(self):
         """Adopt the oldest asynchronous re-plan (waiting for it if it is still running)."""
         job = self._jobs.pop(0)
-        try:
-            res = job.future.result()
-        finally:
-            if not self._jobs:
-                sys.setswitchinterval(self._switch)
+        res = job.future.result()
         *ctx, owner = job.context
         res = self._best(res, owner, len(job.idx))
         keep = [j for j, i in enumerate(job.idx) if i not in job.dropped]
@@ -503,7 +493,6 @@ class CRISPReference:
                     job.future.result()
             finally:
                 self._jobs = []
-                sys.setswitchinterval(self._switch)
 
     def _adopt(self, idx, res, pose, c, s, owner=None):
         if owner is not None:

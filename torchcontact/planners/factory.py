@@ -1,4 +1,4 @@
-"""Planner configs (``configs/planners/*.yaml``) and the closed-loop planner interface.
+"""Planner configs (``torchcontact/configs/planners/*.yaml``, package data) and the closed-loop planner interface.
 
 A closed-loop planner has ``reset(B, seeds)`` and ``act(state (B, 5), goal (B, 3)) -> (B, 2)`` m/s.
 """
@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 
 import torch
@@ -16,17 +17,7 @@ from .costs import PushingCostConfig, PushingObjective
 from .mppi import MPPI, MPPIConfig
 
 ARM_OFF_PLANE_NOISE = 0.3  # fraction of the arm's joint noise left on the height and tilt directions
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "planners"
-# configs/planners/mppi.yaml, embedded so an installed package plans without the repository
-DEFAULT_CONFIGS = {"mppi": {"name": "mppi", "mppi": dict(num_samples=512, horizon=30, temperature=0.1,
-                                                        noise_sigma=0.15, spline="linear", num_knots=6,
-                                                        iterations=3, anneal=True, seed=0), "costs": {}}}
-# crisp-mppi.yaml and crisp-ik.yaml: their crisp sections hold CRISPPlanConfig's defaults
-DEFAULT_CONFIGS["crisp-mppi"] = {**DEFAULT_CONFIGS["mppi"], "name": "crisp-mppi", "crisp": {}}
-DEFAULT_CONFIGS["crisp-ik"] = {"name": "crisp-ik", "crisp": {}}
-DEFAULT_CONFIGS["gcs-mppi"] = {**DEFAULT_CONFIGS["mppi"], "name": "gcs-mppi", "crisp": {}, "gcs": {}}
-DEFAULT_CONFIGS["crisp"] = {"name": "crisp", "crisp": {}}
-DEFAULT_CONFIGS["gcs"] = {"name": "gcs", "gcs": {}}
+CONFIG_DIR = Path(str(resources.files("torchcontact") / "configs" / "planners"))  # the shipped planner configs
 # planners that make one open-loop plan (torchcontact plan), with the closed-loop planners that follow theirs
 OPEN_LOOP = {"crisp": ("crisp-mppi", "crisp-ik"), "gcs": ("gcs-mppi",)}
 
@@ -302,7 +293,7 @@ PLANNERS = {"mppi": MPPIPlanner, "crisp-mppi": CRISPMPPIPlanner, "crisp-ik": CRI
 
 
 def load_planner_config(name_or_path: str = "mppi", overrides=(), robot: str | None = None) -> PlannerConfig:
-    """A planner config by name (``configs/planners/NAME.yaml``; for ``robot="xarm6"``,
+    """A planner config by name (``NAME.yaml`` in :data:`CONFIG_DIR`; for ``robot="xarm6"``,
     ``xarm6-NAME.yaml`` where it exists) or path, with ``--set`` overrides written ``planner.FIELD=VALUE``
     or ``FIELD=VALUE`` (``mppi.num_samples=512``)."""
     p = Path(name_or_path)
@@ -311,9 +302,7 @@ def load_planner_config(name_or_path: str = "mppi", overrides=(), robot: str | N
         p = CONFIG_DIR / f"{name_or_path}.yaml"
         if robot is not None and robot != "pusher" and (CONFIG_DIR / f"{robot}-{name_or_path}.yaml").is_file():
             p = CONFIG_DIR / f"{robot}-{name_or_path}.yaml"  # the config validated for that robot
-        if not p.is_file() and name_or_path in DEFAULT_CONFIGS:
-            data = DEFAULT_CONFIGS[name_or_path]
-        elif not p.is_file():
+        if not p.is_file():
             raise ConfigError(f"unknown planner '{name_or_path}': no {p}; expected one of {names} or a path")
         else:
             data = _extended(load_yaml(p), p)

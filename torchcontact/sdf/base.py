@@ -78,20 +78,6 @@ class SDF:
         d, g = self.distance_and_gradient(torch.stack(tuple(cols), dim=-1))
         return (d, *g.unbind(-1))
 
-    def compiled(self, **kwargs) -> "SDF":
-        """This SDF with its value-and-gradient query compiled by ``torch.compile`` (a
-        :class:`~torchcontact.sdf.compiled.CompiledSDF`; ``block`` and ``torch.compile`` options as keywords)."""
-        from .compiled import CompiledSDF
-
-        return CompiledSDF(self, **kwargs)
-
-    def native(self, **kwargs) -> "SDF":
-        """This SDF's value-and-gradient query as generated C (a :class:`~torchcontact.sdf.native.NativeSDF`,
-        the fastest CPU queries; a :class:`NeuralSDF` or :class:`GridSDF` only, ``threads`` as keyword)."""
-        from .native import NativeSDF
-
-        return NativeSDF(self, **kwargs)
-
     def distance_and_normal(self, points: torch.Tensor, eps: float = 1e-12) -> tuple[torch.Tensor, torch.Tensor]:
         """Distance and unit outward normal grad(phi)/|grad(phi)|. ``(..., dim) -> ((...), (..., dim))``."""
         d, g = self.distance_and_gradient(points)

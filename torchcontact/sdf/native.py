@@ -393,7 +393,7 @@ def build(source: str) -> ctypes.CDLL:
         if out is None:
             if shutil.which(cc) is None:
                 raise RuntimeError(f"NativeSDF needs a C compiler: CC={cc!r} was not found on PATH "
-                                   f"(install gcc or clang, or set CC; sdf.compiled() needs one too)")
+                                   f"(install gcc or clang, or set CC; CompiledSDF needs one too)")
             out = _writable_cache() / name
             _compile(cc, source, out)
         lib = ctypes.CDLL(str(out))
@@ -440,7 +440,7 @@ class NativeSDF(SDF):
             self._kernel = _grid_kernel
         else:
             raise TypeError(f"NativeSDF takes a NeuralSDF or a GridSDF, got {type(sdf).__name__} "
-                            f"(sdf.compiled() takes any SDF)")
+                            f"(CompiledSDF takes any SDF)")
         if threads is not None and int(threads) < 1:
             raise ValueError(f"threads must be a positive number, got {threads!r}")
         self.sdf = sdf

@@ -45,7 +45,7 @@ def slice_figure(model: SDF, gt: SDF, path: str, z: float = 0.0, res: int = 300)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..viz import _atomic_path
+    from ..files import atomic_path
 
     lo, hi = gt.bounds()
     pad = 0.2 * max(h - l for l, h in zip(lo, hi))
@@ -73,7 +73,7 @@ def slice_figure(model: SDF, gt: SDF, path: str, z: float = 0.0, res: int = 300)
         a.set_aspect("equal")
         a.set_xlabel("x (m)")
         a.set_ylabel("y (m)")
-    tmp = _atomic_path(path)
+    tmp = atomic_path(path)
     fig.savefig(tmp, dpi=100, bbox_inches="tight")
     plt.close(fig)
     import os

@@ -10,12 +10,11 @@ then keeps turning its last point about the pivot by ``overturn`` rad, the box t
 the run succeeds when it
 rests upright: turned by -pi/2 within ``tolerance``.
 
-``torchcontact gcs-flipup --out DIR`` writes ``flipup.json`` and ``flipup.png``.
+``torchcontact gcs-flipup --out DIR`` runs it and writes its report (:mod:`torchcontact.studies`).
 """
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 
@@ -131,63 +130,3 @@ def execute_flipup(problem: FlipUpProblem, result, finger_radius: float = 0.01, 
     return dict(final_angle=final, target_angle=upright, success=abs(final - upright) < tolerance and
                 abs(float(data.qvel[2])) < 0.05, time=log_t, angle=log_th, finger=log_f,
                 box_final=[float(data.qpos[0]), float(data.qpos[1])], frames=imgs)
-
-
-def main(out, gif: bool = True) -> dict:
-    from ..evaluate import write_json
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    pr, res = plan_flipup()
-    run = execute_flipup(pr, res, frames=60 if gif else 0)
-    frames = run.pop("frames")
-    rec = dict(plan=dict(status=res.status, rank_ratio=res.rank_ratio, violations=res.violations,
-                         theta=res.theta.tolist(), finger_world=res.finger_world.tolist(),
-                         finger_force=res.finger_force.tolist()), run=run)
-    write_json(out / "flipup.json", rec)
-    _figure(pr, res, run, out / "flipup.png")
-    if frames:
-        from ..viz import write_gif
-
-        write_gif(frames, str(out / "flipup.gif"), fps=12)
-    print(f"plan: {res.status}, rank ratio {res.rank_ratio:.1e}, violations "
-          + ", ".join(f"{k} {v:.1e}" for k, v in res.violations.items()))
-    print(f"MuJoCo: final angle {run['final_angle']:.3f} rad (upright {run['target_angle']:.3f}), "
-          f"{'upright' if run['success'] else 'NOT upright'}")
-    print(f"-> {out / 'flipup.json'}, {out / 'flipup.png'}" + (f", {out / 'flipup.gif'}" if frames else ""))
-    return rec
-
-
-def _figure(pr, res, run, path):
-    import os
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..viz import _atomic_path
-
-    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4.2))
-    v = pr.geom.vertices
-    for th, com in zip(res.theta, res.com_world):
-        R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
-        P = com + v @ R.T
-        a0.fill(P[:, 0], P[:, 1], alpha=0.15, color="C0", ec="C0")
-    a0.plot(res.finger_world[:, 0], res.finger_world[:, 1], "o-", color="C3", label="planned finger contact")
-    a0.axhline(0, color="k", lw=1)
-    a0.set_aspect("equal")
-    a0.legend(fontsize=8)
-    a0.set_title(f"plan (relaxation, rank ratio {res.rank_ratio:.1e})")
-    a1.plot(run["time"], run["angle"], label="MuJoCo box angle")
-    a1.axhline(run["target_angle"], color="C2", ls="--", label="upright")
-    a1.axhline(res.theta[-1], color="C3", ls=":", label="plan's last knot")
-    a1.set_xlabel("t (s)")
-    a1.set_ylabel("angle (rad)")
-    a1.legend(fontsize=8)
-    a1.set_title(f"executed: final {run['final_angle']:.3f} rad, {'upright' if run['success'] else 'not upright'}")
-    fig.tight_layout()
-    tmp = _atomic_path(str(path))
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)

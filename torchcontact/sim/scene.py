@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..tasks import ShapeSpec, Task
-from .decompose import convex_pieces
+from ..polygons import convex_pieces
 
 TIMESTEP = 0.002
 KV = 2000.0  # N s/m: the pusher follows its velocity command to about 3 mm/s under 5 N

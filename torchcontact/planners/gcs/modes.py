@@ -135,7 +135,7 @@ class PolygonGeometry:
         """Why a face's region meets the grown object (:meth:`check_regions`), or None."""
         from scipy.optimize import linprog
 
-        from ...sim.decompose import convex_pieces
+        from ...polygons import convex_pieces
 
         pieces = []
         for P in convex_pieces(self.vertices):

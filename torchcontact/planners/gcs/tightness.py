@@ -1,7 +1,7 @@
 """The seed's tightness study: how exact is the semidefinite relaxation of one contact mode?
 
-``torchcontact gcs-tightness --out DIR`` writes ``tightness.json``, ``tightness.md`` and
-``tightness.png``:
+The study's measurements (``torchcontact gcs-tightness --out DIR`` writes them with
+:mod:`torchcontact.studies`):
 
 - the flip-up of a triangle, a box and a pentagon (1 kg, centre of mass 0.2 m from every vertex,
   forces reported against the reference force m g) about their bottom-right corner, for goals at 30,
@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 
@@ -89,77 +88,3 @@ def markdown(res: dict) -> str:
               "", "Violations at the relaxation's first moments: forces over m g, torque over m g r "
               "(r: the centre of mass to vertex distance), SO(2) |c^2 + s^2 - 1|."]
     return "\n".join(lines) + "\n"
-
-
-def figure(res: dict, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    import os
-
-    from ...viz import _atomic_path
-
-    fig, axes = plt.subplots(2, 3, figsize=(14, 8.5))
-    for ax, name in zip(axes[0], SHAPES):
-        rows = [r for r in res["flipups"] if r["shape"] == name]
-        r = rows[-1]
-        v = np.asarray(r["vertices"])
-        for th, com in zip(r["theta"], r["com_world"]):
-            R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
-            P = np.asarray(com) + v @ R.T
-            ax.fill(P[:, 0], P[:, 1], alpha=0.15, color="C0", ec="C0")
-        fw = np.asarray(r["finger_world"])
-        ax.plot(fw[:, 0], fw[:, 1], "o-", color="C3", label="finger contact")
-        ax.axhline(0, color="k", lw=1)
-        ax.set_aspect("equal")
-        ax.set_title(f"{name}: flip-up to {r['theta_goal']:.2f} rad (rank ratio {r['rank_ratio']:.1e})")
-        ax.legend(loc="upper left", fontsize=8)
-    ax = axes[1, 0]
-    width = 0.8 / len(SHAPES)
-    for i, name in enumerate(SHAPES):
-        rows = [r for r in res["flipups"] if r["shape"] == name]
-        worst = [max(r[k] for r in rows) for k in VIOLATIONS]
-        ax.bar(np.arange(len(VIOLATIONS)) + i * width, np.maximum(worst, 1e-12), width, label=name)
-    ax.set_yscale("log")
-    ax.set_xticks(np.arange(len(VIOLATIONS)) + width, VIOLATIONS, rotation=15)
-    ax.set_title("worst violation at the first moments")
-    ax.legend(fontsize=8)
-    ax = axes[1, 1]
-    for name in SHAPES:
-        rows = [r for r in res["flipups"] if r["shape"] == name]
-        ax.plot([r["goal_fraction"] for r in rows], [r["rank_ratio"] for r in rows], "o-", label=name)
-    ax.set_yscale("log")
-    ax.set_xlabel("goal angle / balance angle")
-    ax.set_title("rank ratio lambda_2 / lambda_1")
-    ax.legend(fontsize=8)
-    ax = axes[1, 2]
-    s = res["so2"]
-    t = np.linspace(0, 2 * math.pi, 200)
-    ax.plot(np.cos(t), np.sin(t), color="0.7")
-    for key, style, label in (("sdp_points", "o-", "SDP relaxation"), ("socp_points", "s--", "SOCP |x| <= 1")):
-        P = np.asarray(s[key])
-        ax.plot(P[:, 0], P[:, 1], style, label=f"{label}: cost {s[key.split('_')[0] + '_cost']:.3f}")
-    ax.set_aspect("equal")
-    ax.set_title(f"minimal SO(2) problem (optimum {s['optimum']:.3f})")
-    ax.legend(fontsize=8, loc="lower left")
-    fig.tight_layout()
-    tmp = _atomic_path(str(path))
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-
-
-def main(out) -> dict:
-    from ...evaluate import write_json, write_text
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    res = study()
-    write_json(out / "tightness.json", res)
-    write_text(out / "tightness.md", markdown(res))
-    figure(res, out / "tightness.png")
-    print(markdown(res))
-    print(f"-> {out / 'tightness.json'}, {out / 'tightness.md'}, {out / 'tightness.png'}")
-    return res

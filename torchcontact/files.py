@@ -1,0 +1,49 @@
+"""Files written whole or not at all: JSON (NaN and infinities as null), text, and a temporary path
+beside a target for writers that take a file name (figures, GIFs), renamed into place when done."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+
+def _json_ready(obj):
+    """``obj`` with NaN and infinities as None (JSON has neither) and tuples as lists."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_ready(v) for v in obj]
+    return obj
+
+
+def atomic_path(path) -> str:
+    """A new temporary file beside ``path`` (same suffix, mode 644) to write and then
+    ``os.replace(tmp, path)``; its folder is created."""
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(str(path))[1])
+    os.close(fd)
+    os.chmod(tmp, 0o644)  # mkstemp makes it private
+    return tmp
+
+
+def write_text(path, text: str) -> None:
+    """``text`` to ``path`` through a temporary file and a rename: never a half-written file."""
+    tmp = atomic_path(path)
+    try:
+        Path(tmp).write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path, obj) -> None:
+    """``obj`` as indented JSON to ``path``, atomically (see :func:`write_text`); NaN and infinities
+    are written as null."""
+    write_text(path, json.dumps(_json_ready(obj), indent=1, allow_nan=False))

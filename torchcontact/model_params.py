@@ -1,0 +1,55 @@
+"""Model parameter files: the pushing model's physical parameters fitted to one object (``torchcontact
+fit-model``), named by a task file's ``model:`` and refused for another object or out of range."""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+from .config import ConfigError
+from .files import write_json
+
+PARAMS_FORMAT = "torchcontact-model-params/1"
+
+
+def object_fingerprint(task) -> str:
+    """A short hash of the task's object geometry (shape, sizes, mesh bytes): parameters fitted to one
+    object are refused for another."""
+    o = task.object
+    fields = dict(shape=o.shape, size=o.size, radius=o.radius, radii=o.radii, vertices=o.vertices, scale=o.scale,
+                  height=o.height)
+    h = hashlib.sha256(json.dumps(fields, sort_keys=True, default=str).encode())
+    if o.path:
+        h.update(Path(o.path).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def save_params(path, task, result) -> None:
+    """``result``'s fitted ``rho`` and ``pusher_friction`` (a :class:`~torchcontact.sysid.FitResult`) as
+    JSON with the object's fingerprint, for a task file's ``model:``."""
+    write_json(path, dict(format=PARAMS_FORMAT, task=task.name, object=object_fingerprint(task), rho=result.rho,
+                          pusher_friction=result.pusher_friction, units=dict(rho="m", pusher_friction="-")))
+
+
+def load_params(path, task=None) -> dict:
+    """``{"rho": m, "pusher_friction": -}`` from a parameter file, checked: its format, finite values in
+    physical range (rho > 0, friction >= 0) and, with ``task``, the same object. :class:`ConfigError`
+    names the file and the field."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{path}: not a model parameter file: {e}") from None
+    if not isinstance(data, dict) or data.get("format") != PARAMS_FORMAT:
+        raise ConfigError(f"{path}: format must be {PARAMS_FORMAT!r} (a file from torchcontact fit-model)")
+    out = {}
+    for k, positive in (("rho", True), ("pusher_friction", False)):
+        v = data.get(k)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (v <= 0 if positive else v < 0):
+            raise ConfigError(f"{path}: {k} must be a finite number {'> 0' if positive else '>= 0'}, got {v!r}")
+        out[k] = float(v)
+    if task is not None and data.get("object") != object_fingerprint(task):
+        raise ConfigError(f"{path}: fitted to object of task {data.get('task')!r} (fingerprint {data.get('object')}); "
+                          f"task {task.name!r} has another object ({object_fingerprint(task)})")
+    return out
