@@ -186,6 +186,37 @@ def _merit(cost, c_eq, c_in, mu_eq, mu_in):
     return cost + (mu_eq * np.abs(c_eq)).sum(-1) + (mu_in * np.maximum(0.0, -c_in)).sum(-1)
 
 
+@dataclass
+class _SolveState:
+    """One batched solve between iterations: per problem the iterate, its values and derivatives
+    (``cur``: cost, c_eq, c_in, grad, jac_eq, jac_in, hess), penalties, trust radius, rescue flag,
+    status, iterations, merit history, QP failures and the kept QP solvers."""
+
+    x0: torch.Tensor
+    params: dict
+    z: torch.Tensor
+    cur: dict
+    mu_eq: np.ndarray
+    mu_in: np.ndarray
+    delta: np.ndarray
+    rescue: np.ndarray
+    hess: np.ndarray | None
+    t_start: float
+    status: list
+    iters: list
+    t_done: list
+    hist: list
+    failures: list
+    qps: list
+
+    def sub(self, rows) -> dict:
+        """The params of problems ``rows``."""
+        return {k: (v[rows] if torch.is_tensor(v) else v) for k, v in self.params.items()}
+
+    def finish(self, i: int, status: str) -> None:
+        self.status[i], self.t_done[i] = status, time.perf_counter() - self.t_start
+
+
 class CRISP:
     """Solve a :class:`TrajectoryNLP` for B problems (``x0 (B, nx)``, ``params`` with leading B)."""
 
@@ -314,19 +345,41 @@ class CRISP:
         ``result.differentiable`` False, with a warning)."""
         from tqdm import tqdm
 
-        cfg, nlp = self.cfg, self.nlp
-        n, me, mi = self.dims
-        max_it = cfg.max_iterations if max_iterations is None else int(max_iterations)
+        max_it = self.cfg.max_iterations if max_iterations is None else int(max_iterations)
         if max_it < 1:
             raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
-        x0_in, params_in = x0, dict(params or {})
+        params_in = dict(params or {})
+        x0_c, params_c, z = self._checked(x0, params_in, z0)
+        st = self._start(x0_c, params_c, z, penalties)
+        bar = tqdm(total=max_it, desc="crisp", disable=not progress)
+        for _ in range(max_it):
+            act = [i for i in range(len(st.status)) if st.status[i] == RUNNING]
+            if not act or self._out_of_time(st, act):
+                break
+            bar.update(1)
+            if self._grew:  # the matrices' structure changed: the solvers kept for updates start anew
+                st.qps, self._grew = [None] * len(st.status), False
+            mats, steps, ok = self._step_qps(st, act)
+            preds = self._predicted_decrease(st, act, mats, steps, ok)
+            self._try_steps(st, act, mats, steps, ok, preds)
+            self._stop_or_raise_penalties(st, act, steps, ok, max_it)
+        bar.close()
+        res = self._result(st)
+        if differentiable:
+            self._attach(res, x0, params_in, x0_c, params_c)
+        return res
+
+    # --- the steps of a solve -------------------------------------------------------------------
+    def _checked(self, x0, params: dict, z0):
+        """The inputs as detached float64 tensors, checked: ``x0 (B, nx)``, params with leading B, ``z0 (B, n)``."""
+        nlp, n = self.nlp, self.dims[0]
         x0 = torch.as_tensor(x0, dtype=torch.float64).detach()
         if x0.dim() != 2 or x0.shape[1] != nlp.nx:
             raise ValueError(f"x0 must have shape (B, {nlp.nx}), got {tuple(x0.shape)}")
         check_finite("x0", x0)
         B = x0.shape[0]
         params = {k: (torch.as_tensor(v, dtype=torch.float64).detach() if not isinstance(v, (str, type(None))) else v)
-                  for k, v in params_in.items()}
+                  for k, v in params.items()}
         for k, v in params.items():
             if torch.is_tensor(v):
                 check_finite(f"params[{k!r}]", v)
@@ -336,10 +389,15 @@ class CRISP:
         if z.shape != (B, n):
             raise ValueError(f"z0 must have shape ({B}, {n}), got {tuple(z.shape)}")
         check_finite("z0", z)
+        return x0, params, z
 
-        delta = np.full(B, cfg.trust_radius)
+    def _start(self, x0, params, z, penalties) -> "_SolveState":
+        """The state before the first iteration: penalties, trust radii, the guess projected onto the
+        bound rows and evaluated with its derivatives."""
+        cfg, nlp = self.cfg, self.nlp
+        _, me, mi = self.dims
+        B = x0.shape[0]
         self._eps = np.full(B, cfg.qp_eps_abs)  # per problem: tightened where the QPs' accuracy stalls it
-        rescue = np.zeros(B, dtype=bool)  # near-feasible at the penalty cap: see the stopping rules
         mu_eq = np.full((B, me), cfg.penalty)
         mu_in = np.full((B, mi), cfg.penalty)
         if penalties is not None:
@@ -349,17 +407,6 @@ class CRISP:
                                  f"got {pe.shape} and {pi.shape}")
             mu_eq = np.clip(pe, cfg.penalty, cfg.penalty_max)
             mu_in = np.clip(pi, cfg.penalty, cfg.penalty_max)
-        status = [RUNNING] * B
-        iters = [0] * B
-        hist: list[list[float]] = [[] for _ in range(B)]
-        failures: list[list[str]] = [[] for _ in range(B)]
-        t_start = time.perf_counter()
-        t_done = [0.0] * B
-        qps: list = [None] * B
-
-        def sub(i_list):
-            return {k: (v[i_list] if torch.is_tensor(v) else v) for k, v in params.items()}
-
         if not self._probed:
             self.probe(x0, params)
         ev = self._covered(evaluate(nlp, z, x0, params, derivatives=True))
@@ -369,141 +416,157 @@ class CRISP:
             if np.any(shift != 0):
                 z = z + torch.from_numpy(shift)
                 ev = self._covered(evaluate(nlp, z, x0, params, derivatives=True))
-        hess = ev.hess[0].copy() if nlp.constant_hessian else None
         cur = dict(cost=ev.cost.copy(), c_eq=ev.c_eq.copy(), c_in=ev.c_in.copy(), grad=ev.grad.copy(),
                    jac_eq=ev.jac_eq.copy(), jac_in=ev.jac_in.copy(), hess=ev.hess.copy())
-        bar = tqdm(total=max_it, desc="crisp", disable=not progress)
-        for _ in range(max_it):
-            act = [i for i in range(B) if status[i] == RUNNING]
-            if not act:
-                break
-            if cfg.time_limit is not None and time.perf_counter() - t_start > cfg.time_limit:
-                for i in act:
-                    status[i], t_done[i] = TIME_LIMIT, time.perf_counter() - t_start
-                break
-            bar.update(1)
-            if self._grew:  # the matrices' structure changed: the solvers kept for updates start anew
-                qps, self._grew = [None] * B, False
-            # build and solve the QPs of the active problems
-            mats, steps, ok = {}, {}, {}
-            for i in act:
-                H, Aeq, Ain, Hq, A, C, G = self._qp_matrices(cur["hess"][i], cur["jac_eq"][i], cur["jac_in"][i])
-                if rescue[i] and cfg.rescue_proximal > 0:
-                    Hq = self._proximal(Hq, cfg.rescue_proximal)
-                g, b, lo, hi = self._qp_vectors(cur["grad"][i], cur["c_eq"][i], cur["c_in"][i], mu_eq[i], mu_in[i],
-                                                delta[i])
-                mats[i] = (H, Aeq, Ain, Hq, g, A, b, C, lo, hi, G)
-            self._solve_qps(qps, mats, act, steps, ok, failures)
-            # the merit model's predicted decrease, before any trial point. A step that predicts none is
-            # rejected whatever the merit does there (rho = -1), so its trial point and second-order
-            # correction (a second QP) are skipped: the same iterates as the paper's loop, fewer QPs
-            phi0s, preds = {}, {}
-            for i in act:
-                iters[i] += 1
-                if not ok[i]:
-                    delta[i] /= 4
+        return _SolveState(x0=x0, params=params, z=z, cur=cur, mu_eq=mu_eq, mu_in=mu_in,
+                           delta=np.full(B, cfg.trust_radius), rescue=np.zeros(B, dtype=bool),
+                           hess=ev.hess[0].copy() if nlp.constant_hessian else None, t_start=time.perf_counter(),
+                           status=[RUNNING] * B, iters=[0] * B, t_done=[0.0] * B, hist=[[] for _ in range(B)],
+                           failures=[[] for _ in range(B)], qps=[None] * B)
+
+    def _out_of_time(self, st: "_SolveState", act) -> bool:
+        if self.cfg.time_limit is None or time.perf_counter() - st.t_start <= self.cfg.time_limit:
+            return False
+        for i in act:
+            st.finish(i, TIME_LIMIT)
+        return True
+
+    def _step_qps(self, st: "_SolveState", act):
+        """Build and solve the slack QPs of the active problems: ``(mats, steps, ok)`` by problem."""
+        cfg, cur = self.cfg, st.cur
+        mats, steps, ok = {}, {}, {}
+        for i in act:
+            H, Aeq, Ain, Hq, A, C, G = self._qp_matrices(cur["hess"][i], cur["jac_eq"][i], cur["jac_in"][i])
+            if st.rescue[i] and cfg.rescue_proximal > 0:
+                Hq = self._proximal(Hq, cfg.rescue_proximal)
+            g, b, lo, hi = self._qp_vectors(cur["grad"][i], cur["c_eq"][i], cur["c_in"][i], st.mu_eq[i], st.mu_in[i],
+                                            st.delta[i])
+            mats[i] = (H, Aeq, Ain, Hq, g, A, b, C, lo, hi, G)
+        self._solve_qps(st.qps, mats, act, steps, ok, st.failures)
+        return mats, steps, ok
+
+    def _predicted_decrease(self, st: "_SolveState", act, mats, steps, ok) -> dict:
+        """The merit model's predicted decrease of each solved step, before any trial point. A step that
+        predicts none is rejected whatever the merit does there, so its trial point and second-order
+        correction (a second QP) are skipped: the same iterates as the paper's loop, fewer QPs.
+        Returns ``{i: (phi0, predicted)}``; counts the iteration and shrinks failed or useless steps' radii."""
+        cur, out = st.cur, {}
+        for i in act:
+            st.iters[i] += 1
+            if not ok[i]:
+                st.delta[i] /= 4
+                continue
+            p = steps[i]
+            H, Aeq, Ain = mats[i][:3]
+            phi0 = _merit(cur["cost"][i], cur["c_eq"][i], cur["c_in"][i], st.mu_eq[i], st.mu_in[i])
+            model = (cur["cost"][i] + cur["grad"][i] @ p + 0.5 * p @ (H @ p)
+                     + st.mu_eq[i] @ np.abs(cur["c_eq"][i] + Aeq @ p)
+                     + st.mu_in[i] @ np.maximum(0.0, -(cur["c_in"][i] + Ain @ p)))
+            out[i] = (phi0, phi0 - model)
+            if out[i][1] <= 0:
+                st.delta[i] /= 4
+                st.hist[i].append(float(phi0))
+        return out
+
+    def _try_steps(self, st: "_SolveState", act, mats, steps, ok, preds) -> None:
+        """Evaluate the trial points of the steps that predict a decrease (with a second-order correction
+        where the merit rose), accept or reject each on the ratio of actual to predicted decrease, and
+        adapt the trust radii."""
+        cfg, nlp = self.cfg, self.nlp
+        good = [i for i in act if ok[i] and preds[i][1] > 0]
+        if not good:
+            return
+        P = torch.from_numpy(np.stack([steps[i] for i in good]))
+        zt = st.z[good] + P
+        evt = evaluate(nlp, zt, st.x0[good], st.sub(good), derivatives="deferred", hessian=st.hess)
+        for j, i in enumerate(good):
+            p, (phi0, pred) = steps[i], preds[i]
+            phit = _merit(evt.cost[j], evt.c_eq[j], evt.c_in[j], st.mu_eq[i], st.mu_in[i])
+            ared = phi0 - phit
+            take = (zt[j], evt, j)
+            if ared < 0 and cfg.second_order_correction:
+                soc = self._second_order_correction(st.qps, i, mats[i], p, evt.c_eq[j], evt.c_in[j], st.failures)
+                if soc is not None:
+                    zs = st.z[i:i + 1] + torch.from_numpy(soc)[None]
+                    evs = evaluate(nlp, zs, st.x0[i:i + 1], st.sub([i]), derivatives="deferred", hessian=st.hess)
+                    phis = _merit(evs.cost[0], evs.c_eq[0], evs.c_in[0], st.mu_eq[i], st.mu_in[i])
+                    if phis < phit:
+                        ared, p, take = phi0 - phis, soc, (zs[0], evs, 0)
+            rho = ared / pred
+            accept = True
+            if rho < 0 or ared < cfg.min_actual_reduction:
+                st.delta[i] /= 4
+                accept = False
+            elif rho < 0.25:
+                st.delta[i] /= 4
+            elif rho > 0.75 and np.abs(p).max() > 0.95 * st.delta[i]:
+                st.delta[i] = min(2 * st.delta[i], cfg.trust_radius_max)
+            if accept:
+                zi, e, k = take
+                e = self._covered(e.derived())
+                st.z[i] = zi
+                for key in st.cur:
+                    st.cur[key][i] = getattr(e, key)[k]
+            st.hist[i].append(float(_merit(st.cur["cost"][i], st.cur["c_eq"][i], st.cur["c_in"][i], st.mu_eq[i],
+                                           st.mu_in[i])))
+            steps[i] = p
+
+    def _stop_or_raise_penalties(self, st: "_SolveState", act, steps, ok, max_it: int) -> None:
+        """The stopping rules: a small trust region or step ends a feasible problem as converged; an
+        infeasible one gets the penalties of its violated constraints raised tenfold (to ``penalty_max``),
+        or the near-feasible rescue, or ends penalty_maxed; the iteration limit ends the rest."""
+        cfg, cur = self.cfg, st.cur
+        for i in act:
+            small = st.delta[i] < cfg.min_trust_radius
+            if ok[i]:
+                tiny = np.abs(steps[i]).max() < cfg.min_relative_step * max(1.0, float(st.z[i].abs().max()))
+                if tiny and st.rescue[i]:  # a tiny step is what fixes a tiny violation: stop only once feasible
+                    tiny = _violation(cur["c_eq"][i:i + 1], cur["c_in"][i:i + 1])[0] < cfg.tolerance
+                small = small or tiny
+            if not small:
+                if st.iters[i] >= max_it:
+                    st.finish(i, ITERATION_LIMIT)
+                continue
+            viol = _violation(cur["c_eq"][i:i + 1], cur["c_in"][i:i + 1])[0]
+            if viol < cfg.tolerance:
+                st.finish(i, CONVERGED)
+                continue
+            if not ok[i] and len(st.failures[i]) >= 10:
+                st.finish(i, QP_FAILURE)
+                continue
+            # the paper raises the penalties of constraints violated by more than 10 tol; when the
+            # worst violation is between tol and 10 tol, those above tol are raised instead
+            thr = 10 * cfg.tolerance if viol > 10 * cfg.tolerance else cfg.tolerance
+            bad_eq = np.abs(cur["c_eq"][i]) > thr
+            bad_in = -cur["c_in"][i] > thr
+            if cfg.penalty_update == "kind":
+                bad_eq = np.tile(bad_eq.reshape(self.N, -1).any(0), self.N)
+                bad_in = np.tile(bad_in.reshape(self.N, -1).any(0), self.N)
+            room = np.any(st.mu_eq[i][bad_eq] < cfg.penalty_max) or np.any(st.mu_in[i][bad_in] < cfg.penalty_max)
+            if not room:
+                if cfg.near_feasible_rescue and not st.rescue[i] and viol < 1e3 * cfg.tolerance:
+                    # penalties at their cap, the violation just above tolerance: go on with QPs solved to a
+                    # hundredth of the tolerance, stopping on a tiny step only once feasible
+                    st.rescue[i] = True
+                    self._eps[i] = min(self._eps[i], 1e-2 * cfg.tolerance)
+                    st.delta[i] = cfg.trust_radius
                     continue
-                p = steps[i]
-                H, Aeq, Ain = mats[i][:3]
-                phi0s[i] = _merit(cur["cost"][i], cur["c_eq"][i], cur["c_in"][i], mu_eq[i], mu_in[i])
-                model = (cur["cost"][i] + cur["grad"][i] @ p + 0.5 * p @ (H @ p)
-                         + mu_eq[i] @ np.abs(cur["c_eq"][i] + Aeq @ p)
-                         + mu_in[i] @ np.maximum(0.0, -(cur["c_in"][i] + Ain @ p)))
-                preds[i] = phi0s[i] - model
-                if preds[i] <= 0:
-                    delta[i] /= 4
-                    hist[i].append(float(phi0s[i]))
-            # trial points
-            good = [i for i in act if ok[i] and preds[i] > 0]
-            if good:
-                P = torch.from_numpy(np.stack([steps[i] for i in good]))
-                zt = z[good] + P
-                evt = evaluate(nlp, zt, x0[good], sub(good), derivatives="deferred", hessian=hess)
-                for j, i in enumerate(good):
-                    p, phi0, pred = steps[i], phi0s[i], preds[i]
-                    phit = _merit(evt.cost[j], evt.c_eq[j], evt.c_in[j], mu_eq[i], mu_in[i])
-                    ared = phi0 - phit
-                    take = (zt[j], evt, j)
-                    if ared < 0 and cfg.second_order_correction:
-                        soc = self._second_order_correction(qps, i, mats[i], p, evt.c_eq[j], evt.c_in[j], failures)
-                        if soc is not None:
-                            zs = z[i:i + 1] + torch.from_numpy(soc)[None]
-                            evs = evaluate(nlp, zs, x0[i:i + 1], sub([i]), derivatives="deferred", hessian=hess)
-                            phis = _merit(evs.cost[0], evs.c_eq[0], evs.c_in[0], mu_eq[i], mu_in[i])
-                            if phis < phit:
-                                ared, p, take = phi0 - phis, soc, (zs[0], evs, 0)
-                    rho = ared / pred
-                    accept = True
-                    if rho < 0 or ared < cfg.min_actual_reduction:
-                        delta[i] /= 4
-                        accept = False
-                    elif rho < 0.25:
-                        delta[i] /= 4
-                    elif rho > 0.75 and np.abs(p).max() > 0.95 * delta[i]:
-                        delta[i] = min(2 * delta[i], cfg.trust_radius_max)
-                    if accept:
-                        zi, e, k = take
-                        e = self._covered(e.derived())
-                        z[i] = zi
-                        for key in cur:
-                            cur[key][i] = getattr(e, key)[k]
-                    hist[i].append(float(_merit(cur["cost"][i], cur["c_eq"][i], cur["c_in"][i], mu_eq[i], mu_in[i])))
-                    steps[i] = p
-            # stopping rules and penalty updates
-            for i in act:
-                small = delta[i] < cfg.min_trust_radius
-                if ok[i]:
-                    tiny = np.abs(steps[i]).max() < cfg.min_relative_step * max(1.0, float(z[i].abs().max()))
-                    if tiny and rescue[i]:  # a tiny step is what fixes a tiny violation: stop only once feasible
-                        tiny = _violation(cur["c_eq"][i:i + 1], cur["c_in"][i:i + 1])[0] < cfg.tolerance
-                    small = small or tiny
-                if not small:
-                    if iters[i] >= max_it:
-                        status[i], t_done[i] = ITERATION_LIMIT, time.perf_counter() - t_start
-                    continue
-                viol = _violation(cur["c_eq"][i:i + 1], cur["c_in"][i:i + 1])[0]
-                if viol < cfg.tolerance:
-                    status[i], t_done[i] = CONVERGED, time.perf_counter() - t_start
-                    continue
-                if not ok[i] and len(failures[i]) >= 10:
-                    status[i], t_done[i] = QP_FAILURE, time.perf_counter() - t_start
-                    continue
-                # the paper raises the penalties of constraints violated by more than 10 tol; when the
-                # worst violation is between tol and 10 tol, those above tol are raised instead
-                thr = 10 * cfg.tolerance if viol > 10 * cfg.tolerance else cfg.tolerance
-                bad_eq = np.abs(cur["c_eq"][i]) > thr
-                bad_in = -cur["c_in"][i] > thr
-                if cfg.penalty_update == "kind":
-                    bad_eq = np.tile(bad_eq.reshape(self.N, -1).any(0), self.N)
-                    bad_in = np.tile(bad_in.reshape(self.N, -1).any(0), self.N)
-                room = np.any(mu_eq[i][bad_eq] < cfg.penalty_max) or np.any(mu_in[i][bad_in] < cfg.penalty_max)
-                if not room:
-                    if cfg.near_feasible_rescue and not rescue[i] and viol < 1e3 * cfg.tolerance:
-                        # penalties at their cap and the violation just above tolerance (Clarabel's push T
-                        # ended at 3-4e-6): the steps that would remove it are below min_relative_step, and
-                        # the QPs' tolerance may be what leaves it. Go on with QPs solved to a hundredth of
-                        # the tolerance, stopping on a tiny step only once feasible
-                        rescue[i] = True
-                        self._eps[i] = min(self._eps[i], 1e-2 * cfg.tolerance)
-                        delta[i] = cfg.trust_radius
-                        continue
-                    status[i], t_done[i] = INFEASIBLE, time.perf_counter() - t_start
-                    continue
-                mu_eq[i][bad_eq] = np.minimum(mu_eq[i][bad_eq] * 10, cfg.penalty_max)
-                mu_in[i][bad_in] = np.minimum(mu_in[i][bad_in] * 10, cfg.penalty_max)
-                delta[i] = cfg.trust_radius
-        bar.close()
-        for i in range(B):
-            if status[i] == RUNNING:
-                status[i], t_done[i] = ITERATION_LIMIT, time.perf_counter() - t_start
-        states, controls = nlp.unpack(z, x0)
-        res = CRISPResult(z=z, states=states, controls=controls, status=status, iterations=iters,
-                          merit_history=hist, max_violation=_violation(cur["c_eq"], cur["c_in"]).tolist(),
-                          cost=cur["cost"].tolist(), time=t_done, qp_failures=failures,
-                          penalties=(mu_eq, mu_in), qp_tolerance=self._eps.tolist())
-        if differentiable:
-            self._attach(res, x0_in, params_in, x0, params)
-        return res
+                st.finish(i, INFEASIBLE)
+                continue
+            st.mu_eq[i][bad_eq] = np.minimum(st.mu_eq[i][bad_eq] * 10, cfg.penalty_max)
+            st.mu_in[i][bad_in] = np.minimum(st.mu_in[i][bad_in] * 10, cfg.penalty_max)
+            st.delta[i] = cfg.trust_radius
+
+    def _result(self, st: "_SolveState") -> CRISPResult:
+        for i in range(len(st.status)):
+            if st.status[i] == RUNNING:
+                st.finish(i, ITERATION_LIMIT)
+        states, controls = self.nlp.unpack(st.z, st.x0)
+        cur = st.cur
+        return CRISPResult(z=st.z, states=states, controls=controls, status=st.status, iterations=st.iters,
+                           merit_history=st.hist, max_violation=_violation(cur["c_eq"], cur["c_in"]).tolist(),
+                           cost=cur["cost"].tolist(), time=st.t_done, qp_failures=st.failures,
+                           penalties=(st.mu_eq, st.mu_in), qp_tolerance=self._eps.tolist())
 
     def _attach(self, res: CRISPResult, x0_in, params_in: dict, x0: torch.Tensor, params: dict):
         """Make ``res``'s plans functions of ``x0_in`` and ``params_in``'s tensors (see :meth:`solve`)."""
