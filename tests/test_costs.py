@@ -84,7 +84,7 @@ def test_pushing_objective_terms_and_obstacles():
 
 def test_approach_prefers_the_side_opposite_the_goal():
     m = _model(Tee())
-    obj = PushingObjective(m)
+    obj = PushingObjective(m, PushingCostConfig(approach_path="straight"))  # the Euclidean distances below
     goal = torch.tensor([[[0.3, 0.0, 0.0]]])
     behind = torch.tensor([[[0.0, 0.0, 0.0, -0.08, 0.0]]])
     front = torch.tensor([[[0.0, 0.0, 0.0, 0.08, 0.0]]])

@@ -39,7 +39,7 @@ def lqr_first_action(x0):
 
 def make(cfg_kw=None, **kw):
     cfg = dict(num_samples=4096, horizon=T, dt=DT, temperature=0.01, normalize_costs=False, noise_sigma=1.0,
-               iterations=1, dtype="float64")
+               iterations=1, spline="none", anneal=False, dtype="float64")
     cfg.update(cfg_kw or {})
     cfg.update(kw)
     return MPPI(StepModel(di_step, 2, 1), di_objective, MPPIConfig(**cfg))

@@ -108,7 +108,7 @@ def cmd_demo(args) -> int:
 def cmd_plan(args) -> int:
     from .files import write_json
     from .open_loop import plan
-    from .planners.factory import load_planner_config
+    from .planners.factory import load_planner_config, resolved_config
     from .tasks import load_task
     from .viz import plot_trajectory
     import numpy as np
@@ -117,7 +117,7 @@ def cmd_plan(args) -> int:
     cfg = load_planner_config(args.planner, args.set, robot=task.robot.kind)
     res = plan([task], cfg, iterations=args.iterations, device=args.device, progress=True)[0]
     out = Path(args.out)
-    write_json(out / "plan.json", dict(res, meta=run_metadata(cfg, task)))
+    write_json(out / "plan.json", dict(res, meta=run_metadata(resolved_config(task, cfg), task)))
     title = f"{task.name} / {cfg.name}: open-loop plan"
     if res["kind"] == "mppi":
         states = np.asarray(res["states"])
@@ -166,7 +166,7 @@ def _plan_states(r: dict):
 
 def cmd_validate(args) -> int:
     from .evaluate import records_table, validate, write_csv, write_json
-    from .planners.factory import load_planner_config, make_planner
+    from .planners.factory import load_planner_config, make_planner, resolved_config
     from .tasks import load_task
     from .viz import plot_trial_pictures, write_gif
 
@@ -177,7 +177,7 @@ def cmd_validate(args) -> int:
     records, history, frames = validate(task, cfg, args.trials, args.seed, render=args.render, device=args.device,
                                         goals=args.goals, planner=planner, sim_perturb=args.sim_perturb)
     print(records_table(records))
-    write_json(out / "results.json", dict(meta=run_metadata(cfg, task), records=records))
+    write_json(out / "results.json", dict(meta=run_metadata(resolved_config(task, cfg), task), records=records))
     write_csv(out / "results.csv", records)
     first = getattr(getattr(planner, "reference", None), "first_plans", None)
     pngs = plot_trial_pictures(task, cfg.name, records, history, out, first)

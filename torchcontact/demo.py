@@ -83,18 +83,19 @@ def main_mujoco(out: str = "out/demo", trials: int = 1, seed: int = 0, device: s
 
     from .evaluate import records_table, validate, write_json
     from .metadata import run_metadata
-    from .planners.factory import load_planner_config
+    from .planners.factory import load_planner_config, resolved_config
     from .tasks import task_from_dict
     from .viz import plot_trajectory, write_gif
 
     task = task_from_dict(DEFAULT_TASK, "torchcontact.demo.DEFAULT_TASK")
     cfg = load_planner_config("mppi")
+    resolved = resolved_config(task, cfg)
     print(f"{task.name}: push a {task.object.size[0]} m box from {list(task.start.object)} to {list(task.goal)} "
-          f"with MPPI (K={cfg.mppi['num_samples']}), verified in MuJoCo")
+          f"with MPPI (K={resolved['mppi']['num_samples']}), verified in MuJoCo")
     records, history, frames = validate(task, cfg, trials, seed, render=True, device=device)
     print(records_table(records))
     o = Path(out)
-    write_json(o / "results.json", dict(meta=run_metadata(cfg, task), records=records))
+    write_json(o / "results.json", dict(meta=run_metadata(resolved, task), records=records))
     n = int(records[0]["steps"]) + 1
     png = plot_trajectory(task, history[:n, 0], str(o / "push_box.png"), "push_box / mppi in MuJoCo", dt=task.dt)
     gif = write_gif(frames, str(o / "push_box.gif"), dt=2 * task.dt, goal=records[0]["goal"], states=history[::2, 0],

@@ -2,7 +2,6 @@
 MuJoCo, and benchmarks over tasks x planners x parameter values. Results are written atomically."""
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import json
 import math
@@ -11,7 +10,7 @@ from pathlib import Path
 
 from .config import ConfigError
 from .files import write_json, write_text
-from .planners.factory import PlannerConfig, load_planner_config, make_planner
+from .planners.factory import PlannerConfig, load_planner_config, make_planner, resolved_config
 from .tasks import Task
 
 
@@ -219,7 +218,7 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
         check_closed_loop(cfg, "bench")
         configs[(task.name, pname, combo)] = cfg
     meta = run_metadata(tasks=tasks)
-    meta["planners"] = {f"{pname} ({t.name})": dataclasses.asdict(configs[(t.name, pname, combos[0])])
+    meta["planners"] = {f"{pname} ({t.name})": resolved_config(t, configs[(t.name, pname, combos[0])])
                         for t in tasks for pname in planners}  # before the swept values
     meta["sweeps"] = {k: v for k, v in sweeps}
     from .sim.perturb import parse_perturb

@@ -132,7 +132,7 @@ class PushingCostConfig:
     # coordinates about the object's centre, so a pusher on the wrong side is paid for every radian
     # it circles round (the straight distance is flat to second order at the far side: a pusher
     # between the object and its goal sat there, BENCHMARKS.md)
-    approach_path: str = "straight"
+    approach_path: str = "around"
     alignment: float = 0.01
     clearance: float = 100.0
     d_safe: float = 0.02

@@ -25,113 +25,44 @@ from .crisp import CRISP, CRISPConfig, CRISPResult, PolygonFaceNLP, PushBoxNLP, 
 
 @dataclass
 class CRISPPlanConfig:
-    """The object-level plan and how MPPI follows it (lengths m, times s)."""
+    """The object-level plan and how MPPI follows it (lengths m, times s, steps: control steps); the
+    reasoning behind each rule: ``docs/design/crisp_mppi.md``."""
 
     horizon: int = 30               # CRISP knots
     dt: float = 0.1                 # s per knot
     object_speed: float = 0.5       # planned object speed bound, as a fraction of the pusher's
     replan_distance: float = 0.03   # m of object drift from the plan that triggers a new plan
     replan_angle: float = 0.25      # rad
-    replan_every: int = 40          # control steps: a plan older than this is redone
-    replan_min: int = 10            # control steps: never re-plan more often (CRISP runs at a lower rate)
-    # A re-plan solved in a background thread while MPPI keeps following the current plan, so the
-    # loop does not stall for the solve (0.5-5 s). The new plan is taken up exactly ``replan_delay``
-    # control steps after it was asked for (the loop waits then if it is not done): the closed loop
-    # does not depend on how fast the machine is. A first plan is always solved at once.
-    replan_async: bool = False
-    replan_delay: int = 10          # control steps
-    # true: a problem's re-plan is asked for as soon as it needs one, while other problems' re-plans are
-    # still pending (the solves queue on the one solver thread), so each problem's closed loop is what
-    # it would be alone. false: it waits until the pending re-plan is taken up, up to ``replan_delay``
-    # steps, and its timing depends on the other problems of the batch (a rectangle trial that reached
-    # its goal alone missed it in the batch; BENCHMARKS.md)
-    replan_queue: bool = False
-    # SQP iterations a re-plan may take (None: CRISP's own limit). A re-plan starts next to a solution
-    # (the previous plan and its penalties); what it adds after a few iterations is precision MPPI
-    # does not need, and a closed loop at 20 Hz cannot wait seconds for it.
-    replan_iterations: int | None = None
+    replan_every: int = 40          # steps: a plan older than this is redone
+    replan_min: int = 10            # steps: never re-plan more often
+    replan_async: bool = False      # re-plans solved in a background thread, taken up replan_delay steps later
+    replan_delay: int = 10          # steps
+    replan_queue: bool = False      # a problem's re-plan queues behind the others' instead of waiting for them
+    replan_iterations: int | None = None  # SQP iterations a re-plan may take (None: CRISP's limit)
     engage_distance: float = 0.02   # m: the plan's clock waits until the pusher is this close to its contact
-    # where that contact is: "plan", on the plan's object at the plan's time; "object", the same point of
-    # the body on the object where it really is (as crisp-ik's tracker tests it). A plan taken up late
-    # (asynchronous re-plans) or an object that lags its plan puts the plan's contact centimetres off the
-    # real object, so a pusher pushing at the planned point of the body never counts as engaged there,
-    # the clock stands still and J_CRISP holds the object at the plan's start (BENCHMARKS.md)
-    engage_frame: str = "plan"
-    # J_CRISP's contact term, the same choice: "plan", the distance of the pusher from the plan's contact
-    # on the plan's object (world frame); "object", from the plan's contact point of the body on each
-    # rollout's own object. With an object that lags a turning plan, the world-frame contact sweeps
-    # round the real object, onto the face the pusher already pushes, and pays it to stay there
-    contact_frame: str = "plan"
-    # While it waits, the reference over MPPI's horizon waits too: it holds the plan where it is for the
-    # time the pusher needs to reach the contact at top speed (straight-line distance), then runs. A
-    # window that runs on at once asks the pusher to be at the next 1.5 s of contacts together, faces
-    # apart after a switch, and the object ahead of where the pusher can have moved it
-    window_waits: bool = False
-    # the hold as a multiple of that straight-line trip (the way round the object is longer)
-    window_wait_factor: float = 1.0
-    # false: under a plan, J_SDF's goal term is off while the pusher is on its way to the plan's contact.
-    # With it on, MPPI pushes the object goalwards from wherever the pusher meets it on the way (a cube
-    # pushed into an obstacle's shadow from its side, the plan's contact on top) and the plan is lost
-    goal_while_waiting: bool = True
+    engage_frame: str = "plan"      # where that contact is: "plan" (the plan's object) or "object" (the real one)
+    contact_frame: str = "plan"     # J_CRISP's contact term, measured on "plan" or on each rollout's "object"
+    window_waits: bool = False      # the reference window holds while the pusher travels to the contact
+    window_wait_factor: float = 1.0  # the hold, in straight-line trips at top speed
+    goal_while_waiting: bool = True  # J_SDF's goal term on while the pusher travels to the contact
     alpha: float = 0.5              # J = alpha J_CRISP + (1 - alpha) J_SDF
-    # near the goal the plan has nothing left to add and its own residual (a local optimum, a force
-    # bound) can hold the object just outside the tolerance: J_SDF alone finishes the push
-    handover_distance: float = 0.03  # m
+    handover_distance: float = 0.03  # m from the goal: J_SDF alone finishes the push
     handover_angle: float = 0.3      # rad
-    # A plan that stops bringing the object closer to its goal (a local optimum of CRISP, a contact
-    # the pusher cannot reach) would hold MPPI there: after ``stall_steps`` control steps in which the
-    # goal error (m, with orientation_scale) has not fallen ``stall_progress`` below its best, J_SDF
-    # alone takes over for the rest of the episode. None: never.
-    stall_steps: int | None = None
-    stall_progress: float = 0.01    # m
-    # Before that handover a stalled problem gets this many fresh plans: planned as a first plan is
-    # (the straight push and the detours, the base penalties, no iteration cap) from where the object
-    # stands. The re-plans warm-started from the stalled plan keep its homotopy class: an object J_SDF
-    # pushed into an obstacle's shadow while the pusher went round to the plan's contact stays there,
-    # and so does J_SDF alone. Its stall counter starts again after each.
-    stall_replans: int = 0
-    # A problem J_SDF has alone near the goal (within the handover distance and angle, latched by the
-    # stall handover or not) that then sits idle there (``revive_progress``), outside the task's
-    # tolerance, gets the plan back this many times per episode: a fresh plan, and J_CRISP on near the
-    # goal, until that stalls too (then the stall handover latches it to J_SDF). J_SDF's pushing point
-    # (behind the object, seen from the goal) ignores the turn still to make; a rectangle 1.6 cm and
-    # 0.25 rad from its goal sat with the pusher beside it for 15 s while the plan's contact (the turn)
-    # went unused (BENCHMARKS.md)
-    revivals: int = 0
-    # J_SDF counts as stalled there when the goal error has not fallen this far (m, with
-    # orientation_scale) below its best in ``stall_steps``: idle, not merely slow. With the stall
-    # handover's 1 cm, endgames J_SDF was finishing slowly were handed to fresh plans and took longer
-    revive_progress: float = 0.002
-    # J_SDF's approach term pulls the pusher behind the object as seen from the goal; under a plan
-    # that pushes from elsewhere the two pull apart. "always" (or true): on; "never" (or false): off
-    # until the handover; "until_engaged": on until the pusher first reaches a plan's contact, then
-    # off until the handover (push_rectangle 13/20 against 19/20 with "never"); "when_blocked": on only
-    # while the object stands between the pusher and the plan's contact, i.e. to route the pusher
-    # round it (with "never" pull_circle fell to 8/20)
-    approach_under_plan: str = "when_blocked"
+    stall_steps: int | None = None  # steps without stall_progress: J_SDF alone takes over (None: never)
+    stall_progress: float = 0.01    # m (with orientation_scale)
+    stall_replans: int = 0          # fresh plans a stalled problem gets before that handover
+    revivals: int = 0               # fresh plans per episode for a problem idle near the goal under J_SDF
+    revive_progress: float = 0.002  # m in stall_steps: below it J_SDF counts as idle
+    approach_under_plan: str = "when_blocked"  # J_SDF's approach under a plan: always/never/until_engaged/when_blocked
     track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
     contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
     orientation_scale: float = 0.1  # m per rad
     max_faces: int = 8              # polygons with more faces use the SDF-normal model
-    # the planned object keeps this clear of the task's obstacles at every knot (m); without it CRISP
-    # plans straight through them and J_CRISP pulls the object into them. None: obstacles left to J_SDF
-    obstacle_margin: float | None = 0.01
-    # A plan started from the straight push (a first plan, or one that no longer pushes) whose straight
-    # line to the goal runs into an obstacle is also solved from two guesses bent round that obstacle,
-    # one either side, through a waypoint this far (m) beyond the object's and the obstacle's bounding
-    # circles; the best of the three is kept (all in one batched solve). From the straight guess CRISP
-    # stops in front of the obstacle, a local minimum 20-25 cm short (BENCHMARKS.md). None: straight only
-    detour_clearance: float | None = 0.02
+    obstacle_margin: float | None = 0.01  # m the planned object keeps clear of obstacles (None: left to J_SDF)
+    detour_clearance: float | None = 0.02  # m: blocked first plans also solved round the obstacle (None: straight only)
     contact_margin: float | None = None  # m, inset of face contacts from corners; None: the pusher's radius
-    # The plan's terminal cost as the cost of a goal error equal to the task's tolerance:
-    # w |x_N - x*|^2 becomes goal_weight (|p_N - p*| / tol_position)^2 + goal_weight (dtheta / tol_orientation)^2.
-    # None keeps CRISP's absolute 100 per m^2 and rad^2, made for a 1 m box 3 m from its goal: on a
-    # 6-10 cm object 2-5 cm from its goal its pull is below the force term's and the l1 merit's
-    # round-off, and plans stop 0.5-4 cm short (BENCHMARKS.md).
-    goal_weight: float | None = None
-    # the re-plans' CRISPConfig. Clarabel, as every closed loop here was validated with (the solver's
-    # default is PIQP since; crisp-mppi with PIQP: the same 20/20 on five tasks, 19/20 on the cube)
-    crisp: dict = field(default_factory=lambda: {"qp_solver": "clarabel"})
+    goal_weight: float | None = None  # the plan's cost of a goal error of one tolerance (None: CRISP's absolute 100)
+    crisp: dict = field(default_factory=lambda: {"qp_solver": "clarabel"})  # the re-plans' CRISPConfig
 
 
 def crisp_tracking(obj: torch.Tensor, pusher: torch.Tensor, ref_obj: torch.Tensor, ref_contact: torch.Tensor,

@@ -5,6 +5,7 @@ A closed-loop planner has ``reset(B, seeds)`` and ``act(state (B, 5), goal (B, 3
 from __future__ import annotations
 
 import math
+import dataclasses
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -42,21 +43,12 @@ class MPPIPlanner:
         arm = self.arm = task.robot.kind == "xarm6"
         if arm and device != "cpu":
             self.model.kin = task.robot.kinematics(device=device)
-        vmax = task.robot.joint_speed if arm else task.robot.max_speed
-        mcfg = dict(cfg.mppi)
-        mcfg.setdefault("dt", self.model.dt)
-        mcfg.setdefault("u_min", -vmax)
-        mcfg.setdefault("u_max", vmax)
-        mcfg["device"] = device
-        self.mppi_cfg = from_dict(MPPIConfig, mcfg, "planner", "mppi")
-        costs = dict(cfg.costs)
-        if task.tolerance.orientation >= math.pi:  # orientation is not part of the goal (a disk, say)
-            costs.setdefault("orientation_scale", 0.0)
-        self.cost_cfg = from_dict(PushingCostConfig, costs, "planner", "costs")
+        self.mppi_cfg = mppi_config(task, cfg, device)
+        self.cost_cfg = cost_config(task, cfg)
         if arm:
-            from .arm_costs import ArmCostConfig, ArmObjective
+            from .arm_costs import ArmObjective
 
-            self.arm_cfg = from_dict(ArmCostConfig, dict(cfg.arm_costs), "planner", "arm_costs")
+            self.arm_cfg = arm_cost_config(cfg)
             self.objective = ArmObjective(self.model, task.push_height, self.cost_cfg, self.arm_cfg,
                                           task.obstacle_list())
         else:
@@ -94,6 +86,50 @@ def plan_section(task, cfg: PlannerConfig) -> dict:
     if not isinstance(extra, dict):
         raise ConfigError(f"planner.crisp.with_obstacles must be a mapping of crisp settings, got {extra!r}")
     return {**plan, **extra} if task.obstacles else plan
+
+
+def mppi_config(task, cfg: PlannerConfig, device: str = "cpu") -> MPPIConfig:
+    """``cfg``'s ``mppi`` section for ``task``: the task's dt and the robot's speed bounds unless it sets them."""
+    vmax = task.robot.joint_speed if task.robot.kind == "xarm6" else task.robot.max_speed
+    mcfg = dict(cfg.mppi)
+    mcfg.setdefault("dt", task.dt)
+    mcfg.setdefault("u_min", -vmax)
+    mcfg.setdefault("u_max", vmax)
+    mcfg["device"] = device
+    return from_dict(MPPIConfig, mcfg, "planner", "mppi")
+
+
+def cost_config(task, cfg: PlannerConfig) -> PushingCostConfig:
+    """``cfg``'s ``costs`` section for ``task``: no orientation term where the goal has no orientation."""
+    costs = dict(cfg.costs)
+    if task.tolerance.orientation >= math.pi:  # orientation is not part of the goal (a disk, say)
+        costs.setdefault("orientation_scale", 0.0)
+    return from_dict(PushingCostConfig, costs, "planner", "costs")
+
+
+def arm_cost_config(cfg: PlannerConfig):
+    from .arm_costs import ArmCostConfig
+
+    return from_dict(ArmCostConfig, dict(cfg.arm_costs), "planner", "arm_costs")
+
+
+def resolved_config(task, cfg: PlannerConfig) -> dict:
+    """``cfg`` as ``task``'s planner runs it: every section its planner reads, with the defaults filled in
+    (what a results file records)."""
+    out = {"name": cfg.name, "source": cfg.source}
+    if cfg.name in ("mppi", "crisp-mppi", "gcs-mppi"):
+        out["mppi"] = dataclasses.asdict(mppi_config(task, cfg))
+        out["costs"] = dataclasses.asdict(cost_config(task, cfg))
+        if task.robot.kind == "xarm6":
+            out["arm_costs"] = dataclasses.asdict(arm_cost_config(cfg))
+    if cfg.name != "mppi" and cfg.name != "gcs":
+        margin = cost_config(task, cfg).d_safe if cfg.name in ("crisp-mppi", "gcs-mppi") else None
+        out["crisp"] = dataclasses.asdict(crisp_plan_config(task, cfg, margin))
+    if cfg.name in ("gcs", "gcs-mppi"):
+        from .gcs import GCSConfig
+
+        out["gcs"] = dataclasses.asdict(from_dict(GCSConfig, dict(cfg.gcs), "planner", "gcs"))
+    return out
 
 
 def crisp_plan_config(task, cfg: PlannerConfig, obstacle_margin: float | None = None):

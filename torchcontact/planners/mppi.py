@@ -22,18 +22,18 @@ Objective = Callable[[torch.Tensor, torch.Tensor, Mapping[str, torch.Tensor]], M
 class MPPIConfig:
     """MPPI settings. Units follow the model's controls; ``dt`` in s."""
 
-    num_samples: int = 256
-    horizon: int = 30
+    num_samples: int = 512          # samples per problem
+    horizon: int = 30               # steps of dt
     dt: float = 0.05
     temperature: float = 0.1
     normalize_costs: bool = True  # divide costs by their mean excess over the best sample before weighting
-    noise_sigma: Sequence[float] | float = 0.1
+    noise_sigma: Sequence[float] | float = 0.15  # per control, its units (m/s for the pusher)
     u_min: Sequence[float] | float | None = None
     u_max: Sequence[float] | float | None = None
-    iterations: int = 1
-    spline: str = "none"  # none | zero | linear | cubic
-    num_knots: int | None = None
-    anneal: bool = False  # DIAL-MPC style noise schedule over iterations and horizon
+    iterations: int = 3             # MPPI updates per command
+    spline: str = "linear"  # none | zero | linear | cubic: the controls between knots
+    num_knots: int | None = 6       # spline knots over the horizon (None: one per step)
+    anneal: bool = True  # DIAL-MPC style noise schedule over iterations and horizon
     anneal_beta1: float = 0.6
     anneal_beta2: float = 0.6
     include_nominal: bool = True  # sample 0 is the current mean, noise-free

@@ -1,7 +1,6 @@
-# xarm6-crisp-mppi for a 20 Hz loop on a CPU: the same planner with the MPPI step compiled (about 3 min
-# of inductor compilation on the first call in a fresh process, 15 s with a warm cache). On a 2-core CPU
-# run it with one torch thread (OMP_NUM_THREADS=1): the re-plan thread takes the other core. Measured:
-# p95 35 ms per control step, 20/20 in MuJoCo (BENCHMARKS.md).
+# xarm6-crisp-mppi for a 20 Hz loop on a CPU: the same planner with the MPPI step compiled (minutes of
+# inductor compilation on the first call in a fresh process, seconds with a warm cache). On a 2-core
+# CPU run it with one torch thread (OMP_NUM_THREADS=1): the re-plan thread takes the other core.
 extends: xarm6-crisp-mppi.yaml
 mppi:
   compile: true

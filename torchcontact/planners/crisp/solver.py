@@ -5,7 +5,7 @@ For B problems at once. Each iteration linearises the constraints at z, solves t
     min_{p, v, w, t}  1/2 p'Hp + grad J'p + sum mu_eq (v + w) + sum mu_in t
     s.t.  A_eq p - v + w = -c_eq,  A_in p + t >= -c_in,  v, w, t >= 0,  |p|_inf <= Delta
 
-with the config's QP solver (Clarabel by default; PIQP, OSQP, or ProxSuite's sparse backend with B QPs
+with the config's QP solver (PIQP by default; Clarabel, OSQP, or ProxSuite's sparse backend with B QPs
 in parallel), with H the objective's Hessian only, and accepts or rejects the step on the ratio of
 actual to predicted decrease of the merit phi = J + sum mu_eq |c_eq| + sum mu_in max(0, -c_in), one
 penalty per constraint. A rejected step first gets a second-order correction (the QP again with the
@@ -48,68 +48,29 @@ RUNNING = "running"
 
 @dataclass
 class CRISPConfig:
-    """The paper's constants by default (ANCHORS section 1)."""
+    """The paper's constants by default (ANCHORS section 1); why the others are what they are:
+    ``docs/design/crisp_solver.md``."""
 
-    max_iterations: int = 1000
-    trust_radius: float = 1.0           # Delta_0
+    max_iterations: int = 1000          # SQP iterations
+    trust_radius: float = 1.0           # Delta_0, in z's units (inf-norm)
     trust_radius_max: float = 10.0
-    penalty: float = 10.0               # mu_0
+    penalty: float = 10.0               # mu_0 of every row
     penalty_max: float = 1e6
     tolerance: float = 1e-6             # max constraint violation at convergence
-    min_trust_radius: float = 1e-3
-    min_relative_step: float = 1e-3
-    min_actual_reduction: float = 1e-9
-    second_order_correction: bool = True
-    # "kind": a violated constraint raises the penalty of its kind at every step (all dynamics rows x,
-    # say), so a violation cannot just move to a neighbouring step with a lower penalty (from the
-    # all-zero start the state jump otherwise hops step by step, one penalty round each);
-    # "constraint": only the violated constraint's own penalty, the paper's literal rule
-    penalty_update: str = "kind"
-    # "piqp" (proximal interior point, the trust region and the slacks' signs as variable bounds, its
-    # factorisation updated in place: 2.5-3x faster than Clarabel on CRISP's push box, converged on 7/7
-    # push T goals against 6/7, and as often out of the all-zero local minimum of a near goal: 23/60 near
-    # push-box goals reached against 21/60; where it stalls on a high-penalty QP, Clarabel takes that QP),
-    # "clarabel" (interior point, about 10 iterations whatever the penalties; every closed-loop config
-    # pins it, as validated),
-    # "osqp" (ADMM: fast while the penalties are small, stalls once they grow), "proxsuite" (its sparse
-    # backend: 1.5-3.5 s per push-box QP with the rows in time-step order, 60-150x the others; an
-    # augmented-Lagrangian method, slow on this QP's LP-like slack part); BENCHMARKS.md has the measurements
-    qp_solver: str = "piqp"
-    # the QPs' absolute tolerance. None: 1e-6, and for PIQP a hundredth of ``tolerance``: PIQP's steps
-    # are only as exact as its residuals, and at 1e-6 push T from zeros ended penalty_maxed at violations
-    # of 1e-5-1e-4 on 2 of 7 goals (7/7 converged at 1e-8, median 2.9 s); Clarabel at 1e-8 was slower
-    # on push box with no gain on push T (BENCHMARKS.md)
-    qp_eps_abs: float | None = None
-    qp_max_iter: int = 4000
-    # Clarabel's iterative refinement of each KKT solve: off, a push-box QP took 17 ms instead of 29
-    qp_refinement: bool = True
-    # the B problems' QPs solved in parallel: ProxSuite's parallel solve, or Clarabel's in this many
-    # threads (it releases the GIL: 16 push-box QPs took 0.31 s on 2 threads against 0.56 s; PIQP holds
-    # it, so its QPs stay sequential); None: ProxSuite's default, the CPU count for Clarabel; 1: sequential
-    threads: int | None = None
-    # random points at which the derivatives are probed for the blocks' structural sparsity (0: dense
-    # blocks). Most of a dense block is structurally zero (push box: 87 % of the inequality Jacobian,
-    # 94 % of the Hessian), and the QP solvers' factorisations pay for every stored entry
-    sparsity_probes: int = 4
-    # inequality rows that are bounds on one variable (a z_j + b >= 0, found at the probes: push box's
-    # force signs and contact ranges, 8 of its 18 rows a step) held in every QP as bounds on the step
-    # instead of l1-penalised rows with slacks: their linearisation is exact, so a point that satisfies
-    # them keeps satisfying them (to the QP's tolerance; the initial guess is projected onto them), and
-    # the QP loses their rows and slacks. Push box from zeros, 19 goals: PIQP 0.97 -> 0.67 s median,
-    # Clarabel 2.89 -> 1.86 s (BENCHMARKS.md). Needs probes (sparsity_probes > 0)
-    exact_bounds: bool = True
-    # a solve whose penalties are capped while its violation is below 1e3 tolerances goes on with QPs at
-    # a hundredth of the tolerance, stopping on a tiny step only once feasible, instead of ending
-    # penalty_maxed (Clarabel's push T with exact bounds: 5/7 -> 6/7 converged; see the stopping rules)
-    near_feasible_rescue: bool = True
-    # in that rescue the QPs also get (eps / 2) |p|^2, eps = ``rescue_proximal`` (0: off). What is left
-    # there is a violation of 1e-6-1e-3 that a small step removes, but the slack QP is degenerate in the
-    # free directions (a contact sliding along a curved surface costs nothing), and an interior-point
-    # solver's step goes to the trust region's edge in them: on the SDF-normal model that re-creates the
-    # violation through the surface's curvature until the radius is at its minimum. With the term, the
-    # step is the smallest one that restores feasibility (crisp-mppi's first plans of the circle, PIQP:
-    # 4 of 6 converged against 0 of 6; BENCHMARKS.md). Outside the rescue the QPs are the paper's
-    rescue_proximal: float = 1.0
+    min_trust_radius: float = 1e-3      # converged (if feasible) below this radius
+    min_relative_step: float = 1e-3     # ... or below this step, relative to max(1, |z|_inf)
+    min_actual_reduction: float = 1e-9  # a step must lower the merit by this much to be accepted
+    second_order_correction: bool = True  # a rejected step is tried again with the constraints at z + p
+    penalty_update: str = "kind"        # "kind": raise every step's rows of a violated kind; "constraint": the row's
+    qp_solver: str = "piqp"             # "piqp", "clarabel", "osqp" or "proxsuite"
+    qp_eps_abs: float | None = None     # the QPs' tolerance; None: tolerance / 100 for PIQP, else 1e-6
+    qp_max_iter: int = 4000             # OSQP's and ProxSuite's iteration cap per QP
+    qp_refinement: bool = True          # Clarabel's iterative refinement of its KKT solves
+    threads: int | None = None          # QPs solved in parallel (Clarabel, ProxSuite); None: all cores; 1: sequential
+    sparsity_probes: int = 4            # random points that read the blocks' structural zeros (0: dense blocks)
+    exact_bounds: bool = True           # rows bounding one variable bound the step instead (needs probes)
+    near_feasible_rescue: bool = True   # capped penalties, violation < 1e3 tolerances: go on with tighter QPs
+    rescue_proximal: float = 1.0        # eps of the rescue QPs' (eps / 2) |p|^2 (0: off)
     time_limit: float | None = None     # s, for the whole batch
 
     def __post_init__(self):
