@@ -9,6 +9,7 @@ import torch
 
 from torchcontact.planners.crisp import CRISP
 from torchcontact.sdf import Box2D
+from torchcontact.planners.supervisor import Mode
 
 from crisp_cases import D64, obstacle_clearance
 
@@ -489,10 +490,11 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     for k in range(6):
         if k >= 2:  # problem 1 keeps approaching its goal by 2 cm per step, problem 0 stands still
             x[1, 0] += 0.02
-        planner._track_progress(x, goal)
-        seen.append(planner.stalled.tolist())
+        planner.supervisor.step(x, goal)
+        seen.append(planner.supervisor.mode.tolist())
     # the first call sets the best error; three calls without 1 cm of progress latch the handover
-    assert seen[2] == [False, False] and seen[3] == [True, False] and seen[5] == [True, False]
+    F, L = int(Mode.FOLLOW), int(Mode.LATCHED)
+    assert seen[2] == [F, F] and seen[3] == [L, F] and seen[5] == [L, F]
     # a latched problem has J_CRISP switched off in the hybrid reward, the other keeps it
     captured = _capture_context(planner)
     planner.act(x, goal)
@@ -501,8 +503,8 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     plain = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.stall_steps=null"]))
     plain.reset(1)
     for _ in range(5):
-        plain._track_progress(x[:1], goal[:1])
-    assert not plain.stalled.any()
+        assert plain.supervisor.step(x[:1], goal[:1]) == []
+    assert plain.supervisor.mode.tolist() == [F]
 
 
 def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
@@ -529,27 +531,30 @@ def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
     seen = []
     for k in range(15):
         x[2, 0] += 0.0015
-        planner._track_progress(x, goal)
-        seen.append((planner.revived.tolist(), planner.stalled.tolist(), int(ref.age[0]) >= 10 ** 8))
+        restart = planner.supervisor.step(x, goal)
+        if restart:
+            ref.restart(restart)
+        seen.append((planner.supervisor.mode.tolist(), int(ref.age[0]) >= 10 ** 8))
     # 3 calls idle: problem 0 gets a fresh plan and J_CRISP back; 3 more without progress and it is
     # latched to J_SDF; near the goal and idle again, a second revival (``revivals: 2``), then no more
-    assert seen[1][0] == [False, False, False] and seen[2] == ([True, False, False], [False, False, False], True)
-    assert seen[5][:2] == ([False, False, False], [True, False, False])
-    assert seen[8][:2] == ([True, False, False], [True, False, False])
-    assert seen[11][0] == [False, False, False] and seen[14][0] == [False, False, False]
-    assert planner.revivals.tolist() == [2, 0, 0]  # problem 1 inside the tolerance, problem 2 moving
-    planner._reset_progress(3)
+    F, L, R = int(Mode.FOLLOW), int(Mode.LATCHED), int(Mode.REVIVED)
+    assert seen[1][0] == [F, F, F] and seen[2] == ([R, F, F], True)
+    assert seen[5][0] == [L, F, F] and seen[8][0] == [R, F, F]
+    assert seen[11][0] == [L, F, F] and seen[14][0] == [L, F, F]
+    assert planner.supervisor.revivals.tolist() == [2, 0, 0]  # problem 1 inside the tolerance, problem 2 moving
+    planner.supervisor.reset(3)
     for _ in range(4):  # the best error, then 3 idle
-        planner._track_progress(x, goal)
-    assert planner.revived.tolist() == [True, False, False]
+        restart = planner.supervisor.step(x, goal)
+    assert restart == [0] and planner.supervisor.mode.tolist() == [R, F, F]
+    ref.restart(restart)
     planner.act(x, goal)  # the fresh plan, and J_CRISP on near the goal for the revived problem
     assert captured["crisp_on"].tolist() == [1.0, 0.0, 0.0] and int(ref.age[0]) < 10 ** 8
     # without revivals a stall near the goal latches the handover, as it always did
     plain = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=0"]))
     plain.reset(3, [0, 1, 2])
     for _ in range(4):
-        plain._track_progress(x, goal)
-    assert plain.stalled.tolist() == [True, True, True] and not plain.revived.any()
+        plain.supervisor.step(x, goal)
+    assert plain.supervisor.mode.tolist() == [L, L, L]
     with pytest.raises(ValueError, match="revivals"):
         make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=-1"]))
     with pytest.raises(ValueError, match="revive_progress"):
@@ -677,17 +682,20 @@ def test_a_stalled_problem_is_planned_afresh_before_the_handover():
     planner.act(x, goal)
     assert len(ref._jobs) == 1 and ref._jobs[0].idx == [0, 1]
     ref.mu_eq[:] = 1e4                  # as if the plans had needed penalty rounds
-    planner._reset_progress(2)
+    planner.supervisor.reset(2)
     seen = []
     for k in range(7):
         if k >= 1:                      # problem 1 keeps approaching its goal, problem 0 stands still
             x[1, 0] += 0.02
-        planner._track_progress(x, goal)
-        seen.append((planner.stalled.tolist(), planner.fresh_plans.tolist()))
+        restart = planner.supervisor.step(x, goal)
+        if restart:
+            ref.restart(restart)
+        seen.append((planner.supervisor.mode.tolist(), planner.supervisor.fresh_plans.tolist()))
     # three calls without progress: a fresh plan (not the handover), the counter started again; three
     # more: the handover, for good
-    assert seen[2] == ([False, False], [0, 0]) and seen[3] == ([False, False], [1, 0])
-    assert seen[5] == ([False, False], [1, 0]) and seen[6] == ([True, False], [1, 0])
+    F, L = int(Mode.FOLLOW), int(Mode.LATCHED)
+    assert seen[2] == ([F, F], [0, 0]) and seen[3] == ([F, F], [1, 0])
+    assert seen[5] == ([F, F], [1, 0]) and seen[6] == ([L, F], [1, 0])
     # the fresh plan is a first plan: planned at once from the base penalties; the pending re-plan,
     # asked for before, is then not adopted for it (but is for problem 1)
     assert int(ref.age[0]) >= 10 ** 8 and ref._jobs[0].dropped == {0}

@@ -13,9 +13,9 @@ from pathlib import Path
 import torch
 
 from ..config import ConfigError, apply_overrides, from_dict, load_yaml
-from ..geometry import wrap_angle
 from .costs import PushingCostConfig, PushingObjective
 from .mppi import MPPI, MPPIConfig
+from .supervisor import Supervisor
 
 ARM_OFF_PLANE_NOISE = 0.3  # fraction of the arm's joint noise left on the height and tilt directions
 CONFIG_DIR = Path(str(resources.files("torchcontact") / "configs" / "planners"))  # the shipped planner configs
@@ -122,14 +122,33 @@ def resolved_config(task, cfg: PlannerConfig) -> dict:
         out["costs"] = dataclasses.asdict(cost_config(task, cfg))
         if task.robot.kind == "xarm6":
             out["arm_costs"] = dataclasses.asdict(arm_cost_config(cfg))
-    if cfg.name != "mppi" and cfg.name != "gcs":
-        margin = cost_config(task, cfg).d_safe if cfg.name in ("crisp-mppi", "gcs-mppi") else None
+    if cfg.name == "gcs-mppi":
+        out["crisp"] = dataclasses.asdict(gcs_plan_config(cfg))
+    elif cfg.name in ("crisp-mppi", "crisp"):
+        margin = cost_config(task, cfg).d_safe if cfg.name == "crisp-mppi" else None
         out["crisp"] = dataclasses.asdict(crisp_plan_config(task, cfg, margin))
+    elif cfg.name == "crisp-ik":
+        out["crisp"] = dataclasses.asdict(crisp_ik_plan_config(task, cfg))
     if cfg.name in ("gcs", "gcs-mppi"):
         from .gcs import GCSConfig
 
         out["gcs"] = dataclasses.asdict(from_dict(GCSConfig, dict(cfg.gcs), "planner", "gcs"))
     return out
+
+
+def crisp_ik_plan_config(task, cfg: PlannerConfig):
+    """crisp-ik's plan: ``cfg``'s ``crisp`` section for ``task`` over ``CRISPPlanConfig``'s defaults."""
+    from .crisp_mppi import CRISPPlanConfig
+
+    return from_dict(CRISPPlanConfig, plan_section(task, cfg), "planner", "crisp")
+
+
+def gcs_plan_config(cfg: PlannerConfig):
+    """gcs-mppi's reference grid and re-planning: ``cfg``'s ``crisp`` section over ``gcs_mppi.GCS_REFERENCE_DEFAULTS``."""
+    from .crisp_mppi import CRISPPlanConfig
+    from .gcs_mppi import GCS_REFERENCE_DEFAULTS
+
+    return from_dict(CRISPPlanConfig, {**GCS_REFERENCE_DEFAULTS, **dict(cfg.crisp)}, "planner", "crisp")
 
 
 def crisp_plan_config(task, cfg: PlannerConfig, obstacle_margin: float | None = None):
@@ -157,72 +176,12 @@ class CRISPMPPIPlanner(MPPIPlanner):
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
         self.objective = HybridObjective(self.objective, self.plan_cfg, slice(9, 11) if self.arm else slice(3, 5))
         self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
+        self.supervisor = Supervisor(self.plan_cfg, self.task_tolerance)
 
     def reset(self, batch_size: int, seeds=None):
         super().reset(batch_size, seeds)
         self.reference.reset(batch_size)
-        self._reset_progress(batch_size)
-
-    def _reset_progress(self, B: int):
-        self._best = torch.full((B,), float("inf"), dtype=torch.float64)
-        self._stalled_for = torch.zeros(B, dtype=torch.long)
-        self.stalled = torch.zeros(B, dtype=torch.bool)  # (B,): handed over to J_SDF for good
-        self.fresh_plans = torch.zeros(B, dtype=torch.long)  # (B,): stall re-plans made
-        self.revived = torch.zeros(B, dtype=torch.bool)  # (B,): J_SDF sat idle alone; the plan is back
-        self.revivals = torch.zeros(B, dtype=torch.long)  # (B,): times that happened
-        self._best_idle = torch.full((B,), float("inf"), dtype=torch.float64)  # as _best, revive_progress
-        self._idle_for = torch.zeros(B, dtype=torch.long)
-
-    def _near(self, state, goal) -> torch.Tensor:
-        """``(B,)`` bool: within the handover distance and angle of the goal (J_SDF alone finishes)."""
-        c = self.plan_cfg
-        return ((state[:, :2] - goal[:, :2]).norm(dim=-1) < c.handover_distance) & (
-            wrap_angle(state[:, 2] - goal[:, 2]).abs() < c.handover_angle)
-
-    def _track_progress(self, state, goal):
-        """Count the control steps since each problem's goal error last fell ``stall_progress`` below
-        its best; past ``stall_steps``, a problem under the plan gets a fresh plan (``stall_replans``)
-        or is latched to J_SDF, and one J_SDF has alone near the goal, idle outside the tolerance for
-        ``stall_steps`` (``revive_progress``), gets the plan back (``revivals``). ``state (B, 5)``, ``goal (B, 3)``."""
-        c = self.plan_cfg
-        if c.stall_steps is None:
-            return
-        if not hasattr(self, "_best") or self._best.shape[0] != state.shape[0]:
-            self._reset_progress(state.shape[0])
-        s, g = state.detach().double().cpu(), goal.detach().double().cpu()
-        d_pos = (s[:, :2] - g[:, :2]).norm(dim=-1)
-        d_ang = wrap_angle(s[:, 2] - g[:, 2]).abs()
-        err = d_pos + c.orientation_scale * d_ang
-        self._best, self._stalled_for = _count_without_progress(err, self._best, self._stalled_for, c.stall_progress)
-        self._best_idle, self._idle_for = _count_without_progress(err, self._best_idle, self._idle_for,
-                                                                  c.revive_progress)
-        stall = self._stalled_for >= c.stall_steps
-        # J_SDF's alone now, near the goal (latched by the stall handover or not: a problem latched far
-        # from the goal stays J_SDF's there, as a switch back from there was measured and not kept,
-        # BENCHMARKS.md)
-        alone = self._near(s, g) & ~self.revived
-        tol = self.task_tolerance
-        outside = (d_pos >= tol[0]) | (d_ang >= tol[1])
-        revive = (self._idle_for >= c.stall_steps) & alone & outside & (self.revivals < c.revivals)
-        back = stall & self.revived  # a revived plan stalled too: J_SDF's again, for good
-        # a latched problem stalls no further; with revivals one near the goal is left to them, not
-        # latched (without, the stall handover latches it as it always did)
-        stall = stall & ~self.revived & ~self.stalled
-        if c.revivals:
-            stall = stall & ~alone
-        fresh = stall & (self.fresh_plans < c.stall_replans)
-        restart = fresh | revive
-        if restart.any():  # a fresh plan, from where the object stands; its progress counted anew
-            self.reference.restart(restart.nonzero().flatten().tolist())
-            self.fresh_plans += fresh.long()
-            self.revivals += revive.long()
-        self.revived = (self.revived | revive) & ~back
-        self.stalled |= (stall & ~fresh) | back
-        reset = restart | back
-        self._stalled_for[reset] = 0
-        self._best[reset] = err[reset]
-        self._idle_for[reset] = 0
-        self._best_idle[reset] = err[reset]
+        self.supervisor.reset(batch_size)
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         ctx = self.context(state, goal)
@@ -237,16 +196,15 @@ class CRISPMPPIPlanner(MPPIPlanner):
         plans' clocks advance in :meth:`act`, not here."""
         planar = planar_state(self.model, state)
         self.reference.update(planar, goal, self.model.dt)
-        self._track_progress(planar, goal)
+        restart = self.supervisor.step(planar, goal)
+        if restart:  # a fresh plan, from where the object stands
+            self.reference.restart(restart)
         ctx = {**super().context(state, goal),
                **self.reference.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device)}
-        c = self.plan_cfg
-        near = self._near(state, goal)
-        if c.stall_steps is not None:
-            near = (near | self.stalled.to(near.device)) & ~self.revived.to(near.device)
+        on = self.supervisor.plan_on(state, goal)
         # a problem without a plan (a GCS plan that failed) is J_SDF's alone: tracking its resting
         # reference would hold the object where the planner gave up
-        ctx["crisp_on"] = (~near & self.reference.planned.to(near.device)).to(state.dtype)
+        ctx["crisp_on"] = (on & self.reference.planned.to(on.device)).to(state.dtype)
         # (B,): the pusher has reached a plan's contact while it pushed, this episode (from update())
         ctx["crisp_engaged"] = self.reference.ever_engaged.to(device=state.device, dtype=state.dtype)
         # (B,): the object between the pusher and the plan's contact now (from update())
@@ -263,17 +221,18 @@ class GCSMPPIPlanner(CRISPMPPIPlanner):
     re-planning (defaults: ``gcs_mppi.GCS_REFERENCE_DEFAULTS``), ``gcs`` the GCS planner."""
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
-        from .crisp_mppi import CRISPPlanConfig, HybridObjective
+        from .crisp_mppi import HybridObjective
         from .gcs import GCSConfig
-        from .gcs_mppi import GCS_REFERENCE_DEFAULTS, GCSReference
+        from .gcs_mppi import GCSReference
 
         if task.robot.kind != "pusher":
             raise ConfigError(f"gcs-mppi plans for a disk pusher; task {task.name!r} has robot.kind {task.robot.kind!r}")
         MPPIPlanner.__init__(self, task, cfg, device)
-        self.plan_cfg = from_dict(CRISPPlanConfig, {**GCS_REFERENCE_DEFAULTS, **dict(cfg.crisp)}, "planner", "crisp")
+        self.plan_cfg = gcs_plan_config(cfg)
         self.reference = GCSReference(task, self.plan_cfg, self.model, from_dict(GCSConfig, dict(cfg.gcs), "planner", "gcs"))
         self.objective = HybridObjective(self.objective, self.plan_cfg)
         self.mppi = MPPI(self.model, self.objective, self.mppi_cfg)
+        self.supervisor = Supervisor(self.plan_cfg, self.task_tolerance)
 
 
 class CRISPIKPlanner:
@@ -283,11 +242,11 @@ class CRISPIKPlanner:
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
         from .contact_tracking import ContactTracker
-        from .crisp_mppi import CRISPPlanConfig, CRISPReference
+        from .crisp_mppi import CRISPReference
 
         self.model = task.model()
         self.arm = task.robot.kind == "xarm6"
-        self.plan_cfg = from_dict(CRISPPlanConfig, plan_section(task, cfg), "planner", "crisp")
+        self.plan_cfg = crisp_ik_plan_config(task, cfg)
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
         self.tracker = ContactTracker(self.reference, self.model, task.robot.max_speed, self.model.dt)
         if self.arm:
@@ -307,13 +266,6 @@ class CRISPIKPlanner:
         if self.arm:
             v = self.ik.joint_velocities(state[:, 3:9].detach().double().cpu(), v)
         return v.to(state)
-
-
-def _count_without_progress(err, best, count, margin: float):
-    """``(best, count)`` after one more control step: the best goal error ``err (B,)`` so far, and the
-    steps since it last fell ``margin`` (m) below the previous best."""
-    better = err < best - margin
-    return torch.where(better, err, best), torch.where(better, 0, count + 1)
 
 
 def planar_state(model, state: torch.Tensor) -> torch.Tensor:
