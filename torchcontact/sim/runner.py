@@ -75,56 +75,20 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     records as ``sim``."""
     import mujoco
 
-    from .perturb import perturbed_tasks
-
-    scene_tasks, drawn = perturbed_tasks(task, trials, sim_perturb or {}, seed)
-    m = build_scene(task).model()
-    models = [build_scene(t).model() for t in scene_tasks] if sim_perturb else [m] * trials
-    datas = [mujoco.MjData(mi) for mi in models]
-    arm = task.robot.kind == "xarm6"
-    io = ArmSimState(m, task) if arm else SimState(m, task)
-    starts = perturbed_starts(task, trials, seed) if starts is None else _check_starts(task, starts, trials)
-    for d, s, mi in zip(datas, starts, models):
-        io.set_planar(d, s)
-        mujoco.mj_forward(mi, d)
+    worlds = _Worlds(task, trials, seed, starts, sim_perturb)
     planner.reset(trials, seeds=[seed * 1000 + i for i in range(trials)])
-    if goals is None:
-        goal_np = make_goals(task, trials)
-    else:
-        goal_np = check_goals(task, goals)
-        if len(goal_np) != trials:
-            raise ValueError(f"goals: expected one per trial ({trials}), got {len(goal_np)}")
+    goal_np = _goals(task, trials, goals)
     goal = torch.tensor(goal_np, dtype=torch.float32, device=device)
-    n_sub = max(1, round(task.dt / TIMESTEP))
     steps = int(round(task.time_limit / task.dt))
     hold = int(math.ceil(HOLD_S / task.dt))
-    vmax = task.robot.joint_speed if arm else task.robot.max_speed
-    link_pen = np.zeros(trials)
-    # the seed's clearance margin acts only near obstacles: its effect is read as the closest approach
-    has_obstacles = bool(task.obstacles)
-    clear_obj = np.full(trials, np.inf)
-    clear_tool = np.full(trials, np.inf)
-    joint_excess = np.zeros(trials)
-
+    metrics = _Metrics(trials)
     inside = np.zeros(trials, dtype=int)
-    done = np.full(trials, -1)
-    obj_path = np.zeros(trials)
-    rob_path = np.zeros(trials)
-    pen = np.zeros(trials)
-    viol = np.zeros(trials)
-    switches = np.zeros(trials)
-    force_tv = np.zeros(trials)
-    force_sum = np.zeros(trials)
-    prev_force = np.zeros(trials)
-    prev_touch = np.zeros(trials, dtype=bool)
-    lat = []
+    done = np.full(trials, -1)  # the control step at which each trial succeeded; -1 while running
     frames = []
-    renderer = mujoco.Renderer(m, 240, 320) if render else None
-    state = np.stack([io.planar(d) for d in datas])
-    tips = np.stack([io.tip(d) for d in datas]) if arm else None
-    history = [state]
-    pos_err = np.linalg.norm(state[:, :2] - goal_np[:, :2], axis=1)
-    ang_err = np.abs(_wrap(state[:, 2] - goal_np[:, 2]))
+    renderer = mujoco.Renderer(worlds.model, 240, 320) if render else None
+    history = [worlds.state]
+    pos_err = np.linalg.norm(worlds.state[:, :2] - goal_np[:, :2], axis=1)
+    ang_err = np.abs(_wrap(worlds.state[:, 2] - goal_np[:, 2]))
     t_start = time.perf_counter()
     # the bar counts control steps up to the time limit; it ends where the last trial ends
     bar = tqdm(total=steps, desc=f"{task.name} / {planner_name}", unit="step", disable=not progress, leave=False)
@@ -136,71 +100,148 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
         bar.set_postfix_str(f"{int((done > 0).sum())}/{trials} at goal", refresh=False)
         bar.update(1)
         t0 = time.perf_counter()
-        u = planner.act(torch.tensor(state, dtype=torch.float32, device=device), goal)
+        u = planner.act(torch.tensor(worlds.state, dtype=torch.float32, device=device), goal)
         u = u.detach().cpu().numpy().astype(np.float64)
-        lat.append((time.perf_counter() - t0) * 1e3)
-        for i, d in enumerate(datas):
+        metrics.latency.append((time.perf_counter() - t0) * 1e3)
+        before, tips = worlds.state, worlds.tips
+        worlds.step(u, active, metrics)
+        metrics.paths(before, tips, worlds, active)
+        history.append(worlds.state)
+        pos_err, ang_err = (e.numpy() for e in task.goal_error(worlds.state, goal_np))
+        ok = task.at_goal(worlds.state, goal_np).numpy()
+        inside = np.where(ok & active, inside + 1, 0)
+        done = np.where(active & (inside >= hold), k + 1, done)
+        if renderer is not None and k % 2 == 0:
+            renderer.update_scene(worlds.datas[0], camera="top")
+            frames.append(renderer.render().copy())
+    bar.close()
+    wall = time.perf_counter() - t_start
+    records = metrics.records(task, planner_name, seed, goal_np, done, steps, hold, pos_err, ang_err, wall,
+                              worlds.drawn if sim_perturb else None, bool(task.obstacles), worlds.arm)
+    return records, np.stack(history), frames
+
+
+def _goals(task: Task, trials: int, goals) -> np.ndarray:
+    """The trials' goals ``(trials, 3)``: the task's in every trial, or ``goals`` checked."""
+    if goals is None:
+        return make_goals(task, trials)
+    out = check_goals(task, goals)
+    if len(out) != trials:
+        raise ValueError(f"goals: expected one per trial ({trials}), got {len(out)}")
+    return out
+
+
+class _Worlds:
+    """One MuJoCo world per trial (the task's scene, or each trial's perturbed one), stepped in lockstep;
+    ``state (trials, 5)`` planar states read from them, ``tips (trials, 2)`` the arm's tip."""
+
+    def __init__(self, task: Task, trials: int, seed: int, starts, sim_perturb):
+        import mujoco
+
+        from .perturb import perturbed_tasks
+
+        scene_tasks, self.drawn = perturbed_tasks(task, trials, sim_perturb or {}, seed)
+        self.model = build_scene(task).model()
+        self.models = [build_scene(t).model() for t in scene_tasks] if sim_perturb else [self.model] * trials
+        self.datas = [mujoco.MjData(mi) for mi in self.models]
+        self.arm = task.robot.kind == "xarm6"
+        self.io = ArmSimState(self.model, task) if self.arm else SimState(self.model, task)
+        starts = perturbed_starts(task, trials, seed) if starts is None else _check_starts(task, starts, trials)
+        for d, s, mi in zip(self.datas, starts, self.models):
+            self.io.set_planar(d, s)
+            mujoco.mj_forward(mi, d)
+        self.n_sub = max(1, round(task.dt / TIMESTEP))
+        self.vmax = task.robot.joint_speed if self.arm else task.robot.max_speed
+        self.obstacles = bool(task.obstacles)
+        self.state = np.stack([self.io.planar(d) for d in self.datas])
+        self.tips = np.stack([self.io.tip(d) for d in self.datas]) if self.arm else None
+
+    def step(self, u: np.ndarray, active: np.ndarray, metrics: "_Metrics") -> None:
+        """One control step: ``u (trials, nu)`` applied in the active trials (zero in the others), their
+        contacts, clearances and speeds recorded in ``metrics``, the states read again."""
+        import mujoco
+
+        io = self.io
+        for i, d in enumerate(self.datas):
             if not active[i]:
                 d.ctrl[:] = 0
                 continue
             d.ctrl[:] = u[i]
-            for _ in range(n_sub):
-                mujoco.mj_step(models[i], d)
-            pp, po, f = io.contacts(d)
-            pen[i] = max(pen[i], pp, po)
-            if has_obstacles:
-                co, ct = io.obstacle_clearance(d)
-                clear_obj[i], clear_tool[i] = min(clear_obj[i], co), min(clear_tool[i], ct)
-            touch = f > 1e-3
-            switches[i] += touch != prev_touch[i]
-            force_tv[i] += abs(f - prev_force[i])
-            force_sum[i] += f
-            prev_touch[i], prev_force[i] = touch, f
+            for _ in range(self.n_sub):
+                mujoco.mj_step(self.models[i], d)
+            metrics.contact(i, *io.contacts(d))
+            if self.obstacles:
+                metrics.clearance(i, *io.obstacle_clearance(d))
             v = d.qvel[io.pusher_dofs]
-            viol[i] = max(viol[i], float(np.abs(v).max() - vmax), float(np.abs(u[i]).max() - vmax), 0.0)
-            if arm:
-                link_pen[i] = max(link_pen[i], io.link_table_penetration(d))
-                joint_excess[i] = max(joint_excess[i], io.joint_limit_excess(d))
-        new = np.stack([io.planar(d) for d in datas])
-        obj_path += np.where(active, np.linalg.norm(new[:, :2] - state[:, :2], axis=1), 0)
-        if arm:
-            tips_new = np.stack([io.tip(d) for d in datas])
-            rob_path += np.where(active, np.linalg.norm(tips_new - tips, axis=1), 0)
-            tips = tips_new
+            metrics.violation[i] = max(metrics.violation[i], float(np.abs(v).max() - self.vmax),
+                                       float(np.abs(u[i]).max() - self.vmax), 0.0)
+            if self.arm:
+                metrics.link_pen[i] = max(metrics.link_pen[i], io.link_table_penetration(d))
+                metrics.joint_excess[i] = max(metrics.joint_excess[i], io.joint_limit_excess(d))
+        self.state = np.stack([io.planar(d) for d in self.datas])
+        if self.arm:
+            self.tips = np.stack([io.tip(d) for d in self.datas])
+
+
+class _Metrics:
+    """What a trial's record reports, accumulated per control step: penetration, speed violations,
+    contact switches and force variation, clearances, path lengths and the planner's latency."""
+
+    def __init__(self, trials: int):
+        z = lambda: np.zeros(trials)  # noqa: E731
+        self.pen, self.violation, self.switches = z(), z(), z()
+        self.force_tv, self.force_sum, self.prev_force = z(), z(), z()
+        self.prev_touch = np.zeros(trials, dtype=bool)
+        self.obj_path, self.rob_path, self.link_pen, self.joint_excess = z(), z(), z(), z()
+        # the seed's clearance margin acts only near obstacles: its effect is read as the closest approach
+        self.clear_obj, self.clear_tool = np.full(trials, np.inf), np.full(trials, np.inf)
+        self.latency: list[float] = []
+
+    def contact(self, i: int, pen_pusher: float, pen_obstacle: float, force: float) -> None:
+        self.pen[i] = max(self.pen[i], pen_pusher, pen_obstacle)
+        touch = force > 1e-3
+        self.switches[i] += touch != self.prev_touch[i]
+        self.force_tv[i] += abs(force - self.prev_force[i])
+        self.force_sum[i] += force
+        self.prev_touch[i], self.prev_force[i] = touch, force
+
+    def clearance(self, i: int, obj: float, tool: float) -> None:
+        self.clear_obj[i], self.clear_tool[i] = min(self.clear_obj[i], obj), min(self.clear_tool[i], tool)
+
+    def paths(self, before: np.ndarray, tips_before, worlds: _Worlds, active: np.ndarray) -> None:
+        """The object's and the robot's (pusher's or tip's) path lengths over the last step."""
+        new = worlds.state
+        self.obj_path += np.where(active, np.linalg.norm(new[:, :2] - before[:, :2], axis=1), 0)
+        if worlds.arm:
+            self.rob_path += np.where(active, np.linalg.norm(worlds.tips - tips_before, axis=1), 0)
         else:
-            rob_path += np.where(active, np.linalg.norm(new[:, 3:] - state[:, 3:], axis=1), 0)
-        state = new
-        history.append(state)
-        pos_err, ang_err = (e.numpy() for e in task.goal_error(state, goal_np))
-        ok = task.at_goal(state, goal_np).numpy()
-        inside = np.where(ok & active, inside + 1, 0)
-        done = np.where(active & (inside >= hold), k + 1, done)
-        if renderer is not None and k % 2 == 0:
-            renderer.update_scene(datas[0], camera="top")
-            frames.append(renderer.render().copy())
-    bar.close()
-    wall = time.perf_counter() - t_start
-    lat = np.asarray(lat) if lat else np.zeros(1)
-    records = []
-    for i in range(trials):
-        n = max(1, done[i] if done[i] > 0 else steps)
-        records.append(dict(
-            task=task.name, planner=planner_name, seed=seed, trial=i, goal=goal_np[i].tolist(),
-            orientation_goal=bool(task.tolerance.orientation < math.pi), success=bool(done[i] > 0),
-            # the goal was first entered hold steps before success was declared
-            time_to_goal=float((done[i] - hold + 1) * task.dt) if done[i] > 0 else None,
-            final_position_error=float(pos_err[i]), final_orientation_error=float(ang_err[i]),
-            object_path_length=float(obj_path[i]), robot_path_length=float(rob_path[i]),
-            peak_penetration=float(pen[i]), constraint_violation=float(viol[i]),
-            contact_smoothness=dict(switches=int(switches[i]),
-                                    force_variation=float(force_tv[i] / max(force_sum[i], 1e-9))),
-            latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
-            wall_time=float(wall), steps=int(n),
-        ))
-        if sim_perturb:
-            records[-1]["sim"] = drawn[i]
-        if has_obstacles:
-            records[-1].update(obstacle_clearance=float(clear_obj[i]), pusher_obstacle_clearance=float(clear_tool[i]))
-        if arm:
-            records[-1].update(link_table_penetration=float(link_pen[i]), joint_limit_excess=float(joint_excess[i]))
-    return records, np.stack(history), frames
+            self.rob_path += np.where(active, np.linalg.norm(new[:, 3:] - before[:, 3:], axis=1), 0)
+
+    def records(self, task, planner_name, seed, goal_np, done, steps, hold, pos_err, ang_err, wall, drawn,
+                obstacles: bool, arm: bool) -> list[dict]:
+        lat = np.asarray(self.latency) if self.latency else np.zeros(1)
+        out = []
+        for i in range(len(done)):
+            n = max(1, done[i] if done[i] > 0 else steps)
+            out.append(dict(
+                task=task.name, planner=planner_name, seed=seed, trial=i, goal=goal_np[i].tolist(),
+                orientation_goal=bool(task.tolerance.orientation < math.pi), success=bool(done[i] > 0),
+                # the goal was first entered hold steps before success was declared
+                time_to_goal=float((done[i] - hold + 1) * task.dt) if done[i] > 0 else None,
+                final_position_error=float(pos_err[i]), final_orientation_error=float(ang_err[i]),
+                object_path_length=float(self.obj_path[i]), robot_path_length=float(self.rob_path[i]),
+                peak_penetration=float(self.pen[i]), constraint_violation=float(self.violation[i]),
+                contact_smoothness=dict(switches=int(self.switches[i]),
+                                        force_variation=float(self.force_tv[i] / max(self.force_sum[i], 1e-9))),
+                latency_ms_mean=float(lat.mean()), latency_ms_p95=float(np.percentile(lat, 95)),
+                wall_time=float(wall), steps=int(n),
+            ))
+            if drawn is not None:
+                out[-1]["sim"] = drawn[i]
+            if obstacles:
+                out[-1].update(obstacle_clearance=float(self.clear_obj[i]),
+                               pusher_obstacle_clearance=float(self.clear_tool[i]))
+            if arm:
+                out[-1].update(link_table_penetration=float(self.link_pen[i]),
+                               joint_limit_excess=float(self.joint_excess[i]))
+        return out
