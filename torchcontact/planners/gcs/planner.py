@@ -193,6 +193,36 @@ class GCSConfig:
 
 
 @dataclass
+class _Relaxed:
+    """One plan's relaxation: the problem ``(start, finger_start, goal, finger_goal)``, the one-layer
+    graph's modes and handles, the rounding's knots ``k`` and solver keywords ``kw``, the relaxation's
+    status and bound (the tight ones' too), the flows' paths and every candidate ``(path, modes,
+    handles, origin)``."""
+
+    prob: tuple
+    modes: dict
+    handle: dict
+    k: int
+    kw: dict
+    status: str
+    relaxed: float
+    candidate_bound: float
+    paths: list
+    sources: list
+    t_relax: float
+
+
+@dataclass
+class _Rounding:
+    """The rounding of one plan's candidates: the relaxation and the convex restrictions solved so far
+    (path -> (relaxation info, modes, handles)); ``prune``: candidates pruned against the best plan."""
+
+    rel: _Relaxed
+    restrictions: dict
+    prune: bool = False
+
+
+@dataclass
 class GCSPlan:
     """A rounded plan. ``states (N + 1, 6)``: (p_x, p_y, c, s, f_x, f_y) per knot (f: finger centre in
     the object frame, m); ``controls (N, 2)``: (c_n, c_f) N; ``times (N + 1,)`` s; ``modes``: the mode
@@ -741,10 +771,25 @@ class GCSPlanner:
         return built, graphs, tight_graphs, infos, kw
 
     def _plan_shared(self, start, finger_start, goal, finger_goal=None) -> GCSPlan:
+        prob = (start, finger_start, goal, finger_goal)
+        rel = self._relaxed_candidates(prob)
+        if isinstance(rel, GCSPlan):
+            return rel
+        t1 = time.perf_counter()
+        rnd = _Rounding(rel, restrictions={})
+        certify, path_bound, drawn = self._ranked_candidates(rnd)
+        results, best = self._round_candidates(rnd)
+        self._polish(rnd, best)
+        path_bound = self._certified_bound(rnd, drawn, path_bound) if certify else math.nan
+        return self._plan_of(rel, results, best, path_bound, time.perf_counter() - t1)
+
+    # --- the steps of a plan -----------------------------------------------------------------------
+    def _relaxed_candidates(self, prob):
+        """The graph's relaxation (and the tight ones'), and the candidate paths drawn from their flows:
+        a :class:`_Relaxed`, or a failed :class:`GCSPlan`."""
         cfg = self.cfg
         t0 = time.perf_counter()
-        (G, src, tgt, modes, handle, k), graphs, tight_graphs, infos, kw = self._relaxations(
-            start, finger_start, goal, finger_goal)
+        (G, src, tgt, modes, handle, k), graphs, tight_graphs, infos, kw = self._relaxations(*prob)
         t_relax = time.perf_counter() - t0
         info = infos[0]
         if isinstance(info, Exception):
@@ -774,35 +819,49 @@ class GCSPlanner:
         for p, m, h, origin in tight_paths:
             if all(p != q for q, *_ in sources):
                 sources.append((p, m, h, origin))
-        t1 = time.perf_counter()
-        restrictions = {}  # path -> (relaxation info, modes, handles) of its convex restriction
+        return _Relaxed(prob, modes, handle, k, kw, status, relaxed, candidate_bound, paths, sources, t_relax)
 
-        def restrict(path):
-            if path not in restrictions:
-                self._restrict_all([path], restrictions, start, finger_start, goal, finger_goal, kw)
-            return restrictions[path]
+    def _restrict(self, rnd: "_Rounding", path: tuple):
+        """The convex restriction of ``path`` (mode names), solved once: (relaxation info, modes, handles)."""
+        if path not in rnd.restrictions:
+            self._restrict_all([path], rnd.restrictions, *rnd.rel.prob, rnd.rel.kw)
+        return rnd.restrictions[path]
 
-        if cfg.ranked_paths > 0 and cfg.mode_copies == 1:
-            drawn = {tuple(p[1:-1]) for p, _, _, _ in sources}
-            ranked, path_bound = self.cheapest_restrictions(start, finger_start, goal, finger_goal, cfg.ranked_paths,
-                                                            restrict, skip=drawn, kw=kw)
-            sources += [(["source", *p, "target"], modes, handle, "ranked") for _, p in ranked]
-            # every path of the one-layer graph is a one-push path (or, where start = goal, none):
-            # with all of them enumerated, the cheapest restriction bounds every plan of this graph
-            certify = cfg.chain_slack is None and np.abs(np.asarray(start) - np.asarray(goal)).max() > 1e-9
-        else:
-            certify, path_bound = False, math.nan
+    def _ranked_candidates(self, rnd: "_Rounding"):
+        """With ``ranked_paths``, the cheapest restrictions join the candidates. Returns ``(certify,
+        path_bound, drawn)``: whether every one-push path is enumerated (so the cheapest restriction
+        bounds every plan of the graph), the ranking's bound and the drawn candidates' mode tuples."""
+        cfg, rel = self.cfg, rnd.rel
+        if not (cfg.ranked_paths > 0 and cfg.mode_copies == 1):
+            return False, math.nan, set()
+        start, finger_start, goal, finger_goal = rel.prob
+        drawn = {tuple(p[1:-1]) for p, _, _, _ in rel.sources}
+        ranked, path_bound = self.cheapest_restrictions(start, finger_start, goal, finger_goal, cfg.ranked_paths,
+                                                        lambda path: self._restrict(rnd, path), skip=drawn,
+                                                        kw=rel.kw)
+        rel.sources += [(["source", *p, "target"], rel.modes, rel.handle, "ranked") for _, p in ranked]
+        # every path of the one-layer graph is a one-push path (or, where start = goal, none):
+        # with all of them enumerated, the cheapest restriction bounds every plan of this graph
+        certify = cfg.chain_slack is None and np.abs(np.asarray(start) - np.asarray(goal)).max() > 1e-9
+        return certify, path_bound, drawn
+
+    def _round_candidates(self, rnd: "_Rounding"):
+        """Round every candidate (from its restriction where the config or its origin says so), cheapest
+        restriction first and pruned against the best plan so far with ``prune_margin``. Returns
+        ``(results in the candidates' order, the best successful one or None)``."""
+        cfg, rel = self.cfg, rnd.rel
+        sources = rel.sources
         uses_restriction = [cfg.restriction or cfg.restriction_starts or origin in ("ranked", "chains")
                             for _, _, _, origin in sources]
-        prune = cfg.prune_margin is not None and (cfg.restriction or cfg.restriction_starts)
+        rnd.prune = prune = cfg.prune_margin is not None and (cfg.restriction or cfg.restriction_starts)
         order = list(range(len(sources)))
         if prune:
             todo = [tuple(sources[j][0][1:-1]) for j in order if uses_restriction[j]]
-            self._restrict_all(dict.fromkeys(p for p in todo if p not in restrictions), restrictions, start,
-                               finger_start, goal, finger_goal, kw)
+            self._restrict_all(dict.fromkeys(p for p in todo if p not in rnd.restrictions), rnd.restrictions,
+                               *rel.prob, rel.kw)
 
             def lower(j):
-                v = _solved_value(restrictions[tuple(sources[j][0][1:-1])][0]) if uses_restriction[j] else None
+                v = _solved_value(rnd.restrictions[tuple(sources[j][0][1:-1])][0]) if uses_restriction[j] else None
                 return math.inf if v is None else v
             order.sort(key=lower)  # cheapest restriction first: the best plan early, so more is pruned
         results, best = [None] * len(sources), None
@@ -810,7 +869,7 @@ class GCSPlanner:
             path, mdict, hdict, origin = sources[j]
             ms, hd, restricted, extra, infeasible = [mdict[n] for n in path[1:-1]], hdict, None, None, False
             if uses_restriction[j]:
-                info2, modes2, handle2 = restrict(tuple(path[1:-1]))
+                info2, modes2, handle2 = self._restrict(rnd, tuple(path[1:-1]))
                 infeasible = info2["status"] in ("infeasible", "PrimalInfeasible")
                 if _solved_value(info2) is not None:
                     ms2, restricted = [modes2[n] for n in path[1:-1]], _solved_value(info2)
@@ -826,7 +885,7 @@ class GCSPlanner:
                 r = dict(success=False, status=f"pruned: {why}", cost=float("nan"), iterations=0,
                          max_violation=float("nan"), time=0.0, retried=False, start=-1, from_restriction=False)
             else:
-                r = self.round(ms, _relaxed_values(ms, hd), start, finger_start, goal, finger_goal, k, extra)
+                r = self.round(ms, _relaxed_values(ms, hd), *rel.prob, rel.k, extra)
             r["path"] = path[1:-1]
             r["from_tight"] = origin in ("tight", "chains")
             # "flows", "tight" (the tight relaxation's flows), "chains" (the chain graph's) or "ranked"
@@ -836,46 +895,55 @@ class GCSPlanner:
             results[j] = r
             if r["success"] and (best is None or r["cost"] < best["cost"]):
                 best = r
+        return results, best
+
+    def _polish(self, rnd: "_Rounding", best) -> None:
+        """With ``polish_starts``, the best plan rounded again from perturbed starts where its cost is more
+        than ``polish_gap`` above the candidates' bound; kept if cheaper (``best["polished"]``)."""
+        cfg, rel = self.cfg, rnd.rel
         # (against the candidates' own bound, as polishing was measured)
-        polish = best is not None and cfg.polish_starts > 0 and best["cost"] > (1 + cfg.polish_gap) * candidate_bound
-        if polish and prune and best["restricted_cost"] is not None \
+        polish = (best is not None and cfg.polish_starts > 0
+                  and best["cost"] > (1 + cfg.polish_gap) * rel.candidate_bound)
+        if polish and rnd.prune and best["restricted_cost"] is not None \
                 and best["cost"] <= (1 + cfg.prune_margin) * best["restricted_cost"]:
             # no plan along this path is cheaper than its restriction: polishing could gain the margin at most
             best["polished"], polish = False, False
-        if polish:
-            # (the perturbations keep the first knot; the seeds differ from the retries')
-            hops = self._perturbed((best["states"], best["controls"]), cfg.polish_starts, spread=2.0, seed_offset=2)
-            ms_best = [modes[n] for n in best["path"]]
-            r = self.round(ms_best, None, start, finger_start, goal, finger_goal, k, starts=hops)
-            best["polished"] = bool(r["success"] and r["cost"] < best["cost"])
-            if best["polished"]:
-                best.update({k_: r[k_] for k_ in ("cost", "states", "controls", "iterations", "max_violation")})
-            best["time"] += r["time"]
-        if certify:
-            for path, _, _, _ in sources:
-                if path[1:-1] and tuple(path[1:-1]) in drawn:
-                    info2 = restrict(tuple(path[1:-1]))[0]
-                    if _solved_value(info2) is not None:
-                        path_bound = min(path_bound, _solved_value(info2))
-                    elif info2["status"] not in ("infeasible", "PrimalInfeasible", "AlmostPrimalInfeasible"):
-                        path_bound = math.nan  # a drawn path with no bound: nothing certified
-                        break
-        else:
-            path_bound = math.nan
-        t_round = time.perf_counter() - t1
+        if not polish:
+            return
+        # (the perturbations keep the first knot; the seeds differ from the retries')
+        hops = self._perturbed((best["states"], best["controls"]), cfg.polish_starts, spread=2.0, seed_offset=2)
+        ms_best = [rel.modes[n] for n in best["path"]]
+        r = self.round(ms_best, None, *rel.prob, rel.k, starts=hops)
+        best["polished"] = bool(r["success"] and r["cost"] < best["cost"])
+        if best["polished"]:
+            best.update({k_: r[k_] for k_ in ("cost", "states", "controls", "iterations", "max_violation")})
+        best["time"] += r["time"]
+
+    def _certified_bound(self, rnd: "_Rounding", drawn: set, path_bound: float) -> float:
+        """The ranking's bound lowered to the drawn candidates' restrictions (every one-push path is then
+        covered); NaN where a drawn path has no bound."""
+        for path, _, _, _ in rnd.rel.sources:
+            if path[1:-1] and tuple(path[1:-1]) in drawn:
+                info2 = self._restrict(rnd, tuple(path[1:-1]))[0]
+                if _solved_value(info2) is not None:
+                    path_bound = min(path_bound, _solved_value(info2))
+                elif info2["status"] not in ("infeasible", "PrimalInfeasible", "AlmostPrimalInfeasible"):
+                    return math.nan  # a drawn path with no bound: nothing certified
+        return path_bound
+
+    def _plan_of(self, rel: "_Relaxed", results, best, path_bound: float, t_round: float) -> GCSPlan:
+        cfg = self.cfg
+        summary = [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results]
         if best is None:
-            return GCSPlan("rounding_failed", paths[0][1:-1] if paths else [], None, None, None, relaxed,
-                           float("nan"), float("nan"), t_relax, t_round,
-                           [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
-                           layers=int(cfg.mode_copies), candidate_bound=candidate_bound, path_bound=path_bound)
-        gap = (best["cost"] - relaxed) / max(relaxed, 1e-12)
-        steps = [(n, modes[n].h) for n in best["path"] for _ in range(modes[n].knots - 1)]
+            return GCSPlan("rounding_failed", rel.paths[0][1:-1] if rel.paths else [], None, None, None, rel.relaxed,
+                           float("nan"), float("nan"), rel.t_relax, t_round, summary, rel.status,
+                           layers=int(cfg.mode_copies), candidate_bound=rel.candidate_bound, path_bound=path_bound)
+        gap = (best["cost"] - rel.relaxed) / max(rel.relaxed, 1e-12)
+        steps = [(n, rel.modes[n].h) for n in best["path"] for _ in range(rel.modes[n].knots - 1)]
         times = np.concatenate(([0.0], np.cumsum([h for _, h in steps])))
-        return GCSPlan("ok", best["path"], best["states"], best["controls"], times, relaxed, best["cost"], gap,
-                       t_relax, t_round,
-                       [{k_: v for k_, v in r.items() if k_ not in ("states", "controls")} for r in results], status,
-                       [n for n, _ in steps], layers=int(cfg.mode_copies), candidate_bound=candidate_bound,
-                       path_bound=path_bound)
+        return GCSPlan("ok", best["path"], best["states"], best["controls"], times, rel.relaxed, best["cost"], gap,
+                       rel.t_relax, t_round, summary, rel.status, [n for n, _ in steps], layers=int(cfg.mode_copies),
+                       candidate_bound=rel.candidate_bound, path_bound=path_bound)
 
     def _restrict_all(self, paths, restrictions: dict, start, finger_start, goal, finger_goal, kw):
         """The convex restrictions of ``paths`` (tuples of mode names), solved ``relaxation_threads`` at a
