@@ -82,7 +82,7 @@ def test_crisp_mppi_reference_alignment_and_planners():
     # the pusher starts centimetres from the planned contact: the plan's clock waits for it
     assert (ref.age == 0).all() and (ref.since == 1).all()
     win = ref.window(4, task.dt, torch.float64, "cpu")
-    assert torch.allclose(win["crisp_obj"][:, 0], ref._at(torch.full((2, 1), task.dt, dtype=torch.float64))[0][:, 0])
+    assert torch.allclose(win["crisp_obj"][:, 0], ref.at(torch.full((2, 1), task.dt, dtype=torch.float64))[0][:, 0])
     assert not ref.ever_engaged.any()
     # the pushers start behind the box, on the plan's side: nothing blocks the way to the contact
     assert not ref.blocked.any()
@@ -574,7 +574,7 @@ def test_the_window_waits_for_the_pusher_to_reach_the_contact():
         ref = CRISPReference(task, cfg, task.model())
         ref.reset(2)
         ref.update(state, goal, task.dt)          # plan
-        _, q, _ = ref._at(torch.zeros(2, 1, dtype=D64))
+        _, q, _ = ref.at(torch.zeros(2, 1, dtype=D64))
         far = state.clone()
         far[0, 3:5] = q[0, 0] + torch.tensor([0.0, -0.3 - 0.02], dtype=D64)  # 30 cm beyond the engage distance
         far[1, 3:5] = q[1, 0]                                                  # at the contact
@@ -614,7 +614,7 @@ def test_engagement_can_be_tested_on_the_object_where_it_is():
         moved[0, :3] += torch.tensor([0.05, -0.03, 0.3], dtype=D64)
         moved[0, 3:5] = body_to_world2d(ref.contact_body[0, 0], moved[0, :3])
         ref.update(moved, goal, task.dt)
-        engaged[frame] = bool(ref._engaged[0])
+        engaged[frame] = bool(ref.engaged[0])
         age = int(ref.age[0])
         ref.tick()
         assert int(ref.age[0]) == age + engaged[frame]   # the plan's clock runs only when engaged

@@ -75,7 +75,7 @@ class ContactTracker:
     def _contact_body(self, t: torch.Tensor):
         """Planned pusher centre in the planned object frame at plan times ``t (B, M)`` s, with the
         outward normal there and the plan's activity: ``(B, M, 2), (B, M, 2), (B, M)``."""
-        obj, q, act = self.ref._at(t)
+        obj, q, act = self.ref.at(t)
         qb = world_to_body2d(q, obj)
         _, n = self.model.sdf.distance_and_normal(qb)
         return qb, n, act, obj

@@ -194,7 +194,7 @@ class CRISPReference:
 
     def _reset_clocks(self, B: int):
         self.age = torch.full((B,), 10 ** 9, dtype=torch.long)  # control steps since the plan; huge: none yet
-        self._engaged = torch.ones(B, dtype=torch.bool)
+        self.engaged = torch.ones(B, dtype=torch.bool)  # (B,): the pusher at the plan's contact (its clock runs)
         # whether each problem's reference is a plan (CRISP always returns one; a GCS plan can fail)
         self.planned = torch.zeros(B, dtype=torch.bool)
         # whether the pusher has reached a plan's contact while it pushes, ever in this episode
@@ -206,7 +206,7 @@ class CRISPReference:
         self.pending_age = torch.zeros(B, dtype=torch.long)
         self.wait = torch.zeros(B, dtype=torch.float64)  # s the pusher needs to reach the plan's contact
 
-    def _at(self, t: torch.Tensor, rows=slice(None)):
+    def at(self, t: torch.Tensor, rows=slice(None)):
         """Reference of the plans ``rows`` (all by default) at plan times ``t (b, M)`` s: object
         ``(b, M, 3)``, contact ``(b, M, 2)``, active ``(b, M)``."""
         N, dt = self.cfg.horizon, self.cfg.dt
@@ -239,7 +239,7 @@ class CRISPReference:
         self._dt_control = float(dt_control)
         st = state.detach().double().cpu()
         t_now = (self.age.double() * dt_control)[:, None]
-        ref_now, _, _ = self._at(t_now.clamp_max(cfg.horizon * cfg.dt))
+        ref_now, _, _ = self.at(t_now.clamp_max(cfg.horizon * cfg.dt))
         e = st[:, :3] - ref_now[:, 0]
         drift = e[:, :2].norm(dim=-1)
         turn = wrap_angle(e[:, 2]).abs()
@@ -266,13 +266,13 @@ class CRISPReference:
         # (around the object, say): its clock only runs while the pusher is engaged, i.e. near the
         # planned contact, or while the plan does not push.
         t = (self.age.double() * dt_control)[:, None]
-        _, q, act = self._at(t)
+        _, q, act = self.at(t)
         if cfg.engage_frame == "object":
             q = body_to_world2d(self._contact_body_at(t), st[:, None, :3])
         gap = (st[:, 3:5] - q[:, 0]).norm(dim=-1)
         near = gap < self.cfg.engage_distance
-        self._engaged = near | (act[:, 0] == 0)
-        self.wait = torch.where(self._engaged, 0.0, (gap - cfg.engage_distance) / self.max_speed)
+        self.engaged = near | (act[:, 0] == 0)
+        self.wait = torch.where(self.engaged, 0.0, (gap - cfg.engage_distance) / self.max_speed)
         self.ever_engaged |= near & (act[:, 0] > 0)
         # the object stands between the pusher and the planned contact: the straight way is blocked
         seg = st[:, None, 3:5] + torch.linspace(0, 1, 9, dtype=st.dtype)[None, :, None] * (q[:, :1] - st[:, None, 3:5])
@@ -286,7 +286,7 @@ class CRISPReference:
         plan yet): re-planning then starts next to a solution instead of from zero."""
         N, dt = self.cfg.horizon, self.cfg.dt
         t = t0[:, None] + torch.arange(N + 1, dtype=torch.float64) * dt
-        obj, _, _ = self._at(t, idx)
+        obj, _, _ = self.at(t, idx)
         rel_p = rotate2d(obj[..., :2] - pose[:, None, :2], c[:, None], -s[:, None])
         rel = torch.cat((rel_p, wrap_angle(obj[..., 2:] - pose[:, None, 2:])), -1)
         k = (t0 / dt).round().long()[:, None] + torch.arange(N)
@@ -482,7 +482,7 @@ class CRISPReference:
         if self.cfg.window_waits:
             ahead = (ahead - self.cfg.window_wait_factor * self.wait[:, None]).clamp_min(0)
         t = self.age.double()[:, None] * dt_control + ahead
-        obj, contact, active = self._at(t)
+        obj, contact, active = self.at(t)
         out = {"crisp_obj": obj.to(dtype=dtype, device=device), "crisp_contact": contact.to(dtype=dtype, device=device),
                "crisp_active": active.to(dtype=dtype, device=device)}
         if self.cfg.contact_frame == "object":  # (B, T, 2), the planned points of the body
@@ -493,7 +493,7 @@ class CRISPReference:
         """Advance the clocks of the engaged plans by one control step. ``engaged (B,)`` bool, if given,
         replaces :meth:`update`'s own test (crisp-ik's tracker knows where the pusher is in the
         object's current frame)."""
-        step = (self._engaged if engaged is None else engaged).long()
+        step = (self.engaged if engaged is None else engaged).long()
         self.age += step
         self.since += 1
         for job in self._jobs:

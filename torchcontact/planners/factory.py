@@ -211,7 +211,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
         ctx["crisp_blocked"] = self.reference.blocked.to(device=state.device, dtype=state.dtype)
         ctx["crisp_contact_body"] = self.reference.current_contact_body().to(device=state.device, dtype=state.dtype)
         # (B,): the plan's clock waits for the pusher to reach its contact (from update())
-        ctx["crisp_waiting"] = (~self.reference._engaged).to(device=state.device, dtype=state.dtype)
+        ctx["crisp_waiting"] = (~self.reference.engaged).to(device=state.device, dtype=state.dtype)
         return ctx
 
 
