@@ -534,7 +534,7 @@ def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
         restart = planner.supervisor.step(x, goal)
         if restart:
             ref.restart(restart)
-        seen.append((planner.supervisor.mode.tolist(), int(ref.age[0]) >= 10 ** 8))
+        seen.append((planner.supervisor.mode.tolist(), not bool(ref.has_plan[0])))
     # 3 calls idle: problem 0 gets a fresh plan and J_CRISP back; 3 more without progress and it is
     # latched to J_SDF; near the goal and idle again, a second revival (``revivals: 2``), then no more
     F, L, R = int(Mode.FOLLOW), int(Mode.LATCHED), int(Mode.REVIVED)
@@ -548,7 +548,7 @@ def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
     assert restart == [0] and planner.supervisor.mode.tolist() == [R, F, F]
     ref.restart(restart)
     planner.act(x, goal)  # the fresh plan, and J_CRISP on near the goal for the revived problem
-    assert captured["crisp_on"].tolist() == [1.0, 0.0, 0.0] and int(ref.age[0]) < 10 ** 8
+    assert captured["crisp_on"].tolist() == [1.0, 0.0, 0.0] and bool(ref.has_plan[0])
     # without revivals a stall near the goal latches the handover, as it always did
     plain = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=0"]))
     plain.reset(3, [0, 1, 2])
@@ -698,7 +698,7 @@ def test_a_stalled_problem_is_planned_afresh_before_the_handover():
     assert seen[5] == ([F, F], [1, 0]) and seen[6] == ([L, F], [1, 0])
     # the fresh plan is a first plan: planned at once from the base penalties; the pending re-plan,
     # asked for before, is then not adopted for it (but is for problem 1)
-    assert int(ref.age[0]) >= 10 ** 8 and ref._jobs[0].dropped == {0}
+    assert not bool(ref.has_plan[0]) and ref._jobs[0].dropped == {0}
     assert (ref.mu_eq[0] == ref.solver.cfg.penalty).all() and (ref.mu_eq[1] == 1e4).all()
     plans = ref.plans
     ref.update(x, goal, task.dt)

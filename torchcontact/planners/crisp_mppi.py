@@ -193,7 +193,8 @@ class CRISPReference:
         self.first_plans: list[dict | None] = [None] * B  # each problem's first plan of the episode (record())
 
     def _reset_clocks(self, B: int):
-        self.age = torch.full((B,), 10 ** 9, dtype=torch.long)  # control steps since the plan; huge: none yet
+        self.age = torch.zeros(B, dtype=torch.long)  # control steps the plan's clock has run
+        self.has_plan = torch.zeros(B, dtype=torch.bool)  # (B,): a plan to follow (none yet, or restarted)
         self.engaged = torch.ones(B, dtype=torch.bool)  # (B,): the pusher at the plan's contact (its clock runs)
         # whether each problem's reference is a plan (CRISP always returns one; a GCS plan can fail)
         self.planned = torch.zeros(B, dtype=torch.bool)
@@ -224,6 +225,11 @@ class CRISPReference:
         active = torch.gather(self.active[rows], 1, i) * (u < N)
         return obj, contact, active
 
+    def _clock(self, dt_control: float) -> torch.Tensor:
+        """``(B,)`` s: each plan's time now, the plan's end where there is no plan to follow."""
+        end = self.cfg.horizon * self.cfg.dt
+        return torch.where(self.has_plan, (self.age.double() * dt_control).clamp_max(end), end)
+
     def _knot(self, t: torch.Tensor) -> torch.Tensor:
         """The plan's knot (long, same shape) at plan times ``t`` s, held at the last one past the end."""
         return (t / self.cfg.dt).clamp_min(0).floor().long().clamp(max=self.cfg.horizon - 1)
@@ -238,12 +244,12 @@ class CRISPReference:
         cfg = self.cfg
         self._dt_control = float(dt_control)
         st = state.detach().double().cpu()
-        t_now = (self.age.double() * dt_control)[:, None]
-        ref_now, _, _ = self.at(t_now.clamp_max(cfg.horizon * cfg.dt))
+        t_now = self._clock(dt_control)[:, None]
+        ref_now, _, _ = self.at(t_now)
         e = st[:, :3] - ref_now[:, 0]
         drift = e[:, :2].norm(dim=-1)
         turn = wrap_angle(e[:, 2]).abs()
-        first = self.age >= 10 ** 8
+        first = ~self.has_plan
         need = first | (self.since >= cfg.replan_every) | (
             (self.since >= cfg.replan_min) & ((drift > cfg.replan_distance) | (turn > cfg.replan_angle)))
         for job in self._jobs:
@@ -259,6 +265,7 @@ class CRISPReference:
                 job.future.result()
             self._plan(idx, st[idx, :3], goal.detach().double().cpu()[idx], t_now[idx, 0])
             self.age[idx] = 0
+            self.has_plan[idx] = True
             self.since[idx] = 0
         while self._jobs and self._jobs[0].waited >= cfg.replan_delay:
             self._take_up()
@@ -302,7 +309,7 @@ class CRISPReference:
         dropped when it is taken up."""
         if not len(idx):
             return
-        self.age[idx] = 10 ** 9
+        self.has_plan[idx] = False
         self.mu_eq[idx] = self.solver.cfg.penalty
         self.mu_in[idx] = self.solver.cfg.penalty
         for job in self._jobs:
@@ -310,7 +317,7 @@ class CRISPReference:
 
     def _plan(self, idx, pose, goal, t0):
         args, ctx = self._prepare(idx, pose, goal, t0)
-        self._adopt(idx, self._solve(args, self.age[idx] >= 10 ** 8), *ctx)
+        self._adopt(idx, self._solve(args, ~self.has_plan[idx]), *ctx)
 
     def _solve(self, args, first):
         """CRISP on prepared ``args``; ``first (b,)`` bool: no previous plan (no iteration cap)."""
@@ -323,7 +330,7 @@ class CRISPReference:
         c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
         rel = rotate2d(goal[:, :2] - pose[:, :2], c, -s)
         g_rel = torch.cat((rel, wrap_angle(goal[:, 2:] - pose[:, 2:])), -1)
-        first = self.age[idx] >= 10 ** 8
+        first = ~self.has_plan[idx]
         z0 = self._warm_start(idx, first, pose, c, s, t0)
         # no plan yet, or one that no longer pushes: start from a push from behind the object (from
         # zero forces CRISP cannot start a push towards a near goal)
@@ -473,7 +480,7 @@ class CRISPReference:
 
     def current_contact_body(self) -> torch.Tensor:
         """``(B, 2)`` the plan's contact now (the pusher's centre, object frame, m)."""
-        return self._contact_body_at((self.age.double() * self._dt_control)[:, None])[:, 0]
+        return self._contact_body_at(self._clock(self._dt_control)[:, None])[:, 0]
 
     def window(self, T: int, dt_control: float, dtype, device):
         """The reference over the MPPI horizon: times age*dt + k*dt, k = 1..T (with ``window_waits``,
@@ -481,7 +488,7 @@ class CRISPReference:
         ahead = torch.arange(1, T + 1, dtype=torch.float64) * dt_control
         if self.cfg.window_waits:
             ahead = (ahead - self.cfg.window_wait_factor * self.wait[:, None]).clamp_min(0)
-        t = self.age.double()[:, None] * dt_control + ahead
+        t = self._clock(dt_control)[:, None] + ahead
         obj, contact, active = self.at(t)
         out = {"crisp_obj": obj.to(dtype=dtype, device=device), "crisp_contact": contact.to(dtype=dtype, device=device),
                "crisp_active": active.to(dtype=dtype, device=device)}
