@@ -36,7 +36,19 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--perturb", default="friction=0.3,pusher_friction=0.3")
     ap.add_argument("--json", default="benchmarks/results/sim_perturb/sim_perturb.json")
+    ap.add_argument("--table", nargs="+", metavar="JSON", help="print one table of these runs' rows and stop")
     a = ap.parse_args(argv)
+    if a.table:
+        import json
+
+        rows, commits = [], []
+        for f in a.table:
+            d = json.loads(Path(f).read_text())
+            rows += d["rows"]
+            commits.append(d["meta"]["commit"][:10])
+        print(f"commits {', '.join(commits)}\n")
+        _print_table(rows)
+        return 0
     rows = []
     tmp = Path(tempfile.mkdtemp())
     for name in a.tasks.split(","):
@@ -70,14 +82,18 @@ def main(argv=None) -> int:
                 print(f"{name} / {planner} / {label}: {ok}/{len(recs)}, time to goal "
                       f"{r['time_to_goal_median'] if ttg else float('nan'):.2f} s", flush=True)
                 write_json(a.json, dict(meta=run_metadata(), perturb=a.perturb, rows=rows))  # kept if cut short
-    print(f"\n| task | planner | condition | success (95 % CI) | median time to goal (s) |\n|---|---|---|---|---|")
+    _print_table(rows)
+    write_json(a.json, dict(meta=run_metadata(), perturb=a.perturb, rows=rows))
+    print(f"-> {a.json}")
+    return 0
+
+
+def _print_table(rows) -> None:
+    print("| task | planner | condition | success (95 % CI) | median time to goal (s) |\n|---|---|---|---|---|")
     for r in rows:
         t = "-" if r["time_to_goal_median"] is None else f"{r['time_to_goal_median']:.2f}"
         print(f"| {r['task']} | {r['planner']} | {r['condition']} | {r['successes']}/{r['trials']} "
               f"({100 * r['success_ci'][0]:.0f}-{100 * r['success_ci'][1]:.0f} %) | {t} |")
-    write_json(a.json, dict(meta=run_metadata(), perturb=a.perturb, rows=rows))
-    print(f"-> {a.json}")
-    return 0
 
 
 if __name__ == "__main__":
