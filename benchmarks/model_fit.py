@@ -42,10 +42,12 @@ def main(argv=None) -> int:
               f"{r['heldout_orientation_error_deg_before']:.1f} -> {r['heldout_orientation_error_deg_after']:.1f} deg "
               f"held out, rho {1e3 * r['rho_task']:.1f} -> {1e3 * r['rho']:.1f} mm, mu {r['pusher_friction_task']:.2f} -> "
               f"{r['pusher_friction']:.2f}, {r['fit_seconds']:.1f} s ({r['status']})", flush=True)
-    print("\n| task | held-out final position error, task file's model -> fitted (mm) | orientation error (deg) | "
-          "rho task -> fitted (mm) | pusher friction task -> fitted | fit s | status |\n|---|---|---|---|---|---|---|")
+    print("\n| task | held-out final position error, task file's model -> fitted: mean (mm) | median (mm) | "
+          "orientation error (deg) | rho task -> fitted (mm) | pusher friction task -> fitted | fit s | status |\n"
+          "|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['task']} | {r['heldout_position_error_mm_before']:.1f} -> {r['heldout_position_error_mm_after']:.1f} | "
+              f"{r['heldout_position_error_mm_median_before']:.1f} -> {r['heldout_position_error_mm_median_after']:.1f} | "
               f"{r['heldout_orientation_error_deg_before']:.1f} -> {r['heldout_orientation_error_deg_after']:.1f} | "
               f"{1e3 * r['rho_task']:.1f} -> {1e3 * r['rho']:.1f} | {r['pusher_friction_task']:.2f} -> "
               f"{r['pusher_friction']:.2f} | {r['fit_seconds']:.1f} | {r['status']} |")

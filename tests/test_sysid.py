@@ -9,7 +9,7 @@ import torch
 
 from torchcontact.config import ConfigError
 from torchcontact.model_params import load_params, object_fingerprint, save_params
-from torchcontact.sysid import PushLog, fit, load_log, random_pushes
+from torchcontact.sysid import PushLog, final_errors, fit, load_log, random_pushes
 from torchcontact.tasks import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,6 +35,9 @@ def test_fit_recovers_the_parameters_that_made_the_log():
     assert res.rho == pytest.approx(truth[0], rel=0.03) and res.pusher_friction == pytest.approx(truth[1], rel=0.1)
     assert res.heldout_position_error_mm_after < 0.2 * res.heldout_position_error_mm_before
     assert res.losses[-1] < res.losses[0]
+    held = _model_log(task, *truth, n=8, seed=1)
+    fitted = task.planar_model().with_params(rho=res.rho, pusher_friction=res.pusher_friction)
+    assert res.heldout_position_error_mm_median_after == pytest.approx(1e3 * np.median(final_errors(fitted, held)))
 
 
 def test_log_round_trip_and_bad_logs_are_refused(tmp_path):
@@ -103,7 +106,7 @@ def test_record_and_fit_model_through_the_console_script(tmp_path):
     assert rc == 0, err
     rep = json.loads((tmp_path / "rep" / "fit.json").read_text())
     for k in ("heldout_position_error_mm_before", "heldout_position_error_mm_after", "fit_seconds", "rho",
-              "pusher_friction"):
+              "pusher_friction", "heldout_position_error_mm_median_before", "heldout_position_error_mm_median_after"):
         assert isinstance(rep[k], float)
     assert rep["heldout_position_error_mm_after"] < rep["heldout_position_error_mm_before"]
     assert load_params(tmp_path / "m.json", load_task(BOX))["rho"] == pytest.approx(rep["rho"])

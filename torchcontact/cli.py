@@ -281,7 +281,8 @@ def cmd_fit_model(args) -> int:
     print(f"fitted {task.name} to {res.pushes_fit} pushes in {res.fit_seconds:.1f} s ({res.status}): rho "
           f"{1e3 * res.rho_task:.1f} -> {1e3 * res.rho:.1f} mm, pusher friction {res.pusher_friction_task:.3f} -> "
           f"{res.pusher_friction:.3f}; held-out final position error {res.heldout_position_error_mm_before:.1f} -> "
-          f"{res.heldout_position_error_mm_after:.1f} mm ({res.pushes_heldout} pushes)")
+          f"{res.heldout_position_error_mm_after:.1f} mm mean, {res.heldout_position_error_mm_median_before:.1f} -> "
+          f"{res.heldout_position_error_mm_median_after:.1f} mm median ({res.pushes_heldout} pushes)")
     print(f"-> {args.out} (name it as 'model: {args.out}' in a task file), {report / 'fit.json'}, {png}")
     return 0
 

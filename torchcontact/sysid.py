@@ -198,8 +198,8 @@ def record(task, pushes: int, seed: int = 0, duration: float = 1.0, progress: bo
 # --- the fit -------------------------------------------------------------------------------------
 @dataclass
 class FitResult:
-    """Fitted ``rho`` m and ``pusher_friction``, the task file's values, the held-out mean final
-    position errors (mm) before and after, the fit's loss history and time (s), and its status."""
+    """Fitted ``rho`` m and ``pusher_friction``, the task file's values, the held-out mean (and median)
+    final position errors (mm) before and after, the fit's loss history and time (s), and its status."""
 
     rho: float
     pusher_friction: float
@@ -207,6 +207,8 @@ class FitResult:
     pusher_friction_task: float
     heldout_position_error_mm_before: float
     heldout_position_error_mm_after: float
+    heldout_position_error_mm_median_before: float
+    heldout_position_error_mm_median_after: float
     fit_position_error_mm_before: float
     fit_position_error_mm_after: float
     heldout_orientation_error_deg_before: float
@@ -291,9 +293,12 @@ def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, wi
     seconds = time.perf_counter() - t0
     rho, mu = (float(v) for v in best[1].exp())
     fitted = base.with_params(rho=rho, pusher_friction=mu)
+    before, after = 1e3 * final_errors(base, heldout), 1e3 * final_errors(fitted, heldout)
     return FitResult(rho=rho, pusher_friction=mu, rho_task=rho0, pusher_friction_task=mu0,
-                     heldout_position_error_mm_before=1e3 * float(final_errors(base, heldout).mean()),
-                     heldout_position_error_mm_after=1e3 * float(final_errors(fitted, heldout).mean()),
+                     heldout_position_error_mm_before=float(before.mean()),
+                     heldout_position_error_mm_after=float(after.mean()),
+                     heldout_position_error_mm_median_before=float(np.median(before)),
+                     heldout_position_error_mm_median_after=float(np.median(after)),
                      fit_position_error_mm_before=1e3 * float(final_errors(base, log).mean()),
                      fit_position_error_mm_after=1e3 * float(final_errors(fitted, log).mean()),
                      heldout_orientation_error_deg_before=float(np.degrees(final_errors(base, heldout, True).mean())),
