@@ -14,20 +14,30 @@ from torchcontact.planners.supervisor import Mode
 from crisp_cases import D64, obstacle_clearance
 
 
+def _guidance(B=2, T=5, contact_body=None, **flags):
+    """A :class:`Guidance` as MPPI hands it to the objective (``(B, 1, ...)``): a resting window of T
+    steps, the plan on, engaged and unblocked unless ``flags`` (``(B,)`` lists) say otherwise."""
+    from torchcontact.planners.hybrid_objective import Guidance, ReferenceWindow
+
+    f = {"on": [1.0] * B, "engaged": [1.0] * B, "blocked": [0.0] * B, "waiting": [0.0] * B, **flags}
+    window = ReferenceWindow(torch.zeros(B, 1, T, 3), torch.zeros(B, 1, T, 2), torch.ones(B, 1, T), contact_body)
+    return Guidance(window, **{k: torch.tensor(v)[:, None] for k, v in f.items() if k != "contact_now"},
+                    contact_now=flags.get("contact_now", torch.zeros(B, 1, 2)))
+
+
 def _hybrid_case(**cfg):
     """A hybrid objective on the push box and random rollouts of 2 problems: the first under its
-    plan (crisp_on 1), the second handed over (crisp_on 0). -> (hybrid terms, J_SDF terms)."""
+    plan (on 1), the second handed over (on 0). -> (hybrid terms, J_SDF terms)."""
     from torchcontact.planners.costs import PushingObjective
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, HybridObjective
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig
+    from torchcontact.planners.hybrid_objective import HybridObjective
     from torchcontact.tasks import load_task
 
     sdf_obj = PushingObjective(load_task("configs/tasks/push_box.yaml").model())
     hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, **cfg))
     states = torch.randn(2, 4, 6, 5) * 0.05
     controls = torch.randn(2, 4, 5, 2) * 0.1
-    ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]),
-           "crisp_obj": torch.zeros(2, 1, 5, 3), "crisp_contact": torch.zeros(2, 1, 5, 2),
-           "crisp_active": torch.ones(2, 1, 5), "crisp_on": torch.tensor([[1.0], [0.0]])}
+    ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]), "guidance": _guidance(on=[1.0, 0.0])}
     return hyb(states, controls, ctx), sdf_obj(states, controls, ctx)
 
 
@@ -45,7 +55,7 @@ def _capture_context(planner) -> dict:
 
 
 def test_crisp_mppi_reference_alignment_and_planners():
-    from torchcontact.planners.crisp_mppi import crisp_tracking
+    from torchcontact.planners.hybrid_objective import crisp_tracking
     from torchcontact.planners.factory import load_planner_config, make_planner
     from torchcontact.tasks import load_task
 
@@ -82,7 +92,7 @@ def test_crisp_mppi_reference_alignment_and_planners():
     # the pusher starts centimetres from the planned contact: the plan's clock waits for it
     assert (ref.age == 0).all() and (ref.since == 1).all()
     win = ref.window(4, task.dt, torch.float64, "cpu")
-    assert torch.allclose(win["crisp_obj"][:, 0], ref.at(torch.full((2, 1), task.dt, dtype=torch.float64))[0][:, 0])
+    assert torch.allclose(win.obj[:, 0], ref.at(torch.full((2, 1), task.dt, dtype=torch.float64))[0][:, 0])
     assert not ref.ever_engaged.any()
     # the pushers start behind the box, on the plan's side: nothing blocks the way to the contact
     assert not ref.blocked.any()
@@ -235,21 +245,21 @@ def test_goal_term_can_wait_for_the_pusher_to_reach_the_plan():
     # problem 0 under its plan with the pusher on its way: no goal term; problem 1 under its plan and
     # engaged: the goal term at (1 - alpha)
     from torchcontact.planners.costs import PushingObjective
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, HybridObjective
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig
+    from torchcontact.planners.hybrid_objective import HybridObjective
     from torchcontact.tasks import load_task
 
     sdf_obj = PushingObjective(load_task("configs/tasks/push_box.yaml").model())
     states = torch.randn(2, 4, 6, 5) * 0.05
     controls = torch.randn(2, 4, 5, 2) * 0.1
-    ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]), "crisp_on": torch.ones(2, 1),
-           "crisp_waiting": torch.tensor([[1.0], [0.0]])}
+    ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]), "guidance": _guidance(waiting=[1.0, 0.0])}
     plain = sdf_obj(states, controls, ctx)
     waits = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, goal_while_waiting=False))(states, controls, ctx)
     assert (waits["goal"][0] == 0).all() and torch.allclose(waits["goal"][1], 0.5 * plain["goal"][1])
     assert torch.allclose(waits["reach"], 0.5 * plain["reach"])  # the other terms as before
     on = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5))(states, controls, ctx)
     assert torch.allclose(on["goal"], 0.5 * plain["goal"])
-    ctx["crisp_on"] = torch.tensor([[0.0], [1.0]])  # handed over: J_SDF's goal term, whatever the pusher does
+    ctx["guidance"] = _guidance(on=[0.0, 1.0], waiting=[1.0, 0.0])  # handed over: J_SDF's goal term, whatever the pusher does
     off = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, goal_while_waiting=False))(states, controls, ctx)
     assert torch.allclose(off["goal"][0], plain["goal"][0])
 
@@ -314,23 +324,21 @@ def test_approach_term_guides_the_pusher_until_it_engages():
     """'until_engaged': the approach term stays on for a problem whose pusher has not reached the
     plan's contact, and is off for one that has (both under their plan)."""
     from torchcontact.planners.costs import PushingObjective
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, HybridObjective
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig
+    from torchcontact.planners.hybrid_objective import HybridObjective
     from torchcontact.tasks import load_task
 
     sdf_obj = PushingObjective(load_task("configs/tasks/push_box.yaml").model())
     hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, approach_under_plan="until_engaged"))
     states = torch.randn(2, 4, 6, 5) * 0.05
     controls = torch.randn(2, 4, 5, 2) * 0.1
-    ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]),
-           "crisp_obj": torch.zeros(2, 1, 5, 3), "crisp_contact": torch.zeros(2, 1, 5, 2),
-           "crisp_active": torch.ones(2, 1, 5), "crisp_on": torch.ones(2, 1),
-           "crisp_engaged": torch.tensor([[0.0], [1.0]])}
+    ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]), "guidance": _guidance(engaged=[0.0, 1.0])}
     h, s = hyb(states, controls, ctx), sdf_obj(states, controls, ctx)
     assert torch.allclose(h["approach"][0], 0.5 * s["approach"][0]) and (s["approach"][0] > 0).all()
     assert (h["approach"][1] == 0).all()
     hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, approach_under_plan="when_blocked"))
     point = torch.tensor([[[-0.06, 0.0]], [[0.0, 0.06]]])
-    h = hyb(states, controls, {**ctx, "crisp_blocked": torch.tensor([[1.0], [0.0]]), "crisp_contact_body": point})
+    h = hyb(states, controls, {**ctx, "guidance": _guidance(engaged=[0.0, 1.0], blocked=[1.0, 0.0], contact_now=point)})
     # blocked: routed to the plan's contact (not J_SDF's pushing point); not blocked: off
     routed = sdf_obj.approach_to(states, ctx["goal"], point)
     assert torch.allclose(h["approach"][0], 0.5 * routed[0]) and not torch.allclose(routed[0], s["approach"][0])
@@ -498,7 +506,7 @@ def test_crisp_mppi_hands_over_to_j_sdf_when_the_plan_stalls():
     # a latched problem has J_CRISP switched off in the hybrid reward, the other keeps it
     captured = _capture_context(planner)
     planner.act(x, goal)
-    assert captured["crisp_on"].tolist() == [0.0, 1.0]
+    assert captured["guidance"].on.tolist() == [0.0, 1.0]
     # off (null): the planner never latches
     plain = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.stall_steps=null"]))
     plain.reset(1)
@@ -527,7 +535,7 @@ def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
     x[:, 3:5] = x[:, :2] - torch.tensor([0.1, 0.0])
     captured = _capture_context(planner)
     planner.act(x, goal)  # first plans (this counts one step of progress)
-    assert captured["crisp_on"].tolist() == [0.0, 0.0, 0.0]
+    assert captured["guidance"].on.tolist() == [0.0, 0.0, 0.0]
     seen = []
     for k in range(15):
         x[2, 0] += 0.0015
@@ -548,7 +556,7 @@ def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
     assert restart == [0] and planner.supervisor.mode.tolist() == [R, F, F]
     ref.restart(restart)
     planner.act(x, goal)  # the fresh plan, and J_CRISP on near the goal for the revived problem
-    assert captured["crisp_on"].tolist() == [1.0, 0.0, 0.0] and bool(ref.has_plan[0])
+    assert captured["guidance"].on.tolist() == [1.0, 0.0, 0.0] and bool(ref.has_plan[0])
     # without revivals a stall near the goal latches the handover, as it always did
     plain = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=0"]))
     plain.reset(3, [0, 1, 2])
@@ -579,7 +587,7 @@ def test_the_window_waits_for_the_pusher_to_reach_the_contact():
         far[0, 3:5] = q[0, 0] + torch.tensor([0.0, -0.3 - 0.02], dtype=D64)  # 30 cm beyond the engage distance
         far[1, 3:5] = q[1, 0]                                                  # at the contact
         ref.update(far, goal, task.dt)
-        windows[waits] = ref.window(60, task.dt, torch.float64, "cpu")["crisp_obj"]
+        windows[waits] = ref.window(60, task.dt, torch.float64, "cpu").obj
         if waits:
             assert ref.wait[0].item() == pytest.approx(0.3 / task.robot.max_speed, rel=1e-3) and ref.wait[1] == 0
     held = int(0.3 / task.robot.max_speed / task.dt)  # control steps the pusher needs at top speed
@@ -626,7 +634,8 @@ def test_engagement_can_be_tested_on_the_object_where_it_is():
 def test_contact_term_can_measure_the_planned_point_on_each_rollouts_object():
     from torchcontact.geometry import body_to_world2d
     from torchcontact.planners.costs import PushingObjective
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, HybridObjective
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig
+    from torchcontact.planners.hybrid_objective import HybridObjective
     from torchcontact.tasks import load_task
 
     task = load_task("configs/tasks/push_box.yaml")
@@ -643,12 +652,12 @@ def test_contact_term_can_measure_the_planned_point_on_each_rollouts_object():
     pusher[0, 2] = q_body[0]
     states = torch.cat((obj, torch.cat((pusher[:, :, :1], pusher), 2)), -1)
     controls = torch.zeros(B, K, T, 2)
-    ctx = {"goal": torch.tensor([[[0.3, 0.0, 0.0]]]), "crisp_obj": plan_obj[:, None],
-           "crisp_contact": body_to_world2d(q_body, plan_obj)[:, None], "crisp_active": torch.ones(B, 1, T),
-           "crisp_contact_body_ahead": q_body[:, None]}
+    g = _guidance(B, T, contact_body=q_body[:, None])
+    g.window.obj, g.window.contact = plan_obj[:, None], body_to_world2d(q_body, plan_obj)[:, None]
+    ctx = {"goal": torch.tensor([[[0.3, 0.0, 0.0]]]), "guidance": g}
     cfg = CRISPPlanConfig(alpha=0.5)
     on_object = HybridObjective(sdf_obj, cfg)(states, controls, ctx)["crisp_contact"][0]
-    ctx.pop("crisp_contact_body_ahead")
+    g.window.contact_body = None
     in_world = HybridObjective(sdf_obj, cfg)(states, controls, ctx)["crisp_contact"][0]
     assert on_object[:2].abs().max() < 1e-4 and on_object[2] > 0.01
     assert in_world[0] < 1e-4 and in_world[1] > 0.01 and in_world[2] < 1e-4
@@ -661,9 +670,9 @@ def test_contact_term_can_measure_the_planned_point_on_each_rollouts_object():
         ref.reset(1)
         ref.update(state, torch.tensor([task.goal], dtype=D64), task.dt)
         win = ref.window(5, task.dt, torch.float64, "cpu")
-        assert ("crisp_contact_body_ahead" in win) == (frame == "object")
+        assert (win.contact_body is not None) == (frame == "object")
     # engaged at the plan's start: the body-frame window is the plan's contact of the first knot
-    assert torch.allclose(win["crisp_contact_body_ahead"][0, 0], ref.contact_body[0, 0])
+    assert torch.allclose(win.contact_body[0, 0], ref.contact_body[0, 0])
 
 
 def test_a_stalled_problem_is_planned_afresh_before_the_handover():

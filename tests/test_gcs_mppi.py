@@ -70,7 +70,7 @@ def test_gcs_mppi_hands_a_problem_without_a_plan_to_j_sdf():
     u = planner.act(state, goal)
     assert len(calls) == 2 and planner.reference.failures == 2 and torch.isfinite(u).all()
     assert not planner.reference.planned.any()
-    assert (seen["crisp_on"] == 0).all()
+    assert (seen["guidance"].on == 0).all()
 
 
 

@@ -100,6 +100,29 @@ def test_context_and_diagnostics():
         mppi.command(torch.zeros(2, 2), {"goal": torch.zeros(3, 3)})
 
 
+def test_a_dataclass_context_reaches_the_objective_with_a_sample_axis_on_each_field():
+    from dataclasses import dataclass
+
+    @dataclass
+    class Target:
+        centre: torch.Tensor        # (B, 2)
+        spread: torch.Tensor | None  # (B,) or None
+
+    seen = {}
+
+    def objective(states, controls, ctx):
+        seen["target"] = ctx["target"]
+        return {"target": ((states[..., 1:, :] - ctx["target"].centre[..., None, :]) ** 2).sum((-1, -2))}
+
+    mppi = MPPI(StepModel(di_step, 2, 1), objective, MPPIConfig(num_samples=32, horizon=T, dt=DT, dtype="float64"))
+    target = Target(torch.tensor([[0.5, 0.0], [-0.5, 0.0]]), None)
+    mppi.command(torch.zeros(2, 2), {"target": target})
+    assert seen["target"].centre.shape == (2, 1, 2) and seen["target"].spread is None
+    assert target.centre.shape == (2, 2)  # the caller's copy is not changed
+    with pytest.raises(ValueError, match=r"context\['target'\].spread must have leading dim B=2"):
+        mppi.command(torch.zeros(2, 2), {"target": Target(target.centre, torch.zeros(3))})
+
+
 def test_warm_start_shifts_plan():
     mppi = make(num_samples=64)
     first = mppi.command(torch.tensor([[1.0, 0.0]])).plan.clone()

@@ -21,6 +21,7 @@ from ..dynamics.limit_surface import LimitSurface
 from ..geometry import body_to_world2d, rotate2d, world_to_body2d, wrap_angle
 from .contact_tracking import pusher_reach
 from .crisp import CRISP, CRISPConfig, CRISPResult, PolygonFaceNLP, PushBoxNLP, SDFPushNLP
+from .hybrid_objective import ReferenceWindow
 
 
 @dataclass
@@ -63,29 +64,6 @@ class CRISPPlanConfig:
     contact_margin: float | None = None  # m, inset of face contacts from corners; None: the pusher's radius
     goal_weight: float | None = None  # the plan's cost of a goal error of one tolerance (None: CRISP's absolute 100)
     crisp: dict = field(default_factory=lambda: {"qp_solver": "clarabel"})  # the re-plans' CRISPConfig
-
-
-def crisp_tracking(obj: torch.Tensor, pusher: torch.Tensor, ref_obj: torch.Tensor, ref_contact: torch.Tensor,
-                   active: torch.Tensor, orientation_scale: float, dim: int = -1, in_body: bool = False):
-    """J_CRISP per step: object-pose distance and (while the plan pushes) pusher-to-contact distance.
-
-    ``obj: (..., T, 3)``, ``pusher: (..., T, 2)``, ``ref_obj: (..., T, 3)``, ``ref_contact: (..., T, 2)``
-    (world, m), ``active: (..., T)`` in [0, 1] -> ``(pose (..., T) m, contact (..., T) m)``. ``dim`` is
-    the component axis (0 for the fields-first layout). ``in_body``: ``ref_contact`` is a point of the
-    body (object frame) and the pusher is measured from it on ``obj`` itself.
-    """
-    dx = obj.select(dim, 0) - ref_obj.select(dim, 0)
-    dy = obj.select(dim, 1) - ref_obj.select(dim, 1)
-    dth = wrap_angle(obj.select(dim, 2) - ref_obj.select(dim, 2)) * orientation_scale
-    pose = (dx * dx + dy * dy + dth * dth + 1e-12).sqrt()
-    cx, cy = pusher.select(dim, 0), pusher.select(dim, 1)
-    if in_body:  # the pusher in each object's frame
-        rx, ry = cx - obj.select(dim, 0), cy - obj.select(dim, 1)
-        c, s = torch.cos(obj.select(dim, 2)), torch.sin(obj.select(dim, 2))
-        cx, cy = c * rx + s * ry, -s * rx + c * ry
-    cx = cx - ref_contact.select(dim, 0)
-    cy = cy - ref_contact.select(dim, 1)
-    return pose, active * (cx * cx + cy * cy + 1e-12).sqrt()
 
 
 def object_nlp(task, cfg: CRISPPlanConfig):
@@ -482,19 +460,18 @@ class CRISPReference:
         """``(B, 2)`` the plan's contact now (the pusher's centre, object frame, m)."""
         return self._contact_body_at(self._clock(self._dt_control)[:, None])[:, 0]
 
-    def window(self, T: int, dt_control: float, dtype, device):
+    def window(self, T: int, dt_control: float, dtype, device) -> ReferenceWindow:
         """The reference over the MPPI horizon: times age*dt + k*dt, k = 1..T (with ``window_waits``,
-        ``age*dt + max(0, k*dt - wait)``)."""
+        ``age*dt + max(0, k*dt - wait)``); the contact in the object frame too where ``contact_frame``
+        is ``"object"``."""
         ahead = torch.arange(1, T + 1, dtype=torch.float64) * dt_control
         if self.cfg.window_waits:
             ahead = (ahead - self.cfg.window_wait_factor * self.wait[:, None]).clamp_min(0)
         t = self._clock(dt_control)[:, None] + ahead
         obj, contact, active = self.at(t)
-        out = {"crisp_obj": obj.to(dtype=dtype, device=device), "crisp_contact": contact.to(dtype=dtype, device=device),
-               "crisp_active": active.to(dtype=dtype, device=device)}
-        if self.cfg.contact_frame == "object":  # (B, T, 2), the planned points of the body
-            out["crisp_contact_body_ahead"] = self._contact_body_at(t).to(dtype=dtype, device=device)
-        return out
+        kw = dict(dtype=dtype, device=device)
+        body = self._contact_body_at(t).to(**kw) if self.cfg.contact_frame == "object" else None
+        return ReferenceWindow(obj.to(**kw), contact.to(**kw), active.to(**kw), body)
 
     def tick(self, engaged: torch.Tensor | None = None):
         """Advance the clocks of the engaged plans by one control step. ``engaged (B,)`` bool, if given,
@@ -511,54 +488,3 @@ class CRISPReference:
 def _bounding_radius(sdf, samples: int = 64) -> float:
     """The radius (m) about the SDF's frame origin of the circle that holds the 2D shape."""
     return float(sdf.boundary_points(samples).double().norm(dim=-1).max())
-
-
-class HybridObjective:
-    """J = alpha J_CRISP + (1 - alpha) J_SDF over MPPI rollouts; ctx carries the reference window."""
-
-    def __init__(self, sdf_objective, cfg: CRISPPlanConfig, pusher: slice = slice(3, 5)):
-        # ``pusher``: the channels of the rollout states that hold the pusher's (x, y): 3:5 for the
-        # pusher, 9:11 (the tip) for the arm
-        self.sdf_objective, self.cfg, self.pusher = sdf_objective, cfg, pusher
-        mode = cfg.approach_under_plan
-        mode = {True: "always", False: "never"}.get(mode, mode) if isinstance(mode, bool) else str(mode)
-        if mode not in ("always", "never", "until_engaged", "when_blocked"):
-            raise ValueError("approach_under_plan must be 'always', 'never', 'until_engaged' or 'when_blocked' "
-                             f"(or a bool), got {mode!r}")
-        self.approach_mode = mode
-
-    def __call__(self, states, controls, ctx):
-        a = self.cfg.alpha
-        if "crisp_on" in ctx:  # (B, 1): 0 for the problems handed over to J_SDF near their goal
-            a = a * ctx["crisp_on"]
-        terms = {k: (1 - a) * v for k, v in self.sdf_objective(states, controls, ctx).items()}
-        if not self.cfg.goal_while_waiting and "crisp_waiting" in ctx and "crisp_on" in ctx:
-            terms["goal"] = terms["goal"] * (1 - ctx["crisp_on"] * ctx["crisp_waiting"])
-        if self.approach_mode != "always" and "approach" in terms and "crisp_on" in ctx:
-            on = ctx["crisp_on"]
-            if self.approach_mode == "when_blocked" and "crisp_blocked" in ctx:
-                # under a plan the term only routes the pusher round the object while it stands in the
-                # way, and towards the plan's contact (J_SDF's own pushing point is elsewhere)
-                blocked = ctx["crisp_blocked"]
-                routed = terms["approach"] * 0.0
-                if "crisp_contact_body" in ctx:
-                    routed = (1 - a) * self.sdf_objective.approach_to(states, ctx["goal"], ctx["crisp_contact_body"])
-                terms["approach"] = terms["approach"] * (1 - on) + routed * on * blocked
-            else:
-                off = on
-                if self.approach_mode == "until_engaged" and "crisp_engaged" in ctx:
-                    off = off * ctx["crisp_engaged"]
-                terms["approach"] = terms["approach"] * (1 - off)
-        if self.cfg.alpha > 0 and "crisp_obj" in ctx:
-            S = states[..., 1:, :].movedim(-1, 0)
-            ref_o = ctx["crisp_obj"].movedim(-1, 0)       # (3, B, 1, T): MPPI added the sample axis
-            # (2, B, 1, T): the planned point of the body, measured on each rollout's object, or the
-            # plan's contact in the world
-            in_body = "crisp_contact_body_ahead" in ctx
-            ref_c = ctx["crisp_contact_body_ahead" if in_body else "crisp_contact"].movedim(-1, 0)
-            act = ctx["crisp_active"]                      # (B, 1, T)
-            pose, contact = crisp_tracking(S[:3], S[self.pusher], ref_o, ref_c, act, self.cfg.orientation_scale, dim=0,
-                                           in_body=in_body)
-            terms["crisp_track"] = a * self.cfg.track * pose.mean(-1)
-            terms["crisp_contact"] = a * self.cfg.contact * contact.mean(-1)
-        return terms

@@ -14,6 +14,7 @@ import torch
 
 from ..config import ConfigError, apply_overrides, from_dict, load_yaml
 from .costs import PushingCostConfig, PushingObjective
+from .hybrid_objective import Guidance, HybridObjective
 from .mppi import MPPI, MPPIConfig
 from .supervisor import Supervisor
 
@@ -165,7 +166,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
     """MPPI with the hybrid reward J = alpha J_CRISP + (1 - alpha) J_SDF around a CRISP plan."""
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
-        from .crisp_mppi import CRISPReference, HybridObjective
+        from .crisp_mppi import CRISPReference
 
         super().__init__(task, cfg, device)
         # the plan keeps the object as far from obstacles as J_SDF's clearance term asks (d_safe) unless
@@ -192,27 +193,23 @@ class CRISPMPPIPlanner(MPPIPlanner):
 
     def context(self, state: torch.Tensor, goal: torch.Tensor) -> dict:
         """Re-plan the problems that need it and return MPPI's context at ``state (B, nx)``, ``goal
-        (B, 3)``: the goal, the plan's reference window over the horizon and the hand-over masks. The
-        plans' clocks advance in :meth:`act`, not here."""
+        (B, 3)``: the goal and the :class:`~torchcontact.planners.hybrid_objective.Guidance` (the plan's
+        window over the horizon and the hand-over state). The plans' clocks advance in :meth:`act`."""
         planar = planar_state(self.model, state)
         self.reference.update(planar, goal, self.model.dt)
         restart = self.supervisor.step(planar, goal)
         if restart:  # a fresh plan, from where the object stands
             self.reference.restart(restart)
-        ctx = {**super().context(state, goal),
-               **self.reference.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device)}
+        ref, kw = self.reference, dict(device=state.device, dtype=state.dtype)
         on = self.supervisor.plan_on(state, goal)
-        # a problem without a plan (a GCS plan that failed) is J_SDF's alone: tracking its resting
-        # reference would hold the object where the planner gave up
-        ctx["crisp_on"] = (on & self.reference.planned.to(on.device)).to(state.dtype)
-        # (B,): the pusher has reached a plan's contact while it pushed, this episode (from update())
-        ctx["crisp_engaged"] = self.reference.ever_engaged.to(device=state.device, dtype=state.dtype)
-        # (B,): the object between the pusher and the plan's contact now (from update())
-        ctx["crisp_blocked"] = self.reference.blocked.to(device=state.device, dtype=state.dtype)
-        ctx["crisp_contact_body"] = self.reference.current_contact_body().to(device=state.device, dtype=state.dtype)
-        # (B,): the plan's clock waits for the pusher to reach its contact (from update())
-        ctx["crisp_waiting"] = (~self.reference.engaged).to(device=state.device, dtype=state.dtype)
-        return ctx
+        guidance = Guidance(
+            window=ref.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device),
+            # a problem without a plan (a GCS plan that failed) is J_SDF's alone: tracking its resting
+            # reference would hold the object where the planner gave up
+            on=(on & ref.planned.to(on.device)).to(state.dtype),
+            engaged=ref.ever_engaged.to(**kw), blocked=ref.blocked.to(**kw), waiting=(~ref.engaged).to(**kw),
+            contact_now=ref.current_contact_body().to(**kw))
+        return {**super().context(state, goal), "guidance": guidance}
 
 
 class GCSMPPIPlanner(CRISPMPPIPlanner):
@@ -221,7 +218,6 @@ class GCSMPPIPlanner(CRISPMPPIPlanner):
     re-planning (defaults: ``gcs_mppi.GCS_REFERENCE_DEFAULTS``), ``gcs`` the GCS planner."""
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
-        from .crisp_mppi import HybridObjective
         from .gcs import GCSConfig
         from .gcs_mppi import GCSReference
 

@@ -5,6 +5,7 @@ an objective maps ``(states, controls, context)`` to a dict of named, weighted p
 """
 from __future__ import annotations
 
+import dataclasses
 import inspect
 from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
@@ -98,7 +99,8 @@ class MPPI:
 
     ``command(state (B, nx), context)`` runs ``iterations`` MPPI updates and returns an :class:`MPPIResult`;
     the mean plan is kept and shifted one step for the next call (warm start). ``context`` holds
-    per-problem tensors with leading dim B (e.g. ``goal``), handed to the objective as ``(B, 1, ...)``;
+    per-problem tensors with leading dim B (e.g. ``goal``), or dataclasses of them, handed to the
+    objective as ``(B, 1, ...)``;
     ``context["noise_map"] (B, nu, nu)``, if given, maps every noise sample (eps <- M eps): correlated
     noise, or noise projected onto the directions a task allows (the arm's, say).
     """
@@ -190,11 +192,19 @@ class MPPI:
             self.reset(B)
         ctx = {"u_prev": self.u_prev[:, None]}
         for k, v in (context or {}).items():
-            v = torch.as_tensor(v, dtype=self.dtype, device=self.device)
-            if v.ndim == 0 or v.shape[0] != B:
-                raise ValueError(f"context[{k!r}] must have leading dim B={B}, got shape {tuple(v.shape)}")
-            ctx[k] = v[:, None]
+            ctx[k] = self._per_sample(f"context[{k!r}]", v, B)
         return state.to(dtype=self.dtype, device=self.device), ctx
+
+    def _per_sample(self, name: str, v, B: int):
+        """A context value with a sample axis after its batch axis: a tensor ``(B, ...) -> (B, 1, ...)``,
+        or a dataclass of them (fields that are None stay None)."""
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return dataclasses.replace(v, **{f.name: self._per_sample(f"{name}.{f.name}", getattr(v, f.name), B)
+                                             for f in dataclasses.fields(v) if getattr(v, f.name) is not None})
+        v = torch.as_tensor(v, dtype=self.dtype, device=self.device)
+        if v.ndim == 0 or v.shape[0] != B:
+            raise ValueError(f"{name} must have leading dim B={B}, got shape {tuple(v.shape)}")
+        return v[:, None]
 
     def _evaluate(self, state, knots, ctx):
         controls = self._clamp(self.spline.controls(knots))
