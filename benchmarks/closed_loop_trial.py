@@ -100,10 +100,10 @@ def _traced(planner) -> list:
         u = act(state, goal)
         row = dict(state=state[0, :5].tolist(), action=u[0].tolist())
         if ref is not None:
-            _, q, active = ref._at((ref.age.double() * planner.model.dt)[:, None])
-            row.update(contact=q[0, 0].tolist(), active=float(active[0, 0]), engaged=bool(ref._engaged[0]),
-                       wait=float(ref.wait[0]), plans=ref.plans, status=list(ref.last_status),
-                       plan_end=ref.obj[0, -1].tolist(), stalled=bool(getattr(planner, "stalled", torch.zeros(1))[0]))
+            _, q, active = ref.follower.at((ref.follower.age.double() * planner.model.dt)[:, None])
+            row.update(contact=q[0, 0].tolist(), active=float(active[0, 0]), engaged=bool(ref.follower.engaged[0]),
+                       wait=float(ref.follower.wait[0]), plans=ref.source.plans, status=list(ref.source.last_status),
+                       plan_end=ref.follower.obj[0, -1].tolist(), stalled=bool(getattr(planner, "stalled", torch.zeros(1))[0]))
         log.append(row)
         return u
 

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from torchcontact.planners.factory import load_planner_config, make_planner
+from torchcontact.planners.plan_sources import best_solves
 from torchcontact.sim.goals import goals_around
 from torchcontact.tasks import load_task
 
@@ -41,12 +42,13 @@ def main(argv=None):
     idx = [int(i) for i in a.only.split(",")] if a.only else list(range(a.trials))
     ref.reset(a.trials)
     pose = torch.tensor([task.start.object] * len(idx), dtype=torch.float64)
-    args, ctx = ref._prepare(idx, pose, goals[idx], torch.zeros(len(idx), dtype=torch.float64))
-    owner = ctx[-1]
+    first = torch.ones(len(idx), dtype=torch.bool)
+    request = ref.source.prepare(idx, pose, goals[idx], torch.zeros(len(idx), dtype=torch.float64), first, ref.follower)
+    owner = request.owner
     t = time.perf_counter()
-    res = ref._solve(args, torch.ones(len(idx), dtype=torch.bool))
+    res = ref.source.solve(request)
     wall = time.perf_counter() - t
-    kept = ref._best(res, owner, len(idx)).z
+    kept = best_solves(res, owner, len(idx)).z
     obstacles = np.array([ob.pose for ob in task.obstacles]).reshape(-1, 3)
     c, s = np.cos(task.start.object[2]), np.sin(task.start.object[2])  # the plans are in the start frame
     print(f"{len(owner)} solves for {len(idx)} trials in one call: {wall:.1f} s\n")

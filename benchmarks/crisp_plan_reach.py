@@ -26,7 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import finish  # noqa: E402
 
 from torchcontact.config import from_dict  # noqa: E402
-from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference  # noqa: E402
+from torchcontact.planners.crisp_mppi import CRISPPlanConfig  # noqa: E402
+from torchcontact.planners.reference import CRISPReference  # noqa: E402
 from torchcontact.planners.factory import load_planner_config  # noqa: E402
 from torchcontact.tasks import load_task  # noqa: E402
 
@@ -50,7 +51,7 @@ def reach(task_path, planner, goal_weight, goals):
     plan_cfg = from_dict(CRISPPlanConfig, {**dict(load_planner_config(planner).crisp), "goal_weight": goal_weight},
                          "planner", "crisp")
     ref = CRISPReference(task, plan_cfg, task.model())  # the closed loop's problem and solver
-    nlp, solver = ref.nlp, ref.solver
+    nlp, solver = ref.source.nlp, ref.source.solver
     t = time.perf_counter()
     res = solver.solve(torch.zeros(len(goals), 3, dtype=torch.float64), {"goal": goals},
                        z0=nlp.initial_guess(goals, plan_cfg.horizon))

@@ -42,7 +42,7 @@ def main(argv=None):
     for path in a.tasks:
         task = load_task(path)
         planner = make_planner(task, cfg)
-        nlp, plan = planner.reference.nlp, planner.plan_cfg
+        nlp, plan = planner.reference.source.nlp, planner.plan_cfg
         goal = torch.tensor([[0.1 * (k + 1) * math.cos(2 * math.pi * k / a.goals + 0.3),
                               0.1 * (k + 1) * math.sin(2 * math.pi * k / a.goals + 0.3), 0.8 * (-1) ** k]
                              for k in range(a.goals)], dtype=torch.float64)

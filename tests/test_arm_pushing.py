@@ -144,7 +144,7 @@ def test_crisp_planners_drive_the_arm(task, planner):
         u = p.act(x, goal)
         assert u.shape == (2, 6) and float(u.abs().max()) <= task.robot.joint_speed + 1e-5
         x = p.model.step(x, u)
-    assert p.reference.plans == 2  # one CRISP plan per problem, in the tip's planar frame
+    assert p.reference.source.plans == 2  # one CRISP plan per problem, in the tip's planar frame
     tip = p.model.tip(x[:, 3:])
     assert (tip[:, 2] - task.push_height).abs().max() < 0.01
 

@@ -83,45 +83,45 @@ def test_crisp_mppi_reference_alignment_and_planners():
     goal = torch.tensor([task.goal] * 2)
     u = planner.act(state, goal)
     ref = planner.reference
-    assert u.shape == (2, 2) and torch.isfinite(u).all() and ref.last_status == ["converged", "converged"]
-    assert ref.planned.all()  # CRISP always gives a reference (the planner keeps J_CRISP on)
+    assert u.shape == (2, 2) and torch.isfinite(u).all() and ref.source.last_status == ["converged", "converged"]
+    assert ref.follower.planned.all()  # CRISP always gives a reference (the planner keeps J_CRISP on)
     # the plan starts at the current pose, ends near the goal, and is time-aligned: the window starts one step on
-    assert torch.allclose(ref.obj[:, 0], state[:, :3].double(), atol=1e-9)
+    assert torch.allclose(ref.follower.obj[:, 0], state[:, :3].double(), atol=1e-9)
     # (from 0.32 m away; CRISP finds local optima, 1-5 cm short or past the goal here)
-    assert (ref.obj[:, -1, :2] - goal[:, :2].double()).norm(dim=-1).max() < 0.06
+    assert (ref.follower.obj[:, -1, :2] - goal[:, :2].double()).norm(dim=-1).max() < 0.06
     # the pusher starts centimetres from the planned contact: the plan's clock waits for it
-    assert (ref.age == 0).all() and (ref.since == 1).all()
-    win = ref.window(4, task.dt, torch.float64, "cpu")
-    assert torch.allclose(win.obj[:, 0], ref.at(torch.full((2, 1), task.dt, dtype=torch.float64))[0][:, 0])
-    assert not ref.ever_engaged.any()
+    assert (ref.follower.age == 0).all() and (ref.follower.since == 1).all()
+    win = ref.follower.window(4, torch.float64, "cpu")
+    assert torch.allclose(win.obj[:, 0], ref.follower.at(torch.full((2, 1), task.dt, dtype=torch.float64))[0][:, 0])
+    assert not ref.follower.ever_engaged.any()
     # the pushers start behind the box, on the plan's side: nothing blocks the way to the contact
-    assert not ref.blocked.any()
+    assert not ref.follower.blocked.any()
     far = state.clone()
     far[:, 3] = -far[:, 3]  # the pushers moved to the far side: the box stands in the way
     ref.update(far, goal, task.dt)
-    assert ref.blocked.all()
+    assert ref.follower.blocked.all()
     ref.update(state, goal, task.dt)
     near = state.clone()
-    near[:, 3:5] = ref.contact[:, 0].float()
+    near[:, 3:5] = ref.follower.contact[:, 0].float()
     planner.act(near, goal)
-    assert (ref.age == 1).all()
-    assert ref.ever_engaged.all()  # at the planned contact while the plan pushes: the latch is set
+    assert (ref.follower.age == 1).all()
+    assert ref.follower.ever_engaged.all()  # at the planned contact while the plan pushes: the latch is set
     # planned pushes sit on the object's surface, one pusher radius out
-    act = ref.active > 0
+    act = ref.follower.active > 0
     assert act.any()
-    th = ref.obj[:, :-1, 2]
+    th = ref.follower.obj[:, :-1, 2]
     from torchcontact.geometry import rotate2d
 
-    q_body = rotate2d(ref.contact - ref.obj[:, :-1, :2], torch.cos(th), -torch.sin(th))
+    q_body = rotate2d(ref.follower.contact - ref.follower.obj[:, :-1, :2], torch.cos(th), -torch.sin(th))
     phi = planner.model.sdf(q_body)
     assert (phi[act] - planner.model.pusher.radius).abs().max() < 2e-3
     # no re-plan while on the plan; a drifted object triggers one, warm-started
-    n = ref.plans
+    n = ref.source.plans
     planner.act(state, goal)
-    assert ref.plans == n
+    assert ref.source.plans == n
     state[:, 0] += 0.05
     planner.act(state, goal)
-    assert ref.plans == n + 2 and ref.last_status == ["converged", "converged"]
+    assert ref.source.plans == n + 2 and ref.source.last_status == ["converged", "converged"]
     ik = make_planner(task, load_planner_config("crisp-ik", ["crisp.horizon=8", "crisp.dt=0.2"]))
     ik.reset(1)
     v = ik.act(state[:1], goal[:1])
@@ -130,7 +130,8 @@ def test_crisp_mppi_reference_alignment_and_planners():
 
 def test_sdf_model_plans_the_pull_circle_from_behind():
     # the goal is on the pusher's side: the plan must push from the far side of the disk
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig
+    from torchcontact.planners.reference import CRISPReference
     from torchcontact.tasks import load_task
 
     task = load_task("configs/tasks/pull_circle.yaml")
@@ -139,36 +140,38 @@ def test_sdf_model_plans_the_pull_circle_from_behind():
     state = torch.tensor([task.start_state()], dtype=D64)
     goal = torch.tensor([task.goal], dtype=D64)
     ref.update(state, goal, task.dt)
-    assert ref.last_status == ["converged"]
-    assert (ref.obj[0, -1, :2] - goal[0, :2]).norm() < 0.01
-    pushing = ref.active[0] > 0
-    assert pushing.any() and (ref.contact[0, pushing, 0] > ref.obj[0, :-1][pushing, 0]).all()
+    assert ref.source.last_status == ["converged"]
+    assert (ref.follower.obj[0, -1, :2] - goal[0, :2]).norm() < 0.01
+    pushing = ref.follower.active[0] > 0
+    assert pushing.any() and (ref.follower.contact[0, pushing, 0] > ref.follower.obj[0, :-1][pushing, 0]).all()
 
 
 def test_detours_go_round_the_first_obstacle_on_the_line_and_the_best_plan_is_kept():
     from torchcontact.planners.crisp.solver import CRISPResult
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig
+    from torchcontact.planners.plan_sources import best_solves
+    from torchcontact.planners.reference import CRISPReference
     from torchcontact.tasks import load_task
 
     task = load_task("configs/tasks/push_cube_with_cube.yaml")  # a circle r 4 cm at (0.18, 0.1), a box at (0.2, -0.12)
     ref = CRISPReference(task, CRISPPlanConfig(detour_clearance=0.02), task.model())
-    r_obj, r_obs = ref._object_radius, ref._obstacle_radii
+    r_obj, r_obs = ref.source.object_radius, ref.source.obstacle_radii
     assert r_obj == pytest.approx(0.04 * math.sqrt(2), abs=1e-3) and float(r_obs[0]) == pytest.approx(0.04, abs=1e-3)
-    obstacles = ref.obstacle_poses[None].expand(4, -1, -1)
+    obstacles = ref.source.obstacle_poses[None].expand(4, -1, -1)
     goal = torch.tensor([[0.36, 0.2, 0.0],    # through the circle
                          [0.36, 0.2, 0.0],    # the same, but not started from the straight guess
                          [0.35, 0.0, 0.0],    # between the two: clear
                          [0.08, 0.05, 0.0]],  # stops short of the circle
                         dtype=D64)
     straight = torch.tensor([True, False, True, True])
-    owner, z = ref._detours(goal, obstacles, straight)
+    owner, z = ref.source.detours(goal, obstacles, straight)
     assert owner.tolist() == [0, 0]
-    states = z.reshape(2, ref.cfg.horizon, -1)[..., ref.nlp.nu:]
+    states = z.reshape(2, ref.cfg.horizon, -1)[..., ref.source.nlp.nu:]
     assert torch.allclose(states[:, -1], goal[0].expand(2, -1))
     # the waypoint: the circle's centre moved sideways by both radii and the clearance, either way
     e = goal[0, :2] / goal[0, :2].norm()
     n = torch.stack((-e[1], e[0]))
-    side = ((states[..., :2] - ref.obstacle_poses[0, :2]) @ n)
+    side = ((states[..., :2] - ref.source.obstacle_poses[0, :2]) @ n)
     far = side.abs().amax(-1)
     assert far.tolist() == pytest.approx([float(r_obj + r_obs[0] + 0.02)] * 2, abs=0.02)
     assert side[0].amax() > 0.1 and side[1].amin() < -0.1  # one left, one right
@@ -177,7 +180,7 @@ def test_detours_go_round_the_first_obstacle_on_the_line_and_the_best_plan_is_ke
                       status=["penalty_maxed", "converged", "converged", "converged", "converged"],
                       iterations=[1, 2, 3, 4, 5], merit_history=[[]] * 5, max_violation=[1e-6, 1e-7, 0.5, 1e-7, 1e-7],
                       cost=[4.0, 1.0, 0.1, 0.5, 1.0], time=[0.0] * 5, penalties=(np.arange(5)[:, None], np.zeros((5, 1))))
-    best = ref._best(res, torch.tensor([0, 1, 0, 0, 1]), 2)
+    best = best_solves(res, torch.tensor([0, 1, 0, 0, 1]), 2)
     assert best.z[:, 0].tolist() == [3.0, 1.0] and best.iterations == [4, 2] and best.penalties[0][:, 0].tolist() == [3, 1]
     with pytest.raises(ValueError, match="detour_clearance"):
         CRISPReference(task, CRISPPlanConfig(detour_clearance=-0.01), task.model())
@@ -189,9 +192,9 @@ def test_crisp_mppi_plans_keep_j_sdf_s_obstacle_clearance():
 
     task = load_task("configs/tasks/push_cube_with_cube.yaml")
     p = make_planner(task, load_planner_config("crisp-mppi", ["costs.d_safe=0.03"]))
-    assert p.plan_cfg.obstacle_margin == 0.03 and p.reference.nlp.obstacle_margin == 0.03
+    assert p.plan_cfg.obstacle_margin == 0.03 and p.reference.source.nlp.obstacle_margin == 0.03
     p = make_planner(task, load_planner_config("crisp-mppi", ["costs.d_safe=0.03", "crisp.obstacle_margin=0.01"]))
-    assert p.reference.nlp.obstacle_margin == 0.01
+    assert p.reference.source.nlp.obstacle_margin == 0.01
 
 
 def test_with_obstacles_settings_apply_to_scenes_with_obstacles_only():
@@ -214,7 +217,8 @@ def test_with_obstacles_settings_apply_to_scenes_with_obstacles_only():
 def test_a_goal_behind_an_obstacle_is_planned_round_it():
     # from the straight push CRISP stops in front of the obstacle (penalty maxed, 25 cm short); the
     # detours' plans reach the goal, clear of both obstacles
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig
+    from torchcontact.planners.reference import CRISPReference
     from torchcontact.tasks import load_task
 
     task = load_task("configs/tasks/push_cube_with_cube.yaml")
@@ -225,12 +229,12 @@ def test_a_goal_behind_an_obstacle_is_planned_round_it():
         ref = CRISPReference(task, CRISPPlanConfig(detour_clearance=clearance), task.model())
         ref.reset(1)
         ref.update(state, goal, task.dt)
-        ends[clearance] = float((ref.obj[0, -1, :2] - goal[0, :2]).norm())
+        ends[clearance] = float((ref.follower.obj[0, -1, :2] - goal[0, :2]).norm())
         if clearance is not None:
-            assert ref.last_status == ["converged"]
+            assert ref.source.last_status == ["converged"]
             for ob in task.obstacles:
                 pose = torch.tensor(ob.pose, dtype=D64)
-                assert obstacle_clearance(ref.obj[0], task.object.sdf(), ob.sdf(), pose) > 0.01 - 3e-3
+                assert obstacle_clearance(ref.follower.obj[0], task.object.sdf(), ob.sdf(), pose) > 0.01 - 3e-3
     assert ends[0.02] < 0.005 and ends[None] > 0.1
 
 
@@ -273,7 +277,8 @@ def test_approach_term_can_wait_for_the_handover():
 def test_a_near_goal_is_planned_from_a_push_not_from_zero():
     # from zero forces and an interior contact CRISP stops at once (a stationary point); the
     # reference starts such plans from a push behind the object
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig
+    from torchcontact.planners.reference import CRISPReference
     from torchcontact.tasks import load_task
 
     task = load_task("configs/tasks/push_box.yaml")
@@ -285,10 +290,10 @@ def test_a_near_goal_is_planned_from_a_push_not_from_zero():
     x[1, 1] -= 0.035
     state = torch.cat((x, x[:, :2] - torch.tensor([[0.1, 0.0], [0.0, 0.1]], dtype=D64)), -1)
     ref.update(state, goal, task.dt)
-    assert (ref.active.sum(-1) > 0).all()
-    assert ((ref.obj[:, -1, :2] - goal[:, :2]).norm(dim=-1) < 0.015).all()
-    z = torch.zeros(2, 30 * (ref.nlp.nu + 3), dtype=D64)
-    res = ref.solver.solve(torch.zeros(2, 3, dtype=D64), {"goal": torch.tensor([[0.035, 0, 0], [0, 0.035, 0]],
+    assert (ref.follower.active.sum(-1) > 0).all()
+    assert ((ref.follower.obj[:, -1, :2] - goal[:, :2]).norm(dim=-1) < 0.015).all()
+    z = torch.zeros(2, 30 * (ref.source.nlp.nu + 3), dtype=D64)
+    res = ref.source.solver.solve(torch.zeros(2, 3, dtype=D64), {"goal": torch.tensor([[0.035, 0, 0], [0, 0.035, 0]],
                                                                                 dtype=D64)}, z0=z)
     assert (res.states[:, -1, :2].abs().max(-1).values < 1e-6).all()  # the all-zero start does not move
 
@@ -368,8 +373,8 @@ def test_crisp_mppi_asynchronous_replan_is_taken_up_after_its_delay():
                 x[:, 0] += 0.005
             u = planner.act(x, goal)
             us.append(u)
-            plans.append(ref.plans)
-            objs.append(ref.obj.clone())
+            plans.append(ref.source.plans)
+            objs.append(ref.follower.obj.clone())
             x = planner.model.step(x, u)
         return plans, objs, us, ref
 
@@ -390,7 +395,7 @@ def test_crisp_mppi_asynchronous_replan_is_taken_up_after_its_delay():
     plans_sync, _, _, _ = run(["crisp.replan_async=false"])
     assert plans_sync[:3] == [2, 2, 4]
     ref.reset(2)  # nothing pending any more
-    assert ref._jobs == []
+    assert ref.replans.jobs == []
     with pytest.raises(ValueError, match="replan_delay"):
         make_planner(task, load_planner_config("crisp-mppi", ["crisp.replan_async=true", "crisp.replan_delay=0"]))
     with pytest.raises(ValueError, match="replan_iterations"):
@@ -421,8 +426,8 @@ def test_queued_replans_keep_each_problem_as_it_is_alone():
                 x[torch.tensor(rows) == 1, 1] += 0.04
             u = planner.act(x, goal)
             us.append(u[0])
-            objs.append(ref.obj[0].clone())
-            jobs.append(len(ref._jobs))
+            objs.append(ref.follower.obj[0].clone())
+            jobs.append(len(ref.replans.jobs))
             x = planner.model.step(x, u)
         return torch.stack(us), torch.stack(objs), jobs
 
@@ -451,11 +456,11 @@ def test_crisp_reference_places_a_cube_pusher_by_its_reach():
     x = torch.tensor([[0.0, 0.0, 0.3, -0.1, 0.0]])
     ref = p.reference
     ref.update(x, torch.tensor([task.goal]), task.dt)
-    act = ref.active[0] > 0
+    act = ref.follower.active[0] > 0
     assert act.any()
     # the planned centre of the (unturning) cube pusher sits its support off the face, not its disks' radius
-    th = ref.obj[0, :-1, 2]
-    phi, n = p.model.sdf.distance_and_normal(ref.contact_body[0])
+    th = ref.follower.obj[0, :-1, 2]
+    phi, n = p.model.sdf.distance_and_normal(ref.follower.contact_body[0])
     reach = p.model.pusher.support(-rotate2d(n, torch.cos(th), torch.sin(th)))
     assert (phi[act] - reach[act]).abs().max() < 3e-3 and float(reach[act].min()) >= 0.02 - 1e-9
     # the way to the planned contact passes 1.1 cm off a corner of the object: blocked for the cube
@@ -464,20 +469,20 @@ def test_crisp_reference_places_a_cube_pusher_by_its_reach():
 
     away = torch.tensor([-0.04, -0.04], dtype=torch.float64) - 0.011 / math.sqrt(2.0)
     along = torch.tensor([1.0, -1.0], dtype=torch.float64) / math.sqrt(2.0)
-    ref.obj.zero_()
-    ref.contact_body[0] = away + 0.05 * along
-    ref.active.fill_(1.0)
-    ref.age.zero_()
-    ref.since.zero_()
+    ref.follower.obj.zero_()
+    ref.follower.contact_body[0] = away + 0.05 * along
+    ref.follower.active.fill_(1.0)
+    ref.follower.age.zero_()
+    ref.follower.since.zero_()
     y = torch.zeros(1, 5)
     y[0, 3:5] = (away - 0.05 * along).float()
     ref.update(y, torch.tensor([task.goal]), task.dt)
-    assert bool(ref.blocked[0])
+    assert bool(ref.follower.blocked[0])
     cube = p.model.pusher
     try:
         p.model.pusher = Pusher.disk(cube.radius)
         ref.update(y, torch.tensor([task.goal]), task.dt)
-        assert not bool(ref.blocked[0])
+        assert not bool(ref.follower.blocked[0])
     finally:
         p.model.pusher = cube
 
@@ -542,7 +547,7 @@ def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
         restart = planner.supervisor.step(x, goal)
         if restart:
             ref.restart(restart)
-        seen.append((planner.supervisor.mode.tolist(), not bool(ref.has_plan[0])))
+        seen.append((planner.supervisor.mode.tolist(), not bool(ref.follower.has_plan[0])))
     # 3 calls idle: problem 0 gets a fresh plan and J_CRISP back; 3 more without progress and it is
     # latched to J_SDF; near the goal and idle again, a second revival (``revivals: 2``), then no more
     F, L, R = int(Mode.FOLLOW), int(Mode.LATCHED), int(Mode.REVIVED)
@@ -556,7 +561,7 @@ def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
     assert restart == [0] and planner.supervisor.mode.tolist() == [R, F, F]
     ref.restart(restart)
     planner.act(x, goal)  # the fresh plan, and J_CRISP on near the goal for the revived problem
-    assert captured["guidance"].on.tolist() == [1.0, 0.0, 0.0] and bool(ref.has_plan[0])
+    assert captured["guidance"].on.tolist() == [1.0, 0.0, 0.0] and bool(ref.follower.has_plan[0])
     # without revivals a stall near the goal latches the handover, as it always did
     plain = make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.revivals=0"]))
     plain.reset(3, [0, 1, 2])
@@ -570,7 +575,8 @@ def test_j_sdf_idle_near_the_goal_gets_the_plan_back():
 
 
 def test_the_window_waits_for_the_pusher_to_reach_the_contact():
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig
+    from torchcontact.planners.reference import CRISPReference
     from torchcontact.tasks import load_task
 
     task = load_task("configs/tasks/push_box.yaml")
@@ -582,14 +588,14 @@ def test_the_window_waits_for_the_pusher_to_reach_the_contact():
         ref = CRISPReference(task, cfg, task.model())
         ref.reset(2)
         ref.update(state, goal, task.dt)          # plan
-        _, q, _ = ref.at(torch.zeros(2, 1, dtype=D64))
+        _, q, _ = ref.follower.at(torch.zeros(2, 1, dtype=D64))
         far = state.clone()
         far[0, 3:5] = q[0, 0] + torch.tensor([0.0, -0.3 - 0.02], dtype=D64)  # 30 cm beyond the engage distance
         far[1, 3:5] = q[1, 0]                                                  # at the contact
         ref.update(far, goal, task.dt)
-        windows[waits] = ref.window(60, task.dt, torch.float64, "cpu").obj
+        windows[waits] = ref.follower.window(60, torch.float64, "cpu").obj
         if waits:
-            assert ref.wait[0].item() == pytest.approx(0.3 / task.robot.max_speed, rel=1e-3) and ref.wait[1] == 0
+            assert ref.follower.wait[0].item() == pytest.approx(0.3 / task.robot.max_speed, rel=1e-3) and ref.follower.wait[1] == 0
     held = int(0.3 / task.robot.max_speed / task.dt)  # control steps the pusher needs at top speed
     w, plain = windows[True], windows[False]
     # the waiting problem's reference holds the plan's start until the pusher can be there, then runs
@@ -604,7 +610,8 @@ def test_the_window_waits_for_the_pusher_to_reach_the_contact():
 
 def test_engagement_can_be_tested_on_the_object_where_it_is():
     from torchcontact.geometry import body_to_world2d
-    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig
+    from torchcontact.planners.reference import CRISPReference
     from torchcontact.tasks import load_task
 
     task = load_task("configs/tasks/push_box.yaml")
@@ -615,17 +622,17 @@ def test_engagement_can_be_tested_on_the_object_where_it_is():
         ref = CRISPReference(task, CRISPPlanConfig(engage_frame=frame), task.model())
         ref.reset(1)
         ref.update(state, goal, task.dt)
-        assert ref.active[0, 0] > 0
+        assert ref.follower.active[0, 0] > 0
         # the object stands 5 cm and 0.3 rad off the plan's start (a plan taken up late, an object that
         # lags), the pusher at the plan's contact point of the body on the object where it is
         moved = state.clone()
         moved[0, :3] += torch.tensor([0.05, -0.03, 0.3], dtype=D64)
-        moved[0, 3:5] = body_to_world2d(ref.contact_body[0, 0], moved[0, :3])
+        moved[0, 3:5] = body_to_world2d(ref.follower.contact_body[0, 0], moved[0, :3])
         ref.update(moved, goal, task.dt)
-        engaged[frame] = bool(ref.engaged[0])
-        age = int(ref.age[0])
+        engaged[frame] = bool(ref.follower.engaged[0])
+        age = int(ref.follower.age[0])
         ref.tick()
-        assert int(ref.age[0]) == age + engaged[frame]   # the plan's clock runs only when engaged
+        assert int(ref.follower.age[0]) == age + engaged[frame]   # the plan's clock runs only when engaged
     assert engaged == {"plan": False, "object": True}
     with pytest.raises(ValueError, match="engage_frame"):
         CRISPReference(task, CRISPPlanConfig(engage_frame="world"), task.model())
@@ -662,17 +669,17 @@ def test_contact_term_can_measure_the_planned_point_on_each_rollouts_object():
     assert on_object[:2].abs().max() < 1e-4 and on_object[2] > 0.01
     assert in_world[0] < 1e-4 and in_world[1] > 0.01 and in_world[2] < 1e-4
     # the reference carries the body-frame window only when asked for
-    from torchcontact.planners.crisp_mppi import CRISPReference
+    from torchcontact.planners.reference import CRISPReference
 
     state = torch.tensor([task.start_state()], dtype=D64)
     for frame in ("plan", "object"):
         ref = CRISPReference(task, CRISPPlanConfig(contact_frame=frame), task.model())
         ref.reset(1)
         ref.update(state, torch.tensor([task.goal], dtype=D64), task.dt)
-        win = ref.window(5, task.dt, torch.float64, "cpu")
+        win = ref.follower.window(5, torch.float64, "cpu")
         assert (win.contact_body is not None) == (frame == "object")
     # engaged at the plan's start: the body-frame window is the plan's contact of the first knot
-    assert torch.allclose(win.contact_body[0, 0], ref.contact_body[0, 0])
+    assert torch.allclose(win.contact_body[0, 0], ref.follower.contact_body[0, 0])
 
 
 def test_a_stalled_problem_is_planned_afresh_before_the_handover():
@@ -689,8 +696,8 @@ def test_a_stalled_problem_is_planned_afresh_before_the_handover():
     x = torch.tensor([task.start_state()] * 2)
     planner.act(x, goal)                # the first plans, then a re-plan of both in the background
     planner.act(x, goal)
-    assert len(ref._jobs) == 1 and ref._jobs[0].idx == [0, 1]
-    ref.mu_eq[:] = 1e4                  # as if the plans had needed penalty rounds
+    assert len(ref.replans.jobs) == 1 and ref.replans.pending() == [0, 1]
+    ref.source.mu_eq[:] = 1e4                  # as if the plans had needed penalty rounds
     planner.supervisor.reset(2)
     seen = []
     for k in range(7):
@@ -707,16 +714,16 @@ def test_a_stalled_problem_is_planned_afresh_before_the_handover():
     assert seen[5] == ([F, F], [1, 0]) and seen[6] == ([L, F], [1, 0])
     # the fresh plan is a first plan: planned at once from the base penalties; the pending re-plan,
     # asked for before, is then not adopted for it (but is for problem 1)
-    assert not bool(ref.has_plan[0]) and ref._jobs[0].dropped == {0}
-    assert (ref.mu_eq[0] == ref.solver.cfg.penalty).all() and (ref.mu_eq[1] == 1e4).all()
-    plans = ref.plans
+    assert not bool(ref.follower.has_plan[0]) and ref.replans.jobs[0].dropped == {0}
+    assert (ref.source.mu_eq[0] == ref.source.solver.cfg.penalty).all() and (ref.source.mu_eq[1] == 1e4).all()
+    plans = ref.source.plans
     ref.update(x, goal, task.dt)
-    assert ref.plans == plans + 1 and int(ref.age[0]) == 0
-    first0 = ref.obj[0].clone()
-    while ref._jobs:
+    assert ref.source.plans == plans + 1 and int(ref.follower.age[0]) == 0
+    first0 = ref.follower.obj[0].clone()
+    while ref.replans.jobs:
         ref.tick()
         ref.update(x, goal, task.dt)
-    assert ref.plans == plans + 2 and torch.equal(ref.obj[0], first0)
+    assert ref.source.plans == plans + 2 and torch.equal(ref.follower.obj[0], first0)
     with pytest.raises(ValueError, match="stall_replans"):
         make_planner(task, load_planner_config("crisp-mppi", base + ["crisp.stall_replans=-1"]))
 
@@ -727,14 +734,14 @@ def test_crisp_mppi_plans_round_obstacles_for_a_learned_sdf():
     # from crisp-mppi on any neural object, and from both planners on one with obstacles). Here a
     # neural box's straight line to its goal runs into the cube task's disk: the plan keeps clear
     from torchcontact.geometry import body_to_world2d
-    from torchcontact.planners.crisp_mppi import _bounding_radius
+    from torchcontact.planners.plan_sources import bounding_radius
     from torchcontact.planners.factory import load_planner_config, make_planner
     from torchcontact.tasks import load_task
 
     neural = load_task("configs/tasks/push_box_neural.yaml")
     task = replace(neural, obstacles=load_task("configs/tasks/push_cube_with_cube.yaml").obstacles)
     sdf = task.object.sdf()
-    r = _bounding_radius(sdf)
+    r = bounding_radius(sdf)
     assert 0.05 * math.sqrt(2) - 5e-3 <= r <= 0.05 * math.sqrt(2) + 2e-3  # the 10 cm box's corners
     start, goal = torch.tensor([task.start_state()]), torch.tensor([task.goal])
     small = ["mppi.num_samples=16", "mppi.iterations=1", "crisp.horizon=6", "crisp.dt=0.35"]
@@ -744,9 +751,9 @@ def test_crisp_mppi_plans_round_obstacles_for_a_learned_sdf():
         u = planner.act(start, goal)
         assert u.shape == (1, 2) and torch.isfinite(u).all()
     ref = planner.reference
-    assert ref.last_status == ["converged"]
+    assert ref.source.last_status == ["converged"]
     # (6 knots of 0.35 s: it ends within a few cm of the goal, 32 cm from the start)
-    assert (ref.obj[0, -1, :2] - torch.tensor(task.goal[:2], dtype=D64)).norm() < 0.08
-    box = body_to_world2d(Box2D([0.1, 0.1]).boundary_points(200)[None], ref.obj[0][:, None])  # the true outline
+    assert (ref.follower.obj[0, -1, :2] - torch.tensor(task.goal[:2], dtype=D64)).norm() < 0.08
+    box = body_to_world2d(Box2D([0.1, 0.1]).boundary_points(200)[None], ref.follower.obj[0][:, None])  # the true outline
     for ob in task.obstacles:
         assert float(ob.sdf().posed(box, torch.tensor(ob.pose, dtype=D64)).min()) > 0.01

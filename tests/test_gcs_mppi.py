@@ -27,13 +27,13 @@ def test_gcs_reference_for_the_closed_loop():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ref.update(state, goal, 0.05)
-    assert ref.plans == 1 and ref.failures == 0, ref.last_status
-    np.testing.assert_allclose(ref.obj[0, 0].numpy(), task.start_state()[:3], atol=1e-6)
-    np.testing.assert_allclose(ref.obj[0, -1].numpy(), task.goal, atol=1e-4)
-    act = ref.active[0].numpy()
+    assert ref.source.plans == 1 and ref.source.failures == 0, ref.source.last_status
+    np.testing.assert_allclose(ref.follower.obj[0, 0].numpy(), task.start_state()[:3], atol=1e-6)
+    np.testing.assert_allclose(ref.follower.obj[0, -1].numpy(), task.goal, atol=1e-4)
+    act = ref.follower.active[0].numpy()
     assert act.sum() > 0 and act[0] == 0  # the finger first travels, then pushes
     g = PolygonGeometry(task.object.polygon())
-    f = ref.contact_body[0].numpy()[act > 0]
+    f = ref.follower.contact_body[0].numpy()[act > 0]
     gap = (f @ g.n.T - g.d).max(1)
     np.testing.assert_allclose(gap, task.robot.radius, atol=2e-3)
     with pytest.raises(Exception, match="pusher"):
@@ -60,7 +60,7 @@ def test_gcs_mppi_hands_a_problem_without_a_plan_to_j_sdf():
             raise ValueError("the finger is too far from the object")
         return _failed("rounding_failed", 0.0)
 
-    planner.reference.planner.plan = plan
+    planner.reference.source.planner.plan = plan
     seen = {}
     command = planner.mppi.command
     planner.mppi.command = lambda state, ctx, **kw: (seen.update(ctx), command(state, ctx, **kw))[1]
@@ -68,8 +68,8 @@ def test_gcs_mppi_hands_a_problem_without_a_plan_to_j_sdf():
     state = torch.tensor([task.start_state()] * 2)
     goal = torch.tensor([task.goal] * 2)
     u = planner.act(state, goal)
-    assert len(calls) == 2 and planner.reference.failures == 2 and torch.isfinite(u).all()
-    assert not planner.reference.planned.any()
+    assert len(calls) == 2 and planner.reference.source.failures == 2 and torch.isfinite(u).all()
+    assert not planner.reference.follower.planned.any()
     assert (seen["guidance"].on == 0).all()
 
 

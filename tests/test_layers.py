@@ -113,3 +113,16 @@ def test_the_walk_sees_imports_inside_functions():
     graph = _graph()
     assert "torchcontact.polygons" in graph["torchcontact.planners.gcs.modes"]  # imported inside a method
     assert "mujoco" in graph["torchcontact.sim.flipup"]
+
+
+def test_every_shipped_planner_implements_the_closed_loop_interface():
+    import inspect
+
+    from torchcontact.planners.base import ClosedLoopPlanner
+    from torchcontact.planners.factory import PLANNERS
+
+    assert set(PLANNERS) == {"mppi", "crisp-mppi", "gcs-mppi", "crisp-ik"}
+    for name, cls in PLANNERS.items():
+        assert issubclass(cls, ClosedLoopPlanner), name
+        assert not inspect.isabstract(cls), name
+        assert list(inspect.signature(cls.act).parameters) == ["self", "state", "goal"], name

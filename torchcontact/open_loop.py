@@ -81,7 +81,8 @@ def _mppi_plans(tasks, cfg, iterations, device, progress) -> list[dict]:
 def _crisp_plans(tasks, cfg, progress: bool = False) -> list[dict]:
     """CRISP's first plans from the tasks' starts, as crisp-mppi and crisp-ik make them (the same
     guesses, detours round obstacles, and frame), one batched solve."""
-    from .planners.crisp_mppi import CRISPPlanConfig, CRISPReference
+    from .planners.crisp_mppi import CRISPPlanConfig
+    from .planners.reference import CRISPReference
 
     task = tasks[0]
     plan_cfg = crisp_plan_config(task, cfg) if cfg.name == "crisp" else from_dict(
@@ -91,7 +92,7 @@ def _crisp_plans(tasks, cfg, progress: bool = False) -> list[dict]:
     x = torch.tensor([t.planar_start() for t in tasks], dtype=torch.float64)
     goal = torch.tensor([list(t.goal) for t in tasks], dtype=torch.float64)
     if progress:
-        print(f"crisp: solving {len(tasks)} plan(s) of {plan_cfg.horizon} knots ({type(ref.nlp).__name__}) ...",
+        print(f"crisp: solving {len(tasks)} plan(s) of {plan_cfg.horizon} knots ({type(ref.source.nlp).__name__}) ...",
               file=sys.stderr, flush=True)
     ref.update(x, goal, task.dt)
     return [dict(task=t.name, planner=cfg.name, kind="crisp", **ref.record(j)) for j, t in enumerate(tasks)]

@@ -57,7 +57,7 @@ def route_velocity(model, pose: torch.Tensor, pusher: torch.Tensor, target_body:
 
 
 class ContactTracker:
-    """Pusher commands that execute a :class:`~torchcontact.planners.crisp_mppi.CRISPReference`.
+    """Pusher commands that execute the plans of a :class:`~torchcontact.planners.plan_follower.PlanFollower`.
 
     Per problem and step: while the plan pushes and the pusher is at the planned contact (within
     ``engage`` m, in the object's current frame), move the contact as the plan moves it, closing a
@@ -66,11 +66,11 @@ class ContactTracker:
     in along the normal; while the plan does not push, go to the approach point of its next push.
     """
 
-    def __init__(self, reference, model, max_speed: float, dt: float, clearance: float = 0.01,
+    def __init__(self, follower, model, max_speed: float, dt: float, clearance: float = 0.01,
                  press: float = 0.002, engage: float | None = None):
-        self.ref, self.model, self.max_speed, self.dt = reference, model, float(max_speed), float(dt)
+        self.ref, self.model, self.max_speed, self.dt = follower, model, float(max_speed), float(dt)
         self.clearance, self.press = float(clearance), float(press)
-        self.engage = float(engage if engage is not None else reference.cfg.engage_distance)
+        self.engage = float(engage if engage is not None else follower.cfg.engage_distance)
 
     def _contact_body(self, t: torch.Tensor):
         """Planned pusher centre in the planned object frame at plan times ``t (B, M)`` s, with the

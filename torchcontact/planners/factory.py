@@ -1,6 +1,5 @@
-"""Planner configs (``torchcontact/configs/planners/*.yaml``, package data) and the closed-loop planner interface.
-
-A closed-loop planner has ``reset(B, seeds)`` and ``act(state (B, 5), goal (B, 3)) -> (B, 2)`` m/s.
+"""Planner configs (``torchcontact/configs/planners/*.yaml``, package data) and the shipped closed-loop
+planners (:class:`~torchcontact.planners.base.ClosedLoopPlanner`: ``reset(B, seeds)``, ``act(state, goal)``).
 """
 from __future__ import annotations
 
@@ -13,6 +12,7 @@ from pathlib import Path
 import torch
 
 from ..config import ConfigError, apply_overrides, from_dict, load_yaml
+from .base import ClosedLoopPlanner
 from .costs import PushingCostConfig, PushingObjective
 from .hybrid_objective import Guidance, HybridObjective
 from .mppi import MPPI, MPPIConfig
@@ -35,7 +35,7 @@ class PlannerConfig:
     source: str = ""  # the file it was read from (set by load_planner_config)
 
 
-class MPPIPlanner:
+class MPPIPlanner(ClosedLoopPlanner):
     """MPPI on the task's torch model with the pushing objective."""
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
@@ -166,7 +166,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
     """MPPI with the hybrid reward J = alpha J_CRISP + (1 - alpha) J_SDF around a CRISP plan."""
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
-        from .crisp_mppi import CRISPReference
+        from .reference import CRISPReference
 
         super().__init__(task, cfg, device)
         # the plan keeps the object as far from obstacles as J_SDF's clearance term asks (d_safe) unless
@@ -200,15 +200,15 @@ class CRISPMPPIPlanner(MPPIPlanner):
         restart = self.supervisor.step(planar, goal)
         if restart:  # a fresh plan, from where the object stands
             self.reference.restart(restart)
-        ref, kw = self.reference, dict(device=state.device, dtype=state.dtype)
+        ref, kw = self.reference.follower, dict(device=state.device, dtype=state.dtype)
         on = self.supervisor.plan_on(state, goal)
         guidance = Guidance(
-            window=ref.window(self.mppi_cfg.horizon, self.model.dt, state.dtype, state.device),
+            window=ref.window(self.mppi_cfg.horizon, state.dtype, state.device),
             # a problem without a plan (a GCS plan that failed) is J_SDF's alone: tracking its resting
             # reference would hold the object where the planner gave up
             on=(on & ref.planned.to(on.device)).to(state.dtype),
             engaged=ref.ever_engaged.to(**kw), blocked=ref.blocked.to(**kw), waiting=(~ref.engaged).to(**kw),
-            contact_now=ref.current_contact_body().to(**kw))
+            contact_now=ref.contact_now().to(**kw))
         return {**super().context(state, goal), "guidance": guidance}
 
 
@@ -231,20 +231,20 @@ class GCSMPPIPlanner(CRISPMPPIPlanner):
         self.supervisor = Supervisor(self.plan_cfg, self.task_tolerance)
 
 
-class CRISPIKPlanner:
+class CRISPIKPlanner(ClosedLoopPlanner):
     """The seed's CRISP + IK baseline: execute the plan's contact trajectory
     (:class:`~torchcontact.planners.contact_tracking.ContactTracker`), re-planning as crisp-mppi does.
     For the pusher the IK is the identity; the arm follows the tip commands by resolved rates."""
 
     def __init__(self, task, cfg: PlannerConfig, device: str = "cpu"):
         from .contact_tracking import ContactTracker
-        from .crisp_mppi import CRISPReference
+        from .reference import CRISPReference
 
         self.model = task.model()
         self.arm = task.robot.kind == "xarm6"
         self.plan_cfg = crisp_ik_plan_config(task, cfg)
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
-        self.tracker = ContactTracker(self.reference, self.model, task.robot.max_speed, self.model.dt)
+        self.tracker = ContactTracker(self.reference.follower, self.model, task.robot.max_speed, self.model.dt)
         if self.arm:
             from ..robots.ik import ResolvedRate
 

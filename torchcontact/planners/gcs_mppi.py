@@ -13,9 +13,11 @@ import math
 import numpy as np
 import torch
 
-from ..geometry import body_to_world2d
-from .crisp_mppi import CRISPPlanConfig, CRISPReference
+from .crisp_mppi import CRISPPlanConfig
 from .gcs import GCSConfig, GCSPlan, GCSPlanner
+from .plan_follower import Plans
+from .plan_sources import PlanRequest
+from .reference import Reference
 
 # The reference a GCS plan fills: 8 s of 0.1 s knots by default (a plan is a few modes of 1-2 s), and
 # re-plans at most every 2 s and at least every 5 s.
@@ -23,18 +25,12 @@ GCS_REFERENCE_DEFAULTS = dict(horizon=80, dt=0.1, replan_min=40, replan_every=10
                               replan_angle=0.25)
 
 
-class GCSReference(CRISPReference):
-    """CRISPReference's windows and clocks, filled by GCS plans."""
+class GCSPlanSource:
+    """GCS plans, one problem at a time, on a reference grid of ``cfg.horizon`` knots of ``cfg.dt`` s:
+    the plan source of :class:`GCSReference` (the steps of
+    :class:`~torchcontact.planners.plan_sources.CRISPPlanSource`)."""
 
-    def __init__(self, task, cfg: CRISPPlanConfig, model, gcs_cfg: GCSConfig):
-        self.cfg, self.model = cfg, model
-        self.max_speed = float(task.robot.max_speed)
-        self.planner = GCSPlanner.from_task(task, gcs_cfg)
-        self.B = 0
-        self.plans = 0
-        self.last_status: list[str] = []
-        self.failures = 0
-        self._jobs, self._executor = [], None
+    def __init__(self, task, cfg: CRISPPlanConfig, gcs_cfg: GCSConfig):
         if cfg.stall_replans:
             raise ValueError("crisp.stall_replans is not supported by gcs-mppi (a stalled GCS plan is handed over "
                              "to J_SDF at once)")
@@ -43,24 +39,20 @@ class GCSReference(CRISPReference):
         if cfg.replan_async:
             raise ValueError("crisp.replan_async is not supported by gcs-mppi (GCS re-plans one problem at a "
                              "time, in the loop)")
+        self.cfg = cfg
+        self.planner = GCSPlanner.from_task(task, gcs_cfg)
+        self.plans = 0
+        self.last_status: list[str] = []
+        self.reset(0)
 
     def reset(self, B: int):
-        self.B = B
-        N = self.cfg.horizon
-        self.obj = torch.zeros(B, N + 1, 3, dtype=torch.float64)
-        self.contact = torch.zeros(B, N, 2, dtype=torch.float64)
-        self.contact_body = torch.zeros(B, N, 2, dtype=torch.float64)
-        self.active = torch.zeros(B, N, dtype=torch.float64)
-        self._reset_clocks(B)
         self.plans = 0
         self.failures = 0
         self.gcs_plans: list[GCSPlan | None] = [None] * B  # each problem's last GCS plan (None: none, or it raised)
         self.messages: list[str] = ["not planned"] * B  # each problem's last plan status, or why it raised
-        self.first_plans: list[dict | None] = [None] * B  # each problem's first plan of the episode (record())
 
-    def update(self, state: torch.Tensor, goal: torch.Tensor, dt_control: float):
-        self._state = state.detach().double().cpu()
-        super().update(state, goal, dt_control)
+    def restart(self, idx):
+        """GCS plans hold no solver state between plans: a fresh plan is a plain re-plan."""
 
     def _finger_start(self, pose: np.ndarray, finger: np.ndarray) -> np.ndarray:
         """The pusher's position, moved out of the object's faces to its radius plus 1 mm if it sits
@@ -75,48 +67,63 @@ class GCSReference(CRISPReference):
             f = f + (r + 1e-3 - gap[j]) * g.n[j]
         return pose[:2] + R @ f
 
-    def _plan(self, idx, pose, goal, t0):
-        N, dt = self.cfg.horizon, self.cfg.dt
-        status = []
-        for j, i in enumerate(idx):
-            p = pose[j].numpy()
-            f0 = self._finger_start(p, self._state[i, 3:5].numpy())
+    def prepare(self, idx, state, goal, t0, first, follower) -> PlanRequest:
+        """GCS's problems of ``idx``: the object poses, finger starts and goals (the plans in force only
+        for their contacts, kept where a plan fails)."""
+        return PlanRequest(list(idx), first, (state, goal, follower.contact_body[idx].clone()), state[:, :3],
+                           torch.arange(len(idx)))
+
+    def solve(self, request: PlanRequest) -> list:
+        """``[(plan or None, message)]``: GCS on each problem (``None`` where it raised)."""
+        state, goal, _ = request.args
+        out = []
+        for j in range(len(request.idx)):
+            p = state[j, :3].numpy()
             try:
-                plan = self.planner.plan(p, f0, goal[j].numpy())
+                plan = self.planner.plan(p, self._finger_start(p, state[j, 3:5].numpy()), goal[j].numpy())
             except ValueError as exc:  # the finger too far from the object, say: no reference
-                plan, msg = None, str(exc)
+                out.append((None, str(exc)))
             else:
-                msg = plan.status
-            status.append(msg)
+                out.append((plan, plan.status))
+        return out
+
+    def finish(self, request: PlanRequest, res: list, keep=None) -> Plans:
+        """The GCS plans on the reference grid; a failed one rests at the current pose (not planned: J_SDF
+        alone drives it until a re-plan succeeds, and drift still re-plans)."""
+        N, dt = self.cfg.horizon, self.cfg.dt
+        state, _, old_contact = request.args
+        b = len(request.idx)
+        obj = state[:, None, :3].expand(b, N + 1, 3).clone()
+        contact_body, active = old_contact.clone(), torch.zeros(b, N, dtype=torch.float64)
+        planned = torch.zeros(b, dtype=torch.bool)
+        t = np.arange(N + 1) * dt
+        for j, (i, (plan, msg)) in enumerate(zip(request.idx, res)):
             self.plans += 1
             self.gcs_plans[i], self.messages[i] = plan, msg
-            if self.first_plans[i] is None:
-                self.first_plans[i] = self.record(i)
             if plan is None or not plan.success:
                 self.failures += 1
-                # no plan: J_SDF alone drives this problem until a re-plan succeeds (the planner
-                # hands it over); the reference rests at the current pose, so drift still re-plans
-                self.obj[i] = torch.as_tensor(p).expand(N + 1, 3)
-                self.active[i] = 0.0
-                self.planned[i] = False
                 continue
-            self.planned[i] = True
-            t = np.arange(N + 1) * dt
-            obj, _ = plan.sample(t)
+            planned[j] = True
+            o, _ = plan.sample(t)
             # finger (object frame) and whether the plan pushes, per reference step
             fb = np.stack([np.interp(t[:-1], plan.times, plan.states[:, 4 + a]) for a in range(2)], -1)
             step_contact = np.array([n.startswith("contact") for n in plan.step_modes], dtype=np.float64)
             k = np.clip(np.searchsorted(plan.times, t[:-1] + 0.5 * dt) - 1, 0, len(step_contact) - 1)
-            act = step_contact[k] * (t[:-1] < plan.times[-1])
-            self.obj[i] = torch.as_tensor(obj)
-            self.contact_body[i] = torch.as_tensor(fb)
-            self.contact[i] = body_to_world2d(self.contact_body[i], self.obj[i, :-1])
-            self.active[i] = torch.as_tensor(act)
-        self.last_status = status
+            obj[j], contact_body[j] = torch.as_tensor(o), torch.as_tensor(fb)
+            active[j] = torch.as_tensor(step_contact[k] * (t[:-1] < plan.times[-1]))
+        self.last_status = [m for _, m in res]
+        return Plans(obj, contact_body, active, planned)
 
-    def record(self, i: int) -> dict:
+    def record(self, i: int, follower=None) -> dict:
         """Problem ``i``'s last GCS plan as :func:`gcs_plan_record` gives it."""
         return gcs_plan_record(self.gcs_plans[i], self.messages[i])
+
+
+class GCSReference(Reference):
+    """GCS plans (:class:`GCSPlanSource`) followed as crisp-mppi follows CRISP's."""
+
+    def __init__(self, task, cfg: CRISPPlanConfig, model, gcs_cfg: GCSConfig):
+        super().__init__(cfg, model, float(task.robot.max_speed), GCSPlanSource(task, cfg, gcs_cfg))
 
 
 def gcs_plan_record(p: GCSPlan | None, message: str = "") -> dict:
