@@ -17,3 +17,40 @@ def test_crisp_vs_ipopt_repeats_report_the_median_and_refuse_differing_solves():
     assert row["time_s"] == 0.6 and row["times_s"] == [0.9, 0.5, 0.6] and row["iterations"] == 40
     with pytest.raises(RuntimeError, match="differ"):
         script._median_run([dict(run, time_s=0.5), dict(run, time_s=0.5, iterations=41)])
+
+
+def _script(name):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    return script
+
+
+def test_protocol_runs_cells_once_skips_planners_that_do_not_apply_and_holds_rows_to_the_baseline(tmp_path, capsys):
+    """benchmarks/protocol.py: a finished cell is not run again, a planner that does not apply to a task
+    is a skipped row with the reason, and --compare applies the bar (success within one trial, time to
+    goal at most 10 % longer)."""
+    import json
+
+    proto = _script("protocol")
+    args = ["--tasks", "push_circle", "--planners", "mppi,gcs-mppi", "--goals", "task", "--trials", "1",
+            "--out", str(tmp_path)]
+    assert proto.main(args) == 0
+    cell = tmp_path / "cells" / "push_circle__mppi__task.json"
+    first = json.loads(cell.read_text())
+    assert len(first["records"]) == 1 and first["meta"]["commit"]
+    assert "polygonal" in json.loads((tmp_path / "cells" / "push_circle__gcs-mppi__task.json").read_text())["skipped"]
+    stamp = cell.stat().st_mtime_ns
+    assert proto.main(args) == 0 and cell.stat().st_mtime_ns == stamp  # resumed: nothing to run
+    assert "0 to run" in capsys.readouterr().err
+    rows = json.loads((tmp_path / "summary.json").read_text())["rows"]
+    assert [r["planner"] for r in rows] == ["gcs-mppi", "mppi"] and rows[1]["successes"] == 1
+    base = dict(task="t", planner="p", goals="task", trials=20, successes=18, time_to_goal_median=5.0)
+    assert proto.verdict(dict(base, successes=17, time_to_goal_median=5.4), base) == "ok"
+    assert proto.verdict(dict(base, successes=16, time_to_goal_median=5.6), base) == "worse: success, time"
+    with pytest.raises(SystemExit, match="unknown planner"):
+        proto.main(["--planners", "mpc", "--out", str(tmp_path)])

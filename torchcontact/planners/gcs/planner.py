@@ -312,8 +312,10 @@ class GCSPlanner:
     def from_task(cls, task, config: GCSConfig | None = None) -> "GCSPlanner":
         v = task.object.polygon()
         if v is None:
-            raise ValueError(f"the gcs planner needs a polygonal object, task {task.name!r} has shape "
-                             f"{task.object.shape!r}")
+            from ...config import ConfigError
+
+            raise ConfigError(f"the gcs planner needs a polygonal object, task {task.name!r} has shape "
+                              f"{task.object.shape!r}")
         ls = task.limit_surface()
         return cls(v, task.object.mass, ls.f_max, ls.tau_max, task.robot.radius, task.pusher_friction, config)
 
