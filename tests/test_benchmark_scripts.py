@@ -54,3 +54,19 @@ def test_protocol_runs_cells_once_skips_planners_that_do_not_apply_and_holds_row
     assert proto.verdict(dict(base, successes=16, time_to_goal_median=5.6), base) == "worse: success, time"
     with pytest.raises(SystemExit, match="unknown planner"):
         proto.main(["--planners", "mpc", "--out", str(tmp_path)])
+
+
+def test_the_closed_loop_table_of_benchmarks_md_is_made_from_folders_that_exist():
+    """benchmarks/tables.py: every source folder it names holds a results file, and each shipped task has
+    a row with at least one measured cell (so pruning benchmarks/results cannot silently empty the table)."""
+    import glob
+
+    tables = _script("tables")
+    for key, patterns in tables.LATEST.items():
+        for pattern in patterns:
+            found = [f for f in glob.glob(str(tables.RESULTS / pattern)) if tables._results(__import__("pathlib").Path(f))]
+            assert found, f"{key}: no results under {pattern}"
+    text = tables.table()
+    for task in tables.TASKS:
+        row = next(line for line in text.splitlines() if line.startswith(f"| {task} |"))
+        assert "/20," in row or "/3," in row, row
