@@ -9,7 +9,7 @@ import torch
 def wrap_angle(theta: torch.Tensor) -> torch.Tensor:
     """Wrap angles to [-pi, pi). ``theta: (...) rad -> (...) rad``."""
     # theta - 2 pi floor((theta + pi) / 2 pi) is remainder's formula; written out it compiles to
-    # a vectorised floor, 9x cheaper on a CPU than the compiled fmod of torch.remainder.
+    # a vectorised floor, much cheaper on a CPU than the compiled fmod of torch.remainder.
     return theta - (2.0 * math.pi) * torch.floor((theta + math.pi) * (0.5 / math.pi))
 
 

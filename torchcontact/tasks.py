@@ -20,7 +20,7 @@ from .dynamics import LimitSurface, PlanarPushing, Pusher
 from .sdf import SDF, Box2D, Circle, Ellipse, NativeSDF, Polygon, Tee
 
 def _native(sdf: SDF) -> SDF:
-    """``NativeSDF(sdf)``: the same function, faster on a CPU (BENCHMARKS.md); CUDA tensors and
+    """``NativeSDF(sdf)``: the same function, faster on a CPU; CUDA tensors and
     points that need a graph still take ``sdf``'s own path. Without a C compiler, ``sdf`` with a warning."""
     try:
         return NativeSDF(sdf)

@@ -38,10 +38,9 @@ def _sampler(gt: SDF, surface: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
 def default_arch(dim: int) -> dict:
     """The architecture ``train`` uses unless told otherwise: a multiresolution grid and a small MLP.
 
-    2D: 6 levels from 8 to 128 cells and a 2 x 16 MLP. Against 8 levels and 2 x 32 it is as accurate on
-    every shape of ``data/`` (sign accuracy and near-surface MAE within noise) and its queries are
-    1.5-1.9x faster, which MPPI gains on every sample and step (BENCHMARKS.md); 5 levels lose
-    accuracy (97 % signs on the Tee).
+    2D: 6 levels from 8 to 128 cells and a 2 x 16 MLP: as accurate on every shape of ``data/`` as 8
+    levels and 2 x 32, with faster queries, which MPPI gains on every sample and step; 5 levels lose
+    accuracy.
 
     3D grids stop at 48 cells per axis and add tri-planes of 128 cells (xy, xz, yz), so a checkpoint
     (grids stored as float16) stays under 1 MB: a dense 128^3 level would take 27 MB, the planes take

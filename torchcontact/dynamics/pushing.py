@@ -328,7 +328,7 @@ class PlanarPushing:
             ths.append(th)
         # Stored fields first, (5, ..., T+1), and returned as a (..., T+1, 5) view: the costs read
         # each field over the whole trajectory, and a compiled cost reads strided (AoS) fields one
-        # scalar at a time (no vectorised cos/sin), 3x slower than the rollout itself.
+        # scalar at a time (no vectorised cos/sin), slower than the rollout itself.
         fields = torch.stack((torch.stack(xs, -1), torch.stack(ys, -1), torch.stack(ths, -1),
                               torch.cat((x0[..., 3:4], pxs[..., S - 1::S]), -1),
                               torch.cat((x0[..., 4:5], pys[..., S - 1::S]), -1)))

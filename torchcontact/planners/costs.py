@@ -52,7 +52,7 @@ def speed_cap(speed: torch.Tensor, distance: torch.Tensor, v_near: float, v_far:
     ``speed: (..., T) m/s, distance: (..., T) m -> (..., T)``.
     """
     d = distance.clamp_min(0.0)
-    # (1 + tanh z) / 2 = sigmoid(2 z): the same curve, 3x cheaper compiled on a CPU
+    # (1 + tanh z) / 2 = sigmoid(2 z): the same curve, cheaper compiled on a CPU
     cap = v_near + (v_far - v_near) * torch.sigmoid((d - d_near) * (2.0 / tau))
     return (speed - cap).clamp_min(0.0) ** 2
 
@@ -128,11 +128,7 @@ class PushingCostConfig:
     reach: float = 1.0  # pusher-object gap, draws the pusher to the object
     approach: float = 5.0  # pusher to the point behind the object, opposite the goal direction
     approach_fade: float = 0.05  # m: the approach term fades out within this distance of the goal
-    # "straight": the Euclidean distance to the pushing point; "around": a distance in polar
-    # coordinates about the object's centre, so a pusher on the wrong side is paid for every radian
-    # it circles round (the straight distance is flat to second order at the far side: a pusher
-    # between the object and its goal sat there, BENCHMARKS.md)
-    approach_path: str = "around"
+    approach_path: str = "around"  # the approach distance: "around" the object (polar) or "straight" (Euclidean)
     alignment: float = 0.01
     clearance: float = 100.0
     d_safe: float = 0.02

@@ -169,10 +169,8 @@ class CRISPMPPIPlanner(MPPIPlanner):
         from .reference import CRISPReference
 
         super().__init__(task, cfg, device)
-        # the plan keeps the object as far from obstacles as J_SDF's clearance term asks (d_safe) unless
-        # the crisp section says otherwise: with CRISP's 1 cm against J_SDF's 2 cm, a plan through a gap
-        # J_SDF pays for held the two at odds and the object stalled in front of the obstacle
-        # (push_cube_with_cube, a goal behind the disk; BENCHMARKS.md)
+        # the plan keeps the object as far from obstacles as J_SDF's clearance term (d_safe) unless the
+        # crisp section says otherwise (docs/design/crisp_mppi.md, obstacle_margin)
         self.plan_cfg = crisp_plan_config(task, cfg, self.cost_cfg.d_safe)
         self.reference = CRISPReference(task, self.plan_cfg, self.model)
         self.objective = HybridObjective(self.objective, self.plan_cfg, slice(9, 11) if self.arm else slice(3, 5))

@@ -5,8 +5,8 @@ encoding, tri-planes or Fourier features, any MLP) or a :class:`GridSDF`, compil
 the system C compiler (cached under ``$TORCHCONTACT_CACHE`` or ``~/.cache/torchcontact``) and calls
 it through ``ctypes``. The kernel evaluates 16 points at a time with every loop over those points
 innermost, so the compiler vectorises the whole network, and keeps a point's activations in
-registers and L1 instead of writing each layer out as ``torch.compile``'s matmuls do: on the 2-core
-CPU it is 2.3-3.9x the compiled query and 5-7x autograd (BENCHMARKS.md). Sizes are compile-time constants and the weights
+registers and L1 instead of writing each layer out as ``torch.compile``'s matmuls do (BENCHMARKS.md,
+"SDF queries", has the speed). Sizes are compile-time constants and the weights
 are read at run time, so one build serves every checkpoint of an architecture.
 """
 from __future__ import annotations

@@ -20,10 +20,10 @@ from .base import SDF
 FORMAT = "torchcontact.NeuralSDF/1"
 _ARCH_KEYS = ("dim", "hidden", "layers", "frequencies", "sigma", "seed")
 ENCODINGS = ("grid", "fourier")
-# SiLU is about 5x cheaper than softplus on a CPU (forward and backward) and fits as well here
+# SiLU is much cheaper than softplus on a CPU (forward and backward) and fits as well here
 ACTIVATIONS = {"softplus": lambda: nn.Softplus(beta=100), "silu": nn.SiLU}
 # Value-and-gradient queries run in blocks of this many points: the activations of a block stay in
-# cache, which on a CPU is 2-3x faster at 1e6 points than one pass through main memory.
+# cache, which on a CPU is faster at 1e6 points than one pass through main memory.
 QUERY_BLOCK = 1 << 16
 PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 

@@ -11,7 +11,7 @@ from .._checks import check_points, check_positive, check_vector
 from .base import SDF
 
 _EPS = 1e-12
-# sqrt(x^2 + y^2 + _TINY) instead of hypot: 4x cheaper compiled on a CPU, and finite gradients at
+# sqrt(x^2 + y^2 + _TINY) instead of hypot: cheaper compiled on a CPU, and finite gradients at
 # the origin; it adds 1e-15 m there, far below _EPS (and below float32's resolution elsewhere).
 _TINY = 1e-30
 

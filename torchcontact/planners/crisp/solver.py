@@ -233,10 +233,8 @@ class CRISP:
         assert np.array_equal(sign.indices, Ml.indices) and np.array_equal(sign.indptr, Ml.indptr)
         fhi = np.zeros(C.shape[0], dtype=bool)
         fhi[top] = True
-        # ProxSuite's rows of [A; C] sorted by time step (stable: a step's rows keep their kinds' order).
-        # Its KKT puts every row after the variables in the order given, without a fill-reducing
-        # permutation across them: the push-box QP took 73 s with A and C apart, 106 s in the natural
-        # order in one block, and 1.5 s with each step's rows together (BENCHMARKS.md)
+        # ProxSuite's rows of [A; C] sorted by time step (stable: a step's rows keep their kinds' order):
+        # its KKT keeps the row order it is given, so a step's rows together keep the fill banded
         step = lambda m: np.repeat(np.arange(self.N), m // self.N)  # noqa: E731  (every block is step-major)
         k_in = rows // (mi // self.N) if mi else rows
         order = np.argsort(np.concatenate((step(me), k_in, step(n), step(me), step(me), k_in)), kind="stable")

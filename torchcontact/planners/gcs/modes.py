@@ -277,8 +277,7 @@ class ContactMode:
         moments (its first moments cross the unit disk's inside, |(c, s)| down to 0.03) with steps whose
         mean sine, the torque, stays near zero, so the object turns with hardly any force. Here the linear
         torque's products with the block's variables tie each step's turn to the forces and to the rotation
-        it turns: on the restrictions of three loose Tee pairs 0.0075 -> 0.0097, 0.0077 -> 0.0091 and
-        0.0164 -> 0.0205 (BENCHMARKS.md)."""
+        it turns, which raises the bound (``docs/design/gcs_planner.md``)."""
         g, k, i, N, h = self.geom, self.k, self.face, self.knots, self.h
         lam_lo, lam_hi = (float(x[i]) for x in g.lam_bounds(k.finger_radius))
         v, e, t, nin = g.vertices[i], g.e[i], g.t[i], -g.n[i]

@@ -35,133 +35,44 @@ from .rounding import ModeSequenceNLP, guess_from_relaxation
 
 @dataclass
 class GCSConfig:
-    """Knots and durations per mode, the kinetic-energy weights' ingredients, solver settings."""
+    """The mode graph, its relaxations, the rounding and the solver (times s, lengths m, forces N); the
+    reasoning behind each setting: ``docs/design/gcs_planner.md``."""
 
-    # knots per contact mode: few intervals cannot follow a cheap turning push, so the nonconvex optimum
-    # sits far above the relaxation. The box's 100 pairs: mean gap 25 % with 4 knots, 14.3 % with 6,
-    # 12.3 % with 8, 11.6 % with 10, at a relaxation of 3.3 s with 10 (BENCHMARKS.md)
-    contact_knots: int = 10
+    contact_knots: int = 10            # knots per contact mode (>= 2)
     contact_time: float = 2.0          # s per contact mode
-    free_knots: int = 2
+    free_knots: int = 2                # knots per non-collision mode (>= 2)
     free_time: float = 1.0             # s per non-collision mode
-    finger_weight: float = 1.0         # k_f of free finger motion, per m^2
-    workspace_margin: float = 1.0      # m around start and goal for the object's position bounds
-    force_max: float | None = None     # N bound on c_n; None: 10 f_max
-    candidates: int = 5                # paths drawn from the relaxation and rounded
-    # A candidate is rounded from the relaxed values as they are and, in the same CRISP batch, with the
-    # angles of knots whose relaxed rotation is mixed (|(c, s)| < rotation_min_norm) interpolated.
-    # Where neither converges, rounding_retries seeded perturbations of the second are tried: from the
-    # relaxed values alone CRISP often stops at penalty_maxed on paths that other starts round.
-    rounding_retries: int = 4
-    rotation_min_norm: float = 0.5
-    # seeded perturbations of the relaxed start added to every candidate's CRISP batch, whether or not the
-    # relaxed starts converge, at scales spread from 1x to 3x the retries' (a converged start is only
-    # a local optimum of the nonconvex problem; the cheapest one is kept)
-    rounding_starts: int = 0
-    # when the best rounded plan costs more than (1 + polish_gap) times the relaxation's bound, its path
-    # is rounded once more from polish_starts seeded perturbations of that plan (basin hopping from the
-    # local optimum; the cheaper plan is kept): the extra solves go only to the pairs with large gaps.
-    # On 100 pairs: the box's mean gap 10.9 -> 10.5 %, the Tee's 94.0 -> 92.8 %, 18 and 32 plans cheaper,
-    # none dearer, for 1.4 and 6.3 s more rounding on average (BENCHMARKS.md); 0: off
-    polish_starts: int = 12
-    polish_gap: float = 0.1
-    # round each candidate from its convex restriction (the relaxation of that path alone, the paper's
-    # step before the local solve) instead of from the whole graph's relaxed values, which mix the
-    # paths wherever the flow splits; False: from the whole graph's values
-    restriction: bool = False
-    # round each candidate from the graph's relaxed values and, in the same CRISP batch, from its convex
-    # restriction's (the cheapest converged start wins; ignored when ``restriction`` is set). The two
-    # often lead CRISP to different local optima: on 100 pairs the Tee's mean gap fell from 118 % to 94 %,
-    # the box's from 11.3 % to 10.9 %, no plan dearer, for one more SDP per candidate (BENCHMARKS.md)
-    restriction_starts: bool = True
-    # Branch and bound over the candidates: a path's convex restriction bounds every plan along it from
-    # below, so a candidate whose restriction costs more than (1 + prune_margin) times the cheapest plan
-    # rounded so far (or is infeasible) cannot round cheaper and is not rounded; nor is the best plan
-    # polished where it lies within the margin of its own path's restriction. The candidates are rounded
-    # cheapest restriction first, their restrictions solved up front, relaxation_threads at a time. The
-    # margin covers the SDP solves' accuracy. Needs restrictions (``restriction`` or
-    # ``restriction_starts``); None: every candidate rounded in the order drawn, as before
-    prune_margin: float | None = 0.02
-    # layers of the mode graph: with 2, a plan may push on one face, go round and push on another
-    # (contact_i -> free_i of the next layer); each layer adds every mode again (the relaxation grows)
-    mode_copies: int = 1
-    # when no candidate of the mode_copies graph rounds, plan again once on a graph of this many layers
-    # (the Tee's failures were single-push paths the nonconvex problem cannot follow; two pushes round
-    # them); the plan then reports that graph's bound, times and layers. 0 (or <= mode_copies): no retry
-    fallback_copies: int = 2
-    cycle_cuts: bool = True            # the two-cycle cuts (relaxation.py): without them the bound falls 12-30 %
-    # The bound from a second, tighter relaxation of the same graph: the subtour-elimination cuts on the
-    # flows (relaxation.py; without them flow circulates round the non-collision modes' three-cycles and
-    # longer ones, letting the finger jump across a mode at no cost) and the first layer's non-collision
-    # modes holding the start pose (before its first push the object rests there; left to the edges, a
-    # mode whose flow splits gives each branch its own pose, averaging to the start). Both are valid for
-    # every plan. On 100 pairs they raised the box's bound by 0.6 % on average (up to 6 %) and the Tee's
-    # by 11 % (up to 106 %); an infeasible tight relaxation (no path of the graph reaches the goal) is
-    # reported as such. The candidate paths come from the first relaxation (and, with tight_candidates,
-    # the tight one's on top): drawn from the tight one's flows alone, the Tee's rounded plans cost 25 %
-    # more on average (37 of 100 dearer, 15 cheaper; shorter non-collision chains that CRISP rounds
-    # worse), the box's the same (BENCHMARKS.md).
-    tight_bound: bool = True
-    # also round the tight relaxation's candidate paths (those the first did not draw) and keep the
-    # cheapest plan. Tee pairs 0-19: mean gap 31.2 -> 28.3 %, no plan dearer, rounding 13 % longer; on
-    # the two 100-pair runs' plans it would give 9.4 % (box) and 67.9 % (Tee) against 9.6 and 73.4 %
-    # (BENCHMARKS.md)
-    tight_candidates: bool = True
-    # a third relaxation, of the chain graph (GCSPlanner.build(chains=True); one layer only), for the bound:
-    # every simple chain of non-collision modes from the finger's start is one vertex, so the relaxation
-    # has no cycle to circulate flow round and mixes paths only where their chains enter a face. In the
-    # subtour-cut graph the flow still split and re-joined round the free modes (Tee pair 59: 0.3-0.6 on
-    # most free-free edges, bound 0.00625); the chain graph's relaxation there is integral, at the
-    # cheapest path's restriction (0.01168). Its candidates (tight_candidates) are rounded from their
-    # restrictions. It is solved besides the subtour-cut graph, not instead: with the chain graph's
-    # candidates alone Tee pair 39 lost the subtour graph's path and its plan cost 12x more (BENCHMARKS.md)
-    chain_relaxation: bool = True
-    # the chain graph's contact modes with each interval's turn lifted into its semidefinite block
-    # (ContactMode(lifted=True)): the same plans, a tighter bound. In the plain blocks a push's rotation
-    # moves through mixed moments whose mean torque is near zero, so the object turns with hardly any
-    # force. On 100 pairs the Tee's bound rose 4.4 % on average (up to 22 %), its mean gap 13.5 -> 8.1 %;
-    # the box's 2.2 % (up to 13 %), 6.0 -> 3.6 %, for a box relaxation of 6.9 s instead of 4.9 s (the
-    # other graphs, their candidates and the restrictions stay plain; BENCHMARKS.md)
-    lifted_rotations: bool = True
-    # solve the subtour-cut graph for the tight bound and its candidates (with chain_relaxation on, the
-    # chain graph's bound is the higher one; the subtour graph then adds only its candidate paths). False
-    # with the chain graph on: the box's relaxation 7.7 -> about 6.8 s mean with the same 100 plans, but
-    # Tee pair 39's plan 12x dearer (BENCHMARKS.md)
-    subtour_bound: bool = True
-    # the same two for the candidates' relaxation itself (then no second solve)
-    subtour_cuts: bool = False
-    pin_start_pose: bool = False
-    # how many of a plan's relaxations (the candidates' graph and the tight ones) Clarabel solves at once, in
-    # threads (it releases the GIL; the conic forms are still built one after the other): None, the CPUs
-    # this process may use; 1, one after the other. The box's three relaxations on the 2 cores here: about
-    # 6.3 -> 4.9 s (BENCHMARKS.md)
-    relaxation_threads: int | None = None
-    # "clarabel": the relaxation assembled straight into Clarabel's conic form; "cvxpy": the same
-    # problem through cvxpy (15 s of compilation for the box), kept to cross-check the assembly
-    backend: str = "clarabel"
-    # Clarabel's KKT factorisation: "qdldl" took 3.3 s where its default "faer" took 6.4 s on the
-    # push-box relaxation here (2 cores, both busy); "faer" is multithreaded and may win on more cores
-    linear_solver: str = "qdldl"
-    # Clarabel's gap and feasibility tolerances. At 1e-6 it stopped with primal and dual objectives agreeing
-    # to 3e-5 but 0.5-2 % above the relaxation's optimum (a bound above a feasible path's cost, gaps
-    # below zero with 8 knots); 1e-7 lands within 0.2 % of it for 5-10 % more time
-    solver_tol: float = 1e-7
-    # also round the ranked_paths one-push paths with the cheapest convex restrictions (the relaxation of
-    # each path alone, a lower bound on its plan) among those not drawn from the flows: every simple
-    # chain of non-collision modes from the finger's start to a face (None; or at most chain_slack modes
-    # longer than that face's shortest), then the face's contact mode. The flows point at a mixture of
-    # paths and can miss the cheap ones: on the Tee's worst pairs the drawn paths' restrictions were
-    # 1.5-3x the cheapest one-push restriction. Found by branch and bound (cheapest_restrictions), at
-    # most ranked_solves restriction SDPs; the one-layer graph only. With 3 and one SDP per path of slack
-    # 1: the box's 100 pairs' mean gap 8.9 -> 8.5 % (6 plans cheaper, none dearer); the Tee's six worst
-    # pairs' 481 -> 171 %, with every chain by branch and bound 159 % (BENCHMARKS.md); 0: off
-    ranked_paths: int = 3
-    chain_slack: int | None = None
-    ranked_solves: int = 40
-    seed: int = 0
-    # the rounding's CRISPConfig (exact bounds, as by default: 100 box pairs' mean gap 9.4 -> 8.9 %, one plan
-    # cheaper, none dearer; BENCHMARKS.md), with Clarabel QPs as measured
-    crisp: dict = field(default_factory=lambda: {"max_iterations": 300, "qp_solver": "clarabel"})
+    finger_weight: float = 1.0         # k_f of the free finger's kinetic energy, per m^2
+    workspace_margin: float = 1.0      # m around start and goal bounding the object's position
+    force_max: float | None = None     # N bound on the normal force; None: 10 f_max
+    candidates: int = 5                # paths drawn from the relaxation's flows and rounded
+    rounding_retries: int = 4          # seeded perturbations tried where neither relaxed start rounds
+    rotation_min_norm: float = 0.5     # |(c, s)| below which a knot's relaxed rotation is interpolated
+    rounding_starts: int = 0           # extra seeded starts in every candidate's CRISP batch
+    polish_starts: int = 12            # seeded restarts of a large-gap best plan (basin hopping); 0: off
+    polish_gap: float = 0.1            # gap over the bound above which the best plan is polished
+    restriction: bool = False          # round from each path's convex restriction instead of the graph's values
+    restriction_starts: bool = True    # round from the graph's values and the restriction's, keep the cheaper
+    prune_margin: float | None = 0.02  # branch and bound: skip paths whose restriction exceeds the best by this; None: off
+    mode_copies: int = 1               # layers of the mode graph (2: push, go round, push again)
+    fallback_copies: int = 2           # layers of the retry graph when no candidate rounds; 0: no retry
+    cycle_cuts: bool = True            # the two-cycle cuts in the relaxation
+    tight_bound: bool = True           # a second relaxation with subtour cuts and the start pose held, for the bound
+    tight_candidates: bool = True      # also round the tight relaxation's candidate paths
+    chain_relaxation: bool = True      # a third relaxation, of the chain graph, for the bound and candidates
+    lifted_rotations: bool = True      # the chain graph's turns lifted into their semidefinite blocks
+    subtour_bound: bool = True         # solve the subtour-cut graph besides the chain graph
+    subtour_cuts: bool = False         # subtour cuts in the candidates' relaxation itself
+    pin_start_pose: bool = False       # the first layer's free modes hold the start pose in that relaxation
+    relaxation_threads: int | None = None  # relaxations solved at once in threads; None: the usable CPUs
+    backend: str = "clarabel"          # "clarabel" (assembled directly) or "cvxpy" (to cross-check)
+    linear_solver: str = "qdldl"       # Clarabel's KKT factorisation ("qdldl" or "faer")
+    solver_tol: float = 1e-7           # Clarabel's gap and feasibility tolerances
+    ranked_paths: int = 3              # one-push paths with the cheapest restrictions also rounded; 0: off
+    chain_slack: int | None = None     # modes a ranked chain may exceed its face's shortest by; None: any
+    ranked_solves: int = 40            # restriction SDPs the ranking's branch and bound may solve
+    seed: int = 0                      # the perturbations' random stream
+    crisp: dict = field(default_factory=lambda: {"max_iterations": 300, "qp_solver": "clarabel"})  # the rounding's CRISPConfig
 
     def __post_init__(self):
         if int(self.mode_copies) < 1:
