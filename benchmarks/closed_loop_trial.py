@@ -2,7 +2,7 @@
 in MuJoCo, optionally traced.
 
     python benchmarks/closed_loop_trial.py configs/tasks/push_cube_with_cube.yaml crisp-mppi 3,17
-        [--seeds 0,1] [--set crisp.with_obstacles.window_waits=false ...] [--trace trace.json]
+        [--seeds 0,1] [--set crisp.with_obstacles.window_wait_factor=0 ...] [--trace trace.json]
 
 Trial i gets the start of trial i of the 20-trial run (``perturbed_starts(task, 20, 0)[i]``; with
 ``--batch-seeds``, of the run with ``--seed`` each of ``--seeds``) and its goal

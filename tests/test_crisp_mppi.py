@@ -75,7 +75,7 @@ def test_crisp_mppi_reference_alignment_and_planners():
     # synchronous, uncapped re-plans (the shipped config solves them in the background)
     cfg = load_planner_config("crisp-mppi", ["crisp.horizon=12", "crisp.dt=0.25", "crisp.replan_min=0", "mppi.num_samples=64",
                                              "mppi.iterations=1", "crisp.replan_async=false",
-                                             "crisp.replan_iterations=null", "crisp.window_waits=false"])
+                                             "crisp.replan_iterations=null", "crisp.window_wait_factor=0"])
     planner = make_planner(task, cfg)
     planner.reset(2, [0, 1])
     state = torch.tensor([task.start_state()] * 2)
@@ -204,12 +204,12 @@ def test_with_obstacles_settings_apply_to_scenes_with_obstacles_only():
 
     cube, box = load_task("configs/tasks/push_cube_with_cube.yaml"), load_task("configs/tasks/push_box.yaml")
     with_obs, plain = make_planner(cube, load_planner_config("crisp-mppi")), make_planner(box, load_planner_config("crisp-mppi"))
-    assert (with_obs.plan_cfg.stall_replans, with_obs.plan_cfg.window_waits, with_obs.plan_cfg.goal_while_waiting) == (1, True, False)
-    assert (plain.plan_cfg.stall_replans, plain.plan_cfg.window_waits, plain.plan_cfg.goal_while_waiting) == (0, True, False)
+    assert (with_obs.plan_cfg.stall_replans, with_obs.plan_cfg.window_wait_factor, with_obs.plan_cfg.goal_while_waiting) == (1, 3, False)
+    assert (plain.plan_cfg.stall_replans, plain.plan_cfg.window_wait_factor, plain.plan_cfg.goal_while_waiting) == (0, 3, False)
     # a with_obstacles setting wins over the same setting outside it, in scenes with obstacles only
-    over = ["crisp.window_waits=false", "crisp.with_obstacles.window_waits=true"]
-    assert make_planner(cube, load_planner_config("crisp-mppi", over)).plan_cfg.window_waits
-    assert not make_planner(box, load_planner_config("crisp-mppi", over)).plan_cfg.window_waits
+    over = ["crisp.window_wait_factor=0", "crisp.with_obstacles.window_wait_factor=2"]
+    assert make_planner(cube, load_planner_config("crisp-mppi", over)).plan_cfg.window_wait_factor == 2
+    assert make_planner(box, load_planner_config("crisp-mppi", over)).plan_cfg.window_wait_factor == 0
     with pytest.raises(ConfigError, match="with_obstacles"):
         make_planner(cube, load_planner_config("crisp-mppi", ["crisp.with_obstacles=3"]))
 
@@ -239,7 +239,7 @@ def test_a_goal_behind_an_obstacle_is_planned_round_it():
 
 
 def test_hybrid_objective_hands_over_to_the_sdf_terms_near_the_goal():
-    h, s = _hybrid_case(approach_under_plan=True)
+    h, s = _hybrid_case(approach_under_plan="always")
     for k in s:
         assert torch.allclose(h[k][0], 0.5 * s[k][0]) and torch.allclose(h[k][1], s[k][1])
     assert (h["crisp_track"][0] > 0).all() and (h["crisp_track"][1] == 0).all()
@@ -266,12 +266,6 @@ def test_goal_term_can_wait_for_the_pusher_to_reach_the_plan():
     ctx["guidance"] = _guidance(on=[0.0, 1.0], waiting=[1.0, 0.0])  # handed over: J_SDF's goal term, whatever the pusher does
     off = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, goal_while_waiting=False))(states, controls, ctx)
     assert torch.allclose(off["goal"][0], plain["goal"][0])
-
-
-def test_approach_term_can_wait_for_the_handover():
-    h, s = _hybrid_case(approach_under_plan=False)
-    assert (h["approach"][0] == 0).all() and torch.allclose(h["approach"][1], s["approach"][1])
-    assert (s["approach"][0] > 0).all()
 
 
 def test_a_near_goal_is_planned_from_a_push_not_from_zero():
@@ -325,22 +319,21 @@ def test_goal_weight_scales_the_plan_cost_by_the_tolerance_and_brings_small_push
     assert ends[4.0] < ends[None]
 
 
-def test_approach_term_guides_the_pusher_until_it_engages():
-    """'until_engaged': the approach term stays on for a problem whose pusher has not reached the
-    plan's contact, and is off for one that has (both under their plan)."""
+def test_approach_term_under_a_plan_is_routed_to_the_plans_contact_while_the_object_blocks_the_way():
+    """'when_blocked': a blocked problem's approach term leads to the plan's contact, an unblocked one's
+    is off (both under their plan); 'always' keeps J_SDF's own term."""
     from torchcontact.planners.costs import PushingObjective
     from torchcontact.planners.crisp_mppi import CRISPPlanConfig
     from torchcontact.planners.hybrid_objective import HybridObjective
     from torchcontact.tasks import load_task
 
     sdf_obj = PushingObjective(load_task("configs/tasks/push_box.yaml").model())
-    hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, approach_under_plan="until_engaged"))
+    hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, approach_under_plan="always"))
     states = torch.randn(2, 4, 6, 5) * 0.05
     controls = torch.randn(2, 4, 5, 2) * 0.1
     ctx = {"goal": torch.tensor([[[0.3, 0.1, 0.5]], [[0.2, 0.0, 0.0]]]), "guidance": _guidance(engaged=[0.0, 1.0])}
     h, s = hyb(states, controls, ctx), sdf_obj(states, controls, ctx)
-    assert torch.allclose(h["approach"][0], 0.5 * s["approach"][0]) and (s["approach"][0] > 0).all()
-    assert (h["approach"][1] == 0).all()
+    assert torch.allclose(h["approach"], 0.5 * s["approach"]) and (s["approach"] > 0).all()
     hyb = HybridObjective(sdf_obj, CRISPPlanConfig(alpha=0.5, approach_under_plan="when_blocked"))
     point = torch.tensor([[[-0.06, 0.0]], [[0.0, 0.06]]])
     h = hyb(states, controls, {**ctx, "guidance": _guidance(engaged=[0.0, 1.0], blocked=[1.0, 0.0], contact_now=point)})
@@ -348,8 +341,9 @@ def test_approach_term_guides_the_pusher_until_it_engages():
     routed = sdf_obj.approach_to(states, ctx["goal"], point)
     assert torch.allclose(h["approach"][0], 0.5 * routed[0]) and not torch.allclose(routed[0], s["approach"][0])
     assert (h["approach"][1] == 0).all()
-    with pytest.raises(ValueError, match="approach_under_plan"):
-        HybridObjective(sdf_obj, CRISPPlanConfig(approach_under_plan="sometimes"))
+    for gone in ("never", "until_engaged", True):  # the settings that lost their comparison (BENCHMARKS.md)
+        with pytest.raises(ValueError, match="approach_under_plan"):
+            CRISPPlanConfig(approach_under_plan=gone)
 
 
 def test_crisp_mppi_asynchronous_replan_is_taken_up_after_its_delay():
@@ -583,8 +577,8 @@ def test_the_window_waits_for_the_pusher_to_reach_the_contact():
     state = torch.tensor([task.start_state()] * 2, dtype=D64)
     goal = torch.tensor([task.goal] * 2, dtype=D64)
     windows = {}
-    for waits in (False, True, 2.0):  # 2.0: window_wait_factor, twice the straight trip
-        cfg = CRISPPlanConfig(window_waits=bool(waits), window_wait_factor=float(waits) if waits is not True else 1.0)
+    for waits in (0.0, 1.0, 2.0):  # window_wait_factor: no hold, one straight trip, two
+        cfg = CRISPPlanConfig(window_wait_factor=waits)
         ref = CRISPReference(task, cfg, task.model())
         ref.reset(2)
         ref.update(state, goal, task.dt)          # plan
@@ -597,7 +591,7 @@ def test_the_window_waits_for_the_pusher_to_reach_the_contact():
         if waits:
             assert ref.follower.wait[0].item() == pytest.approx(0.3 / task.robot.max_speed, rel=1e-3) and ref.follower.wait[1] == 0
     held = int(0.3 / task.robot.max_speed / task.dt)  # control steps the pusher needs at top speed
-    w, plain = windows[True], windows[False]
+    w, plain = windows[1.0], windows[0.0]
     # the waiting problem's reference holds the plan's start until the pusher can be there, then runs
     assert torch.allclose(w[0, :held], w[0, :1].expand(held, -1)) and not torch.allclose(w[0, held + 1], w[0, 0])
     assert torch.allclose(w[0, held:], plain[0, :60 - held], atol=1e-6)

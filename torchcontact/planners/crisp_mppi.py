@@ -38,8 +38,7 @@ class CRISPPlanConfig:
     engage_distance: float = 0.02   # m: the plan's clock waits until the pusher is this close to its contact
     engage_frame: str = "plan"      # where that contact is: "plan" (the plan's object) or "object" (the real one)
     contact_frame: str = "plan"     # J_CRISP's contact term, measured on "plan" or on each rollout's "object"
-    window_waits: bool = False      # the reference window holds while the pusher travels to the contact
-    window_wait_factor: float = 1.0  # the hold, in straight-line trips at top speed
+    window_wait_factor: float = 0.0  # the window holds while the pusher travels to the contact, in straight trips at top speed (>= 0; 0: no hold)
     goal_while_waiting: bool = True  # J_SDF's goal term on while the pusher travels to the contact
     alpha: float = 0.5              # J = alpha J_CRISP + (1 - alpha) J_SDF
     handover_distance: float = 0.03  # m from the goal: J_SDF alone finishes the push
@@ -49,7 +48,7 @@ class CRISPPlanConfig:
     stall_replans: int = 0          # fresh plans a stalled problem gets before that handover
     revivals: int = 0               # fresh plans per episode for a problem idle near the goal under J_SDF
     revive_progress: float = 0.002  # m in stall_steps: below it J_SDF counts as idle
-    approach_under_plan: str = "when_blocked"  # J_SDF's approach under a plan: always/never/until_engaged/when_blocked
+    approach_under_plan: str = "when_blocked"  # J_SDF's approach term under a plan: "when_blocked" (to the plan's contact) or "always"
     track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
     contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
     orientation_scale: float = 0.1  # m per rad
@@ -69,9 +68,8 @@ class CRISPPlanConfig:
             need(isinstance(getattr(self, name), int) and getattr(self, name) >= 0, name, "an integer >= 0")
         for name in ("engage_frame", "contact_frame"):
             need(getattr(self, name) in ("plan", "object"), name, "'plan' or 'object'")
-        mode = self.approach_under_plan
-        need(isinstance(mode, bool) or mode in APPROACH_MODES, "approach_under_plan",
-             f"one of {', '.join(map(repr, APPROACH_MODES))} (or a bool)")
+        need(self.approach_under_plan in APPROACH_MODES, "approach_under_plan",
+             f"one of {', '.join(map(repr, APPROACH_MODES))}")
         need(self.window_wait_factor >= 0, "window_wait_factor", ">= 0")
         need(self.revive_progress >= 0, "revive_progress", ">= 0 m")
         need(self.detour_clearance is None or self.detour_clearance >= 0, "detour_clearance", ">= 0 m or null")

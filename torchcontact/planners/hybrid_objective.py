@@ -13,7 +13,7 @@ import torch
 
 from ..geometry import wrap_angle
 
-APPROACH_MODES = ("always", "never", "until_engaged", "when_blocked")
+APPROACH_MODES = ("always", "when_blocked")
 
 
 @dataclass
@@ -71,12 +71,10 @@ class HybridObjective:
         # cfg: CRISPPlanConfig (alpha, track, contact, orientation_scale, goal_while_waiting,
         # approach_under_plan); pusher: the rollout channels of the pusher's (x, y), 9:11 (the tip) on the arm
         self.sdf_objective, self.cfg, self.pusher = sdf_objective, cfg, pusher
-        mode = cfg.approach_under_plan
-        mode = {True: "always", False: "never"}.get(mode, mode) if isinstance(mode, bool) else str(mode)
-        if mode not in APPROACH_MODES:
-            raise ValueError(f"approach_under_plan must be one of {', '.join(map(repr, APPROACH_MODES))} "
-                             f"(or a bool), got {mode!r}")
-        self.approach_mode = mode
+        if cfg.approach_under_plan not in APPROACH_MODES:
+            raise ValueError(f"approach_under_plan must be one of {', '.join(map(repr, APPROACH_MODES))}, "
+                             f"got {cfg.approach_under_plan!r}")
+        self.approach_mode = cfg.approach_under_plan
 
     def __call__(self, states, controls, ctx):
         g: Guidance | None = ctx.get("guidance")
@@ -101,10 +99,7 @@ class HybridObjective:
         return terms
 
     def _approach(self, approach, states, goal, a, g: Guidance):
-        """J_SDF's approach term under a plan (``approach_under_plan``): kept, off, off once engaged, or
-        routed round the object to the plan's contact while the object blocks the way."""
-        if self.approach_mode == "when_blocked":
-            routed = (1 - a) * self.sdf_objective.approach_to(states, goal, g.contact_now)
-            return approach * (1 - g.on) + routed * g.on * g.blocked
-        off = g.on * g.engaged if self.approach_mode == "until_engaged" else g.on
-        return approach * (1 - off)
+        """J_SDF's approach term under a plan (``when_blocked``): routed round the object to the plan's
+        contact while the object blocks the way, off otherwise."""
+        routed = (1 - a) * self.sdf_objective.approach_to(states, goal, g.contact_now)
+        return approach * (1 - g.on) + routed * g.on * g.blocked

@@ -31,7 +31,7 @@ class PlanFollower:
     """B problems' plans in force, their clocks, engagement and reference windows.
 
     ``cfg`` (a ``CRISPPlanConfig``) gives the grid (``horizon`` knots of ``dt`` s) and the engagement
-    rules (``engage_distance`` m, ``engage_frame``, ``window_waits``, ``window_wait_factor``,
+    rules (``engage_distance`` m, ``engage_frame``, ``window_wait_factor``,
     ``contact_frame``); ``model`` the object's SDF and the pusher; ``max_speed`` m/s the pusher's.
     """
 
@@ -137,11 +137,11 @@ class PlanFollower:
         self.since += 1
 
     def window(self, T: int, dtype, device) -> ReferenceWindow:
-        """The reference over the MPPI horizon: times age*dt + k*dt, k = 1..T (with ``window_waits``,
-        ``age*dt + max(0, k*dt - wait)``); the contact in the object frame too where ``contact_frame``
+        """The reference over the MPPI horizon: times age*dt + max(0, k*dt - f wait), k = 1..T, f the
+        ``window_wait_factor``; the contact in the object frame too where ``contact_frame``
         is ``"object"``."""
         ahead = torch.arange(1, T + 1, dtype=torch.float64) * self.dt_control
-        if self.cfg.window_waits:
+        if self.cfg.window_wait_factor > 0:
             ahead = (ahead - self.cfg.window_wait_factor * self.wait[:, None]).clamp_min(0)
         t = self.clock()[:, None] + ahead
         obj, contact, active = self.at(t)

@@ -9,8 +9,7 @@ crisp:
   replan_queue: true     # each problem's re-plan queues: a batch runs each trial as it would alone
   engage_frame: object   # the plan's contact is a point of the body, tested on the real object
   contact_frame: object  # J_CRISP's contact term measured on each rollout's object
-  window_waits: true     # the reference waits while the pusher travels to the plan's contact ...
-  window_wait_factor: 3  # ... for three straight trips at top speed
+  window_wait_factor: 3  # the reference waits while the pusher travels to the plan's contact, three straight trips ...
   goal_while_waiting: false  # ... and J_SDF's goal term waits with it
   with_obstacles:        # in scenes with obstacles only
     stall_replans: 1     # a stalled problem gets one fresh plan before J_SDF takes over
