@@ -87,6 +87,25 @@ def test_planner_overrides():
     assert apply_overrides({"a": {"b": 1}}, ["a.c=[1, 2]"]) == {"a": {"b": 1, "c": [1, 2]}}
 
 
+def test_numbers_in_scientific_notation_are_numbers_and_duplicate_keys_are_refused(tmp_path):
+    # YAML 1.1 (PyYAML's default) reads 1e-3 as a string: every file and override here reads it as a float
+    cfg = load_planner_config("mppi", ["mppi.temperature=1e-3", "mppi.noise_sigma=2E-2", "costs.goal=1e1"])
+    assert (cfg.mppi["temperature"], cfg.mppi["noise_sigma"], cfg.costs["goal"]) == (1e-3, 2e-2, 10.0)
+    from torchcontact.planners.factory import mppi_config
+
+    task = load_task(TASKS[0])
+    assert mppi_config(task, cfg).temperature == 1e-3
+    f = tmp_path / "sci.yaml"
+    base = dict(BASE, object={"shape": "box", "size": [0.1, 0.1], "mass": 1.0})
+    f.write_text(yaml.safe_dump(base).replace("mass: 1.0", "mass: 1e-1"))
+    assert "mass: 1e-1" in f.read_text() and load_task(f).object.mass == pytest.approx(0.1)
+    f.write_text(yaml.safe_dump(BASE) + "name: u\n")  # name twice: the first would be silently lost
+    with pytest.raises(ConfigError, match=r"sci.yaml: not valid YAML: duplicate key 'name'"):
+        load_task(f)
+    with pytest.raises(ConfigError, match="--set 'mppi.temperature=\\[1': not valid YAML"):
+        load_planner_config("mppi", ["mppi.temperature=[1"])
+
+
 MESH_TASK = dict(BASE, object={"shape": "mesh", "path": "data/meshes/star.obj", "sdf": "exact", "height": 0.03},
                  start={"object": [0, 0, 0], "robot": [-0.1, 0.0]})
 

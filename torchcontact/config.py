@@ -16,6 +16,45 @@ class ConfigError(ValueError):
     """A malformed config or task file: the message names the file, the field and what is expected."""
 
 
+class _Loader(yaml.SafeLoader):
+    """YAML 1.2's numbers (``1e-3`` is a float, not YAML 1.1's string) and no duplicate keys."""
+
+
+_Loader.yaml_implicit_resolvers = {k: [r for r in v if r[0] != "tag:yaml.org,2002:float"]
+                                   for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    __import__("re").compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                             |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                             |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                             |[-+]?\.(?:inf|Inf|INF)
+                             |\.(?:nan|NaN|NAN))$""", __import__("re").X),
+    list("-+0123456789."))
+
+
+def _mapping(loader, node, deep=False):
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
+        seen.add(key)
+    return yaml.SafeLoader.construct_mapping(loader, node, deep)
+
+
+_Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
+                        lambda loader, node: _mapping(loader, node, deep=True))
+
+
+def parse_yaml(text: str, src: str = "YAML"):
+    """``text`` parsed as YAML with numbers in scientific notation and duplicate keys refused; a
+    :class:`ConfigError` naming ``src`` where it is not valid."""
+    try:
+        return yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{src}: not valid YAML: {e}") from None
+
+
 def _type_name(tp) -> str:
     return getattr(tp, "__name__", str(tp).replace("typing.", ""))
 
@@ -104,10 +143,7 @@ def load_yaml(path) -> dict:
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{p}: no such file")
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: not valid YAML: {e}") from None
+    data = parse_yaml(p.read_text(), str(p))
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping of fields at the top level, got {type(data).__name__}")
     return data
@@ -128,5 +164,5 @@ def apply_overrides(data: dict, overrides, src: str = "--set") -> dict:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"{src}: '{key}' goes through a non-mapping field '{p}'")
-        node[parts[-1]] = yaml.safe_load(raw)
+        node[parts[-1]] = parse_yaml(raw, f"{src} {item!r}")
     return out

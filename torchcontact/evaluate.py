@@ -185,14 +185,14 @@ def read_records(path) -> list[dict]:
 
 def parse_sweeps(items) -> list[tuple[str, list]]:
     """``["mppi.num_samples=128,512"]`` -> ``[("mppi.num_samples", [128, 512])]`` (YAML-parsed values)."""
-    import yaml
+    from .config import parse_yaml
 
     out = []
     for it in items or ():
         if "=" not in it:
             raise ConfigError(f"--set: expected KEY=V1,V2,..., got {it!r}")
         k, v = it.split("=", 1)
-        out.append((k.strip(), [yaml.safe_load(x) for x in v.split(",")]))
+        out.append((k.strip(), [parse_yaml(x, f"--set {it!r}") for x in v.split(",")]))
     return out
 
 
