@@ -250,3 +250,49 @@ def test_wilson_interval_and_summary_columns():
     assert row["final_orientation_error"] is None  # the goal has no orientation
     md = summary_markdown([row], ("task", "planner"))
     assert "| t | p | 4 | 3/4 = 75 % (30-95) | 1.00 [0.50, 1.50] |" in md
+
+
+def test_bench_keeps_finished_cells_refuses_a_used_folder_and_resumes_only_the_missing_cells(tmp_path, monkeypatch):
+    import torchcontact.evaluate as ev
+    from torchcontact.config import ConfigError
+    from torchcontact.tasks import load_task
+
+    task = load_task(_short_task(tmp_path, time_limit=0.2))
+    args = dict(tasks=[task], planners=["mppi"], trials=2, seed=0, sweeps=["mppi.num_samples=8,16"], progress=False)
+    volatile = {"wall_time", "latency_ms_mean", "latency_ms_p95"}
+    clean = lambda recs: [{k: v for k, v in r.items() if k not in volatile} for r in recs]  # noqa: E731
+    whole = clean(ev.bench(out=str(tmp_path / "whole"), **args))
+    real, calls = ev.validate, []
+
+    def dies_on_the_second_cell(*a, **kw):
+        calls.append(a[1].mppi.get("num_samples"))
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the bench stopped part-way
+        return real(*a, **kw)
+
+    monkeypatch.setattr(ev, "validate", dies_on_the_second_cell)
+    with pytest.raises(KeyboardInterrupt):
+        ev.bench(out=str(tmp_path / "cut"), **args)
+    kept = json.loads((tmp_path / "cut" / "results.json").read_text())["records"]
+    assert [r["mppi.num_samples"] for r in kept] == [8, 8]  # the finished cell survived
+    monkeypatch.setattr(ev, "validate", real)
+    with pytest.raises(ConfigError, match="--resume"):  # no silent mixing or overwriting
+        ev.bench(out=str(tmp_path / "cut"), **args)
+    with pytest.raises(ConfigError, match="trials"):
+        ev.bench(out=str(tmp_path / "cut"), resume=True, **dict(args, trials=3))
+    resumed = ev.bench(out=str(tmp_path / "cut"), resume=True, **args)
+    assert clean(resumed) == whole and len(resumed) == 4
+    assert clean(json.loads((tmp_path / "cut" / "results.json").read_text())["records"]) == whole
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ConfigError, match="not a folder"):
+        ev.bench(out=str(tmp_path / "file"), **args)
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused_before_any_work(tmp_path):
+    (tmp_path / "taken").write_text("a file, not a folder")
+    task = _short_task(tmp_path, time_limit=0.2)
+    for cmd in (["validate", str(task), "--trials", "1", "--out", "taken"],
+                ["plan", str(task), "--out", "taken"],
+                ["record", str(task), "--pushes", "1", "--out", "taken/log.npz"]):
+        rc, out, err = _run(cmd, cwd=tmp_path, timeout=120)
+        assert rc != 0 and "taken" in err and "not a folder" in err and "Traceback" not in err, (cmd, err)

@@ -106,7 +106,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    from .files import write_json
+    from .files import writable_dir, write_json
     from .open_loop import plan
     from .planners.factory import load_planner_config, resolved_config
     from .tasks import load_task
@@ -115,8 +115,8 @@ def cmd_plan(args) -> int:
 
     task = load_task(args.task)
     cfg = load_planner_config(args.planner, args.set, robot=task.robot.kind)
+    out = writable_dir(args.out)  # checked before the plan is made
     res = plan([task], cfg, iterations=args.iterations, device=args.device, progress=True)[0]
-    out = Path(args.out)
     write_json(out / "plan.json", dict(res, meta=run_metadata(resolved_config(task, cfg), task)))
     title = f"{task.name} / {cfg.name}: open-loop plan"
     if res["kind"] == "mppi":
@@ -166,6 +166,7 @@ def _plan_states(r: dict):
 
 def cmd_validate(args) -> int:
     from .evaluate import records_table, validate, write_csv, write_json
+    from .files import writable_dir
     from .planners.factory import load_planner_config, make_planner, resolved_config
     from .tasks import load_task
     from .viz import plot_trial_pictures, write_gif
@@ -173,7 +174,7 @@ def cmd_validate(args) -> int:
     task = load_task(args.task)
     cfg = load_planner_config(args.planner, args.set, robot=task.robot.kind)
     planner = make_planner(task, cfg, args.device)
-    out = Path(args.out)
+    out = writable_dir(args.out)  # checked before the trials run
     records, history, frames = validate(task, cfg, args.trials, args.seed, render=args.render, device=args.device,
                                         goals=args.goals, planner=planner, sim_perturb=args.sim_perturb)
     print(records_table(records))
@@ -196,7 +197,7 @@ def cmd_bench(args) -> int:
 
     tasks = [load_task(t) for t in args.tasks]
     records = bench(tasks, getattr(args, "planner", None) or ["mppi"], args.trials, args.seed, args.out, args.set,
-                    device=args.device, goals=args.goals, sim_perturb=args.sim_perturb)
+                    device=args.device, goals=args.goals, sim_perturb=args.sim_perturb, resume=args.resume)
     keys = ("task", "planner") + tuple(s.split("=", 1)[0] for s in args.set)
     print(summary_markdown(summarize(records, keys), keys))
     out = Path(args.out)
@@ -207,8 +208,10 @@ def cmd_bench(args) -> int:
 def cmd_train_sdf(args) -> int:
     from training.train_sdf import ground_truth, train
 
+    from .files import writable_dir
     from .sdf.report import accuracy
 
+    writable_dir(Path(args.out).parent, "--out's folder")  # checked before the training runs
     gt, surface, h = ground_truth(args.mesh, args.dim, seed=args.seed)
     model = train(gt, surface, steps=args.steps, seed=args.seed)
     model.meta.update(shape=Path(args.mesh).stem, mesh_hash=h, source=str(args.mesh),
@@ -249,7 +252,10 @@ def cmd_record(args) -> int:
     from .sysid import record
     from .tasks import load_task
 
+    from .files import writable_dir
+
     task = load_task(args.task)
+    writable_dir(Path(args.out).parent, "--out's folder")  # checked before the pushes run
     log = record(task, args.pushes, seed=args.seed, duration=args.duration, progress=True, sim_perturb=args.sim_perturb)
     log.save(args.out)
     moved = 1e3 * float(np.linalg.norm(log.object[:, -1, :2] - log.object[:, 0, :2], axis=-1).mean())
@@ -259,13 +265,15 @@ def cmd_record(args) -> int:
 
 
 def cmd_fit_model(args) -> int:
-    from .files import write_json
+    from .files import writable_dir, write_json
     from .model_params import save_params
     from .sysid import fit, load_log
     from .tasks import load_task
     from .viz import plot_fit
 
     task = load_task(args.task)
+    writable_dir(Path(args.out).parent, "--out's folder")  # checked before the fit runs
+    writable_dir(Path(args.report) if args.report else Path(args.out).with_suffix(""), "--report")
     log = load_log(args.log, task)
     heldout = load_log(args.heldout, task) if args.heldout else None
     res = fit(task, log, heldout, steps=args.steps, window=args.window, progress=True)
@@ -361,6 +369,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("tasks", nargs="+", help="task files")
     _trial_args(b)
     b.add_argument("--out", default="out/bench", help="folder for results, summary.md and the plots")
+    b.add_argument("--resume", action="store_true", help="continue the bench in --out: keep its finished cells, "
+                                                         "run the missing ones (same trials, seed and goals)")
     _goal_args(b)
     _perturb_args(b)
     _planner_args(b, multi=True)

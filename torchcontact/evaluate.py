@@ -9,7 +9,7 @@ from pathlib import Path
 
 
 from .config import ConfigError
-from .files import write_json, write_text
+from .files import writable_dir, write_json, write_text
 from .planners.factory import PlannerConfig, load_planner_config, make_planner, resolved_config
 from .tasks import Task
 
@@ -197,9 +197,12 @@ def parse_sweeps(items) -> list[tuple[str, list]]:
 
 
 def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: str, sweeps=(), device="cpu",
-          progress=True, goals: str = "task", sim_perturb=None) -> list[dict]:
+          progress=True, goals: str = "task", sim_perturb=None, resume: bool = False) -> list[dict]:
     """Every task x planner x combination of swept values. Writes ``results.json`` (``meta``: commit,
-    machine, versions, configs; ``records``: one per trial) and ``results.csv`` after every cell,
+    machine, versions, configs; ``records``: one per trial) and ``results.csv`` after every cell
+    (atomically, so an interrupted bench keeps its finished cells). An ``out`` folder that holds an earlier
+    bench's results is refused unless ``resume``, which keeps its finished cells and runs the rest (the
+    same trials, seed, goals and perturbation only),
     ``summary.md``, ``latency.png`` (planner latency per control step, per swept value) and, per swept
     parameter, ``success_vs_<param>.png``. A planner name resolves per task's robot (as in
     :func:`~torchcontact.planners.factory.load_planner_config`). ``goals``, ``sim_perturb``: as in
@@ -225,10 +228,16 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
 
     perturb = parse_perturb(sim_perturb)
     meta["sim_perturb"] = perturb
-    records = []
-    outdir = Path(out)
+    meta["run"] = dict(trials=trials, seed=seed, goals=goals)
+    outdir = writable_dir(out)
+    records = _resumed(outdir / "results.json", meta, resume)
+    finished = {_cell_key(r["task"], r["planner"], [r.get(k) for k in names]) for r in records}
     for i, (task, pname, combo) in enumerate(cells):
         cfg = configs[(task.name, pname, combo)]
+        if _cell_key(task.name, cfg.name, list(combo)) in finished:
+            if progress:
+                print(f"[{i + 1}/{len(cells)}] {task.name} / {cfg.name}: finished earlier, kept", flush=True)
+            continue
         if progress:
             what = ", ".join(f"{k}={v}" for k, v in zip(names, combo))
             print(f"[{i + 1}/{len(cells)}] {task.name} / {cfg.name}" + (f" ({what})" if what else ""), flush=True)
@@ -250,6 +259,30 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
     for k in names:
         plot_sweeps(records, k, outdir)
     return records
+
+
+def _cell_key(task: str, planner: str, values: list) -> str:
+    return json.dumps([task, planner, values], sort_keys=True)
+
+
+def _resumed(path: Path, meta: dict, resume: bool) -> list[dict]:
+    """The finished records of an earlier bench at ``path`` to continue (``resume``), or [] for a fresh
+    folder; refuses to mix runs: a used folder without ``resume``, or one of other trials or scenes."""
+    if not path.is_file():
+        return []
+    if not resume:
+        raise ConfigError(f"--out {path.parent}: holds the results of an earlier bench ({path.name}); pass "
+                          f"--resume to run only its missing cells, or choose another --out")
+    try:
+        old = json.loads(path.read_text())
+    except ValueError as e:
+        raise ConfigError(f"{path}: cannot resume from it, not valid JSON ({e})") from None
+    prev = old.get("meta", {}) if isinstance(old, dict) else {}
+    for key in ("run", "sim_perturb", "sweeps"):
+        if prev.get(key) != meta.get(key):
+            raise ConfigError(f"--resume {path.parent}: the earlier bench ran with {key} = {prev.get(key)!r}, this "
+                              f"one asks for {meta.get(key)!r}; resume with the same settings or choose another --out")
+    return list(old["records"])
 
 
 def plot_sweeps(records: list[dict], param: str, outdir) -> None:

@@ -9,6 +9,24 @@ import tempfile
 from pathlib import Path
 
 
+def writable_dir(path, what: str = "--out") -> Path:
+    """``path`` as a folder that exists and takes files (created if missing), checked before any work
+    starts; a ConfigError naming ``what`` and the path otherwise."""
+    from .config import ConfigError
+
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"{what} {p}: exists and is not a folder")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=p, prefix=".write-check-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise ConfigError(f"{what} {p}: cannot write there ({e.strerror or e})") from None
+    return p
+
+
 def _json_ready(obj):
     """``obj`` with NaN and infinities as None (JSON has neither) and tuples as lists."""
     if isinstance(obj, float):
