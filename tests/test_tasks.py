@@ -63,6 +63,28 @@ def test_bad_task_files_fail_with_file_and_field(tmp_path, patch, match):
     assert str(f) in str(e.value)
 
 
+CUBE = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "tasks" / "push_cube_with_cube.yaml").read_text())
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda d: d["obstacles"][0].update(pose=[0.35, 0.0, 0.0]), r"obstacles\[0\] .* overlaps the object at goal"),
+    (lambda d: d["obstacles"][0].pop("pose"), r"obstacles\[0\] \(pose \[0.0, 0.0, 0.0\]\) overlaps the object at start.object"),
+    (lambda d: d["obstacles"][0].update(pose=[-0.1, 0.0, 0.0]), r"obstacles\[0\] .* overlaps the pusher at start.robot"),
+    (lambda d: d["obstacles"][1].update(size=[0.01, 0.01], pose=[0.36, 0.01, 0.0]), r"obstacles\[1\] .* overlaps the object at goal"),
+    (lambda d: d["robot"].update(radius=1e-5), r"robot.radius 1e-05 m .* needs 3e\+03 model sub-steps per control step"),
+    (lambda d: d["robot"].update(radius=5e-324), r"robot.radius 5e-324 m .* sub-steps"),
+    (lambda d: d["robot"].update(max_speed=1e6), r"sub-steps per control step"),
+    (lambda d: d.update(dt=1e-7), r"time_limit 25.0 s at dt 1e-07 s is 2.5e\+08 control steps"),
+])
+def test_tasks_that_could_only_run_to_their_limit_or_never_finish_are_refused(edit, match):
+    import copy
+
+    data = copy.deepcopy(CUBE)
+    edit(data)
+    with pytest.raises(ConfigError, match=match):
+        task_from_dict(data, "cube.yaml")
+
+
 def test_missing_field_and_unreadable_file(tmp_path):
     f = tmp_path / "t.yaml"
     f.write_text(yaml.safe_dump({k: v for k, v in BASE.items() if k != "goal"}))

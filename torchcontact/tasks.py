@@ -19,6 +19,11 @@ from .config import ConfigError, from_dict, load_yaml
 from .dynamics import LimitSurface, PlanarPushing, Pusher
 from .sdf import SDF, Box2D, Circle, Ellipse, NativeSDF, Polygon, Tee
 
+MAX_CONTROL_STEPS = 100_000  # control steps a trial may take (time_limit / dt)
+MAX_SUBSTEPS = 200  # model sub-steps per control step (max_speed dt / pusher radius)
+MAX_LENGTH = 10.0  # m: the largest length a shape may have
+
+
 def _native(sdf: SDF) -> SDF:
     """``NativeSDF(sdf)``: the same function, faster on a CPU; CUDA tensors and
     points that need a graph still take ``sdf``'s own path. Without a C compiler, ``sdf`` with a warning."""
@@ -70,6 +75,13 @@ class ShapeSpec:
                 raise ValueError(f"path {self.path!r} does not exist")
         if not self.height > 0:
             raise ValueError(f"height must be > 0 m, got {self.height}")
+        for key in ("size", "radius", "radii", "vertices"):
+            flat = np.asarray(getattr(self, key) if getattr(self, key) is not None else [], dtype=object).ravel()
+            if any(isinstance(x, (int, float)) and not abs(x) <= MAX_LENGTH for x in flat):
+                raise ValueError(f"{key} must be finite and at most {MAX_LENGTH} m, got {getattr(self, key)!r}")
+        if self.shape == "tee" and self.scale is not None and not 1e-5 <= self.scale <= 0.01:
+            raise ValueError(f"scale must be in [1e-5, 0.01] m per Push-T pixel (the block 2 mm to 2 m across), "
+                             f"got {self.scale!r}")
         self.sdf()  # validates sizes, radii and vertices with the shape's own messages
 
     def polygon(self) -> Optional[np.ndarray]:
@@ -102,7 +114,7 @@ class ShapeSpec:
         if self.shape == "ellipse":
             return Ellipse(self.radii)
         if self.shape == "tee":
-            return Tee(scale=(self.scale or 0.001) / 0.001)
+            return Tee(scale=(0.001 if self.scale is None else self.scale) / 0.001)
         if self.shape == "polygon":
             try:
                 np.asarray(self.vertices, dtype=np.float64)
@@ -207,6 +219,8 @@ class RobotSpec:
 
             if self.joint_speed > VELOCITY_LIMIT:
                 raise ValueError(f"joint_speed {self.joint_speed} rad/s exceeds the xArm6's limit {VELOCITY_LIMIT} rad/s")
+            if not self.stick_length <= 1.0:
+                raise ValueError(f"stick_length must be at most 1 m (the arm reaches 0.7 m), got {self.stick_length}")
             if len(self.base) != 4:
                 raise ValueError(f"base must be [x, y, z, yaw] (m, rad), got {list(self.base)}")
             if self.end_effector != "stick":
@@ -277,6 +291,16 @@ class Task:
             raise ValueError(f"time_limit must be > 0 s, got {self.time_limit}")
         if not 0 < self.dt <= 0.5:
             raise ValueError(f"dt must be in (0, 0.5] s, got {self.dt}")
+        steps = self.time_limit / self.dt
+        if steps > MAX_CONTROL_STEPS:
+            raise ValueError(f"time_limit {self.time_limit} s at dt {self.dt} s is {steps:.3g} control steps per trial "
+                             f"(at most {MAX_CONTROL_STEPS}): raise dt or shorten time_limit")
+        # the model's sub-steps keep each pusher move below its radius, so it cannot tunnel through the object
+        sub = self.robot.max_speed * self.dt / self.robot.radius * (2 if self.robot.kind == "cube_pusher" else 1)
+        if not sub <= MAX_SUBSTEPS:
+            raise ValueError(f"robot.radius {self.robot.radius} m at robot.max_speed {self.robot.max_speed} m/s and dt "
+                             f"{self.dt} s needs {sub:.3g} model sub-steps per control step (at most {MAX_SUBSTEPS}, "
+                             f"each a batched SDF query): a larger radius, a lower max_speed or a shorter dt")
         hx, hy = self.table.size[0] / 2, self.table.size[1] / 2
         for what, xy in (("goal", self.goal[:2]), ("start.object", self.start.object[:2]),
                          ("start.robot", self.start.robot)):
@@ -293,6 +317,32 @@ class Task:
         if gap < 0:
             raise ValueError(f"start.robot overlaps the object at start.object (gap {gap:.4f} m); "
                              f"move the pusher at least {-gap:.4f} m away")
+        self._check_obstacles()
+
+    def _check_obstacles(self) -> None:
+        """No obstacle on the object at its start or its goal, or on the pusher at its start (a trial
+        could only run to its time limit)."""
+        from .geometry import body_to_world2d, world_to_body2d
+
+        if not self.obstacles:
+            return
+        f64 = dict(dtype=torch.float64)
+        obj = self.object.sdf()
+        outline = torch.cat((obj.boundary_points(96).double(), torch.zeros(1, 2, **f64)))  # and the centre
+        for i, ob in enumerate(self.obstacles):
+            osdf, opose = ob.sdf(), torch.tensor(ob.pose, **f64)
+            o_outline = body_to_world2d(torch.cat((osdf.boundary_points(96).double(), torch.zeros(1, 2, **f64))), opose)
+            for what, pose in (("start.object", self.start.object), ("goal", self.goal)):
+                p = torch.tensor(pose, **f64)
+                object_in = float(osdf(world_to_body2d(body_to_world2d(outline, p), opose)).min()) < 0
+                if object_in or float(obj(world_to_body2d(o_outline, p)).min()) < 0:
+                    raise ValueError(f"obstacles[{i}] (pose {list(ob.pose)}) overlaps the object at {what} "
+                                     f"{list(pose)}: move the obstacle or the {what.split('.')[0]}")
+            if self.robot.kind != "xarm6":
+                pusher = world_to_body2d(torch.tensor(self.start.robot[:2], **f64)[None], opose)
+                if float(osdf(pusher)[0]) < self.robot.radius:
+                    raise ValueError(f"obstacles[{i}] (pose {list(ob.pose)}) overlaps the pusher at start.robot "
+                                     f"{list(self.start.robot)}: move the obstacle or the pusher")
 
     # --- the torch side ---------------------------------------------------------------------------
     def limit_surface(self) -> LimitSurface:

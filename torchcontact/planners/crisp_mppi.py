@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..dynamics.limit_surface import LimitSurface
-from .crisp import PolygonFaceNLP, PushBoxNLP, SDFPushNLP
+from ..config import from_dict
+from .crisp import CRISPConfig, PolygonFaceNLP, PushBoxNLP, SDFPushNLP
 from .hybrid_objective import APPROACH_MODES
 
 
@@ -64,8 +65,26 @@ class CRISPPlanConfig:
             if not ok:
                 raise ValueError(f"crisp.{name} must be {expected}, got {getattr(self, name)!r}")
 
-        for name in ("stall_replans", "revivals"):
-            need(isinstance(getattr(self, name), int) and getattr(self, name) >= 0, name, "an integer >= 0")
+        def integer(v):
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        need(integer(self.horizon) and self.horizon >= 2, "horizon", "an integer >= 2 (knots)")
+        need(integer(self.max_faces) and self.max_faces >= 3, "max_faces", "an integer >= 3")
+        for name in ("stall_replans", "revivals", "replan_every", "replan_min", "replan_delay"):
+            need(integer(getattr(self, name)) and getattr(self, name) >= 0, name, "an integer >= 0")
+        need(self.stall_steps is None or (integer(self.stall_steps) and self.stall_steps >= 1), "stall_steps",
+             "an integer >= 1 or null")
+        for name in ("dt", "object_speed"):
+            need(_finite(getattr(self, name)) and getattr(self, name) > 0, name, "finite and > 0")
+        for name in ("replan_distance", "replan_angle", "engage_distance", "handover_distance", "handover_angle",
+                     "stall_progress", "track", "contact", "orientation_scale"):
+            need(_finite(getattr(self, name)) and getattr(self, name) >= 0, name, "finite and >= 0")
+        need(_finite(self.alpha) and 0 <= self.alpha <= 1, "alpha", "in [0, 1]")
+        for name in ("obstacle_margin", "contact_margin"):
+            need(getattr(self, name) is None or (_finite(getattr(self, name)) and getattr(self, name) >= 0), name,
+                 ">= 0 m or null")
+        need(isinstance(self.crisp, dict), "crisp", "a mapping of CRISPConfig fields")
+        from_dict(CRISPConfig, dict(self.crisp), "planner", "crisp.crisp")  # the re-plans' solver settings
         for name in ("engage_frame", "contact_frame"):
             need(getattr(self, name) in ("plan", "object"), name, "'plan' or 'object'")
         need(self.approach_under_plan in APPROACH_MODES, "approach_under_plan",
@@ -76,6 +95,10 @@ class CRISPPlanConfig:
         need(not self.replan_async or self.replan_delay >= 1, "replan_delay", ">= 1 control step")
         need(self.replan_iterations is None or self.replan_iterations >= 1, "replan_iterations", ">= 1 or null")
         need(self.goal_weight is None or self.goal_weight > 0, "goal_weight", "> 0 or null")
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def object_nlp(task, cfg: CRISPPlanConfig):

@@ -6,6 +6,7 @@ an objective maps ``(states, controls, context)`` to a dict of named, weighted p
 from __future__ import annotations
 
 import dataclasses
+import math
 import inspect
 from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
@@ -55,11 +56,24 @@ class MPPIConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         check_positive("temperature", self.temperature)
+        if self.temperature < 1e-8:  # below it the weights are the best sample's alone (and 0 in float32)
+            raise ValueError(f"temperature must be >= 1e-8, got {self.temperature!r}")
+        for name in ("noise_sigma", "u_min", "u_max"):
+            v = getattr(self, name)
+            flat = v if isinstance(v, (list, tuple)) else [v]
+            if v is None and name != "noise_sigma":
+                continue
+            if not flat or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                                   for x in flat):
+                raise ValueError(f"{name} must be a finite number or a list of them (one per control), got {v!r}")
+            if name == "noise_sigma" and min(flat) <= 0:
+                raise ValueError(f"noise_sigma must be > 0, got {v!r}")
         check_positive("dt", self.dt)
         check_positive("anneal_beta1", self.anneal_beta1)
         check_positive("anneal_beta2", self.anneal_beta2)
         if self.spline not in KINDS:
             raise ValueError(f"spline must be one of {KINDS}, got {self.spline!r}")
+        ControlSpline(self.spline, self.horizon, self.num_knots, self.dt)  # knots for the spline, its own messages
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
 

@@ -1,0 +1,111 @@
+"""Property-based tests: task files and planner overrides generated around the shipped ones. The only
+error allowed is the project's own ConfigError, whose message names the file and the field; a file
+that loads builds its torch model and SDF. The default run explores a bounded number of examples;
+``-m slow`` explores 10,000 of each."""
+import copy
+from pathlib import Path
+
+import pytest
+import yaml
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from torchcontact.config import ConfigError
+from torchcontact.tasks import task_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+BASES = [yaml.safe_load((ROOT / "configs" / "tasks" / f"{n}.yaml").read_text())
+         for n in ("push_box", "push_tee", "push_cube_with_cube", "push_circle", "xarm6_push_cube")]
+# values a hand edit or a generator gets wrong: non-finite, signs, extremes, wrong types and lengths
+BAD = st.one_of(st.sampled_from([float("nan"), float("inf"), -float("inf"), -1.0, 0.0, 1e30, 5e-324, 1e-9, None, "x",
+                                 [], [1.0], [1.0, 2.0, 3.0, 4.0], {}, True]),
+                st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**20, 10**20))
+
+
+def _paths(d, pre=()):
+    """Every key path of a nested task mapping (lists by index)."""
+    items = d.items() if isinstance(d, dict) else enumerate(d) if isinstance(d, list) else ()
+    for k, v in items:
+        yield pre + (k,)
+        yield from _paths(v, pre + (k,))
+
+
+@st.composite
+def task_files(draw):
+    """A shipped task with one to three fields replaced by a bad value or removed."""
+    d = copy.deepcopy(draw(st.sampled_from(BASES)))
+    paths = list(_paths(d))
+    for _ in range(draw(st.integers(1, 3))):
+        path = draw(st.sampled_from(paths))
+        node = d
+        try:
+            for k in path[:-1]:
+                node = node[k]
+            if isinstance(node, dict) and draw(st.booleans()):
+                node.pop(path[-1], None)
+            else:
+                node[path[-1]] = draw(BAD)
+        except (KeyError, IndexError, TypeError):
+            pass  # an earlier edit removed or replaced the way there
+    return d
+
+
+def _load(d):
+    try:
+        task = task_from_dict(d, "fuzz.yaml")
+    except ConfigError as e:
+        assert str(e).startswith("fuzz.yaml"), e  # the message names the file
+        return
+    task.planar_model()
+    task.object.sdf()
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=list(HealthCheck))
+@given(task_files())
+def test_a_generated_task_file_loads_or_is_refused_with_a_config_error(d):
+    _load(d)
+
+
+@pytest.mark.slow
+@settings(max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck))
+@given(task_files())
+def test_ten_thousand_generated_task_files(d):
+    _load(d)
+
+
+OVERRIDE_KEYS = ["mppi.num_samples", "mppi.horizon", "mppi.temperature", "mppi.noise_sigma", "mppi.iterations",
+                 "mppi.num_knots", "mppi.spline", "costs.goal", "costs.approach_path", "costs.d_safe", "crisp.horizon",
+                 "crisp.dt", "crisp.alpha", "crisp.stall_steps", "crisp.replan_delay", "crisp.approach_under_plan",
+                 "crisp.crisp.qp_solver", "crisp.bogus", "mppi.bogus", "bogus"]
+OVERRIDE_VALUES = st.sampled_from(["1e-3", "-1", "0", "nan", "inf", "1e30", "x", "[1, 2]", "{a: 1}", "null", "true",
+                                   "[1", "2**70", "1e-300", "3"])
+
+
+def _make(planner, overrides):
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task(ROOT / "configs" / "tasks" / "push_box.yaml")
+    fields = [o.split("=", 1)[0].split(".")[-1] for o in overrides]
+    try:
+        cfg = load_planner_config(planner, overrides)
+        from torchcontact.planners.factory import resolved_config
+
+        resolved_config(task, cfg)
+        make_planner(task, cfg)
+    except ConfigError as e:
+        assert any(f in str(e) for f in fields), e  # the message names the field it refuses
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.sampled_from(["mppi", "crisp-mppi"]), st.lists(st.tuples(st.sampled_from(OVERRIDE_KEYS), OVERRIDE_VALUES),
+                                                        min_size=1, max_size=2))
+def test_generated_overrides_load_or_are_refused_with_a_config_error(planner, pairs):
+    _make(planner, [f"{k}={v}" for k, v in pairs])
+
+
+@pytest.mark.slow
+@settings(max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.sampled_from(["mppi", "crisp-mppi"]), st.lists(st.tuples(st.sampled_from(OVERRIDE_KEYS), OVERRIDE_VALUES),
+                                                        min_size=1, max_size=2))
+def test_ten_thousand_generated_overrides(planner, pairs):
+    _make(planner, [f"{k}={v}" for k, v in pairs])
