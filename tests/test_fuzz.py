@@ -109,3 +109,61 @@ def test_generated_overrides_load_or_are_refused_with_a_config_error(planner, pa
                                                         min_size=1, max_size=2))
 def test_ten_thousand_generated_overrides(planner, pairs):
     _make(planner, [f"{k}={v}" for k, v in pairs])
+
+
+def _api_cases():
+    import torch
+
+    from torchcontact.planners.crisp import CRISP
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig, object_nlp
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task(ROOT / "configs" / "tasks" / "push_box.yaml")
+    planner = make_planner(task, load_planner_config("mppi", ["mppi.num_samples=8", "mppi.iterations=1"]))
+    planner.reset(1)
+    x = torch.tensor([task.start_state()])
+    model = task.planar_model()
+    crisp = CRISP(object_nlp(task, CRISPPlanConfig(horizon=4)), 4)
+    nan, inf = float("nan"), float("inf")
+    d64 = torch.float64
+    return [
+        ("act, NaN goal", lambda: planner.act(x, torch.tensor([[nan, 0.0, 0.0]])), "goal must be finite"),
+        ("act, inf goal", lambda: planner.act(x, torch.tensor([[inf, 0.0, 0.0]])), "goal must be finite"),
+        ("act, 1e30 goal", lambda: planner.act(x, torch.tensor([[1e30, 0.0, 0.0]])), "within 1000 m"),
+        ("act, (B, 4) goal", lambda: planner.act(x, torch.zeros(1, 4)), r"goal must have shape \(1, 3\)"),
+        ("act, goal of another batch", lambda: planner.act(x, torch.zeros(2, 3)), r"goal must have shape \(1, 3\)"),
+        ("act, NaN state", lambda: planner.act(torch.full((1, 5), nan), torch.zeros(1, 3)), "state must be finite"),
+        ("act, empty batch", lambda: planner.act(torch.zeros(0, 5), torch.zeros(0, 3)), "B >= 1"),
+        ("step, NaN state", lambda: model.step(torch.full((1, 5), nan), torch.zeros(1, 2)), "state must be finite"),
+        ("step, inf control", lambda: model.step(x.double(), torch.tensor([[inf, 0.0]])), "control must be finite"),
+        ("step, wrong state size", lambda: model.step(torch.zeros(1, 4), torch.zeros(1, 2)), "state"),
+        ("rollout, NaN state", lambda: model.rollout(torch.full((1, 5), nan), torch.zeros(1, 3, 2)), "state must be finite"),
+        ("rollout, controls without T", lambda: model.rollout(x, torch.zeros(2)), r"controls must have shape"),
+        ("crisp, no goal", lambda: crisp.solve(torch.zeros(1, 3, dtype=d64), {}), "params must hold 'goal'"),
+        ("crisp, empty batch", lambda: crisp.solve(torch.zeros(0, 3, dtype=d64), {"goal": torch.zeros(0, 3, dtype=d64)}),
+         "at least one problem"),
+        ("crisp, NaN goal", lambda: crisp.solve(torch.zeros(1, 3, dtype=d64), {"goal": torch.full((1, 3), nan, dtype=d64)}),
+         "must be finite"),
+        ("crisp, goal of another batch", lambda: crisp.solve(torch.zeros(1, 3, dtype=d64), {"goal": torch.zeros(2, 3, dtype=d64)}),
+         "leading batch dimension 1"),
+    ]
+
+
+def test_api_calls_with_nan_inf_wrong_shapes_and_empty_batches_are_refused_by_name():
+    for what, call, match in _api_cases():
+        with pytest.raises(ValueError, match=match):
+            call()
+        # (a NaN goal used to reach MPPI's warm start: the next, valid call must still plan)
+    import torch
+
+    from torchcontact.planners.factory import load_planner_config, make_planner
+    from torchcontact.tasks import load_task
+
+    task = load_task(ROOT / "configs" / "tasks" / "push_box.yaml")
+    planner = make_planner(task, load_planner_config("mppi", ["mppi.num_samples=8", "mppi.iterations=1"]))
+    planner.reset(1)
+    x = torch.tensor([task.start_state()])
+    with pytest.raises(ValueError):
+        planner.act(x, torch.tensor([[float("nan"), 0.0, 0.0]]))
+    assert torch.isfinite(planner.act(x, torch.tensor([task.goal]))).all()

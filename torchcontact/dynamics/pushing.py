@@ -283,6 +283,8 @@ class PlanarPushing:
         """One control period ``dt``. ``state: (..., 5), control: (..., 2) m/s -> (..., 5)``."""
         check_last_dim("state", state, 5, " (object x, y, theta, pusher x, y)")
         check_last_dim("control", control, 2, " (pusher vx, vy)")
+        check_finite("state", state)
+        check_finite("control", control)
         batch = torch.broadcast_shapes(state.shape[:-1], control.shape[:-1])
         state, control = state.expand(batch + (5,)), control.expand(batch + (2,))
         ox, oy, th, px, py = state.unbind(-1)

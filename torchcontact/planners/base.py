@@ -6,6 +6,16 @@ from abc import ABC, abstractmethod
 import torch
 
 
+def check_goal(goal: torch.Tensor, batch: int) -> torch.Tensor:
+    """``goal (B, 3)``: finite poses (x m, y m, theta rad) within 1 km of the origin; a ValueError naming
+    what is wrong otherwise."""
+    if goal.ndim != 2 or goal.shape != (batch, 3):
+        raise ValueError(f"goal must have shape ({batch}, 3) (x m, y m, theta rad per problem), got {tuple(goal.shape)}")
+    if not bool(torch.isfinite(goal).all()) or bool((goal[:, :2].abs() > 1e3).any()):
+        raise ValueError(f"goal must be finite poses within 1000 m of the origin, got {goal.tolist()}")
+    return goal
+
+
 class ClosedLoopPlanner(ABC):
     """B problems planned in lockstep, one control step per :meth:`act`."""
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 
 from ..config import ConfigError, apply_overrides, from_dict, load_yaml
-from .base import ClosedLoopPlanner
+from .base import ClosedLoopPlanner, check_goal
 from .costs import PushingCostConfig, PushingObjective
 from .hybrid_objective import Guidance, HybridObjective
 from .mppi import MPPI, MPPIConfig
@@ -61,6 +61,7 @@ class MPPIPlanner(ClosedLoopPlanner):
         self.mppi.reset(batch_size, seeds)
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        check_goal(goal, state.shape[0])
         with torch.no_grad():
             self.last = self.mppi.command(state, self.context(state, goal), diagnostics=False)
         return self.last.action
@@ -183,6 +184,7 @@ class CRISPMPPIPlanner(MPPIPlanner):
         self.supervisor.reset(batch_size)
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        check_goal(goal, state.shape[0])
         ctx = self.context(state, goal)
         with torch.no_grad():
             self.last = self.mppi.command(state, ctx, diagnostics=False)
@@ -253,6 +255,7 @@ class CRISPIKPlanner(ClosedLoopPlanner):
         self.reference.reset(batch_size)
 
     def act(self, state: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        check_goal(goal, state.shape[0])
         planar = planar_state(self.model, state)
         self.reference.update(planar, goal, self.model.dt)
         v, engaged = self.tracker.act(planar.detach().double().cpu())

@@ -198,8 +198,8 @@ class MPPI:
 
     def _prepare(self, state, context):
         check_last_dim("state", state, int(self.model.nx), " (model state)")
-        if state.ndim != 2:
-            raise ValueError(f"state must have shape (B, nx), got {tuple(state.shape)}")
+        if state.ndim != 2 or state.shape[0] == 0:
+            raise ValueError(f"state must have shape (B, nx) with B >= 1, got {tuple(state.shape)}")
         check_finite("state", state)
         B = state.shape[0]
         if self.mean is None or self.mean.shape[0] != B:
@@ -218,6 +218,7 @@ class MPPI:
         v = torch.as_tensor(v, dtype=self.dtype, device=self.device)
         if v.ndim == 0 or v.shape[0] != B:
             raise ValueError(f"{name} must have leading dim B={B}, got shape {tuple(v.shape)}")
+        check_finite(name, v)  # a NaN would reach the warm start and every later plan
         return v[:, None]
 
     def _evaluate(self, state, knots, ctx):

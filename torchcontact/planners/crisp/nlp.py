@@ -33,6 +33,7 @@ class TrajectoryNLP:
     # a quadratic objective (with weights that are not params): its Hessian blocks are the same at every
     # z and for every problem, so CRISP computes them once (checked at its first solve's probes)
     constant_hessian: bool = False
+    required_params: tuple[str, ...] = ()  # the params every solve must give (each with a leading batch dim)
 
     def defect(self, s: torch.Tensor, params: dict) -> torch.Tensor:
         raise NotImplementedError

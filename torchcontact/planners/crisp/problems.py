@@ -37,6 +37,7 @@ def _pair_index(pairs, faces):
 
 class _PlanarPushNLP(TrajectoryNLP):
     constant_hessian = True  # w_goal |x_N - x*|^2 + w_force sum lambda^2, lambda a part of u
+    required_params = ("goal",)  # (B, 3) the goal pose in the start frame
     nx = 3
 
     def __init__(self, ls: LimitSurface, dt: float, w_goal: float = 100.0, w_force: float = 1e-3,

@@ -337,6 +337,12 @@ class CRISP:
             raise ValueError(f"x0 must have shape (B, {nlp.nx}), got {tuple(x0.shape)}")
         check_finite("x0", x0)
         B = x0.shape[0]
+        if B == 0:
+            raise ValueError(f"x0 must hold at least one problem, got shape (0, {nlp.nx})")
+        for k in nlp.required_params:
+            if k not in params:
+                raise ValueError(f"params must hold {k!r} with leading dim {B} ({type(nlp).__name__} needs "
+                                 f"{', '.join(nlp.required_params)})")
         params = {k: (torch.as_tensor(v, dtype=torch.float64).detach() if not isinstance(v, (str, type(None))) else v)
                   for k, v in params.items()}
         for k, v in params.items():
