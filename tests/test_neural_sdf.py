@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import pytest
+import yaml
 import torch
 
 from torchcontact.sdf import Circle, CompiledSDF, NeuralSDF
@@ -44,6 +45,25 @@ def test_checkpoint_round_trip_and_validation(tmp_path):
     torch.save(blob, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="do not match the architecture"):
         NeuralSDF.load(tmp_path / "bad.pt")
+    for what, edit, match in (("nan", lambda sd: next(v for k, v in sd.items() if v.is_floating_point() and v.dim() > 1)
+                               .view(-1).__setitem__(0, float("nan")), "holds NaN or inf"),
+                              ("scale", lambda sd: sd["scale"].fill_(0.0), "scale must be finite and > 0")):
+        blob = torch.load(tmp_path / "m.pt", weights_only=True)
+        edit(blob["state_dict"])
+        torch.save(blob, tmp_path / f"{what}.pt")
+        with pytest.raises(ValueError, match=match):  # it would load and plan NaN
+            NeuralSDF.load(tmp_path / f"{what}.pt")
+
+
+def test_a_task_refuses_a_checkpoint_trained_on_another_mesh():
+    from torchcontact.config import ConfigError
+    from torchcontact.tasks import task_from_dict
+
+    root = Path(__file__).resolve().parents[1]
+    data = yaml.safe_load((root / "configs" / "tasks" / "push_box_neural.yaml").read_text())
+    data["object"]["checkpoint"] = str(root / "data" / "sdf" / "tee_2d.pt")
+    with pytest.raises(ConfigError, match="trained on another mesh .*tee.obj.*box.obj"):
+        task_from_dict(data, "box.yaml", base=root / "configs" / "tasks")
 
 
 def test_grid_encoding_round_trip_gradient_and_blocks(tmp_path):

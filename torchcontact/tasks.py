@@ -99,11 +99,16 @@ class ShapeSpec:
             return v - polygon_centroid(v)
         return None
 
-    def _footprint(self):
-        if getattr(self, "_fp", None) is None:
+    def _mesh(self):
+        if getattr(self, "_mesh_sdf", None) is None:
             from .sdf.mesh import MeshSDF
 
-            self._fp = MeshSDF(self.path).footprint()
+            self._mesh_sdf = MeshSDF(self.path)
+        return self._mesh_sdf
+
+    def _footprint(self):
+        if getattr(self, "_fp", None) is None:
+            self._fp = self._mesh().footprint()
         return self._fp
 
     def sdf(self) -> SDF:
@@ -137,6 +142,12 @@ class ShapeSpec:
             model = NeuralSDF.load(self.checkpoint)
             if model.dim != 2:
                 raise ValueError(f"checkpoint {self.checkpoint} is a {model.dim}D SDF; planar pushing needs a 2D one")
+            trained_on, mesh = model.meta.get("mesh_hash"), self._mesh().hash
+            if trained_on is not None and trained_on != mesh:
+                raise ValueError(f"checkpoint {self.checkpoint} was trained on another mesh (hash {trained_on[:12]}..., "
+                                 f"{model.meta.get('source', '?')}); path {self.path} has hash {mesh[:12]}...: the "
+                                 f"planner would plan one shape while MuJoCo simulates another (retrain: torchcontact "
+                                 f"train-sdf {self.path})")
             return Transformed(_native(model), [-c[0], -c[1], 0.0])
         raise ValueError(f"no SDF for shape {self.shape!r}")
 

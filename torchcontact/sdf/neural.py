@@ -292,4 +292,10 @@ class NeuralSDF(nn.Module, SDF):
             model.load_state_dict(sd)
         except RuntimeError as e:
             raise ValueError(f"checkpoint {path}: weights do not match the architecture {arch}: {e}") from None
+        scale = float(model.scale)
+        if not (math.isfinite(scale) and scale > 0):
+            raise ValueError(f"checkpoint {path}: scale must be finite and > 0, got {scale!r}")
+        for name, t in list(model.named_parameters()) + list(model.named_buffers()):
+            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                raise ValueError(f"checkpoint {path}: {name} holds NaN or inf (a diverged training?)")
         return model.eval().requires_grad_(False)  # for planning; call requires_grad_() to fine-tune
