@@ -80,8 +80,9 @@ def test_cli_plan_from_another_folder_with_a_mesh_task(tmp_path):
 
 @pytest.mark.parametrize("planner", ["crisp", "crisp-mppi"])
 def test_cli_plan_writes_the_crisp_plan(tmp_path, planner):
+    small = ["--set", "mppi.num_samples=32"] if planner == "crisp-mppi" else []  # crisp alone has no mppi section
     rc, out, err = _run(["plan", str(ROOT / "configs/tasks/push_box.yaml"), "--planner", planner, "--out", "p",
-                         "--iterations", "2", "--set", "mppi.num_samples=32"], cwd=tmp_path)
+                         "--iterations", "2"] + small, cwd=tmp_path)
     assert rc == 0, err
     plan = json.loads((tmp_path / "p" / "plan.json").read_text())
     crisp = plan if planner == "crisp" else plan["reference"]

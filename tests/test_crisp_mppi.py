@@ -738,9 +738,9 @@ def test_crisp_mppi_plans_round_obstacles_for_a_learned_sdf():
     r = bounding_radius(sdf)
     assert 0.05 * math.sqrt(2) - 5e-3 <= r <= 0.05 * math.sqrt(2) + 2e-3  # the 10 cm box's corners
     start, goal = torch.tensor([task.start_state()]), torch.tensor([task.goal])
-    small = ["mppi.num_samples=16", "mppi.iterations=1", "crisp.horizon=6", "crisp.dt=0.35"]
-    for name in ("mppi", "crisp-mppi"):
-        planner = make_planner(task, load_planner_config(name, small))
+    small = ["mppi.num_samples=16", "mppi.iterations=1"]
+    for name, plan in (("mppi", []), ("crisp-mppi", ["crisp.horizon=6", "crisp.dt=0.35"])):
+        planner = make_planner(task, load_planner_config(name, small + plan))
         planner.reset(1)
         u = planner.act(start, goal)
         assert u.shape == (1, 2) and torch.isfinite(u).all()

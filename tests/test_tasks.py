@@ -186,3 +186,16 @@ def test_relative_files_resolve_against_the_task_file_then_the_data_root(tmp_pat
     f.write_text(text.replace("../../data/meshes/star.obj", "."))
     with pytest.raises(ConfigError, match="is a folder, not a file"):
         load_task(f)
+
+
+def test_fields_a_shape_does_not_use_and_sections_a_planner_does_not_read_are_refused():
+    import copy
+
+    data = copy.deepcopy(BASE)
+    data["object"] = {"shape": "box", "size": [0.1, 0.1], "radius": 0.05}
+    with pytest.raises(ConfigError, match="shape 'box' does not use the field 'radius' .*uses size"):
+        task_from_dict(data, "t.yaml")
+    with pytest.raises(ConfigError, match="planner 'mppi' does not read a 'crisp' section"):
+        load_planner_config("mppi", ["crisp.bogus=1"])
+    with pytest.raises(ConfigError, match="planner 'crisp-ik' does not read a 'mppi' section"):
+        load_planner_config("crisp-ik", ["mppi.num_samples=8"])

@@ -66,6 +66,13 @@ class ShapeSpec:
         key = need.get(self.shape)
         if key and getattr(self, key) is None:
             raise ValueError(f"shape '{self.shape}' needs the field '{key}'")
+        uses = {"box": {"size"}, "circle": {"radius"}, "ellipse": {"radii"}, "polygon": {"vertices"}, "tee": {"scale"},
+                "mesh": {"path", "sdf_kind", "checkpoint"}}[self.shape]
+        for other in ("size", "radius", "radii", "vertices", "scale", "path", "sdf_kind", "checkpoint"):
+            if other not in uses and getattr(self, other) is not None:
+                name = "sdf" if other == "sdf_kind" else other
+                raise ValueError(f"shape '{self.shape}' does not use the field '{name}' (it uses "
+                                 f"{', '.join(sorted('sdf' if u == 'sdf_kind' else u for u in uses))}): remove it")
         if self.shape == "mesh":
             if self.sdf_kind not in (None, "exact", "grid", "neural"):
                 raise ValueError(f"sdf must be one of exact, grid, neural, got {self.sdf_kind!r}")

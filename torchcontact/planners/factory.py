@@ -22,6 +22,9 @@ ARM_OFF_PLANE_NOISE = 0.3  # fraction of the arm's joint noise left on the heigh
 CONFIG_DIR = Path(str(resources.files("torchcontact") / "configs" / "planners"))  # the shipped planner configs
 # planners that make one open-loop plan (torchcontact plan), with the closed-loop planners that follow theirs
 OPEN_LOOP = {"crisp": ("crisp-mppi", "crisp-ik"), "gcs": ("gcs-mppi",)}
+# the config sections each planner reads
+SECTIONS = {"mppi": ("mppi", "costs", "arm_costs"), "crisp-mppi": ("mppi", "costs", "crisp", "arm_costs"),
+            "gcs-mppi": ("mppi", "costs", "crisp", "gcs"), "crisp-ik": ("crisp",), "crisp": ("crisp",), "gcs": ("gcs",)}
 
 
 @dataclass
@@ -299,6 +302,11 @@ def load_planner_config(name_or_path: str = "mppi", overrides=(), robot: str | N
     if cfg.name not in PLANNERS and cfg.name not in OPEN_LOOP:
         raise ConfigError(f"{p}: unknown planner name '{cfg.name}'; expected one of {names}")
     cfg.source = str(p)
+    read = SECTIONS.get(cfg.name, ())
+    for section in ("mppi", "costs", "crisp", "arm_costs", "gcs"):
+        if getattr(cfg, section) and section not in read:
+            raise ConfigError(f"{p} (with --set {list(overrides)}): planner '{cfg.name}' does not read a '{section}' "
+                              f"section (it reads {', '.join(read)}); remove it, or choose a planner that uses it")
     return cfg
 
 
