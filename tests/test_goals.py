@@ -44,7 +44,7 @@ def test_bad_goals_are_refused_naming_the_trial(tmp_path):
     # a disk 1 cm into the 10 cm box where its goal lands when turned by 180 deg
     blocked = _task(tmp_path, goal=[0.3, 0.0, 0.0],
                     obstacles=[{"shape": "circle", "radius": 0.04, "height": 0.05, "pose": [-0.38, 0.0, 0.0]}])
-    with pytest.raises(ValueError, match=r"trial 1's goal \[-0.3, 0.0, 0.0\] puts the object 0.0100 m into an obstacle"):
+    with pytest.raises(ValueError, match=r"trial 1's goal \[-0.3, 0.0, 0.0\]: obstacles\[0\] .* overlaps the object at goal"):
         check_goals(blocked, goals_around(blocked, 2))
     with pytest.raises(ValueError, match="trial 1's goal .* is not finite"):
         check_goals(blocked, [[0.3, 0.0, 0.0], [0.1, math.nan, 0.0]])

@@ -355,7 +355,8 @@ class Task:
                 object_in = float(osdf(world_to_body2d(body_to_world2d(outline, p), opose)).min()) < 0
                 if object_in or float(obj(world_to_body2d(o_outline, p)).min()) < 0:
                     raise ValueError(f"obstacles[{i}] (pose {list(ob.pose)}) overlaps the object at {what} "
-                                     f"{list(pose)}: move the obstacle or the {what.split('.')[0]}")
+                                     f"{np.round(np.asarray(pose, dtype=float), 4).tolist()}: move the obstacle or the "
+                                     f"{what.split('.')[0]}")
             if self.robot.kind != "xarm6":
                 pusher = world_to_body2d(torch.tensor(self.start.robot[:2], **f64)[None], opose)
                 if float(osdf(pusher)[0]) < self.robot.radius:
