@@ -613,7 +613,7 @@ def test_engagement_can_be_tested_on_the_object_where_it_is():
     goal = torch.tensor([task.goal], dtype=D64)
     engaged = {}
     for frame in ("plan", "object"):
-        ref = CRISPReference(task, CRISPPlanConfig(engage_frame=frame), task.model())
+        ref = CRISPReference(task, CRISPPlanConfig(contact_frame=frame), task.model())
         ref.reset(1)
         ref.update(state, goal, task.dt)
         assert ref.follower.active[0, 0] > 0
@@ -628,8 +628,8 @@ def test_engagement_can_be_tested_on_the_object_where_it_is():
         ref.tick()
         assert int(ref.follower.age[0]) == age + engaged[frame]   # the plan's clock runs only when engaged
     assert engaged == {"plan": False, "object": True}
-    with pytest.raises(ValueError, match="engage_frame"):
-        CRISPReference(task, CRISPPlanConfig(engage_frame="world"), task.model())
+    with pytest.raises(ValueError, match="contact_frame"):
+        CRISPReference(task, CRISPPlanConfig(contact_frame="world"), task.model())
 
 
 def test_contact_term_can_measure_the_planned_point_on_each_rollouts_object():

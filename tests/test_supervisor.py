@@ -49,7 +49,7 @@ def test_idle_near_the_goal_outside_the_tolerance_revives_then_a_stall_latches()
 
 
 def test_without_stall_steps_nothing_changes():
-    sup = Supervisor(CRISPPlanConfig(), (0.02, 0.1))
+    sup = Supervisor(CRISPPlanConfig(stall_steps=None), (0.02, 0.1))
     sup.reset(1)
     assert all(sup.step(_at(0.2), GOAL) == [] for _ in range(50)) and sup.mode.tolist() == [F]
     assert bool(sup.plan_on(_at(0.2), GOAL)[0])

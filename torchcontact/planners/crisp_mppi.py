@@ -37,14 +37,13 @@ class CRISPPlanConfig:
     replan_queue: bool = False      # a problem's re-plan queues behind the others' instead of waiting for them
     replan_iterations: int | None = None  # SQP iterations a re-plan may take (None: CRISP's limit)
     engage_distance: float = 0.02   # m: the plan's clock waits until the pusher is this close to its contact
-    engage_frame: str = "plan"      # where that contact is: "plan" (the plan's object) or "object" (the real one)
-    contact_frame: str = "plan"     # J_CRISP's contact term, measured on "plan" or on each rollout's "object"
+    contact_frame: str = "plan"     # the plan's contact, for engagement and J_CRISP: on "plan" (its object) or "object" (the real one)
     window_wait_factor: float = 0.0  # the window holds while the pusher travels to the contact, in straight trips at top speed (>= 0; 0: no hold)
     goal_while_waiting: bool = True  # J_SDF's goal term on while the pusher travels to the contact
     alpha: float = 0.5              # J = alpha J_CRISP + (1 - alpha) J_SDF
     handover_distance: float = 0.03  # m from the goal: J_SDF alone finishes the push
     handover_angle: float = 0.3      # rad
-    stall_steps: int | None = None  # steps without stall_progress: J_SDF alone takes over (None: never)
+    stall_steps: int | None = 40    # steps without stall_progress: J_SDF alone takes over (None: never)
     stall_progress: float = 0.01    # m (with orientation_scale)
     stall_replans: int = 0          # fresh plans a stalled problem gets before that handover
     revivals: int = 0               # fresh plans per episode for a problem idle near the goal under J_SDF
@@ -85,8 +84,7 @@ class CRISPPlanConfig:
                  ">= 0 m or null")
         need(isinstance(self.crisp, dict), "crisp", "a mapping of CRISPConfig fields")
         from_dict(CRISPConfig, dict(self.crisp), "planner", "crisp.crisp")  # the re-plans' solver settings
-        for name in ("engage_frame", "contact_frame"):
-            need(getattr(self, name) in ("plan", "object"), name, "'plan' or 'object'")
+        need(self.contact_frame in ("plan", "object"), "contact_frame", "'plan' or 'object'")
         need(self.approach_under_plan in APPROACH_MODES, "approach_under_plan",
              f"one of {', '.join(map(repr, APPROACH_MODES))}")
         need(self.window_wait_factor >= 0, "window_wait_factor", ">= 0")

@@ -31,14 +31,12 @@ class PlanFollower:
     """B problems' plans in force, their clocks, engagement and reference windows.
 
     ``cfg`` (a ``CRISPPlanConfig``) gives the grid (``horizon`` knots of ``dt`` s) and the engagement
-    rules (``engage_distance`` m, ``engage_frame``, ``window_wait_factor``,
-    ``contact_frame``); ``model`` the object's SDF and the pusher; ``max_speed`` m/s the pusher's.
+    rules (``engage_distance`` m, ``contact_frame``, ``window_wait_factor``); ``model`` the object's SDF and the pusher; ``max_speed`` m/s the pusher's.
     """
 
     def __init__(self, cfg, model, max_speed: float):
-        for name in ("engage_frame", "contact_frame"):
-            if getattr(cfg, name) not in FRAMES:
-                raise ValueError(f"crisp.{name} must be 'plan' or 'object', got {getattr(cfg, name)!r}")
+        if cfg.contact_frame not in FRAMES:
+            raise ValueError(f"crisp.contact_frame must be 'plan' or 'object', got {cfg.contact_frame!r}")
         if not cfg.window_wait_factor >= 0:
             raise ValueError(f"crisp.window_wait_factor must be >= 0, got {cfg.window_wait_factor!r}")
         self.cfg, self.model, self.max_speed = cfg, model, float(max_speed)
@@ -116,7 +114,7 @@ class PlanFollower:
         cfg = self.cfg
         t = (self.age.double() * self.dt_control)[:, None]
         _, q, act = self.at(t)
-        if cfg.engage_frame == "object":
+        if cfg.contact_frame == "object":
             q = body_to_world2d(self.contact_body_at(t), state[:, None, :3])
         gap = (state[:, 3:5] - q[:, 0]).norm(dim=-1)
         near = gap < cfg.engage_distance

@@ -2,13 +2,11 @@
 # defaults but for these (docs/design/crisp_mppi.md says why each rule exists).
 name: crisp-mppi
 crisp:
-  stall_steps: 40        # control steps without 1 cm of progress: J_SDF alone takes over
   revivals: 1            # J_SDF idle near the goal, outside the tolerance: one fresh plan
   replan_iterations: 5   # SQP iterations a warm-started re-plan may take
   replan_async: true     # re-plans solved in the background, taken up replan_delay steps later
   replan_queue: true     # each problem's re-plan queues: a batch runs each trial as it would alone
-  engage_frame: object   # the plan's contact is a point of the body, tested on the real object
-  contact_frame: object  # J_CRISP's contact term measured on each rollout's object
+  contact_frame: object  # the plan's contact is a point of the body, read on the real object (engagement, J_CRISP)
   window_wait_factor: 3  # the reference waits while the pusher travels to the plan's contact, three straight trips ...
   goal_while_waiting: false  # ... and J_SDF's goal term waits with it
   with_obstacles:        # in scenes with obstacles only

@@ -1,8 +1,6 @@
 # GCS-guided MPPI: GCS plans the contact modes and the object and finger trajectories; MPPI tracks
 # them with crisp-mppi's hybrid reward J = alpha J_plan + (1 - alpha) J_SDF.
 name: gcs-mppi
-crisp:                   # over gcs_mppi.GCS_REFERENCE_DEFAULTS (an 8 s grid, seldom re-plans)
-  stall_steps: 40        # control steps without 1 cm of progress: J_SDF alone takes over
 gcs:                     # GCSConfig's defaults are the offline planner's; a re-plan in the loop is lighter:
   contact_knots: 4       # knots per contact mode
   candidates: 3          # paths rounded per re-plan

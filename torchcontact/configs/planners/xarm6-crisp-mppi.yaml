@@ -13,7 +13,6 @@ crisp:
   replan_iterations: 5   # SQP iterations a warm-started re-plan may take
   replan_async: true     # re-plans solved in the background, taken up replan_delay steps later
   goal_weight: 4.0       # the plan's cost of a goal error of one tolerance
-  stall_steps: 40        # control steps without 1 cm of progress: J_SDF alone takes over
   approach_under_plan: always  # as measured for the arm
   crisp:                 # the re-plans' CRISPConfig, as validated in MuJoCo:
     exact_bounds: false  # the bound rows penalised
