@@ -126,3 +126,22 @@ def test_every_shipped_planner_implements_the_closed_loop_interface():
         assert issubclass(cls, ClosedLoopPlanner), name
         assert not inspect.isabstract(cls), name
         assert list(inspect.signature(cls.act).parameters) == ["self", "state", "goal"], name
+
+
+def test_the_planners_setting_counts_do_not_grow():
+    """The fields a planner's YAML sections can set, counted from the dataclasses they fill. Issue 41 asks
+    for at most 30 user-facing fields per planner; these are today's counts, so a new field has to come
+    with evidence (and a lower number here when one goes)."""
+    import dataclasses
+
+    from torchcontact.planners.costs import PushingCostConfig
+    from torchcontact.planners.crisp import CRISPConfig
+    from torchcontact.planners.crisp_mppi import CRISPPlanConfig
+    from torchcontact.planners.gcs import GCSConfig
+    from torchcontact.planners.mppi import MPPIConfig
+
+    n = lambda cls: len(dataclasses.fields(cls)) - (1 if "crisp" in {f.name for f in dataclasses.fields(cls)} else 0)  # noqa: E731
+    mppi, costs, plan, crisp, gcs = (n(c) for c in (MPPIConfig, PushingCostConfig, CRISPPlanConfig, CRISPConfig, GCSConfig))
+    counts = {"mppi": mppi + costs, "crisp-mppi": mppi + costs + plan + crisp, "crisp-ik": plan + crisp,
+              "gcs-mppi": mppi + costs + plan + gcs + crisp}
+    assert counts == {"mppi": 38, "crisp-mppi": 91, "crisp-ik": 53, "gcs-mppi": 125}, counts

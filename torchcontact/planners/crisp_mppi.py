@@ -25,38 +25,38 @@ class CRISPPlanConfig:
     """The object-level plan and how MPPI follows it (lengths m, times s, steps: control steps); the
     reasoning behind each rule: ``docs/design/crisp_mppi.md``."""
 
-    horizon: int = 30               # CRISP knots
-    dt: float = 0.1                 # s per knot
-    object_speed: float = 0.5       # planned object speed bound, as a fraction of the pusher's
-    replan_distance: float = 0.03   # m of object drift from the plan that triggers a new plan
-    replan_angle: float = 0.25      # rad
-    replan_every: int = 40          # steps: a plan older than this is redone
-    replan_min: int = 10            # steps: never re-plan more often
+    horizon: int = 30               # CRISP knots (>= 2)
+    dt: float = 0.1                 # s per knot (> 0)
+    object_speed: float = 0.5       # planned object speed bound, a fraction of the pusher's top speed (> 0)
+    replan_distance: float = 0.03   # m of object drift from the plan that triggers a re-plan (>= 0)
+    replan_angle: float = 0.25      # rad of drift that triggers a re-plan (>= 0)
+    replan_every: int = 40          # control steps: a plan older than this is redone (>= 0)
+    replan_min: int = 10            # control steps: never re-plan more often (>= 0)
     replan_async: bool = False      # re-plans solved in a background thread, taken up replan_delay steps later
-    replan_delay: int = 10          # steps
+    replan_delay: int = 10          # control steps from asking for a re-plan to taking it up (>= 1 when async)
     replan_queue: bool = False      # a problem's re-plan queues behind the others' instead of waiting for them
-    replan_iterations: int | None = None  # SQP iterations a re-plan may take (None: CRISP's limit)
-    engage_distance: float = 0.02   # m: the plan's clock waits until the pusher is this close to its contact
-    contact_frame: str = "plan"     # the plan's contact, for engagement and J_CRISP: on "plan" (its object) or "object" (the real one)
-    window_wait_factor: float = 0.0  # the window holds while the pusher travels to the contact, in straight trips at top speed (>= 0; 0: no hold)
+    replan_iterations: int | None = None  # SQP iterations a re-plan may take (>= 1; None: CRISP's limit)
+    engage_distance: float = 0.02   # m: the plan's clock runs once the pusher is this close to its contact (>= 0)
+    contact_frame: str = "plan"     # the plan's contact for engagement and J_CRISP: on "plan" (its object) or "object" (the real one)
+    window_wait_factor: float = 0.0  # straight trips at top speed the window holds while the pusher travels (>= 0; 0: none)
     goal_while_waiting: bool = True  # J_SDF's goal term on while the pusher travels to the contact
-    alpha: float = 0.5              # J = alpha J_CRISP + (1 - alpha) J_SDF
-    handover_distance: float = 0.03  # m from the goal: J_SDF alone finishes the push
-    handover_angle: float = 0.3      # rad
-    stall_steps: int | None = 40    # steps without stall_progress: J_SDF alone takes over (None: never)
-    stall_progress: float = 0.01    # m (with orientation_scale)
-    stall_replans: int = 0          # fresh plans a stalled problem gets before that handover
-    revivals: int = 0               # fresh plans per episode for a problem idle near the goal under J_SDF
-    revive_progress: float = 0.002  # m in stall_steps: below it J_SDF counts as idle
+    alpha: float = 0.5              # J = alpha J_CRISP + (1 - alpha) J_SDF, in [0, 1]
+    handover_distance: float = 0.03  # m from the goal within which J_SDF alone finishes (>= 0)
+    handover_angle: float = 0.3      # rad from the goal within which J_SDF alone finishes (>= 0)
+    stall_steps: int | None = 40    # control steps without stall_progress before J_SDF takes over (>= 1; None: never)
+    stall_progress: float = 0.01    # m of goal-error progress (angles by orientation_scale) that is not a stall (>= 0)
+    stall_replans: int = 0          # fresh plans a stalled problem gets before that handover (>= 0)
+    revivals: int = 0               # fresh plans per episode for a problem idle near the goal under J_SDF (>= 0)
+    revive_progress: float = 0.002  # m in stall_steps below which J_SDF counts as idle (>= 0)
     approach_under_plan: str = "when_blocked"  # J_SDF's approach term under a plan: "when_blocked" (to the plan's contact) or "always"
-    track: float = 10.0             # weight of the object-pose distance (m, with orientation_scale)
-    contact: float = 5.0            # weight of the pusher-to-planned-contact distance while pushing
-    orientation_scale: float = 0.1  # m per rad
-    max_faces: int = 8              # polygons with more faces use the SDF-normal model
-    obstacle_margin: float | None = 0.01  # m the planned object keeps clear of obstacles (None: left to J_SDF)
-    detour_clearance: float | None = 0.02  # m: blocked first plans also solved round the obstacle (None: straight only)
-    contact_margin: float | None = None  # m, inset of face contacts from corners; None: the pusher's radius
-    goal_weight: float | None = None  # the plan's cost of a goal error of one tolerance (None: CRISP's absolute 100)
+    track: float = 10.0             # weight of the object-pose distance to the plan (>= 0)
+    contact: float = 5.0            # weight of the pusher-to-planned-contact distance while the plan pushes (>= 0)
+    orientation_scale: float = 0.1  # m per rad in the pose distances (>= 0)
+    max_faces: int = 8              # polygons with more faces plan with the SDF-normal model (>= 3)
+    obstacle_margin: float | None = 0.01  # m the planned object keeps from obstacles (>= 0; None: left to J_SDF)
+    detour_clearance: float | None = 0.02  # m beyond both bounding circles for the detour guesses (>= 0; None: no detours)
+    contact_margin: float | None = None  # m inset of face contacts from corners (>= 0; None: the pusher's radius)
+    goal_weight: float | None = None  # the plan's cost of a goal error of one tolerance (> 0; None: CRISP's absolute 100)
     crisp: dict = field(default_factory=lambda: {"qp_solver": "clarabel"})  # the re-plans' CRISPConfig
 
     def __post_init__(self):
