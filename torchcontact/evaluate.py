@@ -9,7 +9,7 @@ from pathlib import Path
 
 
 from .config import ConfigError
-from .files import writable_dir, write_json, write_text
+from .files import remove_partials, writable_dir, write_json, write_text
 from .planners.factory import PlannerConfig, load_planner_config, make_planner, resolved_config
 from .tasks import Task
 
@@ -273,6 +273,7 @@ def _resumed(path: Path, meta: dict, resume: bool) -> list[dict]:
     if not resume:
         raise ConfigError(f"--out {path.parent}: holds the results of an earlier bench ({path.name}); pass "
                           f"--resume to run only its missing cells, or choose another --out")
+    remove_partials(path.parent)  # what a killed run was writing when it stopped
     try:
         old = json.loads(path.read_text())
     except ValueError as e:

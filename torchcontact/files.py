@@ -38,22 +38,38 @@ def _json_ready(obj):
     return obj
 
 
+PARTIAL = ".partial-"  # the prefix of a file being written (left behind only by a killed process)
+
+
+def remove_partials(folder) -> int:
+    """Delete the half-written files a killed process left in ``folder``; how many there were."""
+    gone = 0
+    for f in Path(folder).glob(PARTIAL + "*"):
+        f.unlink(missing_ok=True)
+        gone += 1
+    return gone
+
+
 def atomic_path(path) -> str:
     """A new temporary file beside ``path`` (same suffix, mode 644) to write and then
     ``os.replace(tmp, path)``; its folder is created."""
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(str(path))[1])
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=PARTIAL, suffix=os.path.splitext(str(path))[1])
     os.close(fd)
     os.chmod(tmp, 0o644)  # mkstemp makes it private
     return tmp
 
 
 def write_text(path, text: str) -> None:
-    """``text`` to ``path`` through a temporary file and a rename: never a half-written file."""
+    """``text`` to ``path`` through a temporary file, flushed to disk, and a rename: never a half-written
+    file, even if the process is killed or the machine stops."""
     tmp = atomic_path(path)
     try:
-        Path(tmp).write_text(text)
+        with open(tmp, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
