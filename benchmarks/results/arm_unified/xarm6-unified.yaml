@@ -1,3 +1,4 @@
+# The arm's MPPI settings with the pusher's crisp-mppi crisp section (as run, in today's field names).
 name: crisp-mppi
 mppi:
   num_samples: 256
@@ -14,9 +15,7 @@ crisp:
   replan_iterations: 5
   replan_async: true
   replan_queue: true
-  engage_frame: object
   contact_frame: object
-  window_waits: true
   window_wait_factor: 3
   goal_while_waiting: false
   crisp:
