@@ -24,7 +24,7 @@ def test_bad_task_file_exits_with_message(tmp_path, capsys):
                  "start: {object: [0, 0, 0], robot: [-0.1, 0]}\ngoal: [0.2, 0, 0]\n")
     assert main(["validate", str(f), "--trials", "1"]) == 2
     err = capsys.readouterr().err
-    assert str(f) in err and "mass must be > 0" in err
+    assert str(f) in err and "mass must be in" in err
 
 
 def test_python_plan_api_batches_tasks():

@@ -44,7 +44,7 @@ BASE = {"name": "t", "object": {"shape": "box", "size": [0.1, 0.1]}, "robot": {}
 
 @pytest.mark.parametrize("patch, match", [
     ({"object": {"shape": "box", "size": [0.1, 0.1], "mas": 1.0}}, r"unknown field 'object.mas'; did you mean 'object.mass'"),
-    ({"object": {"shape": "box", "size": [0.1, 0.1], "mass": -1.0}}, r"object: mass must be > 0"),
+    ({"object": {"shape": "box", "size": [0.1, 0.1], "mass": -1.0}}, r"object: mass must be in \[1e-6, 1e4\] kg"),
     ({"object": {"shape": "blob"}}, r"shape must be one of"),
     ({"object": {"shape": "box"}}, r"needs the field 'size'"),
     ({"object": {"shape": "box", "size": "big"}}, r"object.size must be a list"),
@@ -75,6 +75,8 @@ CUBE = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "tasks"
     (lambda d: d["robot"].update(radius=5e-324), r"robot.radius 5e-324 m .* sub-steps"),
     (lambda d: d["robot"].update(max_speed=1e6), r"sub-steps per control step"),
     (lambda d: d.update(dt=1e-7), r"time_limit 25.0 s at dt 1e-07 s is 2.5e\+08 control steps"),
+    (lambda d: d["object"].update(mass=1e-20), r"mass must be in \[1e-6, 1e4\] kg"),  # MuJoCo's mjMINVAL
+    (lambda d: d["object"].update(height=1e-6), r"height must be in \[0.001, 10.0\] m"),  # MuJoCo's A + B >= C
 ])
 def test_tasks_that_could_only_run_to_their_limit_or_never_finish_are_refused(edit, match):
     import copy

@@ -80,8 +80,8 @@ class ShapeSpec:
                 raise ValueError("sdf 'neural' needs the field 'checkpoint' (a file from torchcontact train-sdf)")
             if not Path(self.path).is_file():
                 raise ValueError(f"path {self.path!r} does not exist")
-        if not self.height > 0:
-            raise ValueError(f"height must be > 0 m, got {self.height}")
+        if not 1e-3 <= self.height <= MAX_LENGTH:  # thinner, MuJoCo's inertia check (A + B >= C) fails
+            raise ValueError(f"height must be in [0.001, {MAX_LENGTH}] m, got {self.height}")
         for key in ("size", "radius", "radii", "vertices"):
             flat = np.asarray(getattr(self, key) if getattr(self, key) is not None else [], dtype=object).ravel()
             if any(isinstance(x, (int, float)) and not abs(x) <= MAX_LENGTH for x in flat):
@@ -189,8 +189,8 @@ class ObjectSpec(ShapeSpec):
     friction: float = 0.5
 
     def __post_init__(self):
-        if not self.mass > 0:
-            raise ValueError(f"mass must be > 0 kg, got {self.mass}")
+        if not 1e-6 <= self.mass <= 1e4:  # MuJoCo refuses bodies lighter than its mjMINVAL
+            raise ValueError(f"mass must be in [1e-6, 1e4] kg, got {self.mass}")
         if not self.friction > 0:
             raise ValueError(f"friction must be > 0, got {self.friction}")
         super().__post_init__()
