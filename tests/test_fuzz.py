@@ -167,3 +167,37 @@ def test_api_calls_with_nan_inf_wrong_shapes_and_empty_batches_are_refused_by_na
     with pytest.raises(ValueError):
         planner.act(x, torch.tensor([[float("nan"), 0.0, 0.0]]))
     assert torch.isfinite(planner.act(x, torch.tensor([task.goal]))).all()
+
+
+ARRAYS = st.tuples(st.lists(st.integers(0, 3), min_size=0, max_size=3),
+                   st.sampled_from([0.0, 1.0, -0.05, 0.2, float("nan"), float("inf"), 1e30]),
+                   st.sampled_from(["float32", "float64"]))
+
+
+def _tensor(spec, last):
+    import torch
+
+    shape, fill, dtype = spec
+    return torch.full(tuple(shape) + ((last,) if last is not None else ()), fill, dtype=getattr(torch, dtype))
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
+@given(ARRAYS, ARRAYS, st.sampled_from([5, 4, 6, None]), st.sampled_from([2, 3, None]), st.booleans())
+def test_generated_model_calls_return_finite_states_or_refuse_by_name(state, control, nx, nu, rollout):
+    """PlanarPushing.step / rollout on generated shapes, dtypes and values (NaN, inf, 1e30, empty batches):
+    a finite state of the right shape, or a ValueError naming the argument."""
+    import torch
+
+    from torchcontact.tasks import load_task
+
+    model = load_task(ROOT / "configs" / "tasks" / "push_box.yaml").planar_model()
+    s, u = _tensor(state, nx), _tensor(control, nu)
+    if rollout:
+        u = u[..., None, :] if u.dim() else u
+    try:
+        out = model.rollout(s, u) if rollout else model.step(s, u)
+    except ValueError as e:
+        assert any(w in str(e) for w in ("state", "control")), e  # controls too
+        return
+    big = bool((s.abs() > 1e3).any()) or bool((u.abs() > 1e3).any())
+    assert out.shape[-1] == 5 and (big or bool(torch.isfinite(out).all()))

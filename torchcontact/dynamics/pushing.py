@@ -285,7 +285,7 @@ class PlanarPushing:
         check_last_dim("control", control, 2, " (pusher vx, vy)")
         check_finite("state", state)
         check_finite("control", control)
-        batch = torch.broadcast_shapes(state.shape[:-1], control.shape[:-1])
+        batch = _batch("state", state.shape[:-1], "control", control.shape[:-1])
         state, control = state.expand(batch + (5,)), control.expand(batch + (2,))
         ox, oy, th, px, py = state.unbind(-1)
         h = self.dt / self.substeps
@@ -299,8 +299,8 @@ class PlanarPushing:
     def rollout(self, state: torch.Tensor, controls: torch.Tensor, validate: bool = True) -> torch.Tensor:
         """Roll out a control sequence. ``state: (..., 5), controls: (..., T, 2) m/s -> states (..., T+1, 5)``.
 
-        ``validate=False`` skips the finite-state check, the one host synchronisation (planners
-        check the state once per command instead).
+        ``validate=False`` skips the finite checks of state and controls, the host synchronisations
+        (planners check the state once per command instead).
         """
         check_last_dim("state", state, 5, " (object x, y, theta, pusher x, y)")
         check_last_dim("controls", controls, 2, " (pusher vx, vy)")
@@ -308,7 +308,8 @@ class PlanarPushing:
             raise ValueError(f"controls must have shape (..., T, 2), got {tuple(controls.shape)}")
         if validate:
             check_finite("state", state)
-        batch = torch.broadcast_shapes(state.shape[:-1], controls.shape[:-2])
+            check_finite("controls", controls)
+        batch = _batch("state", state.shape[:-1], "controls", controls.shape[:-2])
         T, S = controls.shape[-2], self.substeps
         x0 = state.to(controls.dtype).expand(batch + (5,))
         ox, oy, th = x0[..., 0], x0[..., 1], x0[..., 2]
@@ -344,6 +345,14 @@ class PlanarPushing:
         kwargs.setdefault("dynamic", False)
         self._substep_compiled = torch.compile(self.substep, **kwargs)
         return self
+
+
+def _batch(a: str, sa, b: str, sb) -> torch.Size:
+    """The broadcast batch shape of two arguments, or a ValueError naming both and their shapes."""
+    try:
+        return torch.broadcast_shapes(sa, sb)
+    except RuntimeError:
+        raise ValueError(f"{a} batch dims {tuple(sa)} and {b} batch dims {tuple(sb)} do not broadcast") from None
 
 
 def _check_param(name: str, value, positive: bool):
