@@ -201,3 +201,33 @@ def test_generated_model_calls_return_finite_states_or_refuse_by_name(state, con
         return
     big = bool((s.abs() > 1e3).any()) or bool((u.abs() > 1e3).any())
     assert out.shape[-1] == 5 and (big or bool(torch.isfinite(out).all()))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.lists(st.sampled_from(["self", "next", "missing", "list", "garbage", "mppi"]), min_size=1, max_size=4))
+def test_generated_extends_chains_load_or_are_refused_with_a_config_error(chain):
+    """Planner configs that extend one another: cycles, missing files, files that are not a mapping or not
+    YAML at all. Each loads (a chain that ends in a real config) or is refused naming a file."""
+    import tempfile
+
+    from torchcontact.planners.factory import CONFIG_DIR, load_planner_config
+
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        files = [d / f"c{i}.yaml" for i in range(len(chain))]
+        for i, (f, kind) in enumerate(zip(files, chain)):
+            nxt = files[i + 1] if i + 1 < len(files) else None
+            target = {"self": f.name, "next": nxt.name if nxt else "nowhere.yaml", "missing": "nowhere.yaml",
+                      "mppi": str(CONFIG_DIR / "mppi.yaml")}.get(kind)
+            if kind == "list":
+                f.write_text("- 1\n- 2\n")
+            elif kind == "garbage":
+                f.write_bytes(b"\x00\xff: [unclosed")
+            else:
+                f.write_text(f"extends: {target}\nmppi:\n  num_samples: 64\n")
+        try:
+            cfg = load_planner_config(str(files[0]))
+        except ConfigError as e:
+            assert ".yaml" in str(e), e
+            return
+        assert cfg.name == "mppi" and cfg.mppi["num_samples"] == 64

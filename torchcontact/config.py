@@ -143,7 +143,11 @@ def load_yaml(path) -> dict:
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{p}: no such file")
-    data = parse_yaml(p.read_text(), str(p))
+    try:
+        text = p.read_text()
+    except (UnicodeDecodeError, OSError) as e:
+        raise ConfigError(f"{p}: cannot be read as a text file ({e})") from None
+    data = parse_yaml(text, str(p))
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping of fields at the top level, got {type(data).__name__}")
     return data
