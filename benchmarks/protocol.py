@@ -4,6 +4,7 @@
     python benchmarks/protocol.py --list               # the cells, and which are done
     python benchmarks/protocol.py --tasks push_box --planners mppi,crisp-mppi --goals task
     python benchmarks/protocol.py --summary --compare OTHER/summary.json   # tables only, against a baseline
+    python benchmarks/protocol.py --set crisp.engage_distance=0.05 --out OUT --compare benchmarks/results/protocol/summary.json
 
 A cell is one task x planner x goal mode (``task``: the task's goal; ``around``: the goal turned about
 the start, a different direction per trial) of ``--trials`` seeded trials in MuJoCo, the shipped
@@ -55,16 +56,23 @@ def cell_path(out: Path, task: Path, planner: str, goals: str) -> Path:
     return out / "cells" / f"{task.stem}__{planner}__{goals}.json"
 
 
-def done(path: Path, trials: int, seed: int) -> bool:
+def done(path: Path, trials: int, seed: int, overrides=()) -> bool:
     """A finished cell of the same trials at ``path``."""
     try:
         d = json.loads(path.read_text())
     except (OSError, ValueError):
         return False
-    return d.get("trials") == trials and d.get("seed") == seed
+    return d.get("trials") == trials and d.get("seed") == seed and d.get("set", []) == list(overrides)
 
 
-def run_cell(task_path: Path, planner: str, goals: str, trials: int, seed: int) -> dict:
+def applicable(overrides, planner: str) -> list[str]:
+    """The ``--set`` overrides whose section ``planner`` reads (``crisp.X`` reaches the hybrids, not mppi)."""
+    from torchcontact.planners.factory import SECTIONS
+
+    return [o for o in overrides if o.split("=", 1)[0].split(".")[0] in SECTIONS.get(planner, ())]
+
+
+def run_cell(task_path: Path, planner: str, goals: str, trials: int, seed: int, overrides=()) -> dict:
     """One cell: its records, or why the planner does not apply to the task (``skipped``)."""
     from torchcontact.config import ConfigError
     from torchcontact.evaluate import validate
@@ -73,8 +81,9 @@ def run_cell(task_path: Path, planner: str, goals: str, trials: int, seed: int) 
     from torchcontact.tasks import load_task
 
     task = load_task(task_path)
-    cfg = load_planner_config(planner, robot=task.robot.kind)
-    base = dict(task=task.name, planner=planner, goals=goals, trials=trials, seed=seed, config=cfg.source)
+    sets = applicable(overrides, planner)
+    cfg = load_planner_config(planner, sets, robot=task.robot.kind)
+    base = dict(task=task.name, planner=planner, goals=goals, trials=trials, seed=seed, config=cfg.source, set=sets)
     try:
         made = make_planner(task, cfg)
     except ConfigError as e:  # gcs-mppi on a disk, say
@@ -164,6 +173,8 @@ def main(argv=None) -> int:
     ap.add_argument("--list", action="store_true", help="list the cells and whether each is done")
     ap.add_argument("--summary", action="store_true", help="only rebuild the summary from the finished cells")
     ap.add_argument("--compare", default=None, help="a baseline summary.json to hold the rows against")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                    help="a config override for every planner that reads SECTION (repeatable)")
     a = ap.parse_args(argv)
     from tqdm import tqdm
 
@@ -181,18 +192,19 @@ def main(argv=None) -> int:
     todo = cells(task_paths([t for t in a.tasks.split(",") if t]), planners, goals)
     if a.list:
         for t, p, g in todo:
-            print(f"{'done' if done(cell_path(out, t, p, g), a.trials, a.seed) else 'todo'}  {t.stem} {p} {g}")
+            print(f"{'done' if done(cell_path(out, t, p, g), a.trials, a.seed, applicable(a.set, p)) else 'todo'}  "
+                  f"{t.stem} {p} {g}")
         return 0
     if not a.summary:
         from torchcontact.files import write_json
 
         (out / "cells").mkdir(parents=True, exist_ok=True)
-        left = [c for c in todo if not done(cell_path(out, *c), a.trials, a.seed)]
+        left = [c for c in todo if not done(cell_path(out, *c), a.trials, a.seed, applicable(a.set, c[1]))]
         print(f"protocol: {len(todo) - len(left)} of {len(todo)} cells done, {len(left)} to run -> {out}",
               file=sys.stderr)
         for t, p, g in tqdm(left, desc="protocol cells"):
             tqdm.write(f"{t.stem} / {p} / goals {g} ...", file=sys.stderr)
-            write_json(cell_path(out, t, p, g), run_cell(t, p, g, a.trials, a.seed))
+            write_json(cell_path(out, t, p, g), run_cell(t, p, g, a.trials, a.seed, a.set))
             summary(out, a.compare)
     rows = summary(out, a.compare)
     print((out / "summary.md").read_text())

@@ -54,6 +54,11 @@ def test_protocol_runs_cells_once_skips_planners_that_do_not_apply_and_holds_row
     assert proto.verdict(dict(base, successes=16, time_to_goal_median=5.6), base) == "worse: success, time"
     with pytest.raises(SystemExit, match="unknown planner"):
         proto.main(["--planners", "mpc", "--out", str(tmp_path)])
+    # --set reaches the planners that read its section, and a cell run without it is not taken for one with it
+    sets = ["crisp.engage_distance=0.05", "mppi.num_samples=64"]
+    assert proto.applicable(sets, "mppi") == ["mppi.num_samples=64"]
+    assert proto.applicable(sets, "crisp-ik") == ["crisp.engage_distance=0.05"] and proto.applicable(sets, "crisp-mppi") == sets
+    assert proto.done(cell, 1, 0) and not proto.done(cell, 1, 0, ["mppi.num_samples=64"])
 
 
 def test_the_closed_loop_table_of_benchmarks_md_is_made_from_folders_that_exist():
