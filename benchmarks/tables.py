@@ -36,7 +36,7 @@ LATEST = {
 }
 
 
-def _results(path: Path) -> Path | None:
+def results_file(path: Path) -> Path | None:
     """The results file of a run folder (``results.json``), or the file itself."""
     f = path / "results.json" if path.is_dir() else path
     return f if f.is_file() else None
@@ -52,7 +52,7 @@ def latest(planner: str, goals: str) -> dict:
     out = {}
     for pattern in LATEST.get((planner, goals), []):
         for f in sorted(glob.glob(str(RESULTS / pattern))):
-            res = _results(Path(f))
+            res = results_file(Path(f))
             if res is None:
                 continue
             by_task: dict[str, list] = {}

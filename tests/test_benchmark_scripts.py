@@ -1,4 +1,6 @@
 """The benchmark scripts' own logic (medians, refusals), without running their workloads."""
+from pathlib import Path
+
 import pytest
 
 
@@ -69,7 +71,7 @@ def test_the_closed_loop_table_of_benchmarks_md_is_made_from_folders_that_exist(
     tables = _script("tables")
     for key, patterns in tables.LATEST.items():
         for pattern in patterns:
-            found = [f for f in glob.glob(str(tables.RESULTS / pattern)) if tables._results(__import__("pathlib").Path(f))]
+            found = [f for f in glob.glob(str(tables.RESULTS / pattern)) if tables.results_file(Path(f))]
             assert found, f"{key}: no results under {pattern}"
     text = tables.table()
     for task in tables.TASKS:

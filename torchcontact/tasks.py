@@ -313,7 +313,8 @@ class Task:
         if steps > MAX_CONTROL_STEPS:
             raise ValueError(f"time_limit {self.time_limit} s at dt {self.dt} s is {steps:.3g} control steps per trial "
                              f"(at most {MAX_CONTROL_STEPS}): raise dt or shorten time_limit")
-        # the model's sub-steps keep each pusher move below its radius, so it cannot tunnel through the object
+        # the model's sub-steps keep each pusher move below its radius (a cube pusher's disks: half its half side,
+        # Pusher.cube), so it cannot tunnel through the object
         sub = self.robot.max_speed * self.dt / self.robot.radius * (2 if self.robot.kind == "cube_pusher" else 1)
         if not sub <= MAX_SUBSTEPS:
             raise ValueError(f"robot.radius {self.robot.radius} m at robot.max_speed {self.robot.max_speed} m/s and dt "

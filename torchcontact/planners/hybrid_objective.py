@@ -70,10 +70,8 @@ class HybridObjective:
     def __init__(self, sdf_objective, cfg, pusher: slice = slice(3, 5)):
         # cfg: CRISPPlanConfig (alpha, track, contact, orientation_scale, goal_while_waiting,
         # approach_under_plan); pusher: the rollout channels of the pusher's (x, y), 9:11 (the tip) on the arm
+        # (the settings are checked by CRISPPlanConfig)
         self.sdf_objective, self.cfg, self.pusher = sdf_objective, cfg, pusher
-        if cfg.approach_under_plan not in APPROACH_MODES:
-            raise ValueError(f"approach_under_plan must be one of {', '.join(map(repr, APPROACH_MODES))}, "
-                             f"got {cfg.approach_under_plan!r}")
         self.approach_mode = cfg.approach_under_plan
 
     def __call__(self, states, controls, ctx):

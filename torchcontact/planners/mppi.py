@@ -204,21 +204,25 @@ class MPPI:
         B = state.shape[0]
         if self.mean is None or self.mean.shape[0] != B:
             self.reset(B)
-        ctx = {"u_prev": self.u_prev[:, None]}
+        ctx, seen = {"u_prev": self.u_prev[:, None]}, {}
         for k, v in (context or {}).items():
-            ctx[k] = self._per_sample(f"context[{k!r}]", v, B)
+            ctx[k] = self._per_sample(f"context[{k!r}]", v, B, seen)
+        # a NaN would reach the warm start and every later plan: one host sync for all the tensors
+        if seen and not bool(torch.stack([torch.isfinite(t).all() for t in seen.values()]).all()):
+            for name, t in seen.items():
+                check_finite(name, t)
         return state.to(dtype=self.dtype, device=self.device), ctx
 
-    def _per_sample(self, name: str, v, B: int):
+    def _per_sample(self, name: str, v, B: int, seen: dict):
         """A context value with a sample axis after its batch axis: a tensor ``(B, ...) -> (B, 1, ...)``,
-        or a dataclass of them (fields that are None stay None)."""
+        or a dataclass of them (fields that are None stay None); ``seen`` collects the tensors by name."""
         if dataclasses.is_dataclass(v) and not isinstance(v, type):
-            return dataclasses.replace(v, **{f.name: self._per_sample(f"{name}.{f.name}", getattr(v, f.name), B)
+            return dataclasses.replace(v, **{f.name: self._per_sample(f"{name}.{f.name}", getattr(v, f.name), B, seen)
                                              for f in dataclasses.fields(v) if getattr(v, f.name) is not None})
         v = torch.as_tensor(v, dtype=self.dtype, device=self.device)
         if v.ndim == 0 or v.shape[0] != B:
             raise ValueError(f"{name} must have leading dim B={B}, got shape {tuple(v.shape)}")
-        check_finite(name, v)  # a NaN would reach the warm start and every later plan
+        seen[name] = v
         return v[:, None]
 
     def _evaluate(self, state, knots, ctx):

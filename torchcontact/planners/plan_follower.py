@@ -14,9 +14,6 @@ from ..geometry import body_to_world2d, world_to_body2d, wrap_angle
 from .contact_tracking import pusher_reach
 from .hybrid_objective import ReferenceWindow
 
-FRAMES = ("plan", "object")
-
-
 @dataclass
 class Plans:
     """Plans of b problems on the follower's grid (N knots), world frame."""
@@ -30,15 +27,11 @@ class Plans:
 class PlanFollower:
     """B problems' plans in force, their clocks, engagement and reference windows.
 
-    ``cfg`` (a ``CRISPPlanConfig``) gives the grid (``horizon`` knots of ``dt`` s) and the engagement
+    ``cfg`` (a ``CRISPPlanConfig``, checked there) gives the grid (``horizon`` knots of ``dt`` s) and the engagement
     rules (``engage_distance`` m, ``contact_frame``, ``window_wait_factor``); ``model`` the object's SDF and the pusher; ``max_speed`` m/s the pusher's.
     """
 
     def __init__(self, cfg, model, max_speed: float):
-        if cfg.contact_frame not in FRAMES:
-            raise ValueError(f"crisp.contact_frame must be 'plan' or 'object', got {cfg.contact_frame!r}")
-        if not cfg.window_wait_factor >= 0:
-            raise ValueError(f"crisp.window_wait_factor must be >= 0, got {cfg.window_wait_factor!r}")
         self.cfg, self.model, self.max_speed = cfg, model, float(max_speed)
         self.dt_control = 0.0
         self.reset(0)
