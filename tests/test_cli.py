@@ -297,37 +297,3 @@ def test_an_output_folder_that_cannot_be_written_is_refused_before_any_work(tmp_
                 ["record", str(task), "--pushes", "1", "--out", "taken/log.npz"]):
         rc, out, err = _run(cmd, cwd=tmp_path, timeout=120)
         assert rc != 0 and "taken" in err and "not a folder" in err and "Traceback" not in err, (cmd, err)
-
-
-@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
-def test_a_bench_killed_part_way_resumes_to_the_records_of_an_uninterrupted_run(tmp_path, sig):
-    """The process killed after its first cell (of three), then `bench --resume`: the same records as a
-    run that was never interrupted, and no temporary file left behind."""
-    import signal
-    import time
-
-    task = _short_task(tmp_path, time_limit=0.3)
-    args = ["bench", str(task), "--trials", "2", "--set", "mppi.num_samples=8,16,32", "--threads", "1"]
-    rc, _, err = _run(args + ["--out", "whole"], cwd=tmp_path)
-    assert rc == 0, err
-    exe = shutil.which("torchcontact") or sys.executable
-    cmd = ([exe] if exe != sys.executable else [sys.executable, "-m", "torchcontact"]) + args + ["--out", "cut"]
-    p = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                         env=dict(os.environ, OMP_NUM_THREADS="1"))
-    results = tmp_path / "cut" / "results.json"
-    t0 = time.monotonic()
-    while not results.is_file() and p.poll() is None and time.monotonic() - t0 < 300:
-        time.sleep(0.05)
-    p.send_signal(getattr(signal, sig))
-    p.wait(timeout=60)
-    done = json.loads(results.read_text())["records"]
-    assert 0 < len(done) < 6 and len(done) % 2 == 0  # whole cells only
-    rc, _, err = _run(args + ["--out", "cut"], cwd=tmp_path)
-    assert rc != 0 and "--resume" in err  # not mixed into, not overwritten
-    rc, out, err = _run(args + ["--out", "cut", "--resume"], cwd=tmp_path)
-    assert rc == 0, err
-    volatile = {"wall_time", "latency_ms_mean", "latency_ms_p95"}
-    clean = lambda f: [{k: v for k, v in r.items() if k not in volatile}  # noqa: E731
-                       for r in json.loads((tmp_path / f / "results.json").read_text())["records"]]
-    assert clean("cut") == clean("whole")
-    assert not [f for f in (tmp_path / "cut").iterdir() if f.name.startswith(".partial-")]

@@ -16,8 +16,10 @@ EXAMPLES = {
             "  torchcontact plan configs/tasks/push_box.yaml --planner gcs     # GCS alone: modes, bound, gap",
     "validate": "torchcontact validate configs/tasks/push_box.yaml --trials 20 --goals around --render --out out/box",
     "bench": "torchcontact bench configs/tasks/push_box.yaml configs/tasks/push_tee.yaml --planner mppi crisp-mppi \\\n"
-             "      --trials 20 --set mppi.num_samples=128,512,2048 --out out/bench",
-    "train-sdf": "torchcontact train-sdf data/meshes/star.obj --out out/star_2d.pt",
+             "      --trials 20 --set mppi.num_samples=128,512,2048 --out out/bench\n"
+             "  torchcontact bench configs/tasks/*.yaml --planner mppi crisp-mppi --chunk 5 --ray --out out/bench  # on Ray",
+    "train-sdf": "torchcontact train-sdf data/meshes/star.obj --out out/star_2d.pt\n"
+                 "  torchcontact train-sdf data/meshes/*.obj --out out/sdfs --ray     # one Ray task per mesh",
     "sdf-report": "torchcontact sdf-report out/star_2d.pt data/meshes/star.obj --out out/star_report",
     "gcs-tightness": "torchcontact gcs-tightness --out out/gcs_tightness",
     "record": "torchcontact record configs/tasks/push_box.yaml --pushes 50 --seed 0 --out out/box_pushes.npz",
@@ -191,13 +193,47 @@ def cmd_validate(args) -> int:
     return 0
 
 
+def _ray_options(args):
+    """The ``--ray`` options as :class:`~torchcontact.dispatch.RayOptions`, or None without ``--ray``."""
+    from .dispatch import RayOptions
+
+    if args.ray is None:
+        return None
+    return RayOptions(address=None if args.ray == "local" else args.ray, cpus=args.ray_cpus, gpus=args.ray_gpus)
+
+
+def _ray_args(p, unit: str):
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help=f"run the {unit} as Ray tasks (pip install \"torchcontact[ray]\"): on a running cluster at "
+                        "ADDRESS ('auto', 'ray://HOST:10001'), or RAY_ADDRESS, or without either a cluster started on this "
+                        "machine")
+    p.add_argument("--ray-cpus", type=float, default=1.0, metavar="N",
+                   help=f"CPUs per Ray task ({unit}); also its torch threads")
+    p.add_argument("--ray-gpus", type=float, default=0.0, metavar="F",
+                   help="GPUs per Ray task, a fraction shares one (with --device cuda)")
+
+
 def cmd_bench(args) -> int:
-    from .evaluate import bench, summarize, summary_markdown
+    import signal
+    import threading
+
+    from .evaluate import BenchFailed, bench, summarize, summary_markdown
     from .tasks import load_task
 
     tasks = [load_task(t) for t in args.tasks]
-    records = bench(tasks, getattr(args, "planner", None) or ["mppi"], args.trials, args.seed, args.out, args.set,
-                    device=args.device, goals=args.goals, sim_perturb=args.sim_perturb, resume=args.resume)
+    main_thread = threading.current_thread() is threading.main_thread()
+    # SIGTERM ends the process through Python's exit path, so a Ray cluster started here is shut down
+    term = signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM)) if main_thread else None
+    try:
+        records = bench(tasks, getattr(args, "planner", None) or ["mppi"], args.trials, args.seed, args.out, args.set,
+                        device=args.device, goals=args.goals, sim_perturb=args.sim_perturb, resume=args.resume,
+                        chunk=args.chunk, ray=_ray_options(args))
+    except BenchFailed as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, term)
     keys = ("task", "planner") + tuple(s.split("=", 1)[0] for s in args.set)
     print(summary_markdown(summarize(records, keys), keys))
     out = Path(args.out)
@@ -205,22 +241,57 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def _sdf_outputs(meshes: list[str], out: str, dim: int) -> list[Path]:
+    """Where each mesh's checkpoint goes: ``out`` itself for one mesh and an ``out`` ending in ``.pt``,
+    else ``out/<mesh stem>_<dim>d.pt``; a ConfigError for a missing mesh or two meshes of one name."""
+    for m in meshes:
+        if not Path(m).is_file():
+            raise ConfigError(f"train-sdf: mesh {m}: no such file")
+    if str(out).endswith(".pt"):
+        if len(meshes) > 1:
+            raise ConfigError(f"--out {out}: {len(meshes)} meshes need a folder for their checkpoints, not one .pt file")
+        return [Path(out)]
+    paths = [Path(out) / f"{Path(m).stem}_{dim}d.pt" for m in meshes]
+    seen = {}
+    for m, p in zip(meshes, paths):
+        if p in seen:
+            raise ConfigError(f"train-sdf: {seen[p]} and {m} would both be written to {p}; rename one")
+        seen[p] = m
+    return paths
+
+
 def cmd_train_sdf(args) -> int:
-    from training.train_sdf import ground_truth, train
+    from training.train_sdf import TrainJob, train_mesh
 
+    from .dispatch import run_local, run_ray
     from .files import writable_dir
-    from .sdf.report import accuracy
 
-    writable_dir(Path(args.out).parent, "--out's folder")  # checked before the training runs
-    gt, surface, h = ground_truth(args.mesh, args.dim, seed=args.seed)
-    model = train(gt, surface, steps=args.steps, seed=args.seed)
-    model.meta.update(shape=Path(args.mesh).stem, mesh_hash=h, source=str(args.mesh),
-                      accuracy=accuracy(model, gt, surface))
-    model.save(args.out)
-    acc = model.meta["accuracy"]
-    print(f"trained a {args.dim}D SDF of {args.mesh} in {model.meta['training']['seconds']} s: MAE near "
-          f"{acc['mae_near_mm']:.3f} mm, sign accuracy {100 * acc['sign_accuracy']:.3f} %, median normal error "
-          f"{acc['normal_error_median_deg']:.2f} deg -> {args.out}")
+    outs = _sdf_outputs(args.mesh, args.out, args.dim)
+    for folder in {p.parent for p in outs}:
+        writable_dir(folder, "--out's folder")  # checked before the training runs
+    ray = _ray_options(args)
+    jobs = [TrainJob(str(m), args.dim, args.steps, args.seed, progress=ray is None) for m in args.mesh]
+    where = dict(zip(jobs, outs))
+    outcomes = run_ray(train_mesh, jobs, ray) if ray else run_local(train_mesh, jobs)
+    failed = 0
+    from tqdm import tqdm
+
+    with tqdm(total=len(jobs), desc="train-sdf", unit="mesh", disable=ray is None or len(jobs) < 2) as bar:
+        for o in outcomes:
+            bar.update(1)
+            if o.error is not None:
+                failed += 1
+                bar.write(f"error: training on {o.job.mesh} failed:\n{o.error}")
+                continue
+            model, out = o.result, where[o.job]
+            model.save(out)
+            acc = model.meta["accuracy"]
+            bar.write(f"trained a {args.dim}D SDF of {o.job.mesh} in {model.meta['training']['seconds']} s: MAE near "
+                      f"{acc['mae_near_mm']:.3f} mm, sign accuracy {100 * acc['sign_accuracy']:.3f} %, median normal "
+                      f"error {acc['normal_error_median_deg']:.2f} deg -> {out}")
+    if failed:
+        print(f"error: {failed} of {len(jobs)} meshes failed; the others' checkpoints are written", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -369,18 +440,24 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("tasks", nargs="+", help="task files")
     _trial_args(b)
     b.add_argument("--out", default="out/bench", help="folder for results, summary.md and the plots")
-    b.add_argument("--resume", action="store_true", help="continue the bench in --out: keep its finished cells, "
+    b.add_argument("--resume", action="store_true", help="continue the bench in --out: keep its finished trials, "
                                                          "run the missing ones (same trials, seed and goals)")
+    b.add_argument("--chunk", type=_positive_int, default=None, metavar="N",
+                   help="trials per batch, the unit that runs on one worker and is stored when done (default: a "
+                        "whole cell); a trial's record does not depend on it")
+    _ray_args(b, "chunks")
     _goal_args(b)
     _perturb_args(b)
     _planner_args(b, multi=True)
     ts = _command(sub, "train-sdf", "fit a neural SDF to a mesh (2D footprint or 3D)", cmd_train_sdf)
-    ts.add_argument("mesh", help="a mesh file (.obj, .stl, .ply)")
-    ts.add_argument("--out", required=True, help="the checkpoint to write (.pt)")
+    ts.add_argument("mesh", nargs="+", help="mesh files (.obj, .stl, .ply)")
+    ts.add_argument("--out", required=True, help="the checkpoint to write (.pt), or for several meshes a folder "
+                                                 "(MESH_STEM_<dim>d.pt each)")
     ts.add_argument("--dim", type=int, default=2, choices=(2, 3), help="2: the footprint at the table; 3: the solid")
     ts.add_argument("--steps", type=_positive_int, default=None, help="optimiser steps (default: 800 in 2D, 1300 in 3D)")
     ts.add_argument("--seed", type=int, default=0, help="seed of the samples and the initial weights")
     ts.add_argument("--threads", type=_threads, default="auto", metavar="N|auto", help="torch threads for this process")
+    _ray_args(ts, "meshes")
     sr = _command(sub, "sdf-report", "accuracy of a neural SDF against its mesh: JSON and slice PNG", cmd_sdf_report)
     sr.add_argument("ckpt", help="a checkpoint from train-sdf")
     sr.add_argument("mesh", help="the mesh it was trained on")

@@ -2,6 +2,7 @@
 MuJoCo, and benchmarks over tasks x planners x parameter values. Results are written atomically."""
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -9,18 +10,20 @@ from pathlib import Path
 
 
 from .config import ConfigError
-from .files import remove_partials, writable_dir, write_json, write_text
+from .files import append_jsonl, read_jsonl, remove_partials, writable_dir, write_json, write_text
 from .planners.factory import PlannerConfig, load_planner_config, make_planner, resolved_config
 from .tasks import Task
 
 
 def validate(task: Task, cfg: PlannerConfig, trials: int = 20, seed: int = 0, render: bool = False,
-             progress: bool = True, device: str = "cpu", goals: str = "task", planner=None, sim_perturb=None):
+             progress: bool = True, device: str = "cpu", goals: str = "task", planner=None, sim_perturb=None,
+             trial_ids=None):
     """Closed loop in MuJoCo: ``(records, history, frames)``; see ``sim.runner.run_closed_loop``.
     ``goals``: "task" (the task's goal in every trial) or "around" (``sim.goals.goals_around``: the
     goal turned about the start, a different direction per trial). ``planner``: one made by
     ``make_planner(task, cfg, device)`` (to read its plans afterwards), else a new one. ``sim_perturb``:
-    ``"friction=0.3,..."`` or its parsed dict (:mod:`~torchcontact.sim.perturb`)."""
+    ``"friction=0.3,..."`` or its parsed dict (:mod:`~torchcontact.sim.perturb`). ``trial_ids``: a part of
+    the ``trials`` trials to run (their records equal the whole run's)."""
     from .sim.goals import make_goals
     from .sim.runner import run_closed_loop
 
@@ -32,7 +35,7 @@ def validate(task: Task, cfg: PlannerConfig, trials: int = 20, seed: int = 0, re
 
     spec = parse_perturb(sim_perturb)
     return run_closed_loop(task, planner, cfg.name, trials=trials, seed=seed, render=render, progress=progress,
-                           device=device, goals=per_trial, sim_perturb=spec)
+                           device=device, goals=per_trial, sim_perturb=spec, trial_ids=trial_ids)
 
 
 # records_table's columns: metric, header with unit, scale to that unit (None: not a number)
@@ -196,20 +199,68 @@ def parse_sweeps(items) -> list[tuple[str, list]]:
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class Chunk:
+    """Some trials of one bench cell (task x planner x swept values): the unit that runs in one batch,
+    here or on a Ray worker, and is stored as soon as it finishes."""
+
+    cell: int  # the cell's index in the bench
+    task: Task
+    cfg: PlannerConfig
+    values: tuple  # ((swept field, value), ...)
+    trials: int  # trials in the whole cell
+    trial_ids: tuple  # the cell's trials run in this chunk
+    seed: int
+    goals: str
+    sim_perturb: dict
+    device: str
+    progress: bool = False
+
+
+def run_chunk(chunk: Chunk) -> list[dict]:
+    """The records of ``chunk``'s trials, each the record it has in the whole cell (:func:`validate`)."""
+    recs, _, _ = validate(chunk.task, chunk.cfg, chunk.trials, chunk.seed, progress=chunk.progress,
+                          device=chunk.device, goals=chunk.goals, sim_perturb=chunk.sim_perturb,
+                          trial_ids=list(chunk.trial_ids))
+    for r in recs:
+        r.update(dict(chunk.values))
+    return recs
+
+
+class BenchFailed(RuntimeError):
+    """Some chunks raised; the others' records are stored. ``failures``: ``[(what, traceback)]``."""
+
+    def __init__(self, failures: list[tuple[str, str]], out):
+        self.failures = failures
+        names = "; ".join(w for w, _ in failures)
+        super().__init__(f"{len(failures)} part(s) of the bench failed ({names}); the rest is in {out}. "
+                         f"Fix the cause and rerun with --resume to run only what is missing")
+
+
 def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: str, sweeps=(), device="cpu",
-          progress=True, goals: str = "task", sim_perturb=None, resume: bool = False) -> list[dict]:
-    """Every task x planner x combination of swept values. Writes ``results.json`` (``meta``: commit,
-    machine, versions, configs; ``records``: one per trial) and ``results.csv`` after every cell
-    (atomically, so an interrupted bench keeps its finished cells). An ``out`` folder that holds an earlier
-    bench's results is refused unless ``resume``, which keeps its finished cells and runs the rest (the
-    same trials, seed, goals and perturbation only),
-    ``summary.md``, ``latency.png`` (planner latency per control step, per swept value) and, per swept
-    parameter, ``success_vs_<param>.png``. A planner name resolves per task's robot (as in
+          progress=True, goals: str = "task", sim_perturb=None, resume: bool = False, chunk: int | None = None,
+          ray=None) -> list[dict]:
+    """Every task x planner x combination of swept values, ``trials`` trials each, in chunks of ``chunk``
+    trials (default: a cell in one batch). ``ray``: a :class:`~torchcontact.dispatch.RayOptions` to run the
+    chunks as Ray tasks (the same code and seeds, so the same records), else they run here in order.
+
+    Each finished chunk's records are appended at once to ``records.jsonl`` in ``out`` (one line per
+    trial, fsynced), the store that ``results.json`` (``meta``: commit, machine, versions, configs;
+    ``records``), ``results.csv``, ``summary.md``, ``latency.png`` and, per swept parameter,
+    ``success_vs_<param>.png`` are made from, atomically. An ``out`` folder of an earlier bench is refused
+    unless ``resume``, which runs only the trials missing from its store (same trials, seed, goals,
+    perturbation and sweeps only). A chunk that raises does not stop the others: they finish, then
+    :class:`BenchFailed` lists what failed. A planner name resolves per task's robot (as in
     :func:`~torchcontact.planners.factory.load_planner_config`). ``goals``, ``sim_perturb``: as in
     :func:`validate` (the same scenes for every planner)."""
+    from .dispatch import run_local, run_ray
     from .metadata import run_metadata
     from .planners.factory import check_closed_loop
+    from .sim.perturb import parse_perturb
+    from .sim.runner import chunks as split
 
+    if chunk is not None and chunk < 1:
+        raise ConfigError(f"--chunk: expected trials per chunk >= 1, got {chunk}")
     sweeps = parse_sweeps(sweeps)
     names = [k for k, _ in sweeps]
     combos = list(itertools.product(*[v for _, v in sweeps])) or [()]
@@ -224,30 +275,55 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
     meta["planners"] = {f"{pname} ({t.name})": resolved_config(t, configs[(t.name, pname, combos[0])])
                         for t in tasks for pname in planners}  # before the swept values
     meta["sweeps"] = {k: v for k, v in sweeps}
-    from .sim.perturb import parse_perturb
-
     perturb = parse_perturb(sim_perturb)
     meta["sim_perturb"] = perturb
     meta["run"] = dict(trials=trials, seed=seed, goals=goals)
     outdir = writable_dir(out)
-    records = _resumed(outdir / "results.json", meta, resume)
-    finished = {_cell_key(r["task"], r["planner"], [r.get(k) for k in names]) for r in records}
+    store = outdir / STORE
+    records = _resumed(outdir, meta, resume)
+    order = {_cell_key(t.name, configs[(t.name, p, c)].name, list(c)): i for i, (t, p, c) in enumerate(cells)}
+
+    def save():
+        records.sort(key=lambda r: (order.get(_cell_key(r["task"], r["planner"], [r.get(k) for k in names]), -1),
+                                    r["trial"]))
+        write_json(outdir / "results.json", dict(meta=meta, records=records))
+        write_csv(outdir / "results.csv", records)
+
+    save()  # the folder is taken, with its settings, before the first trial runs
+    finished = {(_cell_key(r["task"], r["planner"], [r.get(k) for k in names]), r["trial"]) for r in records}
+    jobs = []
     for i, (task, pname, combo) in enumerate(cells):
         cfg = configs[(task.name, pname, combo)]
-        if _cell_key(task.name, cfg.name, list(combo)) in finished:
-            if progress:
-                print(f"[{i + 1}/{len(cells)}] {task.name} / {cfg.name}: finished earlier, kept", flush=True)
+        key = _cell_key(task.name, cfg.name, list(combo))
+        missing = [t for t in range(trials) if (key, t) not in finished]
+        if not missing and progress:
+            print(f"[{i + 1}/{len(cells)}] {task.name} / {cfg.name}: finished earlier, kept", flush=True)
+        for part in split(len(missing), chunk or trials) if missing else []:
+            jobs.append(Chunk(i, task, cfg, tuple(zip(names, combo)), trials, tuple(missing[j] for j in part),
+                              seed, goals, perturb, device, progress=progress and ray is None))
+    describe = lambda c: (f"{c.task.name} / {c.cfg.name}" + "".join(f", {k}={v}" for k, v in c.values)  # noqa: E731
+                          + (f" (trials {_ranges(c.trial_ids)})" if len(c.trial_ids) < trials else ""))
+    if ray is None:
+        def local():
+            for n, c in enumerate(jobs):
+                if progress:
+                    print(f"[{n + 1}/{len(jobs)}] {describe(c)}", flush=True)
+                yield from run_local(run_chunk, [c])
+        outcomes = local()
+    else:
+        outcomes = run_ray(run_chunk, jobs, ray)
+    bar = _ray_bar(jobs, progress and ray is not None)
+    failures = []
+    for o in outcomes:
+        bar.update(len(o.job.trial_ids))
+        if o.error is not None:
+            failures.append((describe(o.job), o.error))
+            (bar.write if ray is not None else print)(f"failed: {describe(o.job)}\n{o.error}")
             continue
-        if progress:
-            what = ", ".join(f"{k}={v}" for k, v in zip(names, combo))
-            print(f"[{i + 1}/{len(cells)}] {task.name} / {cfg.name}" + (f" ({what})" if what else ""), flush=True)
-        recs, _, _ = validate(task, cfg, trials, seed, progress=progress, device=device, goals=goals,
-                              sim_perturb=perturb)
-        for r in recs:
-            r.update({k: v for k, v in zip(names, combo)})
-        records.extend(recs)
-        write_json(outdir / "results.json", dict(meta=meta, records=records))  # partial results survive
-        write_csv(outdir / "results.csv", records)
+        append_jsonl(store, o.result)  # on disk before anything else happens
+        records.extend(o.result)
+        save()
+    bar.close()
     keys = ("task", "planner") + tuple(names)
     rows = summarize(records, keys)
     write_text(outdir / "summary.md", f"# Benchmark\n\ncommit {meta['commit']}, {meta['machine']['cpu']} "
@@ -255,25 +331,55 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
                                        f"{meta['date']}\n\n{summary_markdown(rows, keys)}")
     from .viz import plot_latency
 
-    plot_latency(rows, str(outdir / "latency.png"), keys=keys)
-    for k in names:
-        plot_sweeps(records, k, outdir)
+    if rows:
+        plot_latency(rows, str(outdir / "latency.png"), keys=keys)
+        for k in names:
+            plot_sweeps(records, k, outdir)
+    if failures:
+        raise BenchFailed(failures, outdir)
     return records
+
+
+STORE = "records.jsonl"  # the bench's results store: one JSON line per finished trial
+
+
+def _ray_bar(jobs: list[Chunk], show: bool):
+    """The driver's progress bar over the trials of all chunks (a no-op bar unless ``show``)."""
+    from tqdm import tqdm
+
+    return tqdm(total=sum(len(c.trial_ids) for c in jobs), desc="bench", unit="trial", disable=not show)
+
+
+def _ranges(ids) -> str:
+    """``(0, 1, 2, 5)`` -> ``"0-2, 5"``."""
+    out, ids = [], sorted(ids)
+    start = prev = ids[0]
+    for i in ids[1:] + [None]:
+        if i is not None and i == prev + 1:
+            prev = i
+            continue
+        out.append(str(start) if start == prev else f"{start}-{prev}")
+        start = prev = i
+    return ", ".join(out)
 
 
 def _cell_key(task: str, planner: str, values: list) -> str:
     return json.dumps([task, planner, values], sort_keys=True)
 
 
-def _resumed(path: Path, meta: dict, resume: bool) -> list[dict]:
-    """The finished records of an earlier bench at ``path`` to continue (``resume``), or [] for a fresh
+def _resumed(outdir: Path, meta: dict, resume: bool) -> list[dict]:
+    """The finished records of an earlier bench in ``outdir`` to continue (``resume``), or [] for a fresh
     folder; refuses to mix runs: a used folder without ``resume``, or one of other trials or scenes."""
-    if not path.is_file():
+    path, store = outdir / "results.json", outdir / STORE
+    if not path.is_file() and not store.is_file():
         return []
     if not resume:
-        raise ConfigError(f"--out {path.parent}: holds the results of an earlier bench ({path.name}); pass "
-                          f"--resume to run only its missing cells, or choose another --out")
-    remove_partials(path.parent)  # what a killed run was writing when it stopped
+        raise ConfigError(f"--out {outdir}: holds the results of an earlier bench ({path.name}); pass "
+                          f"--resume to run only its missing trials, or choose another --out")
+    remove_partials(outdir)  # what a killed run was writing when it stopped
+    if not path.is_file():
+        raise ConfigError(f"--resume {outdir}: {STORE} is there but not results.json, which holds the bench's "
+                          f"settings; cannot check that they match, choose another --out")
     try:
         old = json.loads(path.read_text())
     except ValueError as e:
@@ -281,9 +387,11 @@ def _resumed(path: Path, meta: dict, resume: bool) -> list[dict]:
     prev = old.get("meta", {}) if isinstance(old, dict) else {}
     for key in ("run", "sim_perturb", "sweeps"):
         if prev.get(key) != meta.get(key):
-            raise ConfigError(f"--resume {path.parent}: the earlier bench ran with {key} = {prev.get(key)!r}, this "
+            raise ConfigError(f"--resume {outdir}: the earlier bench ran with {key} = {prev.get(key)!r}, this "
                               f"one asks for {meta.get(key)!r}; resume with the same settings or choose another --out")
-    return list(old["records"])
+    if not store.is_file():  # a bench from before the store: its results.json holds what it finished
+        append_jsonl(store, old["records"] if isinstance(old, dict) else old)
+    return read_jsonl(store, repair=True)
 
 
 def plot_sweeps(records: list[dict], param: str, outdir) -> None:

@@ -81,3 +81,39 @@ def write_json(path, obj) -> None:
     """``obj`` as indented JSON to ``path``, atomically (see :func:`write_text`); NaN and infinities
     are written as null."""
     write_text(path, json.dumps(_json_ready(obj), indent=1, allow_nan=False))
+
+
+def append_jsonl(path, objs) -> None:
+    """``objs`` appended to ``path`` as one JSON line each, flushed and fsynced before returning: a line
+    on disk is a finished one (a killed writer can leave only a torn last line, which
+    :func:`read_jsonl` drops)."""
+    text = "".join(json.dumps(_json_ready(o), allow_nan=False) + "\n" for o in objs)
+    with open(path, "a") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_jsonl(path, repair: bool = False) -> list:
+    """The objects of a JSON-lines file (none if it is missing). A last line without its newline was
+    torn by a killed writer: dropped, and with ``repair`` cut from the file so that appends start on a
+    fresh line. Any other line that is not JSON is a ConfigError naming the file and the line."""
+    from .config import ConfigError
+
+    p = Path(path)
+    if not p.is_file():
+        return []
+    text = p.read_text()
+    whole, _, torn = text.rpartition("\n")
+    if torn and repair:
+        with open(p, "r+") as f:
+            f.truncate(len(whole.encode()) + 1 if whole else 0)
+            f.flush()
+            os.fsync(f.fileno())
+    out = []
+    for n, line in enumerate(whole.split("\n") if whole else [], 1):
+        try:
+            out.append(json.loads(line))
+        except ValueError as e:
+            raise ConfigError(f"{p}: line {n} is not a JSON record ({e})") from None
+    return out

@@ -10,7 +10,9 @@ on surface points. Deterministic for a seed on one machine (single-threaded samp
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
+from pathlib import Path
 
 import torch
 from tqdm import tqdm
@@ -131,6 +133,29 @@ def ground_truth(mesh_path: str, dim: int, n_surface: int = 20000, seed: int = 0
     return fp, fp.boundary_points(n_surface), m.hash
 
 
+@dataclasses.dataclass(frozen=True)
+class TrainJob:
+    """One mesh to fit a neural SDF to (what ``torchcontact train-sdf`` runs per mesh, here or on Ray)."""
+
+    mesh: str  # the mesh file
+    dim: int = 2  # 2: the footprint at the table; 3: the solid
+    steps: int | None = None  # optimiser steps (None: DEFAULT_STEPS[dim])
+    seed: int = 0  # of the samples and the initial weights
+    progress: bool = False  # a bar over the steps
+
+
+def train_mesh(job: TrainJob) -> NeuralSDF:
+    """The trained model of ``job``, its ``meta`` holding the shape's name, the mesh hash and source, and
+    the accuracy against the mesh (:func:`torchcontact.sdf.report.accuracy`), ready to ``save``."""
+    from torchcontact.sdf.report import accuracy
+
+    gt, surface, h = ground_truth(job.mesh, job.dim, seed=job.seed)
+    model = train(gt, surface, steps=job.steps, seed=job.seed, progress=job.progress)
+    model.meta.update(shape=Path(job.mesh).stem, mesh_hash=h, source=str(job.mesh),
+                      accuracy=accuracy(model, gt, surface))
+    return model
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("mesh")
@@ -140,11 +165,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    gt, surface, h = ground_truth(a.mesh, a.dim, seed=a.seed)
-    model = train(gt, surface, steps=a.steps, seed=a.seed)
-    from pathlib import Path
-
-    model.meta.update(shape=Path(a.mesh).stem, mesh_hash=h, source=str(a.mesh))
+    model = train_mesh(TrainJob(a.mesh, a.dim, a.steps, a.seed, progress=True))
     model.save(a.out)
     print(f"trained {a.dim}D SDF of {a.mesh} in {model.meta['training']['seconds']} s -> {a.out}")
     return model

@@ -27,7 +27,7 @@ def accuracy(model: SDF, gt: SDF, surface: torch.Tensor, n: int = 200_000, near:
     err = (d - ref).abs()
     s = surface[torch.randint(0, len(surface), (min(5000, len(surface)),), generator=g)]
     _, n_ref = gt.distance_and_normal(s)
-    dm, n_m = model.distance_and_normal(s.float())
+    dm, n_m = (t.detach() for t in model.distance_and_normal(s.float()))
     ang = torch.rad2deg(torch.acos((n_m.double() * n_ref).sum(-1).clamp(-1, 1)))
     # the model's zero set near the true surface: one Newton step from surface samples
     proj = s - dm.double()[:, None] * n_m.double()

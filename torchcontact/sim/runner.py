@@ -61,7 +61,7 @@ def _check_starts(task: Task, starts, trials: int) -> np.ndarray:
 
 def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int = 20, seed: int = 0,
                     render: bool = False, progress: bool = True, device: str = "cpu", goals=None, starts=None,
-                    sim_perturb: dict | None = None):
+                    sim_perturb: dict | None = None, trial_ids=None):
     """Run ``trials`` closed-loop trials. Returns ``(records, history, frames)``: one metrics dict per
     trial, the planar states ``(steps+1, trials, 5)`` read from MuJoCo, and with ``render`` RGB frames
     of trial 0 (``(H, W, 3)`` uint8, every other control step). ``goals``: ``(trials, 3)`` per-trial
@@ -72,12 +72,16 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     there (a scene built round another start rounds the poses differently). ``sim_perturb``: ``{field:
     fraction}`` (:func:`~torchcontact.sim.perturb.parse_perturb`): each trial's scene gets its own
     frictions and mass, drawn from ``seed`` (the planner keeps the task's model); the values go into the
-    records as ``sim``."""
+    records as ``sim``. ``trial_ids``: the trials of the ``trials``-trial run to run here (default all),
+    each with the start, goal, scene and planner seed it has in the whole run, so a run split into parts
+    (:func:`chunks`) gives the whole run's records; their ``trial`` is the index in the whole run."""
     import mujoco
 
-    worlds = _Worlds(task, trials, seed, starts, sim_perturb)
-    planner.reset(trials, seeds=[seed * 1000 + i for i in range(trials)])
-    goal_np = _goals(task, trials, goals)
+    ids = _check_ids(trial_ids, trials)
+    goal_np = _goals(task, trials, goals)[ids]
+    worlds = _Worlds(task, trials, seed, starts, sim_perturb, ids)
+    trials = len(ids)
+    planner.reset(trials, seeds=[seed * 1000 + int(i) for i in ids])
     goal = torch.tensor(goal_np, dtype=torch.float32, device=device)
     steps = int(round(task.time_limit / task.dt))
     hold = int(math.ceil(HOLD_S / task.dt))
@@ -117,8 +121,27 @@ def run_closed_loop(task: Task, planner, planner_name: str = "mppi", trials: int
     bar.close()
     wall = time.perf_counter() - t_start
     records = metrics.records(task, planner_name, seed, goal_np, done, steps, hold, pos_err, ang_err, wall,
-                              worlds.drawn if sim_perturb else None, bool(task.obstacles), worlds.arm)
+                              worlds.drawn if sim_perturb else None, bool(task.obstacles), worlds.arm, ids)
     return records, np.stack(history), frames
+
+
+def chunks(trials: int, size: int) -> list[list[int]]:
+    """The trial indices ``0..trials-1`` cut into consecutive parts of at most ``size``."""
+    if size < 1:
+        raise ValueError(f"chunk size must be >= 1, got {size}")
+    return [list(range(a, min(a + size, trials))) for a in range(0, trials, size)]
+
+
+def _check_ids(trial_ids, trials: int) -> np.ndarray:
+    """``trial_ids`` as distinct int indices in ``[0, trials)``, or all of them; a ValueError otherwise."""
+    if trial_ids is None:
+        return np.arange(trials)
+    ids = np.asarray(trial_ids)
+    if ids.ndim != 1 or len(ids) == 0 or not np.issubdtype(ids.dtype, np.integer):
+        raise ValueError(f"trial_ids: expected a non-empty list of trial indices, got {trial_ids!r}")
+    if ids.min() < 0 or ids.max() >= trials or len(set(ids.tolist())) != len(ids):
+        raise ValueError(f"trial_ids: expected distinct indices in [0, {trials}), got {ids.tolist()}")
+    return ids
 
 
 def _goals(task: Task, trials: int, goals) -> np.ndarray:
@@ -135,18 +158,20 @@ class _Worlds:
     """One MuJoCo world per trial (the task's scene, or each trial's perturbed one), stepped in lockstep;
     ``state (trials, 5)`` planar states read from them, ``tips (trials, 2)`` the arm's tip."""
 
-    def __init__(self, task: Task, trials: int, seed: int, starts, sim_perturb):
+    def __init__(self, task: Task, trials: int, seed: int, starts, sim_perturb, ids: np.ndarray):
         import mujoco
 
         from .perturb import perturbed_tasks
 
-        scene_tasks, self.drawn = perturbed_tasks(task, trials, sim_perturb or {}, seed)
+        scene_tasks, drawn = perturbed_tasks(task, trials, sim_perturb or {}, seed)
+        scene_tasks, self.drawn = [scene_tasks[i] for i in ids], [drawn[i] for i in ids]
         self.model = build_scene(task).model()
-        self.models = [build_scene(t).model() for t in scene_tasks] if sim_perturb else [self.model] * trials
+        self.models = [build_scene(t).model() for t in scene_tasks] if sim_perturb else [self.model] * len(ids)
         self.datas = [mujoco.MjData(mi) for mi in self.models]
         self.arm = task.robot.kind == "xarm6"
         self.io = ArmSimState(self.model, task) if self.arm else SimState(self.model, task)
         starts = perturbed_starts(task, trials, seed) if starts is None else _check_starts(task, starts, trials)
+        starts = starts[ids]
         for d, s, mi in zip(self.datas, starts, self.models):
             self.io.set_planar(d, s)
             mujoco.mj_forward(mi, d)
@@ -218,13 +243,13 @@ class _Metrics:
             self.rob_path += np.where(active, np.linalg.norm(new[:, 3:] - before[:, 3:], axis=1), 0)
 
     def records(self, task, planner_name, seed, goal_np, done, steps, hold, pos_err, ang_err, wall, drawn,
-                obstacles: bool, arm: bool) -> list[dict]:
+                obstacles: bool, arm: bool, ids) -> list[dict]:
         lat = np.asarray(self.latency) if self.latency else np.zeros(1)
         out = []
         for i in range(len(done)):
             n = max(1, done[i] if done[i] > 0 else steps)
             out.append(dict(
-                task=task.name, planner=planner_name, seed=seed, trial=i, goal=goal_np[i].tolist(),
+                task=task.name, planner=planner_name, seed=seed, trial=int(ids[i]), goal=goal_np[i].tolist(),
                 orientation_goal=bool(task.tolerance.orientation < math.pi), success=bool(done[i] > 0),
                 # the goal was first entered hold steps before success was declared
                 time_to_goal=float((done[i] - hold + 1) * task.dt) if done[i] > 0 else None,
