@@ -12,7 +12,7 @@ from importlib import metadata as _md
 from pathlib import Path
 
 PACKAGES = ("torchcontact", "torch", "numpy", "scipy", "mujoco", "piqp", "clarabel", "proxsuite", "osqp", "cvxpy",
-            "pytorch-kinematics")
+            "pytorch-kinematics", "ray")
 
 
 @functools.lru_cache(maxsize=1)
