@@ -227,3 +227,25 @@ def test_samples_rolled_out_in_chunks_give_the_same_update():
         a, b = whole.command(xs), chunked.command(xs)
         assert torch.equal(a.plan, b.plan) and torch.equal(a.ess, b.ess) and torch.equal(a.cost_min, b.cost_min)
     assert torch.equal(whole._last[1], chunked._last[1])  # every sample's cost
+
+
+def test_memory_estimate_scales_with_the_batch_and_samples_and_a_batch_that_cannot_fit_is_refused():
+    x = torch.zeros(4, 2, dtype=torch.float64)
+    small, chunked = make(num_samples=256), make(num_samples=256, sample_chunk=32)
+    e4 = small.memory_estimate(x)
+    assert e4 > 4 * 256 * T * 8  # at least the controls of every sample
+    assert small.memory_estimate(torch.zeros(8, 2, dtype=torch.float64)) == pytest.approx(2 * e4, rel=0.01)
+    assert chunked.memory_estimate(x) < 0.5 * e4  # rollouts of 32 samples at a time
+    huge = make(num_samples=10**9)
+    with pytest.raises(ValueError, match=r"num_samples=1000000000 .* needs about \d+\.\d GiB, more than the"):
+        huge.command(torch.zeros(1, 2, dtype=torch.float64))
+    assert small.command(x).action.shape == (4, 1)
+
+
+def test_peak_bytes_counts_live_intermediates_once():
+    from torchcontact.planners.memory import peak_bytes
+
+    n = 1 << 16
+    a = torch.ones(n, dtype=torch.float64)
+    assert peak_bytes(lambda v: (v * 2).sum(), a) >= 8 * n  # the product lives until the sum
+    assert peak_bytes(lambda v: v[: n // 2].view(-1) + 0, a) <= 8 * n // 2 + 64  # a view adds nothing

@@ -110,6 +110,39 @@ def test_a_failing_part_does_not_stop_the_others_and_resume_runs_only_what_is_mi
     assert calls == [(16, [1])] and _clean(resumed) == _clean(whole)
 
 
+def test_a_full_disk_stops_the_bench_with_a_message_and_keeps_what_was_stored(tmp_path, monkeypatch):
+    import errno
+
+    import torchcontact.evaluate as ev
+    from torchcontact.tasks import load_task
+
+    task = load_task(_task(tmp_path, time_limit=0.2))
+    real, writes = ev.append_jsonl, []
+
+    def full_after_one(path, objs):
+        writes.append(len(objs))
+        if len(writes) > 1:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(path, objs)
+
+    monkeypatch.setattr(ev, "append_jsonl", full_after_one)
+    with pytest.raises(ev.ConfigError, match="No space left on device.*1 trials stored before.*--resume"):
+        ev.bench([task], ["mppi"], 2, 0, str(tmp_path / "b"), sweeps=["mppi.num_samples=8"], chunk=1, progress=False)
+    assert len((tmp_path / "b" / ev.STORE).read_text().splitlines()) == 1
+
+
+def test_a_sweep_whose_update_cannot_fit_in_memory_is_refused_before_any_work(tmp_path):
+    import torchcontact.evaluate as ev
+    from torchcontact.tasks import load_task
+
+    task = load_task(_task(tmp_path, time_limit=0.2))
+    with pytest.raises(ev.ConfigError, match=r"push_box / mppi: MPPI: one update of 3 problems x num_samples=10000000000 "
+                                             r"x horizon=\d+ needs about \d+\.\d GiB"):
+        ev.bench([task], ["mppi"], 3, 0, str(tmp_path / "b"), sweeps=["mppi.num_samples=8,10000000000"],
+                 progress=False)
+    assert not (tmp_path / "b").exists()
+
+
 def test_the_store_drops_a_torn_last_line_and_refuses_a_corrupt_one(tmp_path):
     from torchcontact.config import ConfigError
     from torchcontact.files import append_jsonl, read_jsonl
@@ -231,6 +264,29 @@ def test_ray_retries_a_job_whose_worker_was_lost(cluster, tmp_path):
     assert o.result == "answered" and o.error is None
     (o,) = run_ray(_dies_once, [str(tmp_path / "b")], RayOptions(retries=0))
     assert o.result is None and "WorkerCrashedError" in o.error
+
+
+@needs_ray
+def test_a_cluster_whose_workers_import_another_torchcontact_is_refused(cluster, monkeypatch):
+    import torchcontact
+    from torchcontact.config import ConfigError
+    from torchcontact.dispatch import check_workers
+
+    check_workers()  # the same install on both sides
+    monkeypatch.setattr(torchcontact, "__version__", "0.0.0-driver")
+    with pytest.raises(ConfigError, match=r"workers import torchcontact .*this driver 0.0.0-driver"):
+        check_workers()
+
+
+@needs_ray
+def test_an_unreachable_ray_address_is_refused_with_a_message(tmp_path):
+    task = _task(tmp_path, time_limit=0.2)
+    rc, _, err = _run(["bench", str(task), "--trials", "1", "--out", "b", "--ray", "127.0.0.1:9"], cwd=tmp_path,
+                      timeout=300)
+    assert rc == 2 and "cannot connect to the Ray cluster at 127.0.0.1:9" in err and "Traceback" not in err, err
+    assert not (tmp_path / "b" / "results.json").exists()  # refused before the folder is taken
+    rc, _, err = _run(["bench", str(task), "--trials", "1", "--out", "b", "--ray", "headnode"], cwd=tmp_path)
+    assert rc == 2 and "expected a cluster address HOST:PORT" in err, err
 
 
 def test_ray_options_are_checked():

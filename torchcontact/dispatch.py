@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import socket
 import traceback
 from typing import Any, Callable, Iterator, Sequence
 
@@ -59,6 +60,20 @@ def _with_threads(fn: Callable, threads: int, job):
     return fn(job)
 
 
+def _check_reachable(address: str, timeout: float = 10.0) -> None:
+    """A ConfigError unless ``HOST:PORT`` (or ``ray://HOST:PORT``) accepts a TCP connection within ``timeout`` s."""
+    hostport = address.split("://", 1)[-1].rstrip("/")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ConfigError(f"--ray: expected a cluster address HOST:PORT (as ray start --head prints), ray://HOST:PORT "
+                          f"or auto, got {address!r}")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as e:
+        raise ConfigError(f"--ray: cannot connect to the Ray cluster at {address} ({e.strerror or e}); check the "
+                          f"address (ray status on the head node) or leave it out to start one here") from None
+
+
 def ray_init(address: str | None = None, **kwargs) -> None:
     """Connect to ``address`` (or ``RAY_ADDRESS``), or start a cluster on this machine; nothing if this
     process is connected already. A ConfigError if Ray is not installed."""
@@ -70,13 +85,53 @@ def ray_init(address: str | None = None, **kwargs) -> None:
         return
     kwargs.setdefault("include_dashboard", False)
     kwargs.setdefault("logging_level", "warning")
-    ray.init(address=address or os.environ.get("RAY_ADDRESS") or None, **kwargs)
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address and address != "auto":
+        _check_reachable(address)  # ray.init retries an unreachable address for minutes
+    try:
+        ray.init(address=address, **kwargs)
+    except (ConnectionError, TimeoutError, ValueError, RuntimeError) as e:
+        where = f"the Ray cluster at {address}" if address else "a Ray cluster on this machine"
+        raise ConfigError(f"--ray: cannot connect to {where} ({type(e).__name__}: {str(e).strip()[:300]}); "
+                          f"check the address (ray status on the head node) or leave it out to start one "
+                          f"here") from None
+
+
+def _version() -> str:
+    """The torchcontact version this process imports (run on a worker by :func:`check_workers`)."""
+    from . import __version__
+
+    return __version__
+
+
+def check_workers() -> None:
+    """A ConfigError unless a Ray worker imports the same torchcontact as this driver: a cluster
+    without the project (or with another version) would fail every job, or give other results."""
+    import ray
+
+    from . import __version__
+
+    try:
+        theirs = ray.get(ray.remote(_version).options(num_cpus=0, max_retries=1).remote(), timeout=300)
+    except ray.exceptions.RayError as e:
+        raise ConfigError(f"--ray: a Ray worker cannot import torchcontact; install it on every node of the "
+                          f"cluster (pip install torchcontact=={__version__}): {str(e).strip()[-400:]}") from None
+    if theirs != __version__:
+        raise ConfigError(f"--ray: the cluster's workers import torchcontact {theirs}, this driver {__version__}; "
+                          f"install the same version on every node")
+
+
+def connect(options: RayOptions) -> None:
+    """Join (or start) the cluster of ``options`` and check its workers (:func:`check_workers`): ConfigErrors
+    before any work, where a message can still help."""
+    ray_init(options.address)
+    check_workers()
 
 
 def run_ray(fn: Callable, jobs: Sequence, options: RayOptions) -> Iterator[Outcome]:
     """``fn(job)`` for every job as Ray tasks (``fn`` must be importable on the workers), each reserving
     ``options.cpus`` and ``options.gpus``; outcomes in the order the jobs finish."""
-    ray_init(options.address)
+    connect(options)
     import ray
 
     task = ray.remote(_with_threads).options(num_cpus=options.cpus, num_gpus=options.gpus,

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from .config import ConfigError
 from .files import append_jsonl, read_jsonl, remove_partials, writable_dir, write_json, write_text
-from .planners.factory import PlannerConfig, load_planner_config, make_planner, resolved_config
+from .planners.factory import PlannerConfig, check_memory, load_planner_config, make_planner, resolved_config
 from .tasks import Task
 
 
@@ -30,6 +30,7 @@ def validate(task: Task, cfg: PlannerConfig, trials: int = 20, seed: int = 0, re
     if trials < 1:
         raise ConfigError(f"trials must be >= 1, got {trials}")
     per_trial = None if goals == "task" else make_goals(task, trials, goals)  # checked by run_closed_loop
+    check_memory(task, cfg, trials if trial_ids is None else max(1, len(trial_ids)), device)  # ids checked later
     planner = make_planner(task, cfg, device) if planner is None else planner
     from .sim.perturb import parse_perturb
 
@@ -253,7 +254,7 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
     :class:`BenchFailed` lists what failed. A planner name resolves per task's robot (as in
     :func:`~torchcontact.planners.factory.load_planner_config`). ``goals``, ``sim_perturb``: as in
     :func:`validate` (the same scenes for every planner)."""
-    from .dispatch import run_local, run_ray
+    from .dispatch import connect, run_local, run_ray
     from .metadata import run_metadata
     from .planners.factory import check_closed_loop
     from .sim.perturb import parse_perturb
@@ -270,6 +271,7 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
         ov = [f"{k}={v}" for k, v in zip(names, combo)]
         cfg = load_planner_config(pname, ov, robot=task.robot.kind)
         check_closed_loop(cfg, "bench")
+        check_memory(task, cfg, min(chunk or trials, trials), device)
         configs[(task.name, pname, combo)] = cfg
     meta = run_metadata(tasks=tasks)
     meta["planners"] = {f"{pname} ({t.name})": resolved_config(t, configs[(t.name, pname, combos[0])])
@@ -278,6 +280,8 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
     perturb = parse_perturb(sim_perturb)
     meta["sim_perturb"] = perturb
     meta["run"] = dict(trials=trials, seed=seed, goals=goals)
+    if ray is not None:
+        connect(ray)  # an unreachable cluster refused before the folder is taken
     outdir = writable_dir(out)
     store = outdir / STORE
     records = _resumed(outdir, meta, resume)
@@ -320,9 +324,14 @@ def bench(tasks: list[Task], planners: list[str], trials: int, seed: int, out: s
             failures.append((describe(o.job), o.error))
             (bar.write if ray is not None else print)(f"failed: {describe(o.job)}\n{o.error}")
             continue
-        append_jsonl(store, o.result)  # on disk before anything else happens
-        records.extend(o.result)
-        save()
+        try:
+            append_jsonl(store, o.result)  # on disk before anything else happens
+            records.extend(o.result)
+            save()
+        except OSError as e:
+            raise ConfigError(f"--out {outdir}: cannot store the records of {describe(o.job)} ({e.strerror or e}); "
+                              f"the {len(records)} trials stored before are kept in {store}: make room or fix "
+                              f"the folder, then rerun with --resume") from None
     bar.close()
     keys = ("task", "planner") + tuple(names)
     rows = summarize(records, keys)

@@ -318,6 +318,20 @@ def check_closed_loop(cfg: PlannerConfig, command: str = "validate") -> None:
                           f"follow its plans")
 
 
+def check_memory(task, cfg: PlannerConfig, batch_size: int, device: str = "cpu") -> None:
+    """A ConfigError, with the estimate, when the MPPI update of ``cfg`` for ``batch_size`` problems of
+    ``task`` cannot fit in the device's memory (checked before any trial runs; every closed-loop planner
+    samples with the same ``mppi`` section)."""
+    planner = MPPIPlanner(task, cfg, device)
+    state = torch.tensor(task.start_state(), dtype=planner.mppi.dtype, device=planner.mppi.device)
+    state = state.expand(batch_size, -1).clone()
+    goal = torch.tensor(task.goal, dtype=state.dtype, device=state.device).expand(batch_size, -1).clone()
+    try:
+        planner.mppi.check_memory(state, planner.context(state, goal))
+    except ValueError as e:
+        raise ConfigError(f"{task.name} / {cfg.name}: {e}") from None
+
+
 def _extended(data: dict, path: Path, depth: int = 0) -> dict:
     """``extends: OTHER.yaml`` (relative to the file): OTHER's fields, with this file's on top (nested
     sections merged key by key)."""

@@ -6,14 +6,15 @@ an objective maps ``(states, controls, context)`` to a dict of named, weighted p
 from __future__ import annotations
 
 import dataclasses
-import math
 import inspect
+import math
 from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
 
 import torch
 
 from .._checks import check_device, check_finite, check_last_dim, check_positive
+from .memory import device_memory, first_problem, peak_bytes
 from .noise import gaussian, hash_constants
 from .splines import KINDS, ControlSpline
 
@@ -165,6 +166,8 @@ class MPPI:
         self.seeds: torch.Tensor | None = None
         self.u_prev: torch.Tensor | None = None
         self._counter = 0
+        self._sample_bytes: float | None = None  # bytes one sample's rollout and cost take (measured)
+        self._checked_batch = 0  # the batch size whose memory was last checked
 
     # ------------------------------------------------------------------------------------------
     def reset(self, batch_size: int, seeds: Sequence[int] | torch.Tensor | None = None, mean: torch.Tensor | None = None):
@@ -191,12 +194,44 @@ class MPPI:
         self._counter = 0
         self._started = False
 
+    def memory_estimate(self, state: torch.Tensor, context: Mapping | None = None) -> int:
+        """Bytes one update takes for the problems of ``state (B, nx)`` with ``context``: every sample's
+        noise and knots ``(B, K, H, nu)``, and the rollouts and costs of ``sample_chunk`` samples at a time,
+        measured on a probe of the first problem's samples and scaled to B x chunk. (Like
+        :meth:`command`, it starts B fresh problems when B is not the batch size of the last call.)"""
+        state, ctx = self._prepare(state, context, check_memory=False)
+        return self._memory_estimate(state, ctx)
+
+    def _memory_estimate(self, state, ctx) -> int:
+        cfg, item = self.cfg, torch.finfo(self.dtype).bits // 8
+        B, k = state.shape[0], min(cfg.num_samples, cfg.sample_chunk or cfg.num_samples)
+        if self._sample_bytes is None:  # the rollout and cost of one sample, measured once
+            probe = min(k, 64)
+            knots = self._clamp(torch.zeros(1, probe, self.spline.H, self.nu, dtype=self.dtype, device=self.device))
+            self._sample_bytes = peak_bytes(self._score, state[:1], knots, first_problem(ctx)) / probe
+        noise = B * cfg.num_samples * self.spline.H * self.nu * 4 * item  # draws, noise, knots, weights
+        return int(noise + B * k * self._sample_bytes)
+
+    def check_memory(self, state: torch.Tensor, context: Mapping | None = None) -> None:
+        """A ValueError, with the estimate (:meth:`memory_estimate`), when one update for the problems of
+        ``state (B, nx)`` cannot fit in the device's memory; :meth:`command` checks it for each new B."""
+        self._check_memory(*self._prepare(state, context, check_memory=False))
+
+    def _check_memory(self, state, ctx) -> None:
+        need, have = self._memory_estimate(state, ctx), device_memory(self.device)
+        if have and need > have:
+            c, where = self.cfg, str(self.device) if self.device.type == "cuda" else "this machine"
+            raise ValueError(f"MPPI: one update of {state.shape[0]} problems x num_samples={c.num_samples} x "
+                             f"horizon={c.horizon} needs about {need / 2**30:.1f} GiB, more than the "
+                             f"{have / 2**30:.1f} GiB of {where}; lower num_samples, horizon or the batch, or set "
+                             f"sample_chunk")
+
     def _clamp(self, u):
         if self.u_min is not None or self.u_max is not None:
             u = torch.clamp(u, self.u_min, self.u_max)
         return u
 
-    def _prepare(self, state, context):
+    def _prepare(self, state, context, check_memory: bool = True):
         check_last_dim("state", state, int(self.model.nx), " (model state)")
         if state.ndim != 2 or state.shape[0] == 0:
             raise ValueError(f"state must have shape (B, nx) with B >= 1, got {tuple(state.shape)}")
@@ -211,7 +246,11 @@ class MPPI:
         if seen and not bool(torch.stack([torch.isfinite(t).all() for t in seen.values()]).all()):
             for name, t in seen.items():
                 check_finite(name, t)
-        return state.to(dtype=self.dtype, device=self.device), ctx
+        state = state.to(dtype=self.dtype, device=self.device)
+        if check_memory and self._checked_batch != B:
+            self._check_memory(state, ctx)
+            self._checked_batch = B
+        return state, ctx
 
     def _per_sample(self, name: str, v, B: int, seen: dict):
         """A context value with a sample axis after its batch axis: a tensor ``(B, ...) -> (B, 1, ...)``,
