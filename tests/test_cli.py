@@ -42,35 +42,14 @@ def test_python_plan_api_batches_tasks():
 
 # --- through the console script, as a user runs it -------------------------------------------------
 import os
-import shutil
-import subprocess
-import sys
 
 import pytest
-
-
-def _run(args, cwd, timeout=600):
-    """``torchcontact ARGS`` in a fresh process in ``cwd``: ``(returncode, stdout, stderr)``."""
-    exe = shutil.which("torchcontact") or sys.executable
-    cmd = [exe] + args if exe != sys.executable else [sys.executable, "-m", "torchcontact"] + args
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    p = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
-    return p.returncode, p.stdout, p.stderr
-
-
-def _short_task(tmp_path, name="push_box.yaml", **fields):
-    import yaml
-
-    data = yaml.safe_load((ROOT / "configs" / "tasks" / name).read_text())
-    data.update(fields)
-    path = tmp_path / f"short_{name}"
-    path.write_text(yaml.safe_dump(data))
-    return path
+from cli_cases import run_cli, short_task
 
 
 def test_cli_plan_from_another_folder_with_a_mesh_task(tmp_path):
     """A shipped mesh task planned from outside the repository: its files are found beside the task file."""
-    rc, out, err = _run(["plan", str(ROOT / "configs/tasks/push_star.yaml"), "--out", "p", "--iterations", "2",
+    rc, out, err = run_cli(["plan", str(ROOT / "configs/tasks/push_star.yaml"), "--out", "p", "--iterations", "2",
                          "--set", "mppi.num_samples=32"], cwd=tmp_path)
     assert rc == 0, err
     plan = json.loads((tmp_path / "p" / "plan.json").read_text())
@@ -81,7 +60,7 @@ def test_cli_plan_from_another_folder_with_a_mesh_task(tmp_path):
 @pytest.mark.parametrize("planner", ["crisp", "crisp-mppi"])
 def test_cli_plan_writes_the_crisp_plan(tmp_path, planner):
     small = ["--set", "mppi.num_samples=32"] if planner == "crisp-mppi" else []  # crisp alone has no mppi section
-    rc, out, err = _run(["plan", str(ROOT / "configs/tasks/push_box.yaml"), "--planner", planner, "--out", "p",
+    rc, out, err = run_cli(["plan", str(ROOT / "configs/tasks/push_box.yaml"), "--planner", planner, "--out", "p",
                          "--iterations", "2"] + small, cwd=tmp_path)
     assert rc == 0, err
     plan = json.loads((tmp_path / "p" / "plan.json").read_text())
@@ -95,7 +74,7 @@ def test_cli_plan_writes_the_crisp_plan(tmp_path, planner):
 
 
 def test_cli_plan_gcs_writes_modes_bound_and_gap(tmp_path):
-    rc, out, err = _run(["plan", str(ROOT / "configs/tasks/push_box.yaml"), "--planner", "gcs", "--out", "p"],
+    rc, out, err = run_cli(["plan", str(ROOT / "configs/tasks/push_box.yaml"), "--planner", "gcs", "--out", "p"],
                         cwd=tmp_path)
     assert rc == 0, err
     plan = json.loads((tmp_path / "p" / "plan.json").read_text())
@@ -107,25 +86,29 @@ def test_cli_plan_gcs_writes_modes_bound_and_gap(tmp_path):
 
 def test_cli_refuses_what_a_command_cannot_honour(tmp_path):
     task = str(ROOT / "configs/tasks/push_box.yaml")
-    rc, _, err = _run(["validate", task, "--planner", "crisp", "--trials", "1"], cwd=tmp_path)
+    rc, _, err = run_cli(["validate", task, "--planner", "crisp", "--trials", "1"], cwd=tmp_path)
     assert rc == 2 and "crisp-mppi or crisp-ik" in err and "Traceback" not in err
-    rc, _, err = _run(["plan", task, "--planner", "mppi", "--planner", "crisp"], cwd=tmp_path)
+    rc, _, err = run_cli(["plan", task, "--planner", "mppi", "--planner", "crisp"], cwd=tmp_path)
     assert rc == 2 and "--planner given twice" in err
-    rc, _, err = _run(["plan", task, "--device", "cuda"], cwd=tmp_path)
+    rc, _, err = run_cli(["plan", task, "--device", "cuda"], cwd=tmp_path)
     if not __import__("torch").cuda.is_available():
         assert rc == 2 and "error: device 'cuda'" in err and "Traceback" not in err
-    rc, _, err = _run(["plan", task, "--device", "gpu"], cwd=tmp_path)
+    rc, _, err = run_cli(["plan", task, "--device", "gpu"], cwd=tmp_path)
     assert rc == 2 and "expected cpu, cuda, cuda:N or mps" in err and "Traceback" not in err
-    rc, _, err = _run(["validate", task, "--trials", "0"], cwd=tmp_path)
+    rc, _, err = run_cli(["validate", task, "--trials", "0"], cwd=tmp_path)
     assert rc == 2 and "expected a whole number >= 1" in err
-    rc, _, err = _run(["plan", str(ROOT / "configs/tasks/xarm6_push_cube.yaml"), "--planner", "gcs"], cwd=tmp_path)
+    rc, _, err = run_cli(["validate", task, "--seed", str(10**19)], cwd=tmp_path)
+    assert rc == 2 and "--seed: expected a whole number in [0, 2**32)" in err and "Traceback" not in err
+    rc, _, err = run_cli(["validate", task, "--set", f"mppi.seed={2**70}"], cwd=tmp_path)
+    assert rc == 2 and "seed must be an integer in [0, 2**62)" in err and "Traceback" not in err
+    rc, _, err = run_cli(["plan", str(ROOT / "configs/tasks/xarm6_push_cube.yaml"), "--planner", "gcs"], cwd=tmp_path)
     assert rc == 2 and "disk pusher" in err and "Traceback" not in err
 
 
 def test_cli_help_documents_every_option_with_an_example_and_a_version(tmp_path):
     from torchcontact import __version__
 
-    rc, out, _ = _run(["--version"], cwd=tmp_path)
+    rc, out, _ = run_cli(["--version"], cwd=tmp_path)
     assert rc == 0 and out.strip() == f"torchcontact {__version__}"
     import argparse
 
@@ -138,18 +121,18 @@ def test_cli_help_documents_every_option_with_an_example_and_a_version(tmp_path)
         assert f"example:\n  torchcontact {cmd}" in parser.format_help()
         for action in parser._actions:  # every option and argument says what it is
             assert action.help and len(action.help) > 8, (cmd, action.dest)
-    rc, out, _ = _run(["plan", "--help"], cwd=tmp_path)
+    rc, out, _ = run_cli(["plan", "--help"], cwd=tmp_path)
     assert rc == 0 and "(default: 20)" in out and "example:" in out
-    _, out, _ = _run(["bench", "--help"], cwd=tmp_path)
+    _, out, _ = run_cli(["bench", "--help"], cwd=tmp_path)
     assert "V1,V2" in out.replace(" ", "") or "comma list sweeps" in out
     assert "--planner A --planner B" in out.replace("\n", " ").replace("  ", " ")
-    _, out, _ = _run(["gcs-tightness", "--help"], cwd=tmp_path)
+    _, out, _ = run_cli(["gcs-tightness", "--help"], cwd=tmp_path)
     assert "default: out/gcs_tightness" in out
 
 
 def test_cli_bench_takes_both_planner_forms_and_writes_results_fit_for_a_paper(tmp_path):
-    task = _short_task(tmp_path, time_limit=0.2)
-    rc, out, err = _run(["bench", str(task), "--planner", "mppi", "--planner", "mppi", "--trials", "2", "--out", "b",
+    task = short_task(tmp_path, time_limit=0.2)
+    rc, out, err = run_cli(["bench", str(task), "--planner", "mppi", "--planner", "mppi", "--trials", "2", "--out", "b",
                          "--set", "mppi.num_samples=16,64"], cwd=tmp_path)
     assert rc == 0, err
     res = json.loads((tmp_path / "b" / "results.json").read_text())
@@ -169,8 +152,8 @@ def test_cli_bench_takes_both_planner_forms_and_writes_results_fit_for_a_paper(t
 def test_cli_validate_writes_a_picture_per_trial_and_a_readable_gif(tmp_path):
     from PIL import Image
 
-    task = _short_task(tmp_path, time_limit=0.5)
-    rc, out, err = _run(["validate", str(task), "--trials", "2", "--render", "--out", "v",
+    task = short_task(tmp_path, time_limit=0.5)
+    rc, out, err = run_cli(["validate", str(task), "--trials", "2", "--render", "--out", "v",
                          "--set", "mppi.num_samples=16"], cwd=tmp_path)
     assert rc == 0, err
     assert "pos. error mm" in out and "95 % CI" in out  # headers whole, with units
@@ -184,8 +167,8 @@ def test_cli_validate_writes_a_picture_per_trial_and_a_readable_gif(tmp_path):
 
 def test_cli_validate_runs_crisp_mppi_on_the_arm(tmp_path):
     """A planner name serves the arm too: crisp-mppi on the xArm6 takes xarm6-crisp-mppi.yaml."""
-    task = _short_task(tmp_path, "xarm6_push_cube.yaml", time_limit=0.2)
-    rc, out, err = _run(["validate", str(task), "--planner", "crisp-mppi", "--trials", "1", "--out", "v",
+    task = short_task(tmp_path, "xarm6_push_cube.yaml", time_limit=0.2)
+    rc, out, err = run_cli(["validate", str(task), "--planner", "crisp-mppi", "--trials", "1", "--out", "v",
                          "--set", "mppi.num_samples=16"], cwd=tmp_path)
     assert rc == 0, err
     res = json.loads((tmp_path / "v" / "results.json").read_text())
@@ -258,7 +241,7 @@ def test_bench_keeps_finished_cells_refuses_a_used_folder_and_resumes_only_the_m
     from torchcontact.config import ConfigError
     from torchcontact.tasks import load_task
 
-    task = load_task(_short_task(tmp_path, time_limit=0.2))
+    task = load_task(short_task(tmp_path, time_limit=0.2))
     args = dict(tasks=[task], planners=["mppi"], trials=2, seed=0, sweeps=["mppi.num_samples=8,16"], progress=False)
     volatile = {"wall_time", "latency_ms_mean", "latency_ms_p95"}
     clean = lambda recs: [{k: v for k, v in r.items() if k not in volatile} for r in recs]  # noqa: E731
@@ -291,9 +274,9 @@ def test_bench_keeps_finished_cells_refuses_a_used_folder_and_resumes_only_the_m
 
 def test_an_output_folder_that_cannot_be_written_is_refused_before_any_work(tmp_path):
     (tmp_path / "taken").write_text("a file, not a folder")
-    task = _short_task(tmp_path, time_limit=0.2)
+    task = short_task(tmp_path, time_limit=0.2)
     for cmd in (["validate", str(task), "--trials", "1", "--out", "taken"],
                 ["plan", str(task), "--out", "taken"],
                 ["record", str(task), "--pushes", "1", "--out", "taken/log.npz"]):
-        rc, out, err = _run(cmd, cwd=tmp_path, timeout=120)
+        rc, out, err = run_cli(cmd, cwd=tmp_path, timeout=120)
         assert rc != 0 and "taken" in err and "not a folder" in err and "Traceback" not in err, (cmd, err)

@@ -221,3 +221,12 @@ def test_rollout_is_stored_fields_first():
     for t in range(6):
         x = m.step(x, torch.tensor([0.1, 0.1], dtype=D64))
         assert torch.allclose(X[0, 0, t + 1], x, atol=1e-12)
+
+
+def test_controls_beyond_max_speed_are_clamped_per_axis_in_step_and_rollout():
+    m = model(max_speed=0.3)
+    x0 = torch.tensor([[0.0, 0.0, 0.0, -0.07, 0.01]], dtype=D64)
+    fast, limit = torch.tensor([[100.0, -5.0]], dtype=D64), torch.tensor([[0.3, -0.3]], dtype=D64)
+    assert torch.equal(m.step(x0, fast), m.step(x0, limit))
+    assert torch.equal(m.rollout(x0, fast[:, None].expand(1, 4, 2)), m.rollout(x0, limit[:, None].expand(1, 4, 2)))
+    assert float(m.step(x0, fast)[0, 3] - x0[0, 3]) == pytest.approx(0.3 * m.dt)

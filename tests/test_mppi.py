@@ -197,6 +197,8 @@ def test_noise_hash_with_tensor_constants_matches_python_constants_and_compiles(
     (dict(spline="linear", num_knots=50), "num_knots"),
     (dict(u_min=1.0, u_max=-1.0), "u_min"),
     (dict(sample_chunk=0), "sample_chunk"),
+    (dict(seed=2**70), r"seed must be an integer in \[0, 2\*\*62\)"),
+    (dict(seed=-1), "seed"),
 ])
 def test_bad_config_raises(kw, match):
     with pytest.raises(ValueError, match=match):

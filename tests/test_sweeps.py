@@ -2,15 +2,13 @@
 keeps every finished trial through a kill, and a part that fails is reported without stopping the rest."""
 import json
 import os
-import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
-import yaml
+from cli_cases import cli_command, run_cli, short_task
 
 ROOT = Path(__file__).resolve().parents[1]
 VOLATILE = {"wall_time", "latency_ms_mean", "latency_ms_p95"}  # timings: differ between any two runs
@@ -20,27 +18,8 @@ def _clean(records):
     return [{k: v for k, v in r.items() if k not in VOLATILE} for r in records]
 
 
-def _task(tmp_path, name="push_box.yaml", **fields):
-    data = yaml.safe_load((ROOT / "configs" / "tasks" / name).read_text())
-    data.update(fields)
-    path = tmp_path / f"short_{name}"
-    path.write_text(yaml.safe_dump(data))
-    return path
-
-
 def _records(folder):
     return _clean(json.loads((Path(folder) / "results.json").read_text())["records"])
-
-
-def _cmd(args):
-    exe = shutil.which("torchcontact") or sys.executable
-    return ([exe] if exe != sys.executable else [sys.executable, "-m", "torchcontact"]) + args
-
-
-def _run(args, cwd, timeout=600):
-    p = subprocess.run(_cmd(args), cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                       env=dict(os.environ, OMP_NUM_THREADS="1"))
-    return p.returncode, p.stdout, p.stderr
 
 
 def test_trials_run_in_parts_give_the_records_of_the_whole_run(tmp_path):
@@ -49,7 +28,7 @@ def test_trials_run_in_parts_give_the_records_of_the_whole_run(tmp_path):
     from torchcontact.planners.factory import load_planner_config
     from torchcontact.tasks import load_task
 
-    task = load_task(_task(tmp_path, time_limit=0.6))
+    task = load_task(short_task(tmp_path, time_limit=0.6))
     cfg = load_planner_config("mppi", ["mppi.num_samples=32"])
     kw = dict(progress=False, goals="around", sim_perturb="friction=0.3")
     whole, _, _ = validate(task, cfg, 3, 5, **kw)
@@ -66,7 +45,7 @@ def test_a_bench_in_chunks_stores_every_trial_and_equals_one_in_whole_cells(tmp_
     import torchcontact.evaluate as ev
     from torchcontact.tasks import load_task
 
-    task = load_task(_task(tmp_path, time_limit=0.3))
+    task = load_task(short_task(tmp_path, time_limit=0.3))
     args = dict(tasks=[task], planners=["mppi"], trials=3, seed=0, sweeps=["mppi.num_samples=8,16"], progress=False)
     whole = ev.bench(out=str(tmp_path / "whole"), **args)
     parts = ev.bench(out=str(tmp_path / "parts"), chunk=2, **args)
@@ -82,7 +61,7 @@ def test_a_failing_part_does_not_stop_the_others_and_resume_runs_only_what_is_mi
     import torchcontact.evaluate as ev
     from torchcontact.tasks import load_task
 
-    task = load_task(_task(tmp_path, time_limit=0.3))
+    task = load_task(short_task(tmp_path, time_limit=0.3))
     args = dict(tasks=[task], planners=["mppi"], trials=2, seed=0, sweeps=["mppi.num_samples=8,16,32"], progress=False)
     whole = ev.bench(out=str(tmp_path / "whole"), **args)
     real, calls = ev.validate, []
@@ -116,7 +95,7 @@ def test_a_full_disk_stops_the_bench_with_a_message_and_keeps_what_was_stored(tm
     import torchcontact.evaluate as ev
     from torchcontact.tasks import load_task
 
-    task = load_task(_task(tmp_path, time_limit=0.2))
+    task = load_task(short_task(tmp_path, time_limit=0.2))
     real, writes = ev.append_jsonl, []
 
     def full_after_one(path, objs):
@@ -135,7 +114,7 @@ def test_a_sweep_whose_update_cannot_fit_in_memory_is_refused_before_any_work(tm
     import torchcontact.evaluate as ev
     from torchcontact.tasks import load_task
 
-    task = load_task(_task(tmp_path, time_limit=0.2))
+    task = load_task(short_task(tmp_path, time_limit=0.2))
     with pytest.raises(ev.ConfigError, match=r"push_box / mppi: MPPI: one update of 3 problems x num_samples=10000000000 "
                                              r"x horizon=\d+ needs about \d+\.\d GiB"):
         ev.bench([task], ["mppi"], 3, 0, str(tmp_path / "b"), sweeps=["mppi.num_samples=8,10000000000"],
@@ -178,12 +157,12 @@ def _bench_args(task, *extra):
 def test_a_bench_killed_part_way_resumes_to_the_records_of_an_uninterrupted_run(tmp_path, where, sig):
     """Killed after some of its six chunks, then `bench --resume` (here, or on Ray): the records of a run
     that was never interrupted, no temporary file left behind; a used folder without --resume is refused."""
-    task = _task(tmp_path, time_limit=0.6)
+    task = short_task(tmp_path, time_limit=0.6)
     ray_flag = ["--ray"] if where == "ray" else []
-    rc, _, err = _run(_bench_args(task, "--out", "whole"), cwd=tmp_path)
+    rc, _, err = run_cli(_bench_args(task, "--out", "whole"), cwd=tmp_path)
     assert rc == 0, err
     # its own session: SIGKILL takes the local Ray cluster the bench started with it, as a killed job's would
-    p = subprocess.Popen(_cmd(_bench_args(task, "--out", "cut", *ray_flag)), cwd=tmp_path, stdout=subprocess.DEVNULL,
+    p = subprocess.Popen(cli_command(_bench_args(task, "--out", "cut", *ray_flag)), cwd=tmp_path, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL, env=dict(os.environ, OMP_NUM_THREADS="1"), start_new_session=True)
     store = tmp_path / "cut" / "records.jsonl"
     t0 = time.monotonic()
@@ -197,9 +176,9 @@ def test_a_bench_killed_part_way_resumes_to_the_records_of_an_uninterrupted_run(
     p.wait(timeout=120)
     done = len(store.read_text().splitlines())
     assert 2 <= done < 6, done  # stopped part-way, with its finished trials on disk
-    rc, _, err = _run(_bench_args(task, "--out", "cut"), cwd=tmp_path)
+    rc, _, err = run_cli(_bench_args(task, "--out", "cut"), cwd=tmp_path)
     assert rc != 0 and "--resume" in err  # not mixed into, not overwritten
-    rc, out, err = _run(_bench_args(task, "--out", "cut", "--resume", *ray_flag), cwd=tmp_path)
+    rc, out, err = run_cli(_bench_args(task, "--out", "cut", "--resume", *ray_flag), cwd=tmp_path)
     assert rc == 0, err
     assert _records(tmp_path / "cut") == _records(tmp_path / "whole")
     assert len(store.read_text().splitlines()) == 6  # nothing run twice
@@ -211,17 +190,17 @@ def test_train_sdf_on_ray_writes_the_checkpoints_a_local_run_writes(tmp_path):
     import torch
 
     meshes = [str(ROOT / "data" / "meshes" / m) for m in ("box.obj", "tee.obj")]
-    rc, _, err = _run(["train-sdf", *meshes, "--steps", "20", "--out", "local", "--threads", "1"], cwd=tmp_path)
+    rc, _, err = run_cli(["train-sdf", *meshes, "--steps", "20", "--out", "local", "--threads", "1"], cwd=tmp_path)
     assert rc == 0, err
-    rc, out, err = _run(["train-sdf", *meshes, "--steps", "20", "--out", "ray", "--ray"], cwd=tmp_path)
+    rc, out, err = run_cli(["train-sdf", *meshes, "--steps", "20", "--out", "ray", "--ray"], cwd=tmp_path)
     assert rc == 0, err
     for name in ("box_2d.pt", "tee_2d.pt"):
         a, b = (torch.load(tmp_path / d / name) for d in ("local", "ray"))
         assert a["meta"]["mesh_hash"] == b["meta"]["mesh_hash"] and a["meta"]["shape"] == name.split("_")[0]
         assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
-    rc, _, err = _run(["train-sdf", *meshes, "--out", "one.pt"], cwd=tmp_path)
+    rc, _, err = run_cli(["train-sdf", *meshes, "--out", "one.pt"], cwd=tmp_path)
     assert rc == 2 and "need a folder" in err
-    rc, _, err = _run(["train-sdf", meshes[0], str(tmp_path / "nope.obj"), "--out", "x"], cwd=tmp_path)
+    rc, _, err = run_cli(["train-sdf", meshes[0], str(tmp_path / "nope.obj"), "--out", "x"], cwd=tmp_path)
     assert rc == 2 and "nope.obj: no such file" in err
 
 
@@ -280,12 +259,12 @@ def test_a_cluster_whose_workers_import_another_torchcontact_is_refused(cluster,
 
 @needs_ray
 def test_an_unreachable_ray_address_is_refused_with_a_message(tmp_path):
-    task = _task(tmp_path, time_limit=0.2)
-    rc, _, err = _run(["bench", str(task), "--trials", "1", "--out", "b", "--ray", "127.0.0.1:9"], cwd=tmp_path,
+    task = short_task(tmp_path, time_limit=0.2)
+    rc, _, err = run_cli(["bench", str(task), "--trials", "1", "--out", "b", "--ray", "127.0.0.1:9"], cwd=tmp_path,
                       timeout=300)
     assert rc == 2 and "cannot connect to the Ray cluster at 127.0.0.1:9" in err and "Traceback" not in err, err
     assert not (tmp_path / "b" / "results.json").exists()  # refused before the folder is taken
-    rc, _, err = _run(["bench", str(task), "--trials", "1", "--out", "b", "--ray", "headnode"], cwd=tmp_path)
+    rc, _, err = run_cli(["bench", str(task), "--trials", "1", "--out", "b", "--ray", "headnode"], cwd=tmp_path)
     assert rc == 2 and "expected a cluster address HOST:PORT" in err, err
 
 

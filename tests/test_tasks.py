@@ -87,6 +87,24 @@ def test_tasks_that_could_only_run_to_their_limit_or_never_finish_are_refused(ed
         task_from_dict(data, "cube.yaml")
 
 
+def _polygon(vertices):
+    return lambda d: (d["object"].pop("size"), d["object"].update(shape="polygon", vertices=vertices))
+
+
+@pytest.mark.parametrize("edit, match", [
+    (_polygon([[0, 0], [0.1, 0.1], [0.1, 0], [0, 0.1]]), r"self-intersecting: edge 0 crosses edge 2"),  # a bowtie
+    (_polygon([[0, 0], [0.05, 0], [0.1, 0]]), r"enclose zero area"),  # collinear: the centroid would divide by 0
+    (_polygon([]), r"vertices must have shape \(V, 2\)"),
+])
+def test_a_degenerate_polygon_is_refused_for_what_it_is(edit, match):
+    import copy
+
+    data = copy.deepcopy(CUBE)
+    edit(data)
+    with pytest.raises(ConfigError, match=match):
+        task_from_dict(data, "cube.yaml")
+
+
 def test_missing_field_and_unreadable_file(tmp_path):
     f = tmp_path / "t.yaml"
     f.write_text(yaml.safe_dump({k: v for k, v in BASE.items() if k != "goal"}))

@@ -55,6 +55,16 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number in [0, 2**32), got {text!r}") from None
+    if not 0 <= v < 2**32:  # per-trial seeds are seed * 1000 + trial, in 64 bits
+        raise argparse.ArgumentTypeError(f"expected a whole number in [0, 2**32), got {v}")
+    return v
+
+
 def _threads(text: str):
     return "auto" if text == "auto" else _positive_int(text)
 
@@ -98,7 +108,7 @@ def _perturb_args(p):
 
 def _trial_args(p, trials: int = 20):
     p.add_argument("--trials", type=_positive_int, default=trials, help="closed-loop trials (seeded start noise)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the trials' start noise and the planners' samples")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the trials' start noise and the planners' samples")
 
 
 def cmd_demo(args) -> int:
@@ -455,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "(MESH_STEM_<dim>d.pt each)")
     ts.add_argument("--dim", type=int, default=2, choices=(2, 3), help="2: the footprint at the table; 3: the solid")
     ts.add_argument("--steps", type=_positive_int, default=None, help="optimiser steps (default: 800 in 2D, 1300 in 3D)")
-    ts.add_argument("--seed", type=int, default=0, help="seed of the samples and the initial weights")
+    ts.add_argument("--seed", type=_seed, default=0, help="seed of the samples and the initial weights")
     ts.add_argument("--threads", type=_threads, default="auto", metavar="N|auto", help="torch threads for this process")
     _ray_args(ts, "meshes")
     sr = _command(sub, "sdf-report", "accuracy of a neural SDF against its mesh: JSON and slice PNG", cmd_sdf_report)
@@ -466,7 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
                                  "pusher, object)", cmd_record)
     rc.add_argument("task", help="a task file with a pusher or cube pusher")
     rc.add_argument("--pushes", type=_positive_int, default=50, help="pushes to record")
-    rc.add_argument("--seed", type=int, default=0, help="seed of the pushes' sides, aims and speeds")
+    rc.add_argument("--seed", type=_seed, default=0, help="seed of the pushes' sides, aims and speeds")
     rc.add_argument("--duration", type=float, default=1.0, help="s per push")
     rc.add_argument("--out", required=True, help="the log to write (.npz)")
     _perturb_args(rc)

@@ -100,6 +100,7 @@ class ShapeSpec:
             return self.sdf().vertices.numpy()  # the Tee's own outline, about its centroid
         if self.shape == "polygon":
             v = np.asarray(self.vertices, dtype=np.float64)
+            Polygon(v)  # shape, finiteness, self-intersection and area checked before the centroid divides by it
             return v - polygon_centroid(v)
         if self.shape == "mesh":
             v = self._footprint().vertices.numpy()

@@ -280,13 +280,14 @@ class PlanarPushing:
 
     # --- public stepping ------------------------------------------------------------------------
     def step(self, state: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
-        """One control period ``dt``. ``state: (..., 5), control: (..., 2) m/s -> (..., 5)``."""
+        """One control period ``dt``. ``state: (..., 5), control: (..., 2) m/s -> (..., 5)``; each axis of the
+        control is clamped to +-``max_speed`` (the speed the sub-steps are sized for)."""
         check_last_dim("state", state, 5, " (object x, y, theta, pusher x, y)")
         check_last_dim("control", control, 2, " (pusher vx, vy)")
         check_finite("state", state)
         check_finite("control", control)
         batch = _batch("state", state.shape[:-1], "control", control.shape[:-1])
-        state, control = state.expand(batch + (5,)), control.expand(batch + (2,))
+        state, control = state.expand(batch + (5,)), control.expand(batch + (2,)).clamp(-self.max_speed, self.max_speed)
         ox, oy, th, px, py = state.unbind(-1)
         h = self.dt / self.substeps
         dx, dy = control[..., 0] * h, control[..., 1] * h
@@ -297,7 +298,8 @@ class PlanarPushing:
         return torch.stack((ox, oy, th, px, py), dim=-1)
 
     def rollout(self, state: torch.Tensor, controls: torch.Tensor, validate: bool = True) -> torch.Tensor:
-        """Roll out a control sequence. ``state: (..., 5), controls: (..., T, 2) m/s -> states (..., T+1, 5)``.
+        """Roll out a control sequence. ``state: (..., 5), controls: (..., T, 2) m/s -> states (..., T+1, 5)``;
+        controls clamped as in :meth:`step`.
 
         ``validate=False`` skips the finite checks of state and controls, the host synchronisations
         (planners check the state once per command instead).
@@ -314,6 +316,7 @@ class PlanarPushing:
         x0 = state.to(controls.dtype).expand(batch + (5,))
         ox, oy, th = x0[..., 0], x0[..., 1], x0[..., 2]
         h = self.dt / S
+        controls = controls.clamp(-self.max_speed, self.max_speed)
         # The pusher is open loop: its whole path is one cumulative sum per axis, outside the loop.
         dxs = (controls[..., 0] * h).expand(batch + (T,))
         dys = (controls[..., 1] * h).expand(batch + (T,))

@@ -56,6 +56,8 @@ class MPPIConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**62:
+            raise ValueError(f"seed must be an integer in [0, 2**62) (problem b draws from seed + b), got {self.seed!r}")
         check_positive("temperature", self.temperature)
         if self.temperature < 1e-8:  # below it the weights are the best sample's alone (and 0 in float32)
             raise ValueError(f"temperature must be >= 1e-8, got {self.temperature!r}")
