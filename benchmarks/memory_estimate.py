@@ -25,7 +25,8 @@ CASES = ((2048, 16, None), (8192, 16, None), (8192, 16, 512))  # (num_samples, b
 
 
 def _measure(task: str, k: int, b: int, chunk: int | None) -> dict:
-    """One case in this process: ``{"measured_mib", "estimate_mib"}``."""
+    """One case in this process: ``{"measured_mib", "estimate_mib", "refused"}`` (a case the check refuses, as
+    more than this machine's memory, is not run: ``measured_mib`` None)."""
     import resource
 
     import torch
@@ -43,9 +44,15 @@ def _measure(task: str, k: int, b: int, chunk: int | None) -> dict:
     p.act(s[:1], g[:1])
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     p.reset(b)
-    p.act(s, g)
+    estimate = p.mppi.memory_estimate(s, p.context(s, g)) / 2**20
+    try:
+        p.act(s, g)
+    except ValueError as e:
+        if "GiB" not in str(e):
+            raise
+        return dict(measured_mib=None, estimate_mib=estimate, refused=True)
     grew = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024  # KiB on Linux
-    return dict(measured_mib=grew / 2**20, estimate_mib=p.mppi.memory_estimate(s, p.context(s, g)) / 2**20)
+    return dict(measured_mib=grew / 2**20, estimate_mib=estimate, refused=False)
 
 
 def main(argv=None) -> int:
@@ -58,8 +65,11 @@ def main(argv=None) -> int:
         print(json.dumps(_measure(task, int(k), int(b), int(chunk) or None)))
         return 0
     sys.path.insert(0, str(ROOT))
+    import torch
+
     from torchcontact.files import writable_dir, write_json, write_text
     from torchcontact.metadata import run_metadata
+    from torchcontact.planners.memory import device_memory
 
     out = writable_dir(a.out)  # checked before the runs
     rows = []
@@ -70,20 +80,23 @@ def main(argv=None) -> int:
                                capture_output=True, text=True, env=env, check=True)
             r = dict(task=Path(path).stem, num_samples=k, batch=b, sample_chunk=chunk,
                      **json.loads(p.stdout.strip().splitlines()[-1]))
-            r["ratio"] = r["measured_mib"] / r["estimate_mib"]
+            r["ratio"] = None if r["refused"] else r["measured_mib"] / r["estimate_mib"]
             rows.append(r)
-            print(f"{r['task']:<22} K={k:<5} B={b} chunk={chunk or '-':<4} measured {r['measured_mib']:7.0f} MiB, "
-                  f"estimate {r['estimate_mib']:7.0f} MiB ({r['ratio']:.2f}x)", flush=True)
+            got = "refused, not run" if r["refused"] else f"measured {r['measured_mib']:7.0f} MiB"
+            print(f"{r['task']:<22} K={k:<5} B={b} chunk={chunk or '-':<4} {got}, estimate {r['estimate_mib']:7.0f} MiB"
+                  + ("" if r["refused"] else f" ({r['ratio']:.2f}x)"), flush=True)
     meta = run_metadata()
+    ram = device_memory(torch.device("cpu")) / 2**30
     write_json(out / "memory.json", dict(meta=meta, rows=rows))
-    ratios = [r["ratio"] for r in rows]
+    ratios = [r["ratio"] for r in rows if not r["refused"]]
     lines = [f"MPPI's memory estimate against the measured growth of peak RSS in one update "
              f"(commit {meta['commit']}, {meta['machine']['cpu']}, {meta['machine']['cores']} cores, one torch "
              f"thread; `python benchmarks/memory_estimate.py`).",
              "", "| task | K | B | sample_chunk | measured MiB | estimate MiB | measured / estimate |",
              "|---|---|---|---|---|---|---|"]
     lines += [f"| {r['task']} | {r['num_samples']} | {r['batch']} | {r['sample_chunk'] or '-'} | "
-              f"{r['measured_mib']:.0f} | {r['estimate_mib']:.0f} | {r['ratio']:.2f} |" for r in rows]
+              + (f"refused (over this machine's {ram:.1f} GiB) | {r['estimate_mib']:.0f} | - |" if r["refused"]
+                 else f"{r['measured_mib']:.0f} | {r['estimate_mib']:.0f} | {r['ratio']:.2f} |") for r in rows]
     lines += ["", f"measured / estimate: median {statistics.median(ratios):.2f}, range {min(ratios):.2f} - "
                   f"{max(ratios):.2f} over {len(rows)} cases"]
     write_text(out / "memory.md", "\n".join(lines) + "\n")

@@ -273,13 +273,15 @@ def _sdf_outputs(meshes: list[str], out: str, dim: int) -> list[Path]:
 def cmd_train_sdf(args) -> int:
     from training.train_sdf import TrainJob, train_mesh
 
-    from .dispatch import run_local, run_ray
+    from .dispatch import connect, run_local, run_ray
     from .files import writable_dir
 
     outs = _sdf_outputs(args.mesh, args.out, args.dim)
+    ray = _ray_options(args)
+    if ray is not None:
+        connect(ray)  # an unreachable cluster refused before any folder is made
     for folder in {p.parent for p in outs}:
         writable_dir(folder, "--out's folder")  # checked before the training runs
-    ray = _ray_options(args)
     jobs = [TrainJob(str(m), args.dim, args.steps, args.seed, progress=ray is None) for m in args.mesh]
     where = dict(zip(jobs, outs))
     outcomes = run_ray(train_mesh, jobs, ray) if ray else run_local(train_mesh, jobs)
