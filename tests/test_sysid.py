@@ -95,13 +95,13 @@ def test_a_task_names_its_fitted_model_and_refuses_another_objects(tmp_path):
 
 
 def test_record_and_fit_model_through_the_console_script(tmp_path):
-    from test_cli import _run
+    from cli_cases import run_cli
 
-    rc, out, err = _run(["record", str(BOX), "--pushes", "12", "--seed", "0", "--out", "pushes.npz"], cwd=tmp_path)
+    rc, out, err = run_cli(["record", str(BOX), "--pushes", "12", "--seed", "0", "--out", "pushes.npz"], cwd=tmp_path)
     assert rc == 0, err
-    rc, out, err = _run(["record", str(BOX), "--pushes", "6", "--seed", "1", "--out", "held.npz"], cwd=tmp_path)
+    rc, out, err = run_cli(["record", str(BOX), "--pushes", "6", "--seed", "1", "--out", "held.npz"], cwd=tmp_path)
     assert rc == 0, err
-    rc, out, err = _run(["fit-model", str(BOX), "pushes.npz", "--heldout", "held.npz", "--out", "m.json", "--report",
+    rc, out, err = run_cli(["fit-model", str(BOX), "pushes.npz", "--heldout", "held.npz", "--out", "m.json", "--report",
                          "rep", "--steps", "60"], cwd=tmp_path)
     assert rc == 0, err
     rep = json.loads((tmp_path / "rep" / "fit.json").read_text())
@@ -111,6 +111,6 @@ def test_record_and_fit_model_through_the_console_script(tmp_path):
     assert rep["heldout_position_error_mm_after"] < rep["heldout_position_error_mm_before"]
     assert load_params(tmp_path / "m.json", load_task(BOX))["rho"] == pytest.approx(rep["rho"])
     assert (tmp_path / "rep" / "fit.png").stat().st_size > 5000
-    rc, _, err = _run(["fit-model", str(ROOT / "configs/tasks/push_circle.yaml"), "pushes.npz", "--out", "c.json"],
+    rc, _, err = run_cli(["fit-model", str(ROOT / "configs/tasks/push_circle.yaml"), "pushes.npz", "--out", "c.json"],
                       cwd=tmp_path)
     assert rc == 2 and "another object" in err and not (tmp_path / "c.json").exists()
