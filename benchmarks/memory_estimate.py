@@ -55,9 +55,31 @@ def _measure(task: str, k: int, b: int, chunk: int | None) -> dict:
     return dict(measured_mib=grew / 2**20, estimate_mib=estimate, refused=False)
 
 
+def write_table(out: Path, meta: dict, rows: list) -> str:
+    """``OUT/memory.md`` from the rows and the run's metadata; returns its last line."""
+    from torchcontact.files import write_text
+
+    ratios = [r["ratio"] for r in rows if not r["refused"]]
+    lines = [f"MPPI's memory estimate against the measured growth of peak RSS in one update "
+             f"(commit {meta['commit']}, {meta['machine']['cpu']}, {meta['machine']['cores']} cores, one torch "
+             f"thread; `python benchmarks/memory_estimate.py`).",
+             "", "| task | K | B | sample_chunk | measured MiB | estimate MiB | measured / estimate |",
+             "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['task']} | {r['num_samples']} | {r['batch']} | {r['sample_chunk'] or '-'} | "
+              + (f"refused: over this machine's {meta['memory_gib']:.1f} GiB | {r['estimate_mib']:.0f} | - |"
+                 if r["refused"] else f"{r['measured_mib']:.0f} | {r['estimate_mib']:.0f} | {r['ratio']:.2f} |")
+              for r in rows]
+    lines += ["", f"measured / estimate: median {statistics.median(ratios):.2f}, range {min(ratios):.2f} - "
+                  f"{max(ratios):.2f} over {len(ratios)} cases run; {len(rows) - len(ratios)} refused by the "
+                  f"check before they ran"]
+    write_text(out / "memory.md", "\n".join(lines) + "\n")
+    return lines[-1]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="benchmarks/results/memory_estimate")
+    ap.add_argument("--table", action="store_true", help="rewrite OUT/memory.md from OUT/memory.json")
     ap.add_argument("--one", nargs=4, help=argparse.SUPPRESS)  # internal: TASK K B CHUNK in a fresh process
     a = ap.parse_args(argv)
     if a.one:
@@ -67,10 +89,14 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(ROOT))
     import torch
 
-    from torchcontact.files import writable_dir, write_json, write_text
+    from torchcontact.files import writable_dir, write_json
     from torchcontact.metadata import run_metadata
     from torchcontact.planners.memory import device_memory
 
+    if a.table:
+        data = json.loads((Path(a.out) / "memory.json").read_text())
+        print(write_table(Path(a.out), data["meta"], data["rows"]))
+        return 0
     out = writable_dir(a.out)  # checked before the runs
     rows = []
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -86,21 +112,9 @@ def main(argv=None) -> int:
             print(f"{r['task']:<22} K={k:<5} B={b} chunk={chunk or '-':<4} {got}, estimate {r['estimate_mib']:7.0f} MiB"
                   + ("" if r["refused"] else f" ({r['ratio']:.2f}x)"), flush=True)
     meta = run_metadata()
-    ram = device_memory(torch.device("cpu")) / 2**30
+    meta["memory_gib"] = device_memory(torch.device("cpu")) / 2**30
     write_json(out / "memory.json", dict(meta=meta, rows=rows))
-    ratios = [r["ratio"] for r in rows if not r["refused"]]
-    lines = [f"MPPI's memory estimate against the measured growth of peak RSS in one update "
-             f"(commit {meta['commit']}, {meta['machine']['cpu']}, {meta['machine']['cores']} cores, one torch "
-             f"thread; `python benchmarks/memory_estimate.py`).",
-             "", "| task | K | B | sample_chunk | measured MiB | estimate MiB | measured / estimate |",
-             "|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['task']} | {r['num_samples']} | {r['batch']} | {r['sample_chunk'] or '-'} | "
-              + (f"refused (over this machine's {ram:.1f} GiB) | {r['estimate_mib']:.0f} | - |" if r["refused"]
-                 else f"{r['measured_mib']:.0f} | {r['estimate_mib']:.0f} | {r['ratio']:.2f} |") for r in rows]
-    lines += ["", f"measured / estimate: median {statistics.median(ratios):.2f}, range {min(ratios):.2f} - "
-                  f"{max(ratios):.2f} over {len(rows)} cases"]
-    write_text(out / "memory.md", "\n".join(lines) + "\n")
-    print(lines[-1])
+    print(write_table(out, meta, rows))
     return 0
 
 
