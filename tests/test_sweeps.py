@@ -152,8 +152,11 @@ def _bench_args(task, *extra):
             "--threads", "1", *extra]
 
 
-@pytest.mark.parametrize("where", ["local", pytest.param("ray", marks=needs_ray)])
-@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+@pytest.mark.parametrize("sig, where", [
+    ("SIGTERM", "local"), pytest.param("SIGKILL", "ray", marks=needs_ray),  # the default run: one of each
+    pytest.param("SIGKILL", "local", marks=pytest.mark.slow),
+    pytest.param("SIGTERM", "ray", marks=(needs_ray, pytest.mark.slow)),
+])
 def test_a_bench_killed_part_way_resumes_to_the_records_of_an_uninterrupted_run(tmp_path, where, sig):
     """Killed after some of its six chunks, then `bench --resume` (here, or on Ray): the records of a run
     that was never interrupted, no temporary file left behind; a used folder without --resume is refused."""
