@@ -199,7 +199,8 @@ class MPPI:
     def memory_estimate(self, state: torch.Tensor, context: Mapping | None = None) -> int:
         """Bytes one update takes for the problems of ``state (B, nx)`` with ``context``: every sample's
         noise and knots ``(B, K, H, nu)``, and the rollouts and costs of ``sample_chunk`` samples at a time,
-        measured on a probe of the first problem's samples and scaled to B x chunk. (Like
+        measured on a probe of the first problem's samples and scaled to B x chunk, without gradients
+        (``differentiable=True`` keeps the graph and needs more). (Like
         :meth:`command`, it starts B fresh problems when B is not the batch size of the last call.)"""
         state, ctx = self._prepare(state, context, check_memory=False)
         return self._memory_estimate(state, ctx)
