@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from torchcontact.sim import SimState, build_scene
+from torchcontact.sim import scene
 from torchcontact.sim.scene import ArmSimState
 from torchcontact.polygons import convex_pieces
 from torchcontact.sdf import tee_vertices
@@ -54,6 +55,9 @@ def test_scene_matches_task(path):
     fr = {frozenset((kind(g1), kind(g2))): m.pair_friction[i, 0] for i, (g1, g2) in enumerate(zip(m.pair_geom1, m.pair_geom2))}
     assert fr[frozenset(("pad", "table"))] == pytest.approx(task.object.friction)  # the table carries it on pads
     assert fr[frozenset(("object", "tip" if arm else "pusher"))] == pytest.approx(task.robot.friction)
+    # every explicit pair has the scene's contact softness, not MuJoCo's pair defaults (0.02 s, 0.9-0.95)
+    ref, imp = (np.array(v.split(), dtype=float) for v in (scene.SOLREF, scene.SOLIMP))
+    assert m.npair > 0 and np.allclose(m.pair_solref, ref) and np.allclose(m.pair_solimp[:, :3], imp)
     # the object rests on the table and stays put without a push
     for _ in range(250):
         mujoco.mj_step(m, d)

@@ -491,7 +491,8 @@ def build_parser() -> argparse.ArgumentParser:
     fm.add_argument("--heldout", help="a second log to measure on (default: a seeded fifth of LOG, not fitted)")
     fm.add_argument("--report", help="folder for fit.json and fit.png (default: OUT without its suffix)")
     fm.add_argument("--steps", type=_positive_int, default=150, help="Adam steps at most")
-    fm.add_argument("--window", type=_positive_int, default=5, help="control steps per multiple-shooting window")
+    fm.add_argument("--window", type=_positive_int, default=None,
+                    help="control steps per multiple-shooting window (default: 1 s of steps)")
     fm.add_argument("--threads", type=_threads, default="auto", metavar="N|auto", help="torch threads for this process")
     gt = _command(sub, "gcs-tightness", "the seed's tightness study of the SDP relaxation: table, JSON, PNG",
                   cmd_gcs_tightness)

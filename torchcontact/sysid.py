@@ -29,6 +29,7 @@ from .config import ConfigError
 from .model_params import object_fingerprint
 
 LOG_FORMAT = "torchcontact-push-log/1"
+WINDOW_S = 1.0  # s: the default multiple-shooting window
 
 
 @dataclass
@@ -245,11 +246,12 @@ def _windows(log: PushLog, window: int):
     return torch.tensor(x0), torch.tensor(u), torch.tensor(y)
 
 
-def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, window: int = 5, lr: float = 0.05,
-        progress: bool = False) -> FitResult:
+def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, window: int | None = None,
+        lr: float = 0.05, progress: bool = False) -> FitResult:
     """Fit ``rho`` and the pusher friction of ``task``'s model to ``log`` (Adam on their logarithms, the
-    windows' squared pose errors, angles weighted by the object's size where the task's goal has an
-    orientation, else positions alone), and measure the final
+    squared pose errors over windows of ``window`` control steps (default: :data:`WINDOW_S` of steps), angles
+    weighted by the object's size where the task's goal has an orientation, else positions alone), and
+    measure the final
     position error on ``heldout`` (default: a seeded fifth of ``log``). Stops early when the loss no
     longer falls; a loss that becomes NaN or grows 100-fold is ``diverged``."""
     from tqdm import tqdm
@@ -260,7 +262,7 @@ def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, wi
         raise ConfigError("fit: no pushes left to fit (give more pushes or a --heldout log)")
     base = task.planar_model()
     rho0, mu0 = float(base.rho), float(base.mu_p)
-    x0, u, y = _windows(log, window)
+    x0, u, y = _windows(log, window if window is not None else max(1, round(WINDOW_S / log.dt)))
     # m: the angle's weight, the object's size; 0 where the goal has no orientation (a disk, say)
     scale = float(max(abs(v) for v in sum(task.object.sdf().bounds(), ()))) if task.tolerance.orientation < math.pi else 0.0
     a = torch.tensor([math.log(rho0), math.log(max(mu0, 1e-3))], dtype=torch.float64, requires_grad=True)

@@ -18,6 +18,8 @@ from ..polygons import convex_pieces
 
 TIMESTEP = 0.002
 KV = 2000.0  # N s/m: the pusher follows its velocity command to about 3 mm/s under 5 N
+SOLREF = "0.004 1"  # contact time constant s and damping ratio, for every geom and explicit pair
+SOLIMP = "0.95 0.99 0.001"  # contact impedance: MuJoCo's (dmin, dmax, width m)
 
 
 def _fmt(a) -> str:
@@ -167,7 +169,7 @@ def build_scene(task: Task) -> Scene:
     xml = f"""<mujoco model="{task.name}">
   <compiler angle="radian"/>
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="10"/>
-  <default><geom contype="0" conaffinity="0" solref="0.004 1" solimp="0.95 0.99 0.001"/></default>
+  <default><geom contype="0" conaffinity="0" solref="{SOLREF}" solimp="{SOLIMP}"/><pair solref="{SOLREF}" solimp="{SOLIMP}"/></default>
   <visual><global offwidth="640" offheight="480"/><headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3"/></visual>
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.75 0.75 0.75" rgb2="0.65 0.65 0.65" width="256" height="256"/>
