@@ -8,7 +8,8 @@ complementarity rows make the active Jacobian rank-deficient at every solution (
 -lambda gap >= 0 are both active where lambda = 0), so the rows are normalised and replaced by an
 orthonormal basis of their span (an eigen-decomposition of A'A); the multipliers are the
 least-squares ones of grad J + A'y = 0. Everything is batched over the B problems with padded
-matrices (inactive rows zero, dropped directions as identity rows). Reasoning:
+matrices: the rows live in any problem (zero where inactive in another), the null space as wide as the
+widest problem's (zero columns in the others). Reasoning:
 ``docs/design/gradients.md``.
 """
 from __future__ import annotations
@@ -26,7 +27,7 @@ D64 = torch.float64
 class KKTFactor:
     """What the adjoint needs at B converged plans: the row basis (``V (B, n, n)``, ``keep (B, n)`` its
     directions in the active rows' span, ``inv_s2``), the Lagrangian's Hessian ``H`` and its
-    pseudo-inverse on the null space (``Z = V`` less the kept directions, ``Q, inv_e`` the reduced
+    pseudo-inverse on the null space (``Z (B, n, k)``: V's dropped directions, ``Q, inv_e`` the reduced
     Hessian's eigenvectors and inverted eigenvalues), the rows' scaling and the multipliers."""
 
     H: torch.Tensor
@@ -36,7 +37,8 @@ class KKTFactor:
     V: torch.Tensor
     keep: torch.Tensor
     inv_s2: torch.Tensor
-    rows: torch.Tensor          # (B, me + mi, n) the normalised active rows (inactive rows zero)
+    rows: torch.Tensor          # (B, L, n) the normalised rows live in any problem (others zero)
+    idx: torch.Tensor           # (L,) their indices in [c_eq; c_in]
     scale: torch.Tensor         # (B, me + mi) 1 / row norm (0 for inactive or zero rows)
     y: torch.Tensor             # (B, me + mi) multipliers of [c_eq; c_in] (0 off the active set)
     residual: torch.Tensor      # (B,) |grad J + A'y| / max(|grad J|, 1): how nearly z* is a KKT point
@@ -104,25 +106,26 @@ def factor(nlp: TrajectoryNLP, N: int, z: torch.Tensor, x0: torch.Tensor, params
     g = _dense(gs.detach()[:, :, None], cols, n, accumulate=False).sum(1)  # (B, n)
     if active is None:
         active = cin.detach().reshape(B, -1) <= active_tol
-    A = torch.cat((_dense(jeq.detach(), cols, n, False), _dense(jin.detach(), cols, n, False) * active[..., None]), 1)
-    norm = A.norm(dim=-1)
+    A = torch.cat((_dense(jeq.detach(), cols, n, False), _dense(jin.detach(), cols, n, False)), 1)
+    held = torch.cat((A.new_ones(B, A.shape[1] - active.shape[1]), active.to(A.dtype)), 1)  # equalities, active rows
+    norm = A.norm(dim=-1) * held
     # a row whose gradient vanishes to round-off (-lambda_i lambda_j with both forces zero) constrains
     # nothing to first order: left out, or its normalisation would give it a huge multiplier
     live = norm > row_tol * norm.amax(-1, keepdim=True)
     scale = torch.where(live, 1.0 / norm.clamp_min(1e-300), torch.zeros_like(norm))
-    A = A * live[..., None]
+    idx = live.any(0).nonzero()[:, 0]  # the rows live in any problem: the rest only add zeros
     c_all = torch.cat((ceq.detach().reshape(B, -1), cin.detach().reshape(B, -1)), 1)
     values = c_all * torch.cat((torch.ones_like(ceq.detach().reshape(B, -1), dtype=torch.bool), active), 1) * live
     violation = torch.cat((c_all[:, :ceq.shape[1] * ceq.shape[2]].abs(), (-cin.detach().reshape(B, -1)).clamp_min(0)),
                           1).amax(-1)
-    rows = A * scale[..., None]
+    rows = A[:, idx] * scale[:, idx, None]
     s2, V = torch.linalg.eigh(rows.transpose(1, 2) @ rows)             # (B, n), (B, n, n)
     keep = s2 > rank_tol * s2.amax(-1, keepdim=True)
     inv_s2 = torch.where(keep, 1.0 / s2.clamp_min(1e-300), torch.zeros_like(s2))
     # least-squares multipliers of the normalised rows, then of the rows themselves
-    y_hat = -(rows @ (V @ (inv_s2[..., None] * (V.transpose(1, 2) @ g[..., None]))))[..., 0]
-    y = y_hat * scale
-    residual = (g + (A.transpose(1, 2) @ y[..., None])[..., 0]).norm(dim=-1) / g.norm(dim=-1).clamp_min(1.0)
+    y_hat = -(rows @ (V @ (inv_s2[..., None] * (V.transpose(1, 2) @ g[..., None]))))[..., 0]  # (B, L)
+    y = _full(y_hat, idx, norm) * scale
+    residual = (g + (rows.transpose(1, 2) @ y_hat[..., None])[..., 0]).norm(dim=-1) / g.norm(dim=-1).clamp_min(1.0)
     # the Lagrangian's Hessian, step by step
     me = ceq.shape[1] * ceq.shape[2]
     y_eq = y[:, :me].reshape(ceq.shape)
@@ -133,12 +136,19 @@ def factor(nlp: TrajectoryNLP, N: int, z: torch.Tensor, x0: torch.Tensor, params
         hess = _batched_jacobian(gl, s).detach()                           # (B, N, ns, ns)
     H = _hessian_dense(hess, cols, n)
     H = 0.5 * (H + H.transpose(1, 2))
-    Z = V * (~keep)[:, None, :]                                           # the null space, padded
+    # eigh sorts ascending, so the dropped directions (the null space) are V's first columns: k of them
+    k = max(1, int((~keep).sum(-1).amax()))
+    Z = V[:, :, :k] * (~keep[:, :k])[:, None, :]                          # (B, n, k) the null space, padded
     e, Q = torch.linalg.eigh(Z.transpose(1, 2) @ H @ Z)
     big = e.abs() > flat_tol * e.abs().amax(-1, keepdim=True).clamp_min(1e-300)
     inv_e = torch.where(big, 1.0 / torch.where(big, e, torch.ones_like(e)), torch.zeros_like(e))
-    return KKTFactor(H, Z, Q, inv_e, V, keep, inv_s2, rows, scale, y, residual, g, values, violation, active,
+    return KKTFactor(H, Z, Q, inv_e, V, keep, inv_s2, rows, idx, scale, y, residual, g, values, violation, active,
                      cin.detach().reshape(B, -1))
+
+
+def _full(compact: torch.Tensor, idx: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``(B, L)`` values of the rows ``idx`` -> ``(B, me + mi)`` like ``like``, zero elsewhere."""
+    return torch.zeros_like(like).index_copy(1, idx, compact)
 
 
 def _hessian_dense(blocks: torch.Tensor, cols: torch.Tensor, n: int) -> torch.Tensor:
@@ -164,14 +174,14 @@ def adjoint(f: KKTFactor, dz: torch.Tensor):
     H a + A'y_adj = dl/dz, A a = 0 in the null-space form: a = Z (Z'HZ)^+ Z' dl/dz."""
     a = _null_solve(f, dz)
     beta = (f.V.transpose(1, 2) @ (dz - (f.H @ a[..., None])[..., 0])[..., None])[..., 0] * f.keep
-    y_adj = (f.rows @ (f.V @ (f.inv_s2 * beta)[..., None]))[..., 0] * f.scale
+    y_adj = _full((f.rows @ (f.V @ (f.inv_s2 * beta)[..., None]))[..., 0], f.idx, f.scale) * f.scale
     return a, y_adj
 
 
 def newton_step(f: KKTFactor) -> torch.Tensor:
     """The Newton step ``(B, n)`` on the KKT conditions with the active set held: the rows' least-squares
     correction in their span, then the cost's stationarity in the null space."""
-    t = -(f.inv_s2 * (f.V.transpose(1, 2) @ (f.rows.transpose(1, 2) @ (f.values * f.scale)[..., None]))[..., 0])
+    t = -(f.inv_s2 * (f.V.transpose(1, 2) @ (f.rows.transpose(1, 2) @ (f.values * f.scale)[:, f.idx, None]))[..., 0])
     dc = (f.V @ (t * f.keep)[..., None])[..., 0]
     return dc - _null_solve(f, f.grad + (f.H @ dc[..., None])[..., 0])
 
@@ -190,8 +200,8 @@ def polish(nlp: TrajectoryNLP, N: int, z: torch.Tensor, x0: torch.Tensor, params
     best_z, best_f = z0, f0
     err0 = torch.maximum(f0.residual, f0.violation)
     done = torch.zeros(len(z0), dtype=torch.bool)
-    for _ in range(rounds):
-        z, f = z0, factor(nlp, N, z0, x0, params, active_tol, active=active)
+    for r in range(rounds):
+        z, f = z0, (f0 if r == 0 else factor(nlp, N, z0, x0, params, active_tol, active=active))
         err = torch.maximum(f.residual, f.violation)
         failed = torch.zeros_like(done)
         for _ in range(iterations):
