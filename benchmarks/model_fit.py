@@ -17,6 +17,22 @@ ROOT = Path(__file__).resolve().parents[1]
 TASKS = ("push_box", "push_rectangle", "push_tee", "push_cube_with_cube", "push_circle")
 
 
+def best_pair(task, held, n: int = 17) -> float:
+    """mm: the lowest held-out mean final position error of any (rho, pusher friction) on an ``n x n`` grid
+    (rho 0.5-2.5x the task's, friction 0.03-0.6, both log-spaced): what no fit of these two can beat."""
+    import numpy as np
+    import torch
+
+    base = task.planar_model()
+    r, m = np.meshgrid(base.rho * np.exp(np.linspace(-0.7, 0.9, n)), np.geomspace(0.03, 0.6, n), indexing="ij")
+    r, m = torch.tensor(r.ravel())[:, None], torch.tensor(m.ravel())[:, None]
+    x0, u = torch.tensor(held.states()[:, 0]), torch.tensor(held.controls())
+    with torch.no_grad():
+        end = base.with_params(rho=r, pusher_friction=m).rollout(x0.expand(len(r), -1, -1), u.expand(len(r), -1, -1, -1))
+    err = (end[..., -1, :2] - torch.tensor(held.object[:, -1, :2])).norm(dim=-1).mean(-1)
+    return 1e3 * float(err.min())
+
+
 def main(argv=None) -> int:
     sys.path.insert(0, str(ROOT))
     from torchcontact.files import write_json
@@ -36,21 +52,22 @@ def main(argv=None) -> int:
         log, held = record(task, a.pushes, seed=0), record(task, a.heldout, seed=1)
         res = fit(task, log, held)
         rows.append(dict(task=name, **{k: v for k, v in dataclasses.asdict(res).items() if k != "losses"},
-                         steps=len(res.losses)))
+                         steps=len(res.losses), heldout_position_error_mm_best_pair=best_pair(task, held)))
         r = rows[-1]
         print(f"{name}: {r['heldout_position_error_mm_before']:.1f} -> {r['heldout_position_error_mm_after']:.1f} mm, "
               f"{r['heldout_orientation_error_deg_before']:.1f} -> {r['heldout_orientation_error_deg_after']:.1f} deg "
               f"held out, rho {1e3 * r['rho_task']:.1f} -> {1e3 * r['rho']:.1f} mm, mu {r['pusher_friction_task']:.2f} -> "
               f"{r['pusher_friction']:.2f}, {r['fit_seconds']:.1f} s ({r['status']})", flush=True)
     print("\n| task | held-out final position error, task file's model -> fitted: mean (mm) | median (mm) | "
-          "orientation error (deg) | rho task -> fitted (mm) | pusher friction task -> fitted | fit s | status |\n"
-          "|---|---|---|---|---|---|---|---|")
+          "orientation error (deg) | rho task -> fitted (mm) | pusher friction task -> fitted | fit s | status | "
+          "best pair on a grid (mm) |\n|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['task']} | {r['heldout_position_error_mm_before']:.1f} -> {r['heldout_position_error_mm_after']:.1f} | "
               f"{r['heldout_position_error_mm_median_before']:.1f} -> {r['heldout_position_error_mm_median_after']:.1f} | "
               f"{r['heldout_orientation_error_deg_before']:.1f} -> {r['heldout_orientation_error_deg_after']:.1f} | "
               f"{1e3 * r['rho_task']:.1f} -> {1e3 * r['rho']:.1f} | {r['pusher_friction_task']:.2f} -> "
-              f"{r['pusher_friction']:.2f} | {r['fit_seconds']:.1f} | {r['status']} |")
+              f"{r['pusher_friction']:.2f} | {r['fit_seconds']:.1f} | {r['status']} | "
+              f"{r['heldout_position_error_mm_best_pair']:.1f} |")
     write_json(a.json, dict(meta=run_metadata(), pushes=a.pushes, heldout=a.heldout, rows=rows))
     print(f"-> {a.json}")
     return 0

@@ -4,7 +4,8 @@ The object is a free body resting on the table (mass and inertia from the file, 
 on a grid of small support pads, so friction acts over the whole footprint; convex footprints
 become one geom, non-convex ones are split into convex prisms. The pusher moves
 on two slide joints driven by velocity actuators at mid-height of the object. All contacts are
-explicit pairs, so each pair gets exactly the friction the task file gives.
+explicit pairs, so each pair gets exactly the friction the task file gives, and the softness
+``SOLREF``/``SOLIMP`` through the default class (a pair does not inherit a geom's).
 """
 from __future__ import annotations
 
