@@ -17,14 +17,14 @@ ROOT = Path(__file__).resolve().parents[1]
 TASKS = ("push_box", "push_rectangle", "push_tee", "push_cube_with_cube", "push_circle")
 
 
-def best_pair(task, held, n: int = 17) -> float:
+def best_pair(task, held, n: int = 25) -> float:
     """mm: the lowest held-out mean final position error of any (rho, pusher friction) on an ``n x n`` grid
-    (rho 0.5-2.5x the task's, friction 0.03-0.6, both log-spaced): what no fit of these two can beat."""
+    (rho 0.25-4x the task's, friction 0.03-0.6, both log-spaced): about what no fit of these two can beat."""
     import numpy as np
     import torch
 
     base = task.planar_model()
-    r, m = np.meshgrid(base.rho * np.exp(np.linspace(-0.7, 0.9, n)), np.geomspace(0.03, 0.6, n), indexing="ij")
+    r, m = np.meshgrid(base.rho * np.exp(np.linspace(-1.4, 1.4, n)), np.geomspace(0.03, 0.6, n), indexing="ij")
     r, m = torch.tensor(r.ravel())[:, None], torch.tensor(m.ravel())[:, None]
     x0, u = torch.tensor(held.states()[:, 0]), torch.tensor(held.controls())
     with torch.no_grad():
