@@ -26,9 +26,11 @@ TASKS = ("push_box", "push_rectangle", "push_circle", "pull_circle", "push_cube_
 LATEST = {
     ("mppi", "task"): ["approach_around/mppi_rest", "approach_around/tee_mppi_around", "xarm6_cube_20/k128",
                        "xarm6_tee_20", "approach_around/unseen_mppi", "protocol_contacts/cells/*__mppi__task.json"],
-    ("mppi", "around"): ["goals_around/around_A", "goals_around/around_cube_mppi", "protocol_contacts/cells/*__mppi__around.json"],
+    ("mppi", "around"): ["goals_around/around_A", "goals_around/around_cube_mppi",
+                         "protocol_contacts/cells/*__mppi__around.json"],
     ("crisp-mppi", "task"): ["xarm6_cube_20/realtime/arm_async5", "xarm6_tee_20", "xarm6_goal_weight/*_stall",
-                             "replan_queue/own_*", "replan_queue/unseen", "protocol_contacts/cells/*__crisp-mppi__task.json"],
+                             "replan_queue/own_*", "replan_queue/unseen",
+                             "protocol_contacts/cells/*__crisp-mppi__task.json"],
     ("crisp-mppi", "around"): ["rescue_proximal/closed_loop/*", "protocol_contacts/cells/*__crisp-mppi__around.json"],
     ("crisp-ik", "task"): ["closed_loop_2026_12_20/crisp_ik", "xarm6_cube_20/k256_results.json", "unseen_tasks/*_crisp-ik"],
     ("crisp-ik", "around"): ["goals_around/around_A"],

@@ -9,8 +9,7 @@ import pytest
 import torch
 
 from torchcontact.sim import SimState, build_scene
-from torchcontact.sim import scene
-from torchcontact.sim.scene import ArmSimState
+from torchcontact.sim.scene import SOLIMP, SOLREF, ArmSimState
 from torchcontact.polygons import convex_pieces
 from torchcontact.sdf import tee_vertices
 from torchcontact.tasks import load_task, task_from_dict
@@ -56,7 +55,7 @@ def test_scene_matches_task(path):
     assert fr[frozenset(("pad", "table"))] == pytest.approx(task.object.friction)  # the table carries it on pads
     assert fr[frozenset(("object", "tip" if arm else "pusher"))] == pytest.approx(task.robot.friction)
     # every explicit pair has the scene's contact softness, not MuJoCo's pair defaults (0.02 s, 0.9-0.95)
-    ref, imp = (np.array(v.split(), dtype=float) for v in (scene.SOLREF, scene.SOLIMP))
+    ref, imp = (np.array(v.split(), dtype=float) for v in (SOLREF, SOLIMP))
     assert m.npair > 0 and np.allclose(m.pair_solref, ref) and np.allclose(m.pair_solimp[:, :3], imp)
     # the object rests on the table and stays put without a push
     for _ in range(250):

@@ -115,7 +115,7 @@ def factor(nlp: TrajectoryNLP, N: int, z: torch.Tensor, x0: torch.Tensor, params
     scale = torch.where(live, 1.0 / norm.clamp_min(1e-300), torch.zeros_like(norm))
     idx = live.any(0).nonzero()[:, 0]  # the rows live in any problem: the rest only add zeros
     c_all = torch.cat((ceq.detach().reshape(B, -1), cin.detach().reshape(B, -1)), 1)
-    values = c_all * torch.cat((torch.ones_like(ceq.detach().reshape(B, -1), dtype=torch.bool), active), 1) * live
+    values = c_all * held * live
     violation = torch.cat((c_all[:, :ceq.shape[1] * ceq.shape[2]].abs(), (-cin.detach().reshape(B, -1)).clamp_min(0)),
                           1).amax(-1)
     rows = A[:, idx] * scale[:, idx, None]
