@@ -3,18 +3,19 @@
     python benchmarks/model_fit.py --json benchmarks/results/model_fit/model_fit.json
 
 Per task: ``--pushes`` pushes recorded in MuJoCo with seed 0 are fitted, ``--heldout`` more with seed 1
-are held out (the protocol of ``benchmarks/model_fidelity.py``: 1 s pushes at 0.05-0.2 m/s). Writes a
-table and JSON with the run's metadata.
+are held out (the protocol of ``benchmarks/model_fidelity.py``: 1 s pushes at 0.05-0.2 m/s). The fit is
+``fit-model``'s default: rho and friction, then the learned residual, kept if it lowers the out-of-bag
+error; both models' held-out errors are reported. Writes a table and JSON with the run's metadata.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-TASKS = ("push_box", "push_rectangle", "push_tee", "push_cube_with_cube", "push_circle")
+TASKS = ("push_box", "push_rectangle", "push_tee", "push_cube_with_cube", "push_circle", "push_ellipse", "push_lbracket",
+         "push_pentagon")  # the last three from benchmarks/unseen_tasks/
 
 
 def best_pair(task, held, n: int = 25) -> float:
@@ -48,25 +49,31 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     rows = []
     for name in a.tasks.split(","):
-        task = load_task(ROOT / "configs" / "tasks" / f"{name}.yaml")
+        path = ROOT / "configs" / "tasks" / f"{name}.yaml"
+        task = load_task(path if path.exists() else ROOT / "benchmarks" / "unseen_tasks" / f"{name}.yaml")
         log, held = record(task, a.pushes, seed=0), record(task, a.heldout, seed=1)
         res = fit(task, log, held)
-        rows.append(dict(task=name, **{k: v for k, v in dataclasses.asdict(res).items() if k != "losses"},
+        rows.append(dict(task=name, **{k: v for k, v in res.record().items() if k != "losses"},
                          steps=len(res.losses), heldout_position_error_mm_best_pair=best_pair(task, held)))
         r = rows[-1]
         print(f"{name}: {r['heldout_position_error_mm_before']:.1f} -> {r['heldout_position_error_mm_after']:.1f} mm, "
               f"{r['heldout_orientation_error_deg_before']:.1f} -> {r['heldout_orientation_error_deg_after']:.1f} deg "
               f"held out, rho {1e3 * r['rho_task']:.1f} -> {1e3 * r['rho']:.1f} mm, mu {r['pusher_friction_task']:.2f} -> "
-              f"{r['pusher_friction']:.2f}, {r['fit_seconds']:.1f} s ({r['status']})", flush=True)
+              f"{r['pusher_friction']:.2f}, residual {r['residual']} ({r['heldout_position_error_mm_physical']:.1f} mm "
+              f"without, {r['heldout_position_error_mm_residual']:.1f} with), {r['fit_seconds']:.1f} s ({r['status']})",
+              flush=True)
     print("\n| task | held-out final position error, task file's model -> fitted: mean (mm) | median (mm) | "
-          "orientation error (deg) | rho task -> fitted (mm) | pusher friction task -> fitted | fit s | status | "
-          "best pair on a grid (mm) |\n|---|---|---|---|---|---|---|---|---|")
+          "orientation error (deg) | rho and friction alone (mm) | with the residual (mm) | residual | out-of-bag "
+          "error without -> with (mm) | rho task -> fitted (mm) | pusher friction task -> fitted | fit s | "
+          "best pair on a grid (mm) |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['task']} | {r['heldout_position_error_mm_before']:.1f} -> {r['heldout_position_error_mm_after']:.1f} | "
+        print(f"| {r['task']} | {r['heldout_position_error_mm_before']:.1f} -> **{r['heldout_position_error_mm_after']:.1f}** | "
               f"{r['heldout_position_error_mm_median_before']:.1f} -> {r['heldout_position_error_mm_median_after']:.1f} | "
               f"{r['heldout_orientation_error_deg_before']:.1f} -> {r['heldout_orientation_error_deg_after']:.1f} | "
+              f"{r['heldout_position_error_mm_physical']:.1f} | {r['heldout_position_error_mm_residual']:.1f} | "
+              f"{r['residual']} | {r['residual_oob_mm_physical']:.1f} -> {r['residual_oob_mm']:.1f} | "
               f"{1e3 * r['rho_task']:.1f} -> {1e3 * r['rho']:.1f} | {r['pusher_friction_task']:.2f} -> "
-              f"{r['pusher_friction']:.2f} | {r['fit_seconds']:.1f} | {r['status']} | "
+              f"{r['pusher_friction']:.2f} | {r['fit_seconds']:.1f} | "
               f"{r['heldout_position_error_mm_best_pair']:.1f} |")
     write_json(a.json, dict(meta=run_metadata(), pushes=a.pushes, heldout=a.heldout, rows=rows))
     print(f"-> {a.json}")

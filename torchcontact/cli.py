@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -359,9 +358,9 @@ def cmd_fit_model(args) -> int:
     writable_dir(Path(args.report) if args.report else Path(args.out).with_suffix(""), "--report")
     log = load_log(args.log, task)
     heldout = load_log(args.heldout, task) if args.heldout else None
-    res = fit(task, log, heldout, steps=args.steps, window=args.window, progress=True)
+    res = fit(task, log, heldout, steps=args.steps, window=args.window, progress=True, residual=not args.no_residual)
     report = Path(args.report) if args.report else Path(args.out).with_suffix("")
-    write_json(report / "fit.json", dict(dataclasses.asdict(res), meta=run_metadata(tasks=task), log=str(args.log),
+    write_json(report / "fit.json", dict(res.record(), meta=run_metadata(tasks=task), log=str(args.log),
                                          heldout=str(args.heldout) if args.heldout else "a fifth of the log"))
     if res.status == "diverged":
         print(f"error: the fit diverged (loss {res.losses[-1] if res.losses else float('nan'):.3g}); no parameter file "
@@ -374,6 +373,10 @@ def cmd_fit_model(args) -> int:
           f"{res.pusher_friction:.3f}; held-out final position error {res.heldout_position_error_mm_before:.1f} -> "
           f"{res.heldout_position_error_mm_after:.1f} mm mean, {res.heldout_position_error_mm_median_before:.1f} -> "
           f"{res.heldout_position_error_mm_median_after:.1f} mm median ({res.pushes_heldout} pushes)")
+    if res.residual != "not fitted":
+        print(f"learned residual {res.residual}: out-of-bag error {res.residual_oob_mm_physical:.1f} -> "
+              f"{res.residual_oob_mm:.1f} mm; held out {res.heldout_position_error_mm_physical:.1f} mm with rho and "
+              f"friction alone, {res.heldout_position_error_mm_residual:.1f} mm with the residual")
     print(f"-> {args.out} (name it as 'model: {args.out}' in a task file), {report / 'fit.json'}, {png}")
     return 0
 
@@ -493,6 +496,9 @@ def build_parser() -> argparse.ArgumentParser:
     fm.add_argument("--steps", type=_positive_int, default=150, help="Adam steps at most")
     fm.add_argument("--window", type=_positive_int, default=None,
                     help="control steps per multiple-shooting window (default: 1 s of steps)")
+    fm.add_argument("--no-residual", action="store_true",
+                    help="fit rho and friction only (default: also a learned residual, kept if it lowers the "
+                         "out-of-bag error)")
     fm.add_argument("--threads", type=_threads, default="auto", metavar="N|auto", help="torch threads for this process")
     gt = _command(sub, "gcs-tightness", "the seed's tightness study of the SDP relaxation: table, JSON, PNG",
                   cmd_gcs_tightness)

@@ -25,17 +25,30 @@ def object_fingerprint(task) -> str:
     return h.hexdigest()[:16]
 
 
+def residual_path(path) -> Path:
+    """Where :func:`save_params` writes a parameter file's residual: beside it, ``NAME.residual.pt``."""
+    path = Path(path)
+    return path.with_name(path.stem + ".residual.pt")
+
+
 def save_params(path, task, result) -> None:
     """``result``'s fitted ``rho`` and ``pusher_friction`` (a :class:`~torchcontact.sysid.FitResult`) as
-    JSON with the object's fingerprint, for a task file's ``model:``."""
-    write_json(path, dict(format=PARAMS_FORMAT, task=task.name, object=object_fingerprint(task), rho=result.rho,
-                          pusher_friction=result.pusher_friction, units=dict(rho="m", pusher_friction="-")))
+    JSON with the object's fingerprint, for a task file's ``model:``; a kept residual goes to
+    :func:`residual_path` first and the JSON names it (relative to its folder)."""
+    data = dict(format=PARAMS_FORMAT, task=task.name, object=object_fingerprint(task), rho=result.rho,
+                pusher_friction=result.pusher_friction, units=dict(rho="m", pusher_friction="-"))
+    if getattr(result, "residual_net", None) is not None:
+        net = residual_path(path)
+        result.residual_net.save(net)
+        data["residual"] = net.name
+    write_json(path, data)
 
 
 def load_params(path, task=None) -> dict:
-    """``{"rho": m, "pusher_friction": -}`` from a parameter file, checked: its format, finite values in
-    physical range (rho > 0, friction >= 0) and, with ``task``, the same object. :class:`ConfigError`
-    names the file and the field."""
+    """``{"rho": m, "pusher_friction": -, "residual": TwistResidual or None}`` from a parameter file, checked:
+    its format, finite values in physical range (rho > 0, friction >= 0), a readable residual fitted at the
+    task's dt and speed and, with ``task``, the same object. :class:`ConfigError` names the file and the
+    field."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -52,4 +65,24 @@ def load_params(path, task=None) -> dict:
     if task is not None and data.get("object") != object_fingerprint(task):
         raise ConfigError(f"{path}: fitted to object of task {data.get('task')!r} (fingerprint {data.get('object')}); "
                           f"task {task.name!r} has another object ({object_fingerprint(task)})")
+    out["residual"] = None
+    if data.get("residual") is not None:
+        from .dynamics.residual import TwistResidual
+
+        if not isinstance(data["residual"], str):
+            raise ConfigError(f"{path}: residual must be a file name (a TwistResidual beside it), got {data['residual']!r}")
+        net_path = path.parent / data["residual"]
+        try:
+            net = TwistResidual.load(net_path)
+        except ValueError as e:
+            raise ConfigError(f"{path}: residual: {e}") from None
+        if net.meta.get("object") != data.get("object"):
+            raise ConfigError(f"{path}: residual {net_path} was fitted to another object (fingerprint "
+                              f"{net.meta.get('object')}, this file's {data.get('object')})")
+        if task is not None:
+            for k, mine in (("dt", task.dt), ("max_speed", task.robot.max_speed)):
+                if abs(getattr(net, k) - mine) > 1e-9 * mine:
+                    raise ConfigError(f"{path}: residual {net_path} was fitted at {k} {getattr(net, k)}, the task's "
+                                      f"{k} is {mine}")
+        out["residual"] = net
     return out

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -219,6 +219,18 @@ class FitResult:
     status: str  # "converged", "iteration_limit" or "diverged"
     pushes_fit: int
     pushes_heldout: int
+    residual: str = "not fitted"  # "kept", "rejected" (out-of-bag error not lower) or "not fitted"
+    heldout_position_error_mm_physical: float = float("nan")  # mm: fitted rho and friction alone
+    heldout_position_error_mm_residual: float = float("nan")  # mm: with the residual, kept or not
+    residual_oob_mm_physical: float = float("nan")  # mm: out-of-bag final error, fitted physics alone
+    residual_oob_mm: float = float("nan")  # mm: out-of-bag final error with the residual
+    residual_steps: int = 0
+    residual_seconds: float = 0.0
+    residual_net: object = field(default=None, repr=False, compare=False)  # the TwistResidual if kept
+
+    def record(self) -> dict:
+        """The result's fields as JSON-ready values (the network left out)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "residual_net"}
 
 
 def final_errors(model, log: PushLog, orientation: bool = False) -> np.ndarray:
@@ -247,13 +259,15 @@ def _windows(log: PushLog, window: int):
 
 
 def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, window: int | None = None,
-        lr: float = 0.05, progress: bool = False) -> FitResult:
+        lr: float = 0.05, progress: bool = False, residual: bool = True) -> FitResult:
     """Fit ``rho`` and the pusher friction of ``task``'s model to ``log`` (Adam on their logarithms, the
     squared pose errors over windows of ``window`` control steps (default: :data:`WINDOW_S` of steps), angles
     weighted by the object's size where the task's goal has an orientation, else positions alone), and
     measure the final
     position error on ``heldout`` (default: a seeded fifth of ``log``). Stops early when the loss no
-    longer falls; a loss that becomes NaN or grows 100-fold is ``diverged``."""
+    longer falls; a loss that becomes NaN or grows 100-fold is ``diverged``. With ``residual``, a
+    :class:`~torchcontact.dynamics.residual.TwistResidual` is then fitted on the same windows
+    (:func:`fit_residual`) and kept only if it lowers the out-of-bag error."""
     from tqdm import tqdm
 
     if heldout is None:
@@ -292,9 +306,17 @@ def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, wi
             status = "converged"
             break
     bar.close()
-    seconds = time.perf_counter() - t0
     rho, mu = (float(v) for v in best[1].exp())
     fitted = base.with_params(rho=rho, pusher_friction=mu)
+    physical = 1e3 * final_errors(fitted, heldout)
+    extra = {}
+    if residual and status != "diverged":
+        net, extra = fit_residual(task, fitted, x0, u, y, scale, progress=progress)
+        with_net = fitted.with_params(residual=net)
+        extra["heldout_position_error_mm_residual"] = float(1e3 * final_errors(with_net, heldout).mean())
+        if extra["residual"] == "kept":
+            fitted, extra["residual_net"] = with_net, net
+    seconds = time.perf_counter() - t0
     before, after = 1e3 * final_errors(base, heldout), 1e3 * final_errors(fitted, heldout)
     return FitResult(rho=rho, pusher_friction=mu, rho_task=rho0, pusher_friction_task=mu0,
                      heldout_position_error_mm_before=float(before.mean()),
@@ -306,4 +328,70 @@ def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, wi
                      heldout_orientation_error_deg_before=float(np.degrees(final_errors(base, heldout, True).mean())),
                      heldout_orientation_error_deg_after=float(np.degrees(final_errors(fitted, heldout, True).mean())),
                      losses=losses, fit_seconds=seconds, status=status, pushes_fit=len(log.time),
-                     pushes_heldout=len(heldout.time))
+                     pushes_heldout=len(heldout.time), heldout_position_error_mm_physical=float(physical.mean()),
+                     **extra)
+
+
+def fit_residual(task, model, x0: torch.Tensor, u: torch.Tensor, y: torch.Tensor, scale: float, members: int = 5,
+                 hidden: int = 8, steps: int = 200, patience: int = 60, lr: float = 3e-3, weight_decay: float = 0.1,
+                 seed: int = 0, progress: bool = False):
+    """A :class:`~torchcontact.dynamics.residual.TwistResidual` for ``model`` fitted to windows that start at
+    ``x0 (M, 5)`` with controls ``u (M, W, 2)`` and logged poses ``y (M, W, 3)``: each member on its own
+    seeded bootstrap resample (AdamW, the pose loss of :func:`fit` in mm^2), the ensemble's out-of-bag final
+    position error checked every 10 steps. Returns ``(net, info)``: the net at its best out-of-bag error and
+    the :class:`FitResult` fields ``residual`` ("kept" if that error is below the physics' on the same
+    windows by more than a standard error of the paired difference, else "rejected"), ``residual_oob_mm``,
+    ``residual_oob_mm_physical``, ``residual_steps`` and ``residual_seconds``."""
+    from tqdm import tqdm
+
+    from .dynamics.residual import TwistResidual
+
+    t0 = time.perf_counter()
+    length = float(max(abs(v) for v in sum(task.object.sdf().bounds(), ())))
+    net = TwistResidual(length, model.max_speed, model.dt, members, hidden, seed,
+                        meta=dict(task=task.name, object=object_fingerprint(task)))
+    M = len(x0)
+    g = torch.Generator().manual_seed(seed)
+    bag = torch.stack([torch.bincount(torch.randint(0, M, (M,), generator=g), minlength=M) for _ in range(members)])
+    bag = bag.to(torch.float64)
+    oob = (bag == 0).to(torch.float64)
+    seen = oob.sum(0) > 0  # windows some member did not train on
+    oob = torch.where(seen, oob / oob.sum(0).clamp_min(1), torch.full_like(oob, 1.0 / members))
+    train = model.with_params(residual=net.mixed(torch.eye(members, dtype=torch.float64)[:, :, None]))
+    check = model.with_params(residual=net.mixed(oob))
+
+    def oob_mm(m) -> torch.Tensor:  # (windows some member did not train on,) mm
+        with torch.no_grad():
+            end = m.rollout(x0, u)[:, -1, :2]
+        return 1e3 * (end - y[:, -1, :2]).norm(dim=-1)[seen]
+
+    physical = oob_mm(model)
+    best = (physical, {k: v.detach().clone() for k, v in net.state_dict().items()}, 0)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
+    xe, ue = x0.expand(members, -1, -1), u.expand(members, -1, -1, -1)
+    bar = tqdm(range(steps), desc=f"residual {task.name}", disable=not progress, leave=False)
+    for i in bar:
+        opt.zero_grad()
+        e = train.rollout(xe, ue)[..., 1:, :3] - y
+        ang = torch.atan2(torch.sin(e[..., 2]), torch.cos(e[..., 2]))
+        per = (e[..., 0] ** 2 + e[..., 1] ** 2 + (scale * ang) ** 2).mean(-1)  # (members, M) m^2
+        loss = 1e6 * (per * bag).sum() / bag.sum(-1).mean()
+        if not torch.isfinite(loss):
+            break
+        loss.backward()
+        opt.step()
+        if (i + 1) % 10 == 0:
+            err = oob_mm(check)
+            if err.mean() < best[0].mean():
+                best = (err, {k: v.detach().clone() for k, v in net.state_dict().items()}, i + 1)
+            bar.set_postfix_str(f"out-of-bag {err.mean():.2f} mm (physics {physical.mean():.2f})", refresh=False)
+            if i + 1 - best[2] >= patience:
+                break
+    bar.close()
+    net.load_state_dict(best[1])
+    net.eval().requires_grad_(False)
+    gain = physical - best[0]  # mm per out-of-bag window: kept if its mean is a standard error above 0
+    kept = len(gain) > 1 and float(gain.mean()) > float(gain.std()) / math.sqrt(len(gain))
+    return net, dict(residual="kept" if kept else "rejected", residual_oob_mm=float(best[0].mean()),
+                     residual_oob_mm_physical=float(physical.mean()), residual_steps=i + 1,
+                     residual_seconds=time.perf_counter() - t0)

@@ -381,8 +381,10 @@ class Task:
         """The quasi-static pusher model (for the arm: of its tip)."""
         kw.setdefault("dt", self.dt)
         kw.setdefault("max_speed", self.robot.max_speed)
-        return PlanarPushing(self.object.sdf(), self.limit_surface(), self.robot.pusher(),
-                             pusher_friction=self.pusher_friction, **kw)
+        model = PlanarPushing(self.object.sdf(), self.limit_surface(), self.robot.pusher(),
+                              pusher_friction=self.pusher_friction, **kw)
+        net = self._params.get("residual") if getattr(self, "_params", None) else None
+        return model if net is None else model.with_params(residual=net)
 
     def model(self, **kw):
         """The planners' model: :class:`PlanarPushing` for a pusher, :class:`~torchcontact.dynamics.ArmPushing`

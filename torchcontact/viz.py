@@ -279,7 +279,7 @@ def plot_fit(task, log, result, path: str, most: int = 12) -> str:
     import torch
 
     base = task.planar_model()
-    fitted = base.with_params(rho=result.rho, pusher_friction=result.pusher_friction)
+    fitted = base.with_params(rho=result.rho, pusher_friction=result.pusher_friction, residual=result.residual_net)
     x0 = torch.tensor(log.states()[:most, 0])
     u = torch.tensor(log.controls()[:most])
     with torch.no_grad():

@@ -31,7 +31,7 @@ class ArmPushing:
 
     def with_params(self, **params) -> "ArmPushing":
         """This model with the planar model's physical parameters replaced
-        (:meth:`PlanarPushing.with_params`: ``rho``, ``pusher_friction``, tensors allowed)."""
+        (:meth:`PlanarPushing.with_params`: ``rho``, ``pusher_friction``, tensors allowed, ``residual``)."""
         return ArmPushing(self.planar.with_params(**params), self.kin, self.height)
 
     def tip(self, q: torch.Tensor) -> torch.Tensor:
@@ -78,6 +78,9 @@ class ArmPushing:
             nx, ny, nth = ox, oy, th
             for j in range(S):
                 nx, ny, nth = P.substep(nx, ny, nth, X[t] + dx * (j + 1), Y[t] + dy * (j + 1), dx, dy, *phys)
+            if P.residual is not None:
+                ux, uy = (X[t + 1] - X[t]) / self.dt, (Y[t + 1] - Y[t]) / self.dt
+                nx, ny, nth = P.residual.correct(ox, oy, th, X[t], Y[t], ux, uy, nx, ny, nth)
             on = low[t + 1]
             ox, oy, th = torch.where(on, nx, ox), torch.where(on, ny, oy), torch.where(on, nth, th)
             xs.append(ox)

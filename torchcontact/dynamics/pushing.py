@@ -111,6 +111,7 @@ class PlanarPushing:
         self._offsets: dict = {}
         self._consts: dict = {}
         self._substep_compiled = None
+        self.residual = None  # a TwistResidual correcting each control step's object motion, or None
 
     def _c(self, ref):
         """Constants as 0-dim tensors: an op with a Python scalar costs about 2.5x one with a tensor on CPU."""
@@ -121,11 +122,13 @@ class PlanarPushing:
         return self._consts[key]
 
     # --- physical parameters ---------------------------------------------------------------------
-    def with_params(self, rho=None, pusher_friction=None) -> "PlanarPushing":
+    def with_params(self, rho=None, pusher_friction=None, residual=None) -> "PlanarPushing":
         """This model with other physical parameters, as tensors that may require grad and may differ
         per problem: ``rho`` m (tau_max / f_max of the limit surface) and ``pusher_friction``, each a
         float or a tensor that broadcasts against the batch dims of the states it steps (``(B, 1)`` for
-        MPPI's ``(B, K)`` rollouts of B problems, ``(B,)`` for B states). The SDF, pusher and dt are shared."""
+        MPPI's ``(B, K)`` rollouts of B problems, ``(B,)`` for B states). ``residual``: a
+        :class:`~torchcontact.dynamics.residual.TwistResidual` applied after every control step
+        (its ``dt`` and ``max_speed`` must be this model's). The SDF, pusher and dt are shared."""
         import copy
 
         out = copy.copy(self)
@@ -134,6 +137,11 @@ class PlanarPushing:
             out.rho = _check_param("rho", rho, positive=True)
         if pusher_friction is not None:
             out.mu_p = _check_param("pusher_friction", pusher_friction, positive=False)
+        if residual is not None:
+            for k, mine in (("dt", self.dt), ("max_speed", self.max_speed)):
+                if abs(getattr(residual, k) - mine) > 1e-9 * mine:
+                    raise ValueError(f"residual fitted at {k} {getattr(residual, k)}, but this model's {k} is {mine}")
+            out.residual = residual
         return out
 
     @property
@@ -292,9 +300,12 @@ class PlanarPushing:
         h = self.dt / self.substeps
         dx, dy = control[..., 0] * h, control[..., 1] * h
         phys = self.physics(state)
+        start = (ox, oy, th, px, py)
         for _ in range(self.substeps):
             px, py = px + dx, py + dy
             ox, oy, th = self.substep(ox, oy, th, px, py, dx, dy, *phys)
+        if self.residual is not None:
+            ox, oy, th = self.residual.correct(*start, control[..., 0], control[..., 1], ox, oy, th)
         return torch.stack((ox, oy, th, px, py), dim=-1)
 
     def rollout(self, state: torch.Tensor, controls: torch.Tensor, validate: bool = True) -> torch.Tensor:
@@ -325,10 +336,16 @@ class PlanarPushing:
         step = self._substep_compiled if self._substep_compiled is not None else self.substep
         phys = self.physics(controls)
         xs, ys, ths = [ox], [oy], [th]
+        res = self.residual
         for t in range(T):
+            if res is not None:
+                at = (x0[..., 3], x0[..., 4]) if t == 0 else (pxs[..., t * S - 1], pys[..., t * S - 1])
+                start = (ox, oy, th) + at
             for j in range(S):
                 i = t * S + j
                 ox, oy, th = step(ox, oy, th, pxs[..., i], pys[..., i], dxs[..., t], dys[..., t], *phys)
+            if res is not None:
+                ox, oy, th = res.correct(*start, controls[..., t, 0], controls[..., t, 1], ox, oy, th)
             xs.append(ox)
             ys.append(oy)
             ths.append(th)
