@@ -55,6 +55,11 @@ def test_a_new_residual_changes_nothing_and_a_trained_one_only_moves_a_pushed_ob
     for k in range(u.shape[1]):  # step and rollout are one model
         x = world.step(x, u[:, k])
     torch.testing.assert_close(x, out[:, -1])
+    net = world.residual
+    f = torch.randn(4, 6, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    uniform = net.mixed(torch.full((net.members, 1, 1), 1.0 / net.members, dtype=torch.float64))
+    torch.testing.assert_close(net.matrix(f), uniform.matrix(f))  # the members side by side = their mean
+    torch.testing.assert_close(net.matrix(f.float()), uniform.matrix(f).float())  # in float32 too
     away = x0.clone()
     away[:, 3:] = away[:, :2] + 0.3  # pusher far from the object, moving: the object stays where it is
     still = world.rollout(away, u)
@@ -92,7 +97,7 @@ def test_rollout_gradients_through_the_residual_match_finite_differences():
 def test_fit_keeps_a_residual_the_data_need_and_it_lowers_the_heldout_error(tmp_path):
     task = load_task(BOX)
     world = task.planar_model().with_params(residual=_net(task, 0.4))
-    res = fit(task, _log(task, world, 16, 0), _log(task, world, 8, 1), steps=40)
+    res = fit(task, _log(task, world, 16, 0), _log(task, world, 8, 1), steps=40, residual=True)
     assert res.residual == "kept" and res.residual_net is not None
     assert res.heldout_position_error_mm_residual < 0.8 * res.heldout_position_error_mm_physical
     assert res.heldout_position_error_mm_after == pytest.approx(res.heldout_position_error_mm_residual)
@@ -161,5 +166,5 @@ def test_the_arm_models_tip_pushes_through_the_same_residual():
     with torch.no_grad():
         net.w3.normal_(0, 0.3, generator=torch.Generator().manual_seed(1))
     moved = arm.with_params(residual=net).rollout(x0, qd)
-    assert (moved[0, -1, :3] - plain[0, -1, :3]).abs().max() > 1e-3  # the push is corrected
+    assert (moved[0, -1, :3] - plain[0, -1, :3]).abs().max() > 1e-4  # the push is corrected
     assert torch.equal(moved[1], plain[1])  # the tip passing by moves nothing

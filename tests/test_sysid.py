@@ -30,7 +30,7 @@ def _model_log(task, rho, mu, n=24, seed=0):
 def test_fit_recovers_the_parameters_that_made_the_log():
     task = load_task(BOX)
     truth = (0.03, 0.6)
-    res = fit(task, _model_log(task, *truth), _model_log(task, *truth, n=8, seed=1), steps=300)
+    res = fit(task, _model_log(task, *truth), _model_log(task, *truth, n=8, seed=1), steps=300, residual=True)
     assert res.status in ("converged", "iteration_limit")
     assert res.rho == pytest.approx(truth[0], rel=0.03) and res.pusher_friction == pytest.approx(truth[1], rel=0.1)
     assert res.heldout_position_error_mm_after < 0.2 * res.heldout_position_error_mm_before
@@ -76,7 +76,7 @@ def test_log_round_trip_and_bad_logs_are_refused(tmp_path):
 
 def test_a_task_names_its_fitted_model_and_refuses_another_objects(tmp_path):
     task = load_task(BOX)
-    res = fit(task, _model_log(task, 0.03, 0.6, n=10), steps=40, residual=False)
+    res = fit(task, _model_log(task, 0.03, 0.6, n=10), steps=40)
     save_params(tmp_path / "box.json", task, res)
     text = BOX.read_text() + "model: box.json\n"
     (tmp_path / "t.yaml").write_text(text)
@@ -103,7 +103,7 @@ def test_record_and_fit_model_through_the_console_script(tmp_path):
     rc, out, err = run_cli(["record", str(BOX), "--pushes", "6", "--seed", "1", "--out", "held.npz"], cwd=tmp_path)
     assert rc == 0, err
     rc, out, err = run_cli(["fit-model", str(BOX), "pushes.npz", "--heldout", "held.npz", "--out", "m.json", "--report",
-                         "rep", "--steps", "60", "--no-residual"], cwd=tmp_path)
+                         "rep", "--steps", "60"], cwd=tmp_path)
     assert rc == 0, err
     rep = json.loads((tmp_path / "rep" / "fit.json").read_text())
     assert rep["residual"] == "not fitted" and not (tmp_path / "m.residual.pt").exists()

@@ -358,7 +358,7 @@ def cmd_fit_model(args) -> int:
     writable_dir(Path(args.report) if args.report else Path(args.out).with_suffix(""), "--report")
     log = load_log(args.log, task)
     heldout = load_log(args.heldout, task) if args.heldout else None
-    res = fit(task, log, heldout, steps=args.steps, window=args.window, progress=True, residual=not args.no_residual)
+    res = fit(task, log, heldout, steps=args.steps, window=args.window, progress=True, residual=args.residual)
     report = Path(args.report) if args.report else Path(args.out).with_suffix("")
     write_json(report / "fit.json", dict(res.record(), meta=run_metadata(tasks=task), log=str(args.log),
                                          heldout=str(args.heldout) if args.heldout else "a fifth of the log"))
@@ -496,9 +496,9 @@ def build_parser() -> argparse.ArgumentParser:
     fm.add_argument("--steps", type=_positive_int, default=150, help="Adam steps at most")
     fm.add_argument("--window", type=_positive_int, default=None,
                     help="control steps per multiple-shooting window (default: 1 s of steps)")
-    fm.add_argument("--no-residual", action="store_true",
-                    help="fit rho and friction only (default: also a learned residual, kept if it lowers the "
-                         "out-of-bag error)")
+    fm.add_argument("--residual", action="store_true",
+                    help="also fit a learned residual on the object's twist, kept if it lowers the out-of-bag "
+                         "error (written beside OUT as NAME.residual.pt)")
     fm.add_argument("--threads", type=_threads, default="auto", metavar="N|auto", help="torch threads for this process")
     gt = _command(sub, "gcs-tightness", "the seed's tightness study of the SDP relaxation: table, JSON, PNG",
                   cmd_gcs_tightness)

@@ -259,7 +259,7 @@ def _windows(log: PushLog, window: int):
 
 
 def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, window: int | None = None,
-        lr: float = 0.05, progress: bool = False, residual: bool = True) -> FitResult:
+        lr: float = 0.05, progress: bool = False, residual: bool = False) -> FitResult:
     """Fit ``rho`` and the pusher friction of ``task``'s model to ``log`` (Adam on their logarithms, the
     squared pose errors over windows of ``window`` control steps (default: :data:`WINDOW_S` of steps), angles
     weighted by the object's size where the task's goal has an orientation, else positions alone), and

@@ -5,9 +5,10 @@ Per control step the model's own object displacement ``d`` (body frame: x m, y m
 object's size) becomes ``d + M d``, where ``M (3, 3)`` is the members' mean output for the features
 ``(pusher x / L, pusher y / L, command x / v_max, command y / v_max, d / (v_max dt))`` (pusher position and
 command in the object's frame at the step's start). Where the physics leaves the object still (free
-motion, the pusher moving away) ``d = 0`` and the correction is exactly zero. Members differ by their
-initial weights and bootstrap resample; their out-of-bag errors decide whether the fit keeps the
-residual (:func:`torchcontact.sysid.fit`). Design notes: ``docs/design/model_fit.md``.
+motion, the pusher moving away) ``d = 0`` and the correction is exactly zero. Each member's entries
+are bounded by :data:`BOUND`, and the members' mean is shrunk where they disagree. Members differ by
+their initial weights and bootstrap resample; their out-of-bag errors decide whether the fit keeps
+the residual (:func:`torchcontact.sysid.fit`). Design notes: ``docs/design/model_fit.md``.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import torch
 from torch import nn
 
 FORMAT = "torchcontact.TwistResidual/1"
+BOUND = 0.5  # each member's entries of M lie within +-BOUND: a correction of the physics, not a replacement
 FEATURES = 7  # pusher x, y / L; command x, y / v_max; model displacement x, y, theta L / (v_max dt)
 
 
@@ -51,6 +53,7 @@ class TwistResidual(nn.Module):
         self.w2, self.b2 = nn.Parameter(init(hidden, hidden)), nn.Parameter(torch.zeros(members, 1, hidden, dtype=torch.float64))
         self.w3, self.b3 = nn.Parameter(torch.zeros(members, hidden, 9, dtype=torch.float64)), nn.Parameter(torch.zeros(members, 1, 9, dtype=torch.float64))
         self.mix = None  # (members, ...) member weights summing to 1 over members, or None: their mean
+        self._cache = None  # (key, weights side by side) for the members' mean
 
     def mixed(self, weights: torch.Tensor) -> "TwistResidual":
         """This residual (the same parameters) with member ``weights (members, ...)`` that broadcast against
@@ -65,22 +68,45 @@ class TwistResidual(nn.Module):
         return out
 
     def matrix(self, f: torch.Tensor) -> torch.Tensor:
-        """``f (..., 7) -> M (..., 3, 3)``: the members' outputs combined (their mean, or :meth:`mixed`'s),
-        computed in ``f``'s dtype."""
+        """``f (..., 7) -> M (..., 3, 3)``: the members' mean (or :meth:`mixed`'s weighted mean) shrunk by
+        their agreement, ``mean * mean^2 / (mean^2 + variance)`` per entry, so that where the members
+        disagree (far from the pushes they were fitted to) the physics is left as it is; in ``f``'s dtype."""
         E, H = self.members, self.hidden
-        w1, b1, w2, b2, w3, b3 = (p.to(f.dtype) for p in (self.w1, self.b1, self.w2, self.b2, self.w3, self.b3))
         x = f.reshape(-1, FEATURES)
-        if self.mix is None:  # the members side by side: three matrix products, the mean folded into the last
-            h = _softsign(x @ w1.permute(1, 0, 2).reshape(FEATURES, E * H) + b1.reshape(1, E * H))
-            h = _softsign(h @ torch.block_diag(*w2) + b2.reshape(1, E * H))
-            o = h @ (w3.reshape(E * H, 9) / E) + b3.mean(0)
-            return o.reshape(f.shape[:-1] + (3, 3))
-        h = _softsign(torch.baddbmm(b1, x.expand(E, -1, -1), w1))
-        h = _softsign(torch.baddbmm(b2, h, w2))
-        o = torch.baddbmm(b3, h, w3).reshape((E,) + f.shape[:-1] + (9,))
-        w = self.mix.to(f.dtype)
-        o = (w.reshape(w.shape + (1,) * (o.ndim - w.ndim)) * o).sum(0)
-        return o.unflatten(-1, (3, 3))
+        if self.mix is None:  # the members side by side: three matrix products
+            w1, b1, w2, b2, w3, b3 = self._stacked(f.dtype, f.device)
+            h = _softsign(torch.addmm(b1, x, w1))
+            h = _softsign(torch.addmm(b2, h, w2))
+            o = torch.addmm(b3, h, w3)[:, :E * 9].reshape(-1, E, 9).movedim(1, 0)  # (E, N, 9)
+            o = BOUND * _softsign(o)
+            w = None
+        else:
+            w1, b1, w2, b2, w3, b3 = (p.to(f.dtype) for p in (self.w1, self.b1, self.w2, self.b2, self.w3, self.b3))
+            h = _softsign(torch.baddbmm(b1, x.expand(E, -1, -1), w1))
+            h = _softsign(torch.baddbmm(b2, h, w2))
+            o = BOUND * _softsign(torch.baddbmm(b3, h, w3))  # (E, N, 9)
+            w = self.mix.to(f.dtype)
+            w = w.reshape(w.shape + (1,) * (f.ndim - w.ndim)).expand((E,) + f.shape[:-1]).reshape(E, -1, 1)
+        mean = o.mean(0) if w is None else (w * o).sum(0)
+        var = ((o - mean) ** 2).mean(0) if w is None else (w * (o - mean) ** 2).sum(0)
+        shrunk = mean - mean * var / (mean * mean + var + 1e-12)  # = mean where the members agree (or are one)
+        return shrunk.reshape(f.shape[:-1] + (3, 3))
+
+    def _stacked(self, dtype, device):
+        """The members' weights side by side in ``dtype`` (block-diagonal second and last layers, the last
+        padded to a multiple of 16 outputs, which a CPU's matrix product takes several times faster than
+        45), cached until a parameter changes."""
+        ps = (self.w1, self.b1, self.w2, self.b2, self.w3, self.b3)
+        key = (dtype, device, tuple(p._version for p in ps), tuple(p.data_ptr() for p in ps))
+        if self._cache is None or self._cache[0] != key or torch.is_grad_enabled() and self.w1.requires_grad:
+            E, H = self.members, self.hidden
+            w1, b1, w2, b2, w3, b3 = (p.to(dtype=dtype, device=device) for p in ps)
+            pad = (-E * 9) % 16
+            self._cache = (key, (w1.permute(1, 0, 2).reshape(FEATURES, E * H), b1.reshape(E * H),
+                                 torch.block_diag(*w2), b2.reshape(E * H),
+                                 torch.nn.functional.pad(torch.block_diag(*w3), (0, pad)),
+                                 torch.nn.functional.pad(b3.reshape(E * 9), (0, pad))))
+        return self._cache[1]
 
     def correct(self, ox0, oy0, th0, px0, py0, ux, uy, ox, oy, th):
         """Corrected object pose after one control step: the step's start pose ``(ox0, oy0, th0)``, pusher
