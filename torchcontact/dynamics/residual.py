@@ -2,7 +2,7 @@
 pushes (``torchcontact fit-model``) where the quasi-static physics cannot explain them.
 
 Per control step the model's own object displacement ``d`` (body frame: x m, y m, theta * L m, with L the
-object's size) becomes ``d + M d``, where ``M (3, 3)`` is the members' mean output for the features
+object's size) becomes ``d + M d``, where ``M (3, 3)`` is the members' (shrunk) mean output for the features
 ``(pusher x / L, pusher y / L, command x / v_max, command y / v_max, d / (v_max dt))`` (pusher position and
 command in the object's frame at the step's start). Where the physics leaves the object still (free
 motion, the pusher moving away) ``d = 0`` and the correction is exactly zero. Each member's entries
@@ -49,9 +49,10 @@ class TwistResidual(nn.Module):
         self.meta = dict(meta or {})
         g = torch.Generator().manual_seed(seed)
         init = lambda i, o: torch.randn(members, i, o, generator=g, dtype=torch.float64) / math.sqrt(i)  # noqa: E731
-        self.w1, self.b1 = nn.Parameter(init(FEATURES, hidden)), nn.Parameter(torch.zeros(members, 1, hidden, dtype=torch.float64))
-        self.w2, self.b2 = nn.Parameter(init(hidden, hidden)), nn.Parameter(torch.zeros(members, 1, hidden, dtype=torch.float64))
-        self.w3, self.b3 = nn.Parameter(torch.zeros(members, hidden, 9, dtype=torch.float64)), nn.Parameter(torch.zeros(members, 1, 9, dtype=torch.float64))
+        zeros = lambda *shape: torch.zeros(members, *shape, dtype=torch.float64)  # noqa: E731
+        self.w1, self.b1 = nn.Parameter(init(FEATURES, hidden)), nn.Parameter(zeros(1, hidden))
+        self.w2, self.b2 = nn.Parameter(init(hidden, hidden)), nn.Parameter(zeros(1, hidden))
+        self.w3, self.b3 = nn.Parameter(zeros(hidden, 9)), nn.Parameter(zeros(1, 9))
         self.mix = None  # (members, ...) member weights summing to 1 over members, or None: their mean
         self._cache = None  # (key, weights side by side) for the members' mean
 
@@ -62,16 +63,17 @@ class TwistResidual(nn.Module):
         import copy
 
         if weights.shape[0] != self.members:
-            raise ValueError(f"weights must have {self.members} rows (one per member), got shape {tuple(weights.shape)}")
+            raise ValueError(f"weights must have {self.members} rows (one per member), got {tuple(weights.shape)}")
         out = copy.copy(self)  # shares the parameters
         out.mix = weights
         return out
 
     def matrix(self, f: torch.Tensor) -> torch.Tensor:
         """``f (..., 7) -> M (..., 3, 3)``: the members' mean (or :meth:`mixed`'s weighted mean) shrunk by
-        their agreement, ``mean * mean^2 / (mean^2 + variance)`` per entry, so that where the members
-        disagree (far from the pushes they were fitted to) the physics is left as it is; in ``f``'s dtype."""
-        E, H = self.members, self.hidden
+        their agreement, ``mean - mean var / (mean^2 + var)`` per entry (``mean`` itself for one member), so
+        that where they disagree (far from the pushes they were fitted to) the physics is left as it is;
+        in ``f``'s dtype."""
+        E = self.members
         x = f.reshape(-1, FEATURES)
         if self.mix is None:  # the members side by side: three matrix products
             w1, b1, w2, b2, w3, b3 = self._stacked(f.dtype, f.device)
