@@ -80,9 +80,9 @@ def load_params(path, task=None) -> dict:
             raise ConfigError(f"{path}: residual {net_path} was fitted to another object (fingerprint "
                               f"{net.meta.get('object')}, this file's {data.get('object')})")
         if task is not None:
-            for k, mine in (("dt", task.dt), ("max_speed", task.robot.max_speed)):
-                if abs(getattr(net, k) - mine) > 1e-9 * mine:
-                    raise ConfigError(f"{path}: residual {net_path} was fitted at {k} {getattr(net, k)}, the task's "
-                                      f"{k} is {mine}")
+            try:
+                net.check_scales(task.dt, task.robot.max_speed)
+            except ValueError as e:
+                raise ConfigError(f"{path}: {net_path}: {e}") from None
         out["residual"] = net
     return out

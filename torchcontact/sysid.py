@@ -278,7 +278,8 @@ def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, wi
     rho0, mu0 = float(base.rho), float(base.mu_p)
     x0, u, y = _windows(log, window if window is not None else max(1, round(WINDOW_S / log.dt)))
     # m: the angle's weight, the object's size; 0 where the goal has no orientation (a disk, say)
-    scale = float(max(abs(v) for v in sum(task.object.sdf().bounds(), ()))) if task.tolerance.orientation < math.pi else 0.0
+    size = float(max(abs(v) for v in sum(task.object.sdf().bounds(), ())))  # m: the object's size
+    scale = size if task.tolerance.orientation < math.pi else 0.0
     a = torch.tensor([math.log(rho0), math.log(max(mu0, 1e-3))], dtype=torch.float64, requires_grad=True)
     opt = torch.optim.Adam([a], lr=lr)
     losses, status = [], "iteration_limit"
@@ -311,7 +312,7 @@ def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, wi
     physical = 1e3 * final_errors(fitted, heldout)
     extra = {}
     if residual and status != "diverged":
-        net, extra = fit_residual(task, fitted, x0, u, y, scale, progress=progress)
+        net, extra = fit_residual(task, fitted, x0, u, y, scale, size, progress=progress)
         with_net = fitted.with_params(residual=net)
         extra["heldout_position_error_mm_residual"] = float(1e3 * final_errors(with_net, heldout).mean())
         if extra["residual"] == "kept":
@@ -332,7 +333,8 @@ def fit(task, log: PushLog, heldout: PushLog | None = None, steps: int = 150, wi
                      **extra)
 
 
-def fit_residual(task, model, x0: torch.Tensor, u: torch.Tensor, y: torch.Tensor, scale: float, members: int = 5,
+def fit_residual(task, model, x0: torch.Tensor, u: torch.Tensor, y: torch.Tensor, scale: float, length: float,
+                 members: int = 5,
                  hidden: int = 8, steps: int = 200, patience: int = 60, lr: float = 3e-3, weight_decay: float = 0.1,
                  seed: int = 0, progress: bool = False):
     """A :class:`~torchcontact.dynamics.residual.TwistResidual` for ``model`` fitted to windows that start at
@@ -347,7 +349,6 @@ def fit_residual(task, model, x0: torch.Tensor, u: torch.Tensor, y: torch.Tensor
     from .dynamics.residual import TwistResidual
 
     t0 = time.perf_counter()
-    length = float(max(abs(v) for v in sum(task.object.sdf().bounds(), ())))
     net = TwistResidual(length, model.max_speed, model.dt, members, hidden, seed,
                         meta=dict(task=task.name, object=object_fingerprint(task)))
     M = len(x0)

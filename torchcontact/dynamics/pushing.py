@@ -138,9 +138,7 @@ class PlanarPushing:
         if pusher_friction is not None:
             out.mu_p = _check_param("pusher_friction", pusher_friction, positive=False)
         if residual is not None:
-            for k, mine in (("dt", self.dt), ("max_speed", self.max_speed)):
-                if abs(getattr(residual, k) - mine) > 1e-9 * mine:
-                    raise ValueError(f"residual fitted at {k} {getattr(residual, k)}, but this model's {k} is {mine}")
+            residual.check_scales(self.dt, self.max_speed)
             out.residual = residual
         return out
 

@@ -56,6 +56,12 @@ class TwistResidual(nn.Module):
         self.mix = None  # (members, ...) member weights summing to 1 over members, or None: their mean
         self._cache = None  # (key, weights side by side) for the members' mean
 
+    def check_scales(self, dt: float, max_speed: float) -> None:
+        """ValueError unless this residual was fitted at control period ``dt`` s and ``max_speed`` m/s."""
+        for k, mine in (("dt", dt), ("max_speed", max_speed)):
+            if abs(getattr(self, k) - mine) > 1e-9 * mine:
+                raise ValueError(f"residual fitted at {k} {getattr(self, k)}, but this model's {k} is {mine}")
+
     def mixed(self, weights: torch.Tensor) -> "TwistResidual":
         """This residual (the same parameters) with member ``weights (members, ...)`` that broadcast against
         a rollout's batch dims and sum to 1 over members: one-hot rows train each member on its own
